@@ -1,0 +1,56 @@
+//! The `skein` command line (clap).
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// skein: safe heterogeneous multi-robot teams trained with MAPPO.
+#[derive(Debug, Parser)]
+#[command(name = "skein", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Benchmarks that print machine-readable results.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Validate or print configs.
+    Config {
+        #[command(subcommand)]
+        what: ConfigCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Env-steps per second of the batched simulator with random actions.
+    Sim(crate::bench_sim::BenchSimArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ConfigCommand {
+    /// Validate FILE: print the resolved config, or every error (exit code 1).
+    Check {
+        /// A TOML config; fields left out take the paper's values.
+        file: PathBuf,
+    },
+    /// Print the resolved config of FILE (default: the embedded paper config) as TOML.
+    Show {
+        /// A TOML config; without it, the embedded paper config.
+        file: Option<PathBuf>,
+    },
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
+        Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),
+    }
+}

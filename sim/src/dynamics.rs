@@ -1,0 +1,111 @@
+//! Equations of motion: the holonomic point mass (eq:holo_dynamics), the unicycle under
+//! RK4, and the walls.
+
+use crate::agent::Vec2;
+use crate::config::HolonomicIntegrator;
+use std::f64::consts::PI;
+
+/// Constants of the holonomic model.
+#[derive(Debug, Clone, Copy)]
+pub struct HolonomicModel {
+    /// Mass `m`, kg.
+    pub mass: f64,
+    /// Drag `c_d`, 1/s.
+    pub drag: f64,
+    /// Step `Δt`, s.
+    pub dt: f64,
+    /// Which update rule.
+    pub integrator: HolonomicIntegrator,
+}
+
+impl HolonomicModel {
+    /// One step under force `u` (N): returns (p', v').
+    /// "paper": p' = p + v Δt; v' = v + (u/m - c_d v) Δt.
+    /// "vmas": v <- v (1 - c_d); v <- v + u/m Δt; p <- p + v Δt.
+    #[inline]
+    pub fn step(&self, p: Vec2, v: Vec2, u: Vec2) -> (Vec2, Vec2) {
+        match self.integrator {
+            HolonomicIntegrator::Paper => (p + v * self.dt, v + (u / self.mass - v * self.drag) * self.dt),
+            HolonomicIntegrator::Vmas => {
+                let v1 = v * (1.0 - self.drag) + u / self.mass * self.dt;
+                (p + v1 * self.dt, v1)
+            }
+        }
+    }
+
+    /// The force within [-u_max, u_max] per axis that cancels velocity fastest: exactly
+    /// v' = 0 where that is reachable, else full force against each axis. (ENVIRONMENT.md
+    /// writes clip(-m v / Δt); this form also cancels the drag term, so a brake that is
+    /// not saturated stops the agent exactly.)
+    #[inline]
+    pub fn brake(&self, v: Vec2, u_max: f64) -> Vec2 {
+        let gain = match self.integrator {
+            HolonomicIntegrator::Paper => self.mass * (1.0 / self.dt - self.drag),
+            HolonomicIntegrator::Vmas => self.mass * (1.0 - self.drag) / self.dt,
+        };
+        (-v * gain).map(|x| x.clamp(-u_max, u_max))
+    }
+}
+
+/// Wraps an angle to (-π, π].
+#[inline]
+pub fn wrap_angle(a: f64) -> f64 {
+    let mut a = a % (2.0 * PI);
+    if a <= -PI {
+        a += 2.0 * PI;
+    } else if a > PI {
+        a -= 2.0 * PI;
+    }
+    a
+}
+
+/// Integrates the unicycle p_dot = v (cos θ, sin θ), θ_dot = ω with (v, ω) held, by
+/// `substeps` classical RK4 steps over `dt`. Calls `at(k, p_k)` with the position after
+/// each substep k = 1..=substeps and returns (p', θ') with θ' wrapped.
+///
+/// RK4 on this system needs cos/sin at θ, θ + hω/2 and θ + hω per substep; they are
+/// advanced by rotation so that one substep costs no trigonometric call.
+#[inline]
+pub fn unicycle_rk4(
+    p: Vec2,
+    theta: f64,
+    v: f64,
+    omega: f64,
+    dt: f64,
+    substeps: u32,
+    mut at: impl FnMut(u32, Vec2),
+) -> (Vec2, f64) {
+    let h = dt / substeps as f64;
+    let (s_half, c_half) = (0.5 * h * omega).sin_cos();
+    let (mut s, mut c) = theta.sin_cos();
+    let mut q = p;
+    for k in 1..=substeps {
+        // k1 at θ, k2 = k3 at θ + hω/2, k4 at θ + hω.
+        let (cm, sm) = (c * c_half - s * s_half, s * c_half + c * s_half);
+        let (ce, se) = (cm * c_half - sm * s_half, sm * c_half + cm * s_half);
+        q += Vec2::new(c + 4.0 * cm + ce, s + 4.0 * sm + se) * (h * v / 6.0);
+        (c, s) = (ce, se);
+        at(k, q);
+    }
+    (q, wrap_angle(theta + omega * dt))
+}
+
+/// Keeps a centre within [-half + r, half - r]^2 and zeroes the velocity component that
+/// points out of the square where it touches a wall. Returns whether it clamped.
+#[inline]
+pub fn clamp_to_walls(p: &mut Vec2, v: &mut Vec2, half: f64, radius: f64) -> bool {
+    let lim = half - radius;
+    let mut hit = false;
+    for a in 0..2 {
+        if p[a] > lim {
+            p[a] = lim;
+            v[a] = v[a].min(0.0);
+            hit = true;
+        } else if p[a] < -lim {
+            p[a] = -lim;
+            v[a] = v[a].max(0.0);
+            hit = true;
+        }
+    }
+    hit
+}

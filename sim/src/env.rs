@@ -1,0 +1,385 @@
+//! One environment: the step of ENVIRONMENT.md (filter, integrate, cover, reward,
+//! observe, reset), writing into one env's slice of the batched buffers.
+
+use crate::agent::{AgentKind, AgentState, Vec2};
+use crate::config::EnvConfig;
+use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
+use crate::layout::{Layout, N_TERMS, StepBuffers};
+use crate::lidar::RayFan;
+use crate::metrics::EpisodeMetrics;
+use crate::safety_filter::{FilterOutcome, FilterParams, bits, filter_action};
+use crate::spawn::{SpawnError, Target, agent_roster, spawn};
+use rand_pcg::Pcg64;
+
+/// What every env of a batch shares: the config and what is derived from it once.
+#[derive(Debug, Clone)]
+pub struct Params {
+    /// The validated config.
+    pub cfg: EnvConfig,
+    /// Buffer shapes of one env.
+    pub layout: Layout,
+    /// The filter's constants.
+    pub filter: FilterParams,
+    /// Ray directions.
+    pub fan: RayFan,
+    /// Weight of each term times the scheme's mask: [dist, goal, coll, comm].
+    pub term_weights: [f64; N_TERMS],
+}
+
+impl Params {
+    /// Derives the constants of `cfg` (which must be valid).
+    pub fn new(cfg: &EnvConfig) -> Self {
+        let mask = cfg.reward.scheme.mask();
+        let r = &cfg.reward;
+        let w = [r.w_dist, r.w_goal, r.w_coll, r.w_comm];
+        Params {
+            cfg: cfg.clone(),
+            layout: Layout::new(cfg, 1),
+            filter: FilterParams {
+                kind: cfg.safety.filter,
+                alphas: cfg.safety.alphas.clone(),
+                v_max: cfg.safety.v_max,
+                d_safe: cfg.safety.d_safe,
+                u_max: cfg.agents.u_max,
+                fallback: cfg.safety.infeasible_fallback,
+                holo: HolonomicModel {
+                    mass: cfg.agents.mass,
+                    drag: cfg.agents.drag,
+                    dt: cfg.dt,
+                    integrator: cfg.holonomic_integrator,
+                },
+                substeps: cfg.agents.rk4_substeps,
+            },
+            fan: RayFan::new(cfg.sensing.n_rays as usize),
+            term_weights: std::array::from_fn(|k| if mask[k] { w[k] } else { 0.0 }),
+        }
+    }
+}
+
+/// Space a step reuses, sized at construction so that stepping never allocates.
+#[derive(Debug, Clone)]
+struct Scratch {
+    /// Differential-drive substep positions of one prediction.
+    path: Vec<Vec2>,
+    /// Neighbours within r_c of each agent at the start of the step (bit j = agent j).
+    neighbours: Vec<u64>,
+    /// The filter's decision per agent.
+    outcome: Vec<FilterOutcome>,
+    /// D^{t-1}: distance to the nearest target unacquired at the start of the step.
+    d_prev: Vec<f64>,
+    /// Which targets were unacquired at the start of the step.
+    open_at_start: Vec<bool>,
+    /// Raw reward terms per agent before weights.
+    raw: Vec<[f64; N_TERMS]>,
+}
+
+/// One environment.
+#[derive(Debug, Clone)]
+pub struct Env {
+    pub(crate) agents: Vec<AgentState>,
+    pub(crate) targets: Vec<Target>,
+    /// Last messages c_i^{t-1}, `[agent][d_c]`, zero at t = 0.
+    pub(crate) messages: Vec<f32>,
+    /// Steps taken in the current episode.
+    pub(crate) t: u32,
+    pub(crate) rng: Pcg64,
+    pub(crate) episode: EpisodeMetrics,
+    pub(crate) last_episode: EpisodeMetrics,
+    pub(crate) episodes_done: u64,
+    scratch: Scratch,
+}
+
+impl Env {
+    /// A freshly spawned env drawing from `rng`.
+    pub fn new(params: &Params, rng: Pcg64) -> Result<Self, SpawnError> {
+        let cfg = &params.cfg;
+        let n = cfg.n_agents();
+        let n_t = cfg.targets.n_targets as usize;
+        let mut env = Env {
+            agents: agent_roster(cfg),
+            targets: vec![Target { pos: Vec2::zeros(), acquired: false }; n_t],
+            messages: vec![0.0; n * params.layout.comm_dim],
+            t: 0,
+            rng,
+            episode: EpisodeMetrics::new(n, n_t),
+            last_episode: EpisodeMetrics::new(n, n_t),
+            episodes_done: 0,
+            scratch: Scratch {
+                path: vec![Vec2::zeros(); cfg.agents.rk4_substeps as usize],
+                neighbours: vec![0; n],
+                outcome: vec![FilterOutcome { u: Vec2::zeros(), alpha: 1.0, infeasible: false }; n],
+                d_prev: vec![0.0; n],
+                open_at_start: vec![false; n_t],
+                raw: vec![[0.0; N_TERMS]; n],
+            },
+        };
+        env.reset(params)?;
+        Ok(env)
+    }
+
+    /// Starts a new episode: spawn, zero messages, zero metrics.
+    pub fn reset(&mut self, params: &Params) -> Result<(), SpawnError> {
+        spawn(&params.cfg, &mut self.rng, &mut self.agents, &mut self.targets)?;
+        self.messages.fill(0.0);
+        self.t = 0;
+        self.episode.clear();
+        Ok(())
+    }
+
+    /// Neighbour masks within r_c from the current positions.
+    fn neighbour_masks(&self, r_c: f64, out: &mut [u64]) {
+        out.fill(0);
+        let r2 = r_c * r_c;
+        for i in 0..self.agents.len() {
+            for j in i + 1..self.agents.len() {
+                if (self.agents[i].pos - self.agents[j].pos).norm_squared() <= r2 {
+                    out[i] |= 1 << j;
+                    out[j] |= 1 << i;
+                }
+            }
+        }
+    }
+
+    /// Distance from `p` to the nearest target flagged in `open`, if any.
+    fn nearest_target(&self, p: Vec2, open: &[bool]) -> Option<f64> {
+        self.targets
+            .iter()
+            .zip(open)
+            .filter(|(_, o)| **o)
+            .map(|(t, _)| (t.pos - p).norm_squared())
+            .min_by(f64::total_cmp)
+            .map(f64::sqrt)
+    }
+
+    /// One step under `actions` (`[agent][2 + d_c]`, each entry in [-1, 1]; movement is
+    /// scaled by u_max, NaN counts as 0), writing into `out` (one env's buffers).
+    pub fn step(&mut self, params: &Params, actions: &[f32], out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
+        let cfg = &params.cfg;
+        let lay = &params.layout;
+        let n = self.agents.len();
+        let dc = lay.comm_dim;
+        let u_max = cfg.agents.u_max;
+        let sanitize = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+
+        // Safety filter on the pre-step state of every agent (all decide at once).
+        let mut neighbours = std::mem::take(&mut self.scratch.neighbours);
+        self.neighbour_masks(cfg.comm.comm_radius, &mut neighbours);
+        for i in 0..n {
+            let a = &actions[i * lay.act_dim..i * lay.act_dim + 2];
+            let u = Vec2::new(sanitize(a[0]) as f64, sanitize(a[1]) as f64) * u_max;
+            self.scratch.outcome[i] =
+                filter_action(&params.filter, &self.agents, i, neighbours[i], u, &mut self.scratch.path);
+        }
+        self.scratch.neighbours = neighbours;
+
+        // D^{t-1} over the targets unacquired at the start of the step.
+        for (o, t) in self.scratch.open_at_start.iter_mut().zip(&self.targets) {
+            *o = !t.acquired;
+        }
+        for i in 0..n {
+            self.scratch.d_prev[i] =
+                self.nearest_target(self.agents[i].pos, &self.scratch.open_at_start).unwrap_or(0.0);
+        }
+
+        // Integrate.
+        let half = cfg.arena_size / 2.0;
+        for (a, o) in self.agents.iter_mut().zip(&self.scratch.outcome) {
+            match a.kind {
+                AgentKind::Holonomic => {
+                    let (p, v) = params.filter.holo.step(a.pos, a.vel, o.u);
+                    a.pos = p;
+                    a.vel = v;
+                }
+                AgentKind::DiffDrive => {
+                    let (p, theta) =
+                        unicycle_rk4(a.pos, a.heading, o.u.x, o.u.y, cfg.dt, cfg.agents.rk4_substeps, |_, _| {});
+                    a.pos = p;
+                    a.heading = theta;
+                    a.speed = o.u.x;
+                    a.omega = o.u.y;
+                    let (s, c) = theta.sin_cos();
+                    a.vel = Vec2::new(c, s) * o.u.x;
+                }
+            }
+            clamp_to_walls(&mut a.pos, &mut a.vel, half, a.radius);
+        }
+
+        // Messages c^t pass through the filter untouched.
+        for i in 0..n {
+            let src = &actions[i * lay.act_dim + 2..(i + 1) * lay.act_dim];
+            for (m, &c) in self.messages[i * dc..(i + 1) * dc].iter_mut().zip(src) {
+                *m = sanitize(c);
+            }
+        }
+
+        self.t += 1;
+        let raw = &mut self.scratch.raw;
+        raw.fill([0.0; N_TERMS]);
+
+        // Coverage: every agent within ρ_cov of an open target gets r_goal; it is acquired.
+        let rho2 = cfg.targets.rho_cov * cfg.targets.rho_cov;
+        for (g, target) in self.targets.iter_mut().enumerate() {
+            if target.acquired {
+                continue;
+            }
+            for (i, a) in self.agents.iter().enumerate() {
+                if (a.pos - target.pos).norm_squared() <= rho2 {
+                    raw[i][1] += cfg.reward.r_goal;
+                    if !target.acquired {
+                        target.acquired = true;
+                        self.episode.targets_acquired += 1;
+                        self.episode.target_step[g] = Some(self.t);
+                        self.episode.target_agent[g] = Some(i as u32);
+                        self.episode.targets_per_agent[i] += 1;
+                    }
+                }
+            }
+        }
+
+        // r_dist = D^{t-1} - D^t over the same target set.
+        for i in 0..n {
+            let now = self.nearest_target(self.agents[i].pos, &self.scratch.open_at_start);
+            self.scratch.raw[i][0] = now.map_or(0.0, |d| self.scratch.d_prev[i] - d);
+        }
+
+        // Collisions at the end of the step.
+        let raw = &mut self.scratch.raw;
+        let mut overlapping = 0u64;
+        for i in 0..n {
+            for j in i + 1..n {
+                let (a, b) = (&self.agents[i], &self.agents[j]);
+                let d = (a.pos - b.pos).norm();
+                self.episode.min_pair_distance = self.episode.min_pair_distance.min(d);
+                if d < a.radius + b.radius {
+                    raw[i][2] += cfg.reward.r_coll;
+                    raw[j][2] += cfg.reward.r_coll;
+                    self.episode.collisions += 1;
+                    overlapping |= (1 << i) | (1 << j);
+                }
+            }
+        }
+        for i in bits(overlapping) {
+            self.episode.collisions_per_agent[i] += 1;
+        }
+
+        // r_comm = Σ_{j≠i} (1 - cos²(c_i, c_j)); a message of norm < 1e-6 is orthogonal to all.
+        for i in 0..n {
+            let ci = &self.messages[i * dc..(i + 1) * dc];
+            let ni = dot(ci, ci);
+            for j in i + 1..n {
+                let cj = &self.messages[j * dc..(j + 1) * dc];
+                let nj = dot(cj, cj);
+                let term = if ni < 1e-12 || nj < 1e-12 {
+                    1.0
+                } else {
+                    let d = dot(ci, cj);
+                    1.0 - (d * d / (ni * nj)).min(1.0)
+                };
+                raw[i][3] += term;
+                raw[j][3] += term;
+            }
+        }
+
+        // Rewards, filter outcome and metrics.
+        let w = params.term_weights;
+        for i in 0..n {
+            let mut total = 0.0;
+            for k in 0..N_TERMS {
+                let v = w[k] * raw[i][k];
+                out.reward_terms[i * N_TERMS + k] = v as f32;
+                self.episode.returns_per_term[i][k] += v;
+                total += v;
+            }
+            out.reward[i] = total as f32;
+            self.episode.returns[i] += total;
+            let o = &self.scratch.outcome[i];
+            out.alpha[i] = o.alpha as f32;
+            out.infeasible[i] = o.infeasible as u8;
+            self.episode.interventions[i] += (o.alpha < 1.0) as u32;
+            self.episode.infeasible[i] += o.infeasible as u32;
+        }
+        self.episode.length = self.t;
+
+        let terminated = self.targets.iter().all(|t| t.acquired);
+        let truncated = !terminated && self.t >= cfg.max_steps;
+        out.terminated[0] = terminated as u8;
+        out.truncated[0] = truncated as u8;
+        out.done[0] = (terminated || truncated) as u8;
+        self.observe(params, out);
+        if terminated || truncated {
+            out.final_obs.copy_from_slice(out.obs);
+            out.final_pos.copy_from_slice(out.pos);
+            out.final_vel.copy_from_slice(out.vel);
+            self.episode.terminated = terminated;
+            self.episode.truncated = truncated;
+            self.last_episode.clone_from(&self.episode);
+            self.episodes_done += 1;
+            self.reset(params)?;
+            self.observe(params, out);
+        }
+        Ok(())
+    }
+
+    /// Writes observations, positions, velocities, types and adjacency of the current
+    /// state into `out`.
+    pub fn observe(&self, params: &Params, out: &mut StepBuffers<'_>) {
+        let cfg = &params.cfg;
+        let lay = &params.layout;
+        let (n, dc, nl) = (self.agents.len(), lay.comm_dim, lay.n_rays);
+        let r2 = cfg.comm.comm_radius * cfg.comm.comm_radius;
+        let t_r = cfg.targets.radius;
+        for (i, a) in self.agents.iter().enumerate() {
+            out.pos[2 * i] = a.pos.x as f32;
+            out.pos[2 * i + 1] = a.pos.y as f32;
+            out.vel[2 * i] = a.vel.x as f32;
+            out.vel[2 * i + 1] = a.vel.y as f32;
+            out.agent_type[i] = a.kind.code();
+            for (j, b) in self.agents.iter().enumerate() {
+                out.adjacency[i * n + j] = (j != i && (a.pos - b.pos).norm_squared() <= r2) as u8;
+            }
+
+            let o = &mut out.obs[i * lay.obs_dim..(i + 1) * lay.obs_dim];
+            let (frame, range, v_scale) = match a.kind {
+                AgentKind::Holonomic => ((1.0, 0.0), cfg.sensing.range_holonomic, cfg.agents.v_scale_holonomic),
+                AgentKind::DiffDrive => {
+                    let (s, c) = a.heading.sin_cos();
+                    ((c, s), cfg.sensing.range_diff_drive, cfg.agents.v_scale_diff_drive)
+                }
+            };
+            let targets = self.targets.iter().filter(|t| !t.acquired).map(|t| (t.pos, t_r));
+            if cfg.sensing.lidar_senses_agents {
+                let others = self.agents.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, b)| (b.pos, b.radius));
+                params.fan.cast(a.pos, frame, range, targets.chain(others), &mut o[..nl]);
+            } else {
+                params.fan.cast(a.pos, frame, range, targets, &mut o[..nl]);
+            }
+            o[nl..nl + dc].copy_from_slice(&self.messages[i * dc..(i + 1) * dc]);
+            let rest = &mut o[nl + dc..];
+            rest[0] = (a.vel.x / v_scale) as f32;
+            rest[1] = (a.vel.y / v_scale) as f32;
+            match a.kind {
+                AgentKind::Holonomic => rest[2..].fill(0.0),
+                AgentKind::DiffDrive => {
+                    rest[2] = a.heading.cos() as f32;
+                    rest[3] = a.heading.sin() as f32;
+                    rest[4] = a.omega as f32;
+                }
+            }
+        }
+    }
+
+    /// The agents' current states.
+    pub fn agents(&self) -> &[AgentState] {
+        &self.agents
+    }
+
+    /// The targets (acquired ones flagged).
+    pub fn targets(&self) -> &[Target] {
+        &self.targets
+    }
+}
+
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (*x as f64) * (*y as f64)).sum()
+}

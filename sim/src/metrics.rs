@@ -1,0 +1,85 @@
+//! Per-episode metrics of ENVIRONMENT.md, accumulated by each env as it steps.
+
+/// Index of each reward term in `[env][agent][term]` arrays and `returns_per_term`.
+pub const TERM_NAMES: [&str; 4] = ["dist", "goal", "coll", "comm"];
+
+/// What one finished (or running) episode did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeMetrics {
+    /// Steps taken.
+    pub length: u32,
+    /// Ended because every target was acquired.
+    pub terminated: bool,
+    /// Ended at `max_steps` with targets left.
+    pub truncated: bool,
+    /// Return per agent: sum of its rewards r_i over the episode.
+    pub returns: Vec<f64>,
+    /// Return per agent per term [dist, goal, coll, comm], as they enter r_i (weighted,
+    /// masked by the scheme), so each row sums to `returns`.
+    pub returns_per_term: Vec<[f64; 4]>,
+    /// Targets acquired in the episode.
+    pub targets_acquired: u32,
+    /// Per target: the step (1-based: the number of steps taken when it was covered)
+    /// at which it was acquired, if it was.
+    pub target_step: Vec<Option<u32>>,
+    /// Per target: the lowest id among the agents that covered it in that step.
+    pub target_agent: Vec<Option<u32>>,
+    /// Targets each agent acquired (first-covering agent of each, as `target_agent`).
+    pub targets_per_agent: Vec<u32>,
+    /// Collisions: overlapping pairs, summed over steps.
+    pub collisions: u32,
+    /// Per agent: steps it ended overlapping some other agent.
+    pub collisions_per_agent: Vec<u32>,
+    /// Per agent: steps its filter scaled the action down (alpha < 1, fallback included).
+    pub interventions: Vec<u32>,
+    /// Per agent: steps no candidate alpha was feasible and the fallback was applied.
+    pub infeasible: Vec<u32>,
+    /// Smallest centre-to-centre distance between two agents at the end of any step, m
+    /// (infinite with one agent).
+    pub min_pair_distance: f64,
+}
+
+impl EpisodeMetrics {
+    /// Zeroed metrics for `n_agents` agents and `n_targets` targets.
+    pub fn new(n_agents: usize, n_targets: usize) -> Self {
+        EpisodeMetrics {
+            length: 0,
+            terminated: false,
+            truncated: false,
+            returns: vec![0.0; n_agents],
+            returns_per_term: vec![[0.0; 4]; n_agents],
+            targets_acquired: 0,
+            target_step: vec![None; n_targets],
+            target_agent: vec![None; n_targets],
+            targets_per_agent: vec![0; n_agents],
+            collisions: 0,
+            collisions_per_agent: vec![0; n_agents],
+            interventions: vec![0; n_agents],
+            infeasible: vec![0; n_agents],
+            min_pair_distance: f64::INFINITY,
+        }
+    }
+
+    /// Back to zero, keeping the allocations.
+    pub fn clear(&mut self) {
+        self.length = 0;
+        self.terminated = false;
+        self.truncated = false;
+        self.returns.fill(0.0);
+        self.returns_per_term.fill([0.0; 4]);
+        self.targets_acquired = 0;
+        self.target_step.fill(None);
+        self.target_agent.fill(None);
+        self.targets_per_agent.fill(0);
+        self.collisions = 0;
+        self.collisions_per_agent.fill(0);
+        self.interventions.fill(0);
+        self.infeasible.fill(0);
+        self.min_pair_distance = f64::INFINITY;
+    }
+
+    /// Whether any two agents overlapped in the episode.
+    pub fn collided(&self) -> bool {
+        self.collisions > 0
+    }
+}
