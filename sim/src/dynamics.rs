@@ -91,17 +91,17 @@ pub fn unicycle_rk4(
 }
 
 /// Keeps a centre within [-half + r, half - r]^2 and zeroes the velocity component that
-/// points out of the square where it touches a wall. Returns whether it clamped.
+/// points out of the square where it touches a wall (touching includes resting on it). Returns whether it clamped.
 #[inline]
 pub fn clamp_to_walls(p: &mut Vec2, v: &mut Vec2, half: f64, radius: f64) -> bool {
     let lim = half - radius;
     let mut hit = false;
     for a in 0..2 {
-        if p[a] > lim {
+        if p[a] >= lim {
             p[a] = lim;
             v[a] = v[a].min(0.0);
             hit = true;
-        } else if p[a] < -lim {
+        } else if p[a] <= -lim {
             p[a] = -lim;
             v[a] = v[a].max(0.0);
             hit = true;

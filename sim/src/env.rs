@@ -73,6 +73,11 @@ struct Scratch {
     raw: Vec<[f64; N_TERMS]>,
 }
 
+/// A hand-built scene that does not fit the config.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("scene does not fit the config: {0}")]
+pub struct SceneError(pub String);
+
 /// One environment.
 #[derive(Debug, Clone)]
 pub struct Env {
@@ -366,6 +371,55 @@ impl Env {
                 }
             }
         }
+    }
+
+    /// Replaces the current state with a hand-built scene (tests, evaluation of set
+    /// situations): same agent count, kinds and radii as the config, same target count.
+    /// The episode restarts at t = 0 with zero messages and metrics.
+    pub fn set_scene(&mut self, agents: &[AgentState], targets: &[Target]) -> Result<(), SceneError> {
+        if agents.len() != self.agents.len() || targets.len() != self.targets.len() {
+            return Err(SceneError(format!(
+                "the scene has {} agents and {} targets, the config {} and {}",
+                agents.len(),
+                targets.len(),
+                self.agents.len(),
+                self.targets.len()
+            )));
+        }
+        for (i, (a, b)) in agents.iter().zip(&self.agents).enumerate() {
+            if a.kind != b.kind || a.radius != b.radius {
+                return Err(SceneError(format!(
+                    "agent {i} is {:?} of radius {}, the config has {:?} of radius {}",
+                    a.kind, a.radius, b.kind, b.radius
+                )));
+            }
+        }
+        self.agents.clone_from_slice(agents);
+        self.targets.copy_from_slice(targets);
+        self.messages.fill(0.0);
+        self.t = 0;
+        self.episode.clear();
+        Ok(())
+    }
+
+    /// Steps taken in the current episode.
+    pub fn t(&self) -> u32 {
+        self.t
+    }
+
+    /// Last messages c^{t-1}, `[agent][d_c]`.
+    pub fn messages(&self) -> &[f32] {
+        &self.messages
+    }
+
+    /// Metrics of the running episode.
+    pub fn episode(&self) -> &EpisodeMetrics {
+        &self.episode
+    }
+
+    /// Metrics of the last finished episode.
+    pub fn last_episode(&self) -> &EpisodeMetrics {
+        &self.last_episode
     }
 
     /// The agents' current states.
