@@ -317,7 +317,7 @@ impl Env {
             out.final_vel.copy_from_slice(out.vel);
             self.episode.terminated = terminated;
             self.episode.truncated = truncated;
-            self.last_episode.clone_from(&self.episode);
+            self.last_episode.copy_from(&self.episode);
             self.episodes_done += 1;
             self.reset(params)?;
             self.observe(params, out);

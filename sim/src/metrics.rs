@@ -78,6 +78,25 @@ impl EpisodeMetrics {
         self.min_pair_distance = f64::INFINITY;
     }
 
+    /// Copies `src` into `self` reusing the allocations (derived `clone_from` would
+    /// allocate a fresh copy of every vector).
+    pub fn copy_from(&mut self, src: &EpisodeMetrics) {
+        self.length = src.length;
+        self.terminated = src.terminated;
+        self.truncated = src.truncated;
+        self.returns.clone_from(&src.returns);
+        self.returns_per_term.clone_from(&src.returns_per_term);
+        self.targets_acquired = src.targets_acquired;
+        self.target_step.clone_from(&src.target_step);
+        self.target_agent.clone_from(&src.target_agent);
+        self.targets_per_agent.clone_from(&src.targets_per_agent);
+        self.collisions = src.collisions;
+        self.collisions_per_agent.clone_from(&src.collisions_per_agent);
+        self.interventions.clone_from(&src.interventions);
+        self.infeasible.clone_from(&src.infeasible);
+        self.min_pair_distance = src.min_pair_distance;
+    }
+
     /// Whether any two agents overlapped in the episode.
     pub fn collided(&self) -> bool {
         self.collisions > 0

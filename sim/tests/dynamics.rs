@@ -2,9 +2,9 @@
 
 mod common;
 use common::*;
+use sim::Vec2;
 use sim::config::HolonomicIntegrator;
 use sim::dynamics::unicycle_rk4;
-use sim::Vec2;
 
 #[test]
 fn holonomic_integration_follows_eq_holo_dynamics_over_many_steps() {
