@@ -20,8 +20,12 @@ pub struct Config {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigLoadError {
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("cannot read config {path}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
     /// Not TOML.
     #[error("{origin}: not valid TOML: {message}")]
     Syntax { origin: String, message: String },
@@ -51,7 +55,7 @@ impl Config {
         let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| ConfigLoadError::Field {
             origin: origin.to_string(),
             path: e.path().to_string(),
-            message: e.inner().to_string(),
+            message: strip_location(&e.inner().to_string()),
         })?;
         cfg.validate().map_err(|errors| ConfigLoadError::Invalid { origin: origin.to_string(), errors })?;
         Ok(cfg)
@@ -72,5 +76,13 @@ impl Config {
     /// The config as TOML, every field written out.
     pub fn to_toml(&self) -> Result<String, ConfigLoadError> {
         toml::to_string(self).map_err(|e| ConfigLoadError::Serialize(e.to_string()))
+    }
+}
+
+/// toml's value deserializer appends "\nin `path`"; the path is already in our message.
+fn strip_location(message: &str) -> String {
+    match message.rsplit_once("\nin `") {
+        Some((head, _)) => head.trim_end().to_string(),
+        None => message.trim_end().to_string(),
     }
 }

@@ -470,10 +470,10 @@ impl EnvConfig {
                 c.fail(field, radius, format!("must be < arena_size / 2 = {half} so the body fits in the arena"));
             }
         }
-        if c.errors.is_empty() {
-            if let Err(e) = crate::spawn::probe(self) {
-                c.fail("spawn", "(the gaps above)", e.to_string());
-            }
+        if c.errors.is_empty()
+            && let Err(e) = crate::spawn::probe(self)
+        {
+            c.fail("spawn", "(the gaps above)", e.to_string());
         }
         if c.errors.is_empty() { Ok(()) } else { Err(ConfigErrors(c.errors)) }
     }

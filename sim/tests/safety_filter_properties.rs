@@ -9,6 +9,7 @@ use sim::config::InfeasibleFallback;
 use sim::env::Params;
 use sim::safety_filter::{FilterOutcome, filter_action};
 use sim::{AgentKind, AgentState, EnvConfig, FilterKind, Vec2};
+use std::f64::consts::PI;
 
 const DT: f64 = 0.1;
 const V_MAX: f64 = 10.0;
@@ -130,7 +131,7 @@ prop_compose! {
         (n_h in Just(n_h), n_d in Just(n_d),
          pos in prop::collection::vec((-3.0..3.0f64, -3.0..3.0f64), (n_h + n_d) as usize),
          vel in prop::collection::vec((-max_speed..=max_speed, -max_speed..=max_speed), (n_h + n_d) as usize),
-         heading in prop::collection::vec(-3.14159..3.14159f64, (n_h + n_d) as usize),
+         heading in prop::collection::vec(-PI..PI, (n_h + n_d) as usize),
          u in prop::collection::vec((-1.0..=1.0f64, -1.0..=1.0f64), (n_h + n_d) as usize))
         -> (u32, u32, Vec<AgentState>, Vec<Vec2>)
     {
@@ -239,7 +240,7 @@ proptest! {
     #[test]
     fn paper_escape_rule_lets_an_agent_inside_a_set_move_out(
         kind_nb in prop::bool::ANY, diff_ego in prop::bool::ANY,
-        gap in 1.05f64..2.0, angle in -3.14159f64..3.14159,
+        gap in 1.05f64..2.0, angle in -PI..PI,
     ) {
         // The ego starts inside the neighbour's set (half-size 2.05 m) at rest and asks to
         // move straight away from it: full alpha, no fallback, and it ends farther out.

@@ -1,0 +1,76 @@
+//! The `skein` binary as a user runs it: config commands and the simulator benchmark.
+
+use std::process::{Command, Output};
+
+fn skein(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_skein")).args(args).output().expect("skein runs")
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+fn temp_file(name: &str, body: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("skein-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("config.toml");
+    std::fs::write(&p, body).unwrap();
+    p
+}
+
+#[test]
+fn config_show_prints_the_embedded_paper_config_which_checks_valid() {
+    let out = skein(&["config", "show"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let shown = text(&out.stdout);
+    assert!(shown.contains("n_rays = 16") && shown.contains("scheme = \"R4\"") && shown.contains("filter = \"paper\""));
+    let f = temp_file("show", &shown);
+    let check = skein(&["config", "check", f.to_str().unwrap()]);
+    assert!(check.status.success(), "{}", text(&check.stderr));
+    assert!(text(&check.stdout).contains("valid"));
+}
+
+#[test]
+fn config_check_prints_every_error_and_exits_1() {
+    let f = temp_file("bad", "[env.sensing]\nn_rays = 0\n[env.comm]\ncomm_dim = 0\n");
+    let out = skein(&["config", "check", f.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = text(&out.stderr);
+    assert!(err.contains("env.sensing.n_rays = 0: must be >= 1"), "{err}");
+    assert!(err.contains("env.comm.comm_dim = 0: must be >= 1"), "{err}");
+}
+
+#[test]
+fn config_check_of_a_missing_file_names_it() {
+    let out = skein(&["config", "check", "/nonexistent/skein.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("cannot read config /nonexistent/skein.toml"));
+}
+
+#[test]
+fn config_show_of_a_partial_file_resolves_the_rest_from_the_paper() {
+    let f = temp_file("partial", "[env.safety]\nfilter = \"braking\"\n");
+    let out = skein(&["config", "show", f.to_str().unwrap()]);
+    assert!(out.status.success());
+    let s = text(&out.stdout);
+    assert!(s.contains("filter = \"braking\"") && s.contains("comm_radius = 4.5"), "{s}");
+}
+
+#[test]
+fn bench_sim_prints_one_json_object_with_the_promised_fields() {
+    let out = skein(&["bench", "sim", "--envs", "16", "--steps", "20", "--repeats", "1", "--threads", "2", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(text(&out.stdout).trim()).expect("one JSON object");
+    assert_eq!(v["n_envs"], 16);
+    assert_eq!(v["threads"], 2);
+    for k in ["env_steps_per_s", "ns_per_env_step_1thread"] {
+        assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k}: {}", v[k]);
+    }
+}
+
+#[test]
+fn bench_sim_refuses_zero_envs() {
+    let out = skein(&["bench", "sim", "--envs", "0"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("--envs must be >= 1"));
+}
