@@ -44,7 +44,10 @@ fn wrong_type_is_refused_with_its_path() {
 #[test]
 fn out_of_range_values_are_refused_with_field_value_and_rule() {
     assert_err("[env.sensing]\nn_rays = 0\n", &["env.sensing.n_rays = 0: must be >= 1"]);
-    assert_err("[env.agents]\nradius_holonomic = -0.5\n", &["env.agents.radius_holonomic = -0.5: must be a finite number > 0"]);
+    assert_err(
+        "[env.agents]\nradius_holonomic = -0.5\n",
+        &["env.agents.radius_holonomic = -0.5: must be a finite number > 0"],
+    );
     assert_err("[env.targets]\nn_targets = 0\n", &["env.targets.n_targets = 0: must be >= 1"]);
     assert_err(
         "[env.agents]\nn_holonomic = 0\nn_diff_drive = 0\n",
@@ -65,14 +68,20 @@ fn several_errors_are_reported_together() {
 #[test]
 fn alphas_must_be_non_empty_sorted_and_within_0_1() {
     assert_err("[env.safety]\nalphas = []\n", &["env.safety.alphas = []: must hold at least one scale"]);
-    assert_err("[env.safety]\nalphas = [0.5, 1.0]\n", &["env.safety.alphas = [0.5, 1.0]: must be sorted strictly decreasing"]);
+    assert_err(
+        "[env.safety]\nalphas = [0.5, 1.0]\n",
+        &["env.safety.alphas = [0.5, 1.0]: must be sorted strictly decreasing"],
+    );
     assert_err("[env.safety]\nalphas = [1.0, 1.0]\n", &["sorted strictly decreasing"]);
     assert_err("[env.safety]\nalphas = [1.5, 0.0]\n", &["env.safety.alphas", "every scale must lie in [0, 1]"]);
 }
 
 #[test]
 fn unknown_enum_values_are_refused_naming_the_choices() {
-    assert_err("[env.safety]\nfilter = \"cbf\"\n", &["env.safety.filter", "unknown variant `cbf`", "paper", "braking", "off"]);
+    assert_err(
+        "[env.safety]\nfilter = \"cbf\"\n",
+        &["env.safety.filter", "unknown variant `cbf`", "paper", "braking", "off"],
+    );
     assert_err("[env.reward]\nscheme = \"R5\"\n", &["env.reward.scheme", "unknown variant `R5`", "R4"]);
     assert_err("[env]\nholonomic_integrator = \"rk4\"\n", &["env.holonomic_integrator", "unknown variant"]);
     assert_err("[env.safety]\ninfeasible_fallback = \"stop\"\n", &["env.safety.infeasible_fallback", "brake", "zero"]);

@@ -47,45 +47,25 @@ pub fn spawn(
     let half = cfg.arena_size / 2.0;
     let s = &cfg.spawn;
     let mut budget = s.max_attempts;
-    let draw =
-        |rng: &mut Pcg64, r: f64| Vec2::new(uniform(rng, -half + r, half - r), uniform(rng, -half + r, half - r));
+    let (n_agents, n_targets) = (agents.len(), targets.len());
+    let exhausted = || spawn_error(cfg, n_agents, n_targets);
     'layout: loop {
         for i in 0..agents.len() {
-            let mut placed = false;
-            for _ in 0..TRIES_PER_BODY {
-                if budget == 0 {
-                    return Err(spawn_error(cfg, agents.len(), targets.len()));
-                }
-                budget -= 1;
-                let p = draw(rng, agents[i].radius);
-                if agents[..i].iter().all(|a| (a.pos - p).norm() >= s.min_agent_gap) {
-                    agents[i].pos = p;
-                    placed = true;
-                    break;
-                }
-            }
-            if !placed {
-                continue 'layout;
+            let (done, rest) = agents.split_at_mut(i);
+            let accept = |p: Vec2| done.iter().all(|a| (a.pos - p).norm() >= s.min_agent_gap);
+            match place(rng, &mut budget, half - rest[0].radius, accept).ok_or_else(exhausted)? {
+                Some(p) => rest[0].pos = p,
+                None => continue 'layout,
             }
         }
         for g in 0..targets.len() {
-            let mut placed = false;
-            for _ in 0..TRIES_PER_BODY {
-                if budget == 0 {
-                    return Err(spawn_error(cfg, agents.len(), targets.len()));
-                }
-                budget -= 1;
-                let p = draw(rng, cfg.targets.radius);
-                if agents.iter().all(|a| (a.pos - p).norm() >= s.min_agent_target_gap)
+            let accept = |p: Vec2| {
+                agents.iter().all(|a| (a.pos - p).norm() >= s.min_agent_target_gap)
                     && targets[..g].iter().all(|t| (t.pos - p).norm() >= s.min_target_gap)
-                {
-                    targets[g] = Target { pos: p, acquired: false };
-                    placed = true;
-                    break;
-                }
-            }
-            if !placed {
-                continue 'layout;
+            };
+            match place(rng, &mut budget, half - cfg.targets.radius, accept).ok_or_else(exhausted)? {
+                Some(p) => targets[g] = Target { pos: p, acquired: false },
+                None => continue 'layout,
             }
         }
         break;
@@ -102,6 +82,20 @@ pub fn spawn(
         *a = AgentState::at_rest(a.kind, a.radius, a.pos, heading);
     }
     Ok(())
+}
+
+/// Draws up to [`TRIES_PER_BODY`] uniform points in [-lim, lim]^2 until `accept` takes
+/// one: `Some(Some(p))`; `Some(None)` when every try was refused (start the layout
+/// again); `None` when the draw budget ran out.
+fn place(rng: &mut Pcg64, budget: &mut u32, lim: f64, accept: impl Fn(Vec2) -> bool) -> Option<Option<Vec2>> {
+    for _ in 0..TRIES_PER_BODY {
+        *budget = budget.checked_sub(1)?;
+        let p = Vec2::new(uniform(rng, -lim, lim), uniform(rng, -lim, lim));
+        if accept(p) {
+            return Some(Some(p));
+        }
+    }
+    Some(None)
 }
 
 fn spawn_error(cfg: &EnvConfig, n_agents: usize, n_targets: usize) -> SpawnError {
