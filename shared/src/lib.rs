@@ -1,6 +1,6 @@
-//! What both sides of skein's wire agree on. For now: the run config (`Config`), its
-//! TOML form, the embedded paper config, and validation with errors that name the
-//! field, the value and the rule.
+//! What both sides of skein's wire agree on: the run config (`Config`), its TOML form,
+//! the embedded paper config and validation with errors that name the field, the value
+//! and the rule; and the candle networks of LEARNING.md (`model`).
 //!
 //! ```
 //! let cfg = shared::config::Config::paper();
@@ -10,3 +10,4 @@
 //! ```
 
 pub mod config;
+pub mod model;
