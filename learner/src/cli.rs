@@ -14,6 +14,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Train the team with MAPPO (default: the embedded paper config, R4).
+    Train(crate::train::TrainArgs),
     /// Benchmarks that print machine-readable results.
     Bench {
         #[command(subcommand)]
@@ -49,6 +51,7 @@ pub enum ConfigCommand {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Train(args) => crate::train::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
         Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),

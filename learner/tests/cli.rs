@@ -74,3 +74,56 @@ fn bench_sim_refuses_zero_envs() {
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("--envs must be >= 1"));
 }
+
+#[test]
+fn train_writes_the_resolved_config_and_one_metrics_row_per_iteration() {
+    let dir = std::env::temp_dir().join(format!("skein-cli-{}-train", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    let out = skein(&[
+        "train",
+        "--config",
+        config,
+        "--iterations",
+        "2",
+        "--set",
+        "mappo.epochs=1",
+        "--set",
+        "env.safety.filter=braking",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("parameters"), "parameter counts are printed at start");
+    let resolved = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    assert!(resolved.contains("filter = \"braking\"") && resolved.contains("epochs = 1"));
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 3, "a header and two rows:\n{csv}");
+    for field in [
+        "iteration",
+        "frames_per_s",
+        "return_mean",
+        "entropy_holonomic",
+        "clip_fraction",
+        "approx_kl",
+        "explained_variance",
+    ] {
+        assert!(lines[0].split(',').any(|h| h == field), "metrics.csv lacks {field}");
+    }
+    let jsonl = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let rows: Vec<serde_json::Value> = jsonl.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["iteration"], 2);
+    assert_eq!(rows[1]["frames"], 2 * 2560);
+    assert!(dir.join("checkpoints").is_dir());
+}
+
+#[test]
+fn train_refuses_a_malformed_set_and_a_bad_value() {
+    let out = skein(&["train", "--set", "mappo.epochs", "--iterations", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("expected key.path=value"), "{}", text(&out.stderr));
+    let out = skein(&["train", "--set", "mappo.epochs=0", "--iterations", "1"]);
+    assert!(text(&out.stderr).contains("mappo.epochs = 0: must be >= 1"), "{}", text(&out.stderr));
+}

@@ -16,6 +16,150 @@ pub struct Config {
     pub env: EnvConfig,
     /// The networks (`[model]`, LEARNING.md).
     pub model: ModelConfig,
+    /// Collection and the run (`[train]`).
+    pub train: TrainConfig,
+    /// The MAPPO update (`[mappo]`, LEARNING.md).
+    pub mappo: MappoConfig,
+}
+
+/// `[train]`: how much is collected per iteration and for how long the run goes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Parallel envs. Default 600.
+    pub n_envs: usize,
+    /// Frames (env steps, every agent acting) per iteration; a multiple of n_envs.
+    /// Default 12000 (20 steps per env).
+    pub frames_per_batch: usize,
+    /// Iterations of collect + update. Default 834 (10M frames).
+    pub iterations: u64,
+    /// Seed of envs, network initialisation and sampling. Default 0.
+    pub seed: u64,
+    /// Write a checkpoint every this many iterations (and at the end). Default 50.
+    pub checkpoint_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig { n_envs: 600, frames_per_batch: 12000, iterations: 834, seed: 0, checkpoint_every: 50 }
+    }
+}
+
+/// `[mappo]`: BenchMARL's MAPPO defaults unless noted (LEARNING.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappoConfig {
+    /// Discount γ. Default 0.99.
+    pub gamma: f64,
+    /// GAE λ. Default 0.9.
+    pub gae_lambda: f64,
+    /// PPO clip ε. Default 0.2.
+    pub clip_epsilon: f64,
+    /// Weight of the value MSE. Default 1.0.
+    pub critic_coef: f64,
+    /// Weight of the entropy bonus. Default 0.0.
+    pub entropy_coef: f64,
+    /// Passes over the batch per iteration. Default 45.
+    pub epochs: usize,
+    /// Frames per minibatch. Default 400.
+    pub minibatch_size: usize,
+    /// Adam learning rate (actor and critic). Default 5e-5.
+    pub lr: f64,
+    /// Adam ε. Default 1e-6.
+    pub adam_eps: f64,
+    /// Global gradient-norm clip of each network. Default 5.0.
+    pub max_grad_norm: f64,
+    /// Normalise advantages per minibatch. Default false (BenchMARL).
+    pub normalize_advantage: bool,
+}
+
+impl Default for MappoConfig {
+    fn default() -> Self {
+        MappoConfig {
+            gamma: 0.99,
+            gae_lambda: 0.9,
+            clip_epsilon: 0.2,
+            critic_coef: 1.0,
+            entropy_coef: 0.0,
+            epochs: 45,
+            minibatch_size: 400,
+            lr: 5e-5,
+            adam_eps: 1e-6,
+            max_grad_norm: 5.0,
+            normalize_advantage: false,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks every value, paths under `train.`.
+    pub fn validate(&self, mappo: &MappoConfig) -> Vec<ConfigError> {
+        let mut errors = Vec::new();
+        let mut fail = |field: &str, value: String, rule: String| {
+            errors.push(ConfigError { path: format!("train.{field}"), value, rule })
+        };
+        if self.n_envs == 0 || self.n_envs > 1_000_000 {
+            fail("n_envs", self.n_envs.to_string(), "must be in 1..=1000000".into());
+        }
+        if self.frames_per_batch == 0 || (self.n_envs > 0 && !self.frames_per_batch.is_multiple_of(self.n_envs)) {
+            fail(
+                "frames_per_batch",
+                self.frames_per_batch.to_string(),
+                format!("must be a positive multiple of train.n_envs = {}", self.n_envs),
+            );
+        }
+        if mappo.minibatch_size > 0 && !self.frames_per_batch.is_multiple_of(mappo.minibatch_size) {
+            fail(
+                "frames_per_batch",
+                self.frames_per_batch.to_string(),
+                format!("must be a multiple of mappo.minibatch_size = {}", mappo.minibatch_size),
+            );
+        }
+        if self.iterations == 0 {
+            fail("iterations", "0".into(), "must be >= 1".into());
+        }
+        if self.checkpoint_every == 0 {
+            fail("checkpoint_every", "0".into(), "must be >= 1".into());
+        }
+        errors
+    }
+}
+
+impl MappoConfig {
+    /// Checks every value, paths under `mappo.`.
+    pub fn validate(&self) -> Vec<ConfigError> {
+        let mut errors = Vec::new();
+        let mut fail = |field: &str, value: String, rule: &str| {
+            errors.push(ConfigError { path: format!("mappo.{field}"), value, rule: rule.to_string() })
+        };
+        for (field, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                fail(field, v.to_string(), "must lie in [0, 1]");
+            }
+        }
+        for (field, v) in [
+            ("clip_epsilon", self.clip_epsilon),
+            ("lr", self.lr),
+            ("adam_eps", self.adam_eps),
+            ("max_grad_norm", self.max_grad_norm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                fail(field, v.to_string(), "must be a finite number > 0");
+            }
+        }
+        for (field, v) in [("critic_coef", self.critic_coef), ("entropy_coef", self.entropy_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                fail(field, v.to_string(), "must be a finite number >= 0");
+            }
+        }
+        if self.epochs == 0 {
+            fail("epochs", "0".into(), "must be >= 1");
+        }
+        if self.minibatch_size == 0 {
+            fail("minibatch_size", "0".into(), "must be >= 1");
+        }
+        errors
+    }
 }
 
 /// What the critic outputs.
@@ -118,6 +262,9 @@ pub enum ConfigLoadError {
     /// A field that does not exist or has the wrong type.
     #[error("{origin}: {path}: {message}")]
     Field { origin: String, path: String, message: String },
+    /// A `--set` that is not `key.path=value`.
+    #[error("--set {0}: expected key.path=value, e.g. env.safety.filter=braking")]
+    Override(String),
     /// Values that break a rule.
     #[error("{origin}: invalid config:\n{errors}")]
     Invalid { origin: String, errors: ConfigErrors },
@@ -134,10 +281,20 @@ impl Config {
 
     /// Parses and validates TOML text; `origin` names it in errors (a path, "inline").
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigLoadError> {
-        let value: toml::Value = toml::from_str(text).map_err(|e| ConfigLoadError::Syntax {
+        Self::from_toml_str_with(text, origin, &[])
+    }
+
+    /// Like [`Config::from_toml_str`], with `key.path=value` overrides applied on top
+    /// (the value is TOML: `8`, `0.5`, `true`, `"braking"`, `[1.0, 0.0]`; a bare word is
+    /// taken as a string).
+    pub fn from_toml_str_with(text: &str, origin: &str, sets: &[String]) -> Result<Self, ConfigLoadError> {
+        let mut value: toml::Value = toml::from_str(text).map_err(|e| ConfigLoadError::Syntax {
             origin: origin.to_string(),
             message: e.to_string().trim_end().to_string(),
         })?;
+        for set in sets {
+            apply_override(&mut value, set)?;
+        }
         let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| ConfigLoadError::Field {
             origin: origin.to_string(),
             path: e.path().to_string(),
@@ -149,9 +306,19 @@ impl Config {
 
     /// Reads, parses and validates a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigLoadError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigLoadError::Io { path: path.display().to_string(), source })?;
-        Self::from_toml_str(&text, &path.display().to_string())
+        Self::resolve(Some(path), &[])
+    }
+
+    /// The config of `path` (default: the embedded paper config) with `sets` applied.
+    pub fn resolve(path: Option<&Path>, sets: &[String]) -> Result<Self, ConfigLoadError> {
+        match path {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|source| ConfigLoadError::Io { path: path.display().to_string(), source })?;
+                Self::from_toml_str_with(&text, &path.display().to_string(), sets)
+            }
+            None => Self::from_toml_str_with(PAPER_TOML, "configs/paper.toml (embedded)", sets),
+        }
     }
 
     /// Checks every value of every section.
@@ -161,6 +328,8 @@ impl Config {
             Err(ConfigErrors(e)) => e,
         };
         errors.extend(self.model.validate());
+        errors.extend(self.train.validate(&self.mappo));
+        errors.extend(self.mappo.validate());
         if errors.is_empty() { Ok(()) } else { Err(ConfigErrors(errors)) }
     }
 
@@ -176,4 +345,26 @@ fn strip_location(message: &str) -> String {
         Some((head, _)) => head.trim_end().to_string(),
         None => message.trim_end().to_string(),
     }
+}
+
+/// Applies one `key.path=value` override to a parsed TOML document.
+fn apply_override(doc: &mut toml::Value, set: &str) -> Result<(), ConfigLoadError> {
+    let (key, raw) = set.split_once('=').ok_or_else(|| ConfigLoadError::Override(set.to_string()))?;
+    let path: Vec<&str> = key.trim().split('.').collect();
+    if path.iter().any(|p| p.is_empty()) {
+        return Err(ConfigLoadError::Override(set.to_string()));
+    }
+    let raw = raw.trim();
+    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let mut node = doc;
+    for part in &path[..path.len() - 1] {
+        let table = node.as_table_mut().ok_or_else(|| ConfigLoadError::Override(set.to_string()))?;
+        node = table.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    }
+    let table = node.as_table_mut().ok_or_else(|| ConfigLoadError::Override(set.to_string()))?;
+    table.insert(path[path.len() - 1].to_string(), value);
+    Ok(())
 }

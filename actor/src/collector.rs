@@ -1,0 +1,171 @@
+//! The in-process collector: steps a VecEnv with the policy (TanhNormal samples through
+//! the safety filter) and writes one rollout chunk per call.
+
+use crate::episode_stats::EpisodeStats;
+use crate::sampler::Sampler;
+use candle_core::{DType, Device, Tensor};
+use shared::config::Config;
+use shared::model::tanh_normal::log_prob;
+use shared::model::{Features, Policy};
+use shared::rollout::{ChunkLayout, Section};
+use sim::{AgentKind, SimError, StepOutput, VecEnv};
+use std::ops::Range;
+
+/// Why collection failed.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    /// The simulator refused (config, spawn).
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// The policy's forward pass failed.
+    #[error("policy inference: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The caller's chunk buffer has the wrong size.
+    #[error("chunk buffer holds {got} values, the layout needs {expected}")]
+    ChunkSize { got: usize, expected: usize },
+}
+
+/// A batch of envs and everything needed to act in them.
+pub struct Collector {
+    envs: VecEnv,
+    out: StepOutput,
+    features: Features,
+    sampler: Sampler,
+    kinds: Vec<AgentKind>,
+    actions: Vec<f32>,
+    noise: Vec<f32>,
+    layout: ChunkLayout,
+    device: Device,
+}
+
+impl Collector {
+    /// The envs with global indices `envs` of a run of `cfg`, collecting chunks of
+    /// `n_steps` steps.
+    pub fn new(cfg: &Config, envs: Range<u64>, n_steps: usize) -> Result<Self, CollectError> {
+        let seed = cfg.train.seed;
+        let vec_env = VecEnv::with_env_range(&cfg.env, seed, envs.clone())?;
+        let lay = vec_env.layout();
+        let mut out = StepOutput::new(lay);
+        vec_env.observe(out.buffers())?;
+        let kinds = vec_env.env(0).agents().iter().map(|a| a.kind).collect();
+        Ok(Collector {
+            features: Features::new(&cfg.env),
+            sampler: Sampler::new(seed, envs),
+            kinds,
+            actions: vec![0.0; lay.actions_len()],
+            noise: vec![0.0; lay.actions_len()],
+            layout: ChunkLayout {
+                n_steps,
+                n_envs: lay.n_envs,
+                n_agents: lay.n_agents,
+                obs_dim: lay.obs_dim,
+                act_dim: lay.act_dim,
+            },
+            envs: vec_env,
+            out,
+            device: Device::Cpu,
+        })
+    }
+
+    /// The layout of the chunks this collector writes.
+    pub fn chunk_layout(&self) -> ChunkLayout {
+        self.layout
+    }
+
+    /// The envs.
+    pub fn envs(&self) -> &VecEnv {
+        &self.envs
+    }
+
+    /// Agent kinds in id order.
+    pub fn kinds(&self) -> &[AgentKind] {
+        &self.kinds
+    }
+
+    fn write_state(&self, chunk: &mut [f32], t: usize) {
+        let l = &self.layout;
+        chunk[l.step_range(Section::Obs, t)].copy_from_slice(&self.out.obs);
+        chunk[l.step_range(Section::Pos, t)].copy_from_slice(&self.out.pos);
+        chunk[l.step_range(Section::Vel, t)].copy_from_slice(&self.out.vel);
+        for (d, s) in chunk[l.step_range(Section::Adjacency, t)].iter_mut().zip(&self.out.adjacency) {
+            *d = *s as f32;
+        }
+    }
+
+    /// Runs `n_steps` steps with `policy` and writes them into `chunk` (the layout of
+    /// [`Collector::chunk_layout`]). Returns the episodes that finished meanwhile.
+    pub fn collect(&mut self, policy: &Policy, chunk: &mut [f32]) -> Result<EpisodeStats, CollectError> {
+        let l = self.layout;
+        if chunk.len() != l.len() {
+            return Err(CollectError::ChunkSize { got: chunk.len(), expected: l.len() });
+        }
+        let (e, n, a) = (l.n_envs, l.n_agents, l.act_dim);
+        let mut stats = EpisodeStats::default();
+        for t in 0..l.n_steps {
+            self.write_state(chunk, t);
+            let o = &self.out;
+            let g = self.features.build(
+                e,
+                &o.obs,
+                &o.pos,
+                &o.vel,
+                &o.adjacency,
+                &o.agent_type,
+                DType::F32,
+                &self.device,
+            )?;
+            let (loc, scale) = policy.forward(&g)?;
+            self.sampler.fill_normal(&mut self.noise, n * a);
+            let eps = Tensor::from_slice(&self.noise, (e, n, a), &self.device)?;
+            let z = (&loc + (&scale * eps)?)?;
+            let logp = log_prob(&loc, &scale, &z)?;
+            let z = z.flatten_all()?.to_vec1::<f32>()?;
+            for (act, zv) in self.actions.iter_mut().zip(&z) {
+                *act = zv.tanh();
+            }
+            chunk[l.step_range(Section::Z, t)].copy_from_slice(&z);
+            chunk[l.step_range(Section::LogProb, t)].copy_from_slice(&logp.flatten_all()?.to_vec1::<f32>()?);
+            self.envs.step(&self.actions, self.out.buffers())?;
+            let o = &self.out;
+            chunk[l.step_range(Section::Reward, t)].copy_from_slice(&o.reward);
+            for (d, s) in chunk[l.step_range(Section::Terminated, t)].iter_mut().zip(&o.terminated) {
+                *d = *s as f32;
+            }
+            for (d, s) in chunk[l.step_range(Section::Truncated, t)].iter_mut().zip(&o.truncated) {
+                *d = *s as f32;
+            }
+            let (fo, fp, fv) = (
+                l.step_range(Section::FinalObs, t),
+                l.step_range(Section::FinalPos, t),
+                l.step_range(Section::FinalVel, t),
+            );
+            let od = n * l.obs_dim;
+            for env in 0..e {
+                let done = o.done[env] == 1;
+                let dst = &mut chunk[fo.start + env * od..fo.start + (env + 1) * od];
+                if done {
+                    dst.copy_from_slice(&o.final_obs[env * od..(env + 1) * od])
+                } else {
+                    dst.fill(0.0)
+                }
+                let dst = &mut chunk[fp.start + env * 2 * n..fp.start + (env + 1) * 2 * n];
+                if done {
+                    dst.copy_from_slice(&o.final_pos[env * 2 * n..(env + 1) * 2 * n])
+                } else {
+                    dst.fill(0.0)
+                }
+                let dst = &mut chunk[fv.start + env * 2 * n..fv.start + (env + 1) * 2 * n];
+                if done {
+                    dst.copy_from_slice(&o.final_vel[env * 2 * n..(env + 1) * 2 * n])
+                } else {
+                    dst.fill(0.0)
+                }
+                if done {
+                    stats.add(self.envs.last_episode(env), &self.kinds);
+                }
+            }
+        }
+        self.write_state(chunk, l.n_steps);
+        Ok(stats)
+    }
+}

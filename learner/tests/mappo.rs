@@ -1,0 +1,106 @@
+//! MAPPO end to end in one process: the PPO invariants on real collected batches, and
+//! learning on a small problem.
+
+use actor::Collector;
+use candle_core::Tensor;
+use learner::mappo::Mappo;
+use shared::config::Config;
+use shared::rollout::Chunk;
+use sim::scripted::RandomPolicy;
+use sim::{StepOutput, VecEnv};
+use std::path::Path;
+
+fn small_paper(sets: &[&str]) -> Config {
+    let mut all =
+        vec!["train.n_envs=8".to_string(), "train.frames_per_batch=160".into(), "mappo.minibatch_size=40".into()];
+    all.extend(sets.iter().map(|s| s.to_string()));
+    Config::resolve(None, &all).unwrap()
+}
+
+#[test]
+fn first_minibatch_of_an_iteration_has_ratio_one_and_no_clipping() {
+    let cfg = small_paper(&["mappo.epochs=2"]);
+    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    for iteration in 0..2 {
+        collector.collect(&mappo.policy, &mut chunk).unwrap();
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+        let (mean, first) = mappo.update(&batch).unwrap();
+        assert!((first.ratio_mean - 1.0).abs() < 1e-5, "iteration {iteration}: first ratio {}", first.ratio_mean);
+        assert_eq!(first.clip_fraction, 0.0, "iteration {iteration}");
+        assert!(first.approx_kl.abs() < 1e-5);
+        // Later minibatches do move the policy.
+        assert!(mean.ratio_mean != 1.0 || mean.approx_kl != 0.0);
+    }
+}
+
+#[test]
+fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
+    let cfg = small_paper(&["mappo.lr=1e-3"]);
+    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    collector.collect(&mappo.policy, &mut chunk).unwrap();
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+    let idx = Tensor::from_vec((0..batch.frames as u32).collect::<Vec<_>>(), batch.frames, &candle_core::Device::Cpu)
+        .unwrap();
+    let first = mappo.minibatch_step(&batch, &idx).unwrap();
+    let mut last = first;
+    for _ in 0..30 {
+        last = mappo.minibatch_step(&batch, &idx).unwrap();
+    }
+    assert!(last.value_loss < 0.5 * first.value_loss, "value loss {} -> {}", first.value_loss, last.value_loss);
+    assert!(last.policy_loss < first.policy_loss, "surrogate loss {} -> {}", first.policy_loss, last.policy_loss);
+}
+
+/// Mean episode return of the uniform random policy on `cfg`'s envs and seed.
+fn random_return(cfg: &Config, episodes_per_env: usize) -> (f64, f64) {
+    let mut envs = VecEnv::new(&cfg.env, cfg.train.n_envs, cfg.train.seed).unwrap();
+    let mut out = StepOutput::new(envs.layout());
+    let mut policy = RandomPolicy::for_vec_env(cfg.train.seed, &envs);
+    let mut actions = vec![0.0; envs.layout().actions_len()];
+    let (mut ret, mut targets, mut n) = (0.0, 0.0, 0.0);
+    for _ in 0..episodes_per_env * cfg.env.max_steps as usize {
+        policy.act(&mut actions);
+        envs.step(&actions, out.buffers()).unwrap();
+        for e in 0..cfg.train.n_envs {
+            if out.done[e] == 1 {
+                let ep = envs.last_episode(e);
+                ret += ep.returns.iter().sum::<f64>() / ep.returns.len() as f64;
+                targets += ep.targets_acquired as f64;
+                n += 1.0;
+            }
+        }
+    }
+    (ret / n, targets / n)
+}
+
+#[test]
+fn training_on_a_small_problem_clearly_beats_the_random_policy() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/learn_single.toml");
+    let cfg = Config::load(&path).unwrap();
+    let (random_ret, random_targets) = random_return(&cfg, 5);
+    let mut collector =
+        Collector::new(&cfg, 0..cfg.train.n_envs as u64, cfg.train.frames_per_batch / cfg.train.n_envs).unwrap();
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    let mut history = Vec::new();
+    for _ in 0..cfg.train.iterations {
+        let ep = collector.collect(&mappo.policy, &mut chunk).unwrap();
+        history.push((ep.mean(ep.return_sum), ep.mean(ep.targets)));
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+        mappo.update(&batch).unwrap();
+    }
+    let tail = &history[history.len() - 6..];
+    let ret = tail.iter().map(|h| h.0).sum::<f64>() / tail.len() as f64;
+    let targets = tail.iter().map(|h| h.1).sum::<f64>() / tail.len() as f64;
+    eprintln!(
+        "random policy: return {random_ret:.3}, targets {random_targets:.3}; trained (last 6 iterations): return {ret:.3}, targets {targets:.3}; history {history:?}"
+    );
+    assert!(ret > random_ret + 0.8, "trained return {ret:.3} vs random {random_ret:.3}");
+    assert!(targets > 2.0 * random_targets.max(0.02), "targets {targets:.3} vs random {random_targets:.3}");
+}
