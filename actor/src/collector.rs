@@ -25,6 +25,15 @@ pub enum CollectError {
     ChunkSize { got: usize, expected: usize },
 }
 
+/// The evolving state of a collector.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CollectorSnapshot {
+    /// Every env.
+    pub envs: Vec<sim::env::EnvSnapshot>,
+    /// Every env's sampling stream.
+    pub sampler: Vec<rand_pcg::Pcg64>,
+}
+
 /// A batch of envs and everything needed to act in them.
 pub struct Collector {
     envs: VecEnv,
@@ -65,6 +74,19 @@ impl Collector {
             out,
             device: Device::Cpu,
         })
+    }
+
+    /// Everything that evolves while collecting (envs, sampling streams), for checkpoints.
+    pub fn snapshot(&self) -> CollectorSnapshot {
+        CollectorSnapshot { envs: self.envs.snapshot(), sampler: self.sampler.states().to_vec() }
+    }
+
+    /// Continues from a snapshot of a collector of the same config and env range.
+    pub fn restore(&mut self, s: CollectorSnapshot) -> Result<(), CollectError> {
+        self.envs.restore(s.envs)?;
+        self.sampler.restore(s.sampler).map_err(|e| CollectError::Sim(SimError::Snapshot(e)))?;
+        self.envs.observe(self.out.buffers())?;
+        Ok(())
     }
 
     /// The layout of the chunks this collector writes.

@@ -18,6 +18,20 @@ impl Sampler {
         Sampler { rngs: envs.map(|k| env_rng(seed, k, Stream::Policy)).collect() }
     }
 
+    /// The generator states, for checkpoints.
+    pub fn states(&self) -> &[Pcg64] {
+        &self.rngs
+    }
+
+    /// Puts generator states back (one per env).
+    pub fn restore(&mut self, rngs: Vec<Pcg64>) -> Result<(), String> {
+        if rngs.len() != self.rngs.len() {
+            return Err(format!("{} sampler states for {} envs", rngs.len(), self.rngs.len()));
+        }
+        self.rngs = rngs;
+        Ok(())
+    }
+
     /// Fills `out` ([env][per_env]) with N(0, 1) draws (Box-Muller).
     pub fn fill_normal(&mut self, out: &mut [f32], per_env: usize) {
         assert_eq!(out.len(), per_env * self.rngs.len(), "normal draws do not match the sampler's envs");

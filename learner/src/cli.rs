@@ -32,6 +32,10 @@ pub enum Command {
 pub enum BenchCommand {
     /// Env-steps per second of the batched simulator with random actions.
     Sim(crate::bench_sim::BenchSimArgs),
+    /// One MAPPO minibatch step (forward, backward, Adam for actor and critic).
+    LearnerStep(crate::bench_learner::BenchLearnerArgs),
+    /// One policy forward over train.n_envs envs.
+    Inference(crate::bench_learner::BenchLearnerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -53,6 +57,12 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Train(args) => crate::train::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Bench { what: BenchCommand::LearnerStep(args) } => {
+            crate::bench_learner::learner_step(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::Inference(args) } => {
+            crate::bench_learner::inference(&args).map(|_| ExitCode::SUCCESS)
+        }
         Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
         Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),
     }

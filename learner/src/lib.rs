@@ -2,7 +2,9 @@
 //! the config commands and the simulator benchmark; MAPPO joins in a later issue.
 
 pub mod adam;
+pub mod bench_learner;
 pub mod bench_sim;
+pub mod checkpoint;
 pub mod cli;
 pub mod config_cmd;
 pub mod gae;

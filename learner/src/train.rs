@@ -1,6 +1,7 @@
 //! `skein train`: collect with the in-process collector, update with MAPPO, log one row
 //! per iteration to `metrics.csv` and `metrics.jsonl` in the run directory.
 
+use crate::checkpoint;
 use crate::mappo::{Mappo, StepStats, explained_variance};
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
@@ -23,9 +24,12 @@ pub struct TrainArgs {
     /// Run directory (default: runs/<unix time>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Iterations to run (default: train.iterations of the config).
+    /// Iterations to run in all (default: train.iterations of the config).
     #[arg(long)]
     pub iterations: Option<u64>,
+    /// Continue the run in this directory from its last checkpoint (its own config).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir"])]
+    pub resume: Option<PathBuf>,
 }
 
 /// One row of `metrics.csv` / `metrics.jsonl`.
@@ -123,6 +127,47 @@ impl MetricsWriter {
         Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written: false })
     }
 
+    /// Reopens a run's files keeping only the rows up to `iteration` (the checkpoint a
+    /// resumed run continues from); rows written after it are dropped, then redone.
+    fn resume(dir: &Path, iteration: u64) -> anyhow::Result<Self> {
+        let keep = |name: &str,
+                    is_header: &dyn Fn(&str) -> bool,
+                    iter_of: &dyn Fn(&str) -> Option<u64>|
+         -> anyhow::Result<bool> {
+            let path = dir.join(name);
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            let mut header = false;
+            let kept: Vec<&str> = text
+                .lines()
+                .filter(|l| {
+                    if is_header(l) {
+                        header = true;
+                        return true;
+                    }
+                    iter_of(l).is_some_and(|i| i <= iteration)
+                })
+                .collect();
+            let mut body = kept.join("\n");
+            if !body.is_empty() {
+                body.push('\n');
+            }
+            std::fs::write(&path, body).with_context(|| format!("cannot rewrite {}", path.display()))?;
+            Ok(header)
+        };
+        let header_written =
+            keep("metrics.csv", &|l| l.starts_with("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
+        keep("metrics.jsonl", &|_| false, &|l| {
+            serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64()
+        })?;
+        let open = |name: &str| {
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(dir.join(name))
+                .with_context(|| format!("cannot open {}", dir.join(name).display()))
+        };
+        Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written })
+    }
+
     fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
         let v = serde_json::to_value(row)?;
         let obj = v.as_object().expect("a struct serialises to an object");
@@ -141,31 +186,63 @@ impl MetricsWriter {
 
 /// Runs `skein train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    let cfg = Config::resolve(args.config.as_deref(), &args.sets)?;
+    let (cfg, run_dir) = match &args.resume {
+        Some(dir) => {
+            let cfg =
+                Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
+            (cfg, dir.clone())
+        }
+        None => {
+            let cfg = Config::resolve(args.config.as_deref(), &args.sets)?;
+            let dir = match &args.run_dir {
+                Some(d) => d.clone(),
+                None => {
+                    let secs =
+                        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                    PathBuf::from("runs").join(format!("run-{secs}"))
+                }
+            };
+            (cfg, dir)
+        }
+    };
     let iterations = args.iterations.unwrap_or(cfg.train.iterations);
     if iterations == 0 {
         bail!("--iterations must be >= 1");
     }
-    let run_dir = match &args.run_dir {
-        Some(d) => d.clone(),
-        None => {
-            let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-            PathBuf::from("runs").join(format!("run-{secs}"))
-        }
-    };
-    std::fs::create_dir_all(run_dir.join("checkpoints"))
-        .with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml()?).context("cannot write the resolved config")?;
+    let ckpt_dir = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
+    let config_toml = cfg.to_toml()?;
 
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let mut collector = Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?;
     let mut mappo = Mappo::new(&cfg)?;
+    let (mut start, mut frames) = (1u64, 0u64);
+    let mut metrics = if args.resume.is_some() {
+        let ckpt = checkpoint::latest(&ckpt_dir)?
+            .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
+        let meta = checkpoint::load(&ckpt, &mut mappo, &mut collector)?;
+        if meta.config_toml != config_toml {
+            bail!(
+                "{}: the checkpoint was written with another config than {}",
+                ckpt.display(),
+                run_dir.join("config.toml").display()
+            );
+        }
+        eprintln!("skein train: resuming {} from iteration {}", run_dir.display(), meta.iteration);
+        start = meta.iteration + 1;
+        frames = meta.frames;
+        MetricsWriter::resume(&run_dir, meta.iteration)?
+    } else {
+        std::fs::write(run_dir.join("config.toml"), &config_toml).context("cannot write the resolved config")?;
+        MetricsWriter::create(&run_dir)?
+    };
     let (pa, pc) = mappo.parameter_counts();
     eprintln!(
-        "skein train: {} envs x {} steps = {} frames per iteration, {} iterations; policy {} parameters, critic {}; run directory {}",
+        "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; run directory {}",
         cfg.train.n_envs,
         steps,
         cfg.train.frames_per_batch,
+        start,
         iterations,
         pa,
         pc,
@@ -173,13 +250,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     );
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
-    let mut metrics = MetricsWriter::create(&run_dir)?;
     let bar = indicatif::ProgressBar::new(iterations);
+    bar.set_position(start - 1);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  ETA {eta}").expect("a valid template"),
     );
-    let mut frames = 0u64;
-    for it in 1..=iterations {
+    for it in start..=iterations {
         let t0 = Instant::now();
         let episodes = collector.collect(&mappo.policy, &mut chunk)?;
         let collect_s = t0.elapsed().as_secs_f64();
@@ -192,6 +268,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let time = IterationTime { frames: batch.frames, collect_s, learn_s };
         let row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
         metrics.write(&row)?;
+        if it % cfg.train.checkpoint_every == 0 || it == iterations {
+            checkpoint::save(&ckpt_dir, &mappo, &collector, it, frames, &config_toml)?;
+        }
         bar.set_message(format!(
             "{:.0} frames/s  return {:.2}  targets {:.2}",
             row.frames_per_s, row.return_mean, row.targets_acquired

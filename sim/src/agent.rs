@@ -1,12 +1,13 @@
 //! One agent's state (the paper's eq:agent_state).
 
 use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
 
 /// A 2-D vector in metres (positions) or m/s (velocities), world frame.
 pub type Vec2 = Vector2<f64>;
 
 /// An agent's dynamic model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum AgentKind {
     /// A UAV: point mass with drag, force control [f_x, f_y].
     Holonomic,
@@ -25,7 +26,7 @@ impl AgentKind {
 }
 
 /// State of one agent. Holonomic: x = [p, v]; differential drive: x = [p, θ, v, ω].
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentState {
     /// Dynamic model.
     pub kind: AgentKind,

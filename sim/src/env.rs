@@ -73,6 +73,20 @@ struct Scratch {
     raw: Vec<[f64; N_TERMS]>,
 }
 
+/// Everything that evolves in an env (for checkpoints): restoring it continues the run
+/// exactly where it was.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvSnapshot {
+    pub agents: Vec<AgentState>,
+    pub targets: Vec<Target>,
+    pub messages: Vec<f32>,
+    pub t: u32,
+    pub rng: Pcg64,
+    pub episode: EpisodeMetrics,
+    pub last_episode: EpisodeMetrics,
+    pub episodes_done: u64,
+}
+
 /// A hand-built scene that does not fit the config.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("scene does not fit the config: {0}")]
@@ -399,6 +413,40 @@ impl Env {
         self.messages.fill(0.0);
         self.t = 0;
         self.episode.clear();
+        Ok(())
+    }
+
+    /// The evolving state, for checkpoints.
+    pub fn snapshot(&self) -> EnvSnapshot {
+        EnvSnapshot {
+            agents: self.agents.clone(),
+            targets: self.targets.clone(),
+            messages: self.messages.clone(),
+            t: self.t,
+            rng: self.rng.clone(),
+            episode: self.episode.clone(),
+            last_episode: self.last_episode.clone(),
+            episodes_done: self.episodes_done,
+        }
+    }
+
+    /// Puts a snapshot back; it must come from an env of the same config.
+    pub fn restore(&mut self, s: EnvSnapshot) -> Result<(), SceneError> {
+        let fits = s.messages.len() == self.messages.len()
+            && s.episode.returns.len() == self.agents.len()
+            && s.episode.target_step.len() == self.targets.len()
+            && s.last_episode.returns.len() == self.agents.len()
+            && s.last_episode.target_step.len() == self.targets.len();
+        self.set_scene(&s.agents, &s.targets)?;
+        if !fits {
+            return Err(SceneError("the snapshot's messages or metrics do not match the config".into()));
+        }
+        self.messages = s.messages;
+        self.t = s.t;
+        self.rng = s.rng;
+        self.episode = s.episode;
+        self.last_episode = s.last_episode;
+        self.episodes_done = s.episodes_done;
         Ok(())
     }
 

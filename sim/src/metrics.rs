@@ -4,7 +4,7 @@
 pub const TERM_NAMES: [&str; 4] = ["dist", "goal", "coll", "comm"];
 
 /// What one finished (or running) episode did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeMetrics {
     /// Steps taken.
     pub length: u32,
@@ -35,7 +35,8 @@ pub struct EpisodeMetrics {
     /// Per agent: steps no candidate alpha was feasible and the fallback was applied.
     pub infeasible: Vec<u32>,
     /// Smallest centre-to-centre distance between two agents at the end of any step, m
-    /// (infinite with one agent).
+    /// (infinite with one agent, or before the first step; written as null).
+    #[serde(with = "infinite_as_null")]
     pub min_pair_distance: f64,
 }
 
@@ -100,5 +101,18 @@ impl EpisodeMetrics {
     /// Whether any two agents overlapped in the episode.
     pub fn collided(&self) -> bool {
         self.collisions > 0
+    }
+}
+
+/// Serde for a distance that is +inf until measured (JSON has no infinity).
+mod infinite_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() { s.serialize_some(v) } else { s.serialize_none() }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
     }
 }

@@ -8,7 +8,7 @@ use crate::seeding::{Stream, env_rng, uniform};
 use rand_pcg::Pcg64;
 
 /// A target disc.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Target {
     /// Centre, m.
     pub pos: Vec2,

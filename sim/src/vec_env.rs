@@ -28,6 +28,9 @@ pub enum SimError {
     /// A reset could not place the bodies.
     #[error("env {env_index}: {source}")]
     Spawn { env_index: u64, source: SpawnError },
+    /// A snapshot that does not fit this batch.
+    #[error("cannot restore envs: {0}")]
+    Snapshot(String),
     /// An empty batch.
     #[error("a batch needs at least one env")]
     NoEnvs,
@@ -109,6 +112,23 @@ impl VecEnv {
     /// Episodes env `e` has finished.
     pub fn episodes_done(&self, e: usize) -> u64 {
         self.envs[e].episodes_done
+    }
+
+    /// Snapshots of every env, for checkpoints.
+    pub fn snapshot(&self) -> Vec<crate::env::EnvSnapshot> {
+        self.envs.iter().map(Env::snapshot).collect()
+    }
+
+    /// Restores every env from `snapshots` (one per env, from a batch of the same config
+    /// and env range).
+    pub fn restore(&mut self, snapshots: Vec<crate::env::EnvSnapshot>) -> Result<(), SimError> {
+        if snapshots.len() != self.envs.len() {
+            return Err(SimError::Snapshot(format!("{} env snapshots for {} envs", snapshots.len(), self.envs.len())));
+        }
+        for (k, (env, s)) in self.envs.iter_mut().zip(snapshots).enumerate() {
+            env.restore(s).map_err(|e| SimError::Snapshot(format!("env {}: {e}", self.first_index + k as u64)))?;
+        }
+        Ok(())
     }
 
     /// Writes the current observations, positions, velocities, types and adjacency of

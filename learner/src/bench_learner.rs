@@ -1,0 +1,148 @@
+//! `skein bench learner-step` and `skein bench inference`: the cost of one MAPPO
+//! minibatch step and of one policy forward over a batch of envs, on real collected data.
+
+use crate::mappo::Mappo;
+use actor::Collector;
+use candle_core::{DType, Device, Tensor};
+use serde::Serialize;
+use shared::config::Config;
+use shared::model::Features;
+use shared::rollout::Chunk;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Options of the learner benchmarks.
+#[derive(Debug, clap::Args)]
+pub struct BenchLearnerArgs {
+    /// Config file (default: the embedded paper config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Timed repetitions; the median is reported.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Print one JSON object instead of a summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[derive(Serialize)]
+struct LearnerStepResult {
+    bench: &'static str,
+    frames_per_minibatch: usize,
+    agents: usize,
+    threads: usize,
+    ms_per_step: f64,
+    ms_per_step_min: f64,
+    steps: usize,
+}
+
+/// One minibatch step of `mappo.minibatch_size` frames: forward, backward and Adam for
+/// actor and critic.
+pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
+    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let mb = cfg.mappo.minibatch_size;
+    let steps_per_env = 20.min(mb);
+    let envs = mb.div_ceil(steps_per_env);
+    let mut collector = Collector::new(&cfg, 0..envs as u64, steps_per_env)?;
+    let mut mappo = Mappo::new(&cfg)?;
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    collector.collect(&mappo.policy, &mut chunk)?;
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
+    let idx = Tensor::from_vec((0..mb as u32).collect::<Vec<_>>(), mb, &Device::Cpu)?;
+    for _ in 0..3 {
+        mappo.minibatch_step(&batch, &idx)?;
+    }
+    let mut times = Vec::with_capacity(args.steps);
+    for _ in 0..args.steps {
+        let t = Instant::now();
+        mappo.minibatch_step(&batch, &idx)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let res = LearnerStepResult {
+        bench: "learner-step",
+        frames_per_minibatch: mb,
+        agents: layout.n_agents,
+        threads: candle_core::utils::get_num_threads(),
+        ms_per_step_min: times.iter().copied().fold(f64::INFINITY, f64::min),
+        ms_per_step: median(times),
+        steps: args.steps,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&res)?);
+    } else {
+        println!(
+            "learner-step: {} frames x {} agents: {:.1} ms per minibatch step (median of {}, min {:.1}) on {} threads",
+            res.frames_per_minibatch, res.agents, res.ms_per_step, res.steps, res.ms_per_step_min, res.threads
+        );
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct InferenceResult {
+    bench: &'static str,
+    n_envs: usize,
+    agents: usize,
+    threads: usize,
+    ms_per_forward: f64,
+    frames_per_s: f64,
+}
+
+/// The policy forward for `train.n_envs` envs (features included).
+pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
+    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let n_envs = cfg.train.n_envs;
+    let envs = sim::VecEnv::new(&cfg.env, n_envs, cfg.train.seed)?;
+    let mut out = sim::StepOutput::new(envs.layout());
+    envs.observe(out.buffers())?;
+    let mappo = Mappo::new(&cfg)?;
+    let features = Features::new(&cfg.env);
+    let forward = || -> anyhow::Result<()> {
+        let g = features.build(
+            n_envs,
+            &out.obs,
+            &out.pos,
+            &out.vel,
+            &out.adjacency,
+            &out.agent_type,
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        let (loc, _scale) = mappo.policy.forward(&g)?;
+        loc.flatten_all()?.to_vec1::<f32>()?;
+        Ok(())
+    };
+    forward()?;
+    let mut times = Vec::with_capacity(args.steps);
+    for _ in 0..args.steps {
+        let t = Instant::now();
+        forward()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let s = median(times);
+    let res = InferenceResult {
+        bench: "inference",
+        n_envs,
+        agents: envs.layout().n_agents,
+        threads: candle_core::utils::get_num_threads(),
+        ms_per_forward: s * 1e3,
+        frames_per_s: n_envs as f64 / s,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&res)?);
+    } else {
+        println!(
+            "inference: {} envs x {} agents: {:.2} ms per forward, {:.0} frames/s on {} threads",
+            res.n_envs, res.agents, res.ms_per_forward, res.frames_per_s, res.threads
+        );
+    }
+    Ok(())
+}
