@@ -2,18 +2,19 @@
 //! over the env's agents, rho once per env, then either one value per agent
 //! (V_i = w^T [rho(mean_j phi_j); phi_i] + b) or the paper's shared V(s).
 
+use super::affine::Affine;
 use super::features::Features;
 use super::mlp::Mlp;
 use crate::config::{CriticOutput, ModelConfig};
 use candle_core::{D, Result, Tensor};
-use candle_nn::{Linear, Module, VarBuilder, linear};
+use candle_nn::VarBuilder;
 
 /// The value network.
 #[derive(Debug, Clone)]
 pub struct Critic {
     phi: Mlp,
     rho: Mlp,
-    out: Linear,
+    out: Affine,
     output: CriticOutput,
 }
 
@@ -31,7 +32,7 @@ impl Critic {
         Ok(Critic {
             phi: Mlp::new(&phi_dims, true, vb.pp("phi"))?,
             rho: Mlp::new(&rho_dims, true, vb.pp("rho"))?,
-            out: linear(out_in, 1, vb.pp("out"))?,
+            out: Affine::new(out_in, 1, vb.pp("out"))?,
             output: m.critic_output,
         })
     }

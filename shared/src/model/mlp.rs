@@ -1,13 +1,14 @@
 //! A multilayer perceptron with ELU between layers.
 
+use super::affine::Affine;
 use candle_core::{Result, Tensor};
-use candle_nn::{Linear, Module, VarBuilder, linear};
+use candle_nn::VarBuilder;
 
 /// Linear layers `dims[0] -> dims[1] -> ... -> dims[n]`, ELU after every hidden layer
 /// (and after the last one too when `elu_out`).
 #[derive(Debug, Clone)]
 pub struct Mlp {
-    layers: Vec<Linear>,
+    layers: Vec<Affine>,
     elu_out: bool,
 }
 
@@ -17,7 +18,7 @@ impl Mlp {
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(k, w)| linear(w[0], w[1], vb.pp(format!("l{k}"))))
+            .map(|(k, w)| Affine::new(w[0], w[1], vb.pp(format!("l{k}"))))
             .collect::<Result<_>>()?;
         Ok(Mlp { layers, elu_out })
     }

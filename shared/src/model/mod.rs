@@ -2,6 +2,7 @@
 //! and a TanhNormal action distribution, and the DeepSets critic. Used by the actor for
 //! inference and by the learner for training.
 
+pub mod affine;
 pub mod critic;
 pub mod features;
 pub mod gatv2;
