@@ -116,3 +116,47 @@ fn tanh_normal_log_prob_has_the_closed_form_value_and_gradients() -> Result<()> 
     assert!((v[0] - 2.0 * per).abs() < 1e-9, "{v:?} vs {}", 2.0 * per);
     Ok(())
 }
+
+#[test]
+fn fused_elu_matches_candle_and_its_gradient_matches_finite_differences() -> Result<()> {
+    let x = Var::from_tensor(&(randn(&[7, 11], 9) * 3.0)?)?;
+    let ours = shared::model::elu::elu(x.as_tensor())?.flatten_all()?.to_vec1::<f64>()?;
+    let theirs = x.as_tensor().elu(1.0)?.flatten_all()?.to_vec1::<f64>()?;
+    for (a, b) in ours.iter().zip(&theirs) {
+        assert!((a - b).abs() < 1e-12);
+    }
+    let w = randn(&[7, 11], 10);
+    let loss = || (shared::model::elu::elu(x.as_tensor())? * &w)?.sum_all();
+    check("elu input", &x, &loss, 77)
+}
+
+#[test]
+fn critic_and_policy_gradients_match_finite_differences() -> Result<()> {
+    use shared::config::Config;
+    use shared::model::{Critic, Features, Policy};
+    let mut cfg = Config::paper();
+    cfg.model.gat_hidden = 8;
+    cfg.model.head_hidden = vec![6];
+    cfg.model.critic_phi_hidden = vec![5];
+    cfg.model.critic_rho_hidden = vec![4];
+    let f = Features::new(&cfg.env);
+    let obs: Vec<f32> = (0..2 * 3 * f.obs_dim).map(|k| ((k * 31 % 17) as f32) / 17.0 - 0.4).collect();
+    let pos = vec![0.0f32, 0.0, 2.0, 1.0, -1.0, 3.0, 1.0, 1.0, 4.0, 4.0, -3.0, 0.0];
+    let vel = vec![0.1f32; 12];
+    let adj = vec![0u8, 1, 1, 1, 0, 1, 1, 1, 0, 0, 1, 0, 1, 0, 0, 0, 0, 0];
+    let g = f.build(2, &obs, &pos, &vel, &adj, &[0, 0, 1, 0, 0, 1], DType::F64, &Device::Cpu)?;
+    let vm = VarMap::new();
+    let policy = Policy::new(&cfg.model, &f, 2, 1, 18, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("p"))?;
+    let critic = Critic::new(&cfg.model, &f, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("c"))?;
+    let z = randn(&[2, 3, 18], 11);
+    let loss = || -> Result<Tensor> {
+        let (loc, scale) = policy.forward(&g)?;
+        let lp = log_prob(&loc, &scale, &z)?.sum_all()?;
+        let v = critic.forward(&g.critic_in)?.sqr()?.sum_all()?;
+        lp + v
+    };
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        check(name, var, &loss, 12)?;
+    }
+    Ok(())
+}

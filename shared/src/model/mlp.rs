@@ -1,6 +1,7 @@
 //! A multilayer perceptron with ELU between layers.
 
 use super::affine::Affine;
+use super::elu::elu;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -30,7 +31,7 @@ impl Mlp {
         for (k, l) in self.layers.iter().enumerate() {
             h = l.forward(&h)?;
             if k < last || self.elu_out {
-                h = h.elu(1.0)?;
+                h = elu(&h)?;
             }
         }
         Ok(h)

@@ -4,6 +4,7 @@
 
 pub mod affine;
 pub mod critic;
+pub mod elu;
 pub mod features;
 pub mod gatv2;
 pub mod mlp;

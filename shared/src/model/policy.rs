@@ -1,6 +1,7 @@
 //! The actor: GATv2 over the r_c graph, ELU, then one MLP head per agent type producing
 //! loc and scale of a TanhNormal over the 2 + d_c action entries.
 
+use super::elu::elu;
 use super::features::{EDGE_DIM, Features, GraphBatch};
 use super::gatv2::GatV2;
 use super::mlp::Mlp;
@@ -50,7 +51,7 @@ impl Policy {
 
     /// (loc, scale), each [B, N, act_dim], of the TanhNormal of every agent.
     pub fn forward(&self, g: &GraphBatch) -> Result<(Tensor, Tensor)> {
-        let h = self.gat.forward(&g.nodes, &g.edges, &g.mask)?.elu(1.0)?;
+        let h = elu(&self.gat.forward(&g.nodes, &g.edges, &g.mask)?)?;
         let (b, _, width) = h.dims3()?;
         let mut parts = Vec::with_capacity(2);
         for (head, start, count) in
