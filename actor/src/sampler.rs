@@ -1,9 +1,8 @@
 //! Standard normal draws for the TanhNormal, from one stream per env so that sampling
 //! is the same whatever the thread count or the split of envs between workers.
 
-use rand::Rng;
 use rand_pcg::Pcg64;
-use sim::seeding::{Stream, env_rng};
+use sim::seeding::{Stream, env_rng, fill_normal};
 use std::ops::Range;
 
 /// Per-env normal samplers.
@@ -36,16 +35,7 @@ impl Sampler {
     pub fn fill_normal(&mut self, out: &mut [f32], per_env: usize) {
         assert_eq!(out.len(), per_env * self.rngs.len(), "normal draws do not match the sampler's envs");
         for (rng, o) in self.rngs.iter_mut().zip(out.chunks_mut(per_env)) {
-            for pair in o.chunks_mut(2) {
-                let u1 = ((rng.next_u64() >> 11) as f64 + 1.0) * (1.0 / (1u64 << 53) as f64); // (0, 1]
-                let u2 = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-                let r = (-2.0 * u1.ln()).sqrt();
-                let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-                pair[0] = (r * c) as f32;
-                if pair.len() > 1 {
-                    pair[1] = (r * s) as f32;
-                }
-            }
+            fill_normal(rng, o);
         }
     }
 }

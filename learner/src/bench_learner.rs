@@ -1,6 +1,7 @@
 //! `skein bench learner-step` and `skein bench inference`: the cost of one MAPPO
 //! minibatch step and of one policy forward over a batch of envs, on real collected data.
 
+use crate::bench_sim::median;
 use crate::mappo::Mappo;
 use actor::Collector;
 use candle_core::{DType, Device, Tensor};
@@ -23,11 +24,6 @@ pub struct BenchLearnerArgs {
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 #[derive(Serialize)]

@@ -88,7 +88,8 @@ fn time_once(cfg: &Config, n_envs: usize, steps: usize, seed: u64) -> anyhow::Re
     })
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// Median of a non-empty sample.
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }

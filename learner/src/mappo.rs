@@ -13,7 +13,7 @@ use shared::config::Config;
 use shared::model::tanh_normal::log_prob;
 use shared::model::{Critic, Features, GraphBatch, Policy};
 use shared::rollout::{Chunk, Section};
-use sim::seeding::{Stream, env_rng};
+use sim::seeding::{Stream, env_rng, fill_normal, uniform};
 
 /// The learner's networks and optimisers.
 pub struct Mappo {
@@ -255,11 +255,7 @@ impl Mappo {
         let policy_loss = surr1.minimum(&surr2)?.mean_all()?.neg()?;
         // Entropy estimate: -log π of one fresh (reparameterised) sample per agent.
         let mut noise = vec![0f32; loc.elem_count()];
-        for x in noise.iter_mut() {
-            let u1 = ((self.rng.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
-            let u2 = (self.rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-            *x = ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
-        }
+        fill_normal(&mut self.rng, &mut noise);
         let fresh = (&loc + (&scale * Tensor::from_vec(noise, loc.shape(), &self.device)?)?)?;
         let neg_logp = log_prob(&loc, &scale, &fresh)?.neg()?; // [M, N]
         let entropy = neg_logp.mean_all()?;
@@ -368,9 +364,7 @@ fn reinit(vm: &VarMap, rng: &mut Pcg64) -> Result<()> {
         let dims = var.dims().to_vec();
         let fan_in = *dims.last().unwrap_or(&1) as f64;
         let bound = if name.ends_with("bias") { 0.0 } else { 1.0 / fan_in.sqrt() };
-        let vals: Vec<f32> = (0..var.elem_count())
-            .map(|_| ((((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0) * bound) as f32)
-            .collect();
+        let vals: Vec<f32> = (0..var.elem_count()).map(|_| uniform(rng, -bound, bound) as f32).collect();
         var.set(&Tensor::from_vec(vals, dims, &Device::Cpu)?)?;
     }
     Ok(())

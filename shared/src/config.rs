@@ -2,7 +2,7 @@
 //! value (`configs/paper.toml`, embedded in the binary), validated as a whole.
 
 use serde::{Deserialize, Serialize};
-use sim::config::{ConfigError, ConfigErrors, EnvConfig};
+use sim::config::{ConfigError, ConfigErrors, EnvConfig, FieldChecker};
 use std::path::Path;
 
 /// The paper config (Table 1 and ENVIRONMENT.md), as shipped in `configs/paper.toml`.
@@ -94,71 +94,46 @@ impl Default for MappoConfig {
 impl TrainConfig {
     /// Checks every value, paths under `train.`.
     pub fn validate(&self, mappo: &MappoConfig) -> Vec<ConfigError> {
-        let mut errors = Vec::new();
-        let mut fail = |field: &str, value: String, rule: String| {
-            errors.push(ConfigError { path: format!("train.{field}"), value, rule })
-        };
-        if self.n_envs == 0 || self.n_envs > 1_000_000 {
-            fail("n_envs", self.n_envs.to_string(), "must be in 1..=1000000".into());
-        }
+        let mut c = FieldChecker::new("train.");
+        c.count("n_envs", self.n_envs, 1, 1_000_000);
         if self.frames_per_batch == 0 || (self.n_envs > 0 && !self.frames_per_batch.is_multiple_of(self.n_envs)) {
-            fail(
+            c.fail(
                 "frames_per_batch",
-                self.frames_per_batch.to_string(),
+                self.frames_per_batch,
                 format!("must be a positive multiple of train.n_envs = {}", self.n_envs),
             );
         }
         if mappo.minibatch_size > 0 && !self.frames_per_batch.is_multiple_of(mappo.minibatch_size) {
-            fail(
+            c.fail(
                 "frames_per_batch",
-                self.frames_per_batch.to_string(),
+                self.frames_per_batch,
                 format!("must be a multiple of mappo.minibatch_size = {}", mappo.minibatch_size),
             );
         }
-        if self.iterations == 0 {
-            fail("iterations", "0".into(), "must be >= 1".into());
-        }
-        if self.checkpoint_every == 0 {
-            fail("checkpoint_every", "0".into(), "must be >= 1".into());
-        }
-        errors
+        c.count("iterations", self.iterations, 1, u64::MAX);
+        c.count("checkpoint_every", self.checkpoint_every, 1, u64::MAX);
+        c.into_errors()
     }
 }
 
 impl MappoConfig {
     /// Checks every value, paths under `mappo.`.
     pub fn validate(&self) -> Vec<ConfigError> {
-        let mut errors = Vec::new();
-        let mut fail = |field: &str, value: String, rule: &str| {
-            errors.push(ConfigError { path: format!("mappo.{field}"), value, rule: rule.to_string() })
-        };
+        let mut c = FieldChecker::new("mappo.");
         for (field, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
-                fail(field, v.to_string(), "must lie in [0, 1]");
+                c.fail(field, v, "must lie in [0, 1]");
             }
         }
-        for (field, v) in [
-            ("clip_epsilon", self.clip_epsilon),
-            ("lr", self.lr),
-            ("adam_eps", self.adam_eps),
-            ("max_grad_norm", self.max_grad_norm),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                fail(field, v.to_string(), "must be a finite number > 0");
-            }
-        }
-        for (field, v) in [("critic_coef", self.critic_coef), ("entropy_coef", self.entropy_coef)] {
-            if !(v.is_finite() && v >= 0.0) {
-                fail(field, v.to_string(), "must be a finite number >= 0");
-            }
-        }
-        if self.epochs == 0 {
-            fail("epochs", "0".into(), "must be >= 1");
-        }
-        if self.minibatch_size == 0 {
-            fail("minibatch_size", "0".into(), "must be >= 1");
-        }
-        errors
+        c.positive("clip_epsilon", self.clip_epsilon);
+        c.positive("lr", self.lr);
+        c.positive("adam_eps", self.adam_eps);
+        c.positive("max_grad_norm", self.max_grad_norm);
+        c.non_negative("critic_coef", self.critic_coef);
+        c.non_negative("entropy_coef", self.entropy_coef);
+        c.count("epochs", self.epochs, 1, usize::MAX);
+        c.count("minibatch_size", self.minibatch_size, 1, usize::MAX);
+        c.into_errors()
     }
 }
 
@@ -215,17 +190,11 @@ impl Default for ModelConfig {
 impl ModelConfig {
     /// Checks every value, paths under `model.`.
     pub fn validate(&self) -> Vec<ConfigError> {
-        let mut errors = Vec::new();
-        let mut fail = |field: &str, value: String, rule: &str| {
-            errors.push(ConfigError { path: format!("model.{field}"), value, rule: rule.to_string() })
-        };
-        for (field, v) in [("gat_hidden", self.gat_hidden), ("gat_heads", self.gat_heads)] {
-            if v == 0 || v > 65536 {
-                fail(field, v.to_string(), "must be in 1..=65536");
-            }
-        }
+        let mut c = FieldChecker::new("model.");
+        c.count("gat_hidden", self.gat_hidden, 1, 65536);
+        c.count("gat_heads", self.gat_heads, 1, 65536);
         if !(self.gat_negative_slope.is_finite() && (0.0..1.0).contains(&self.gat_negative_slope)) {
-            fail("gat_negative_slope", self.gat_negative_slope.to_string(), "must lie in [0, 1)");
+            c.fail("gat_negative_slope", self.gat_negative_slope, "must lie in [0, 1)");
         }
         for (field, v) in [
             ("head_hidden", &self.head_hidden),
@@ -233,16 +202,12 @@ impl ModelConfig {
             ("critic_rho_hidden", &self.critic_rho_hidden),
         ] {
             if v.is_empty() || v.iter().any(|&w| w == 0 || w > 65536) {
-                fail(field, format!("{v:?}"), "must hold at least one width, each in 1..=65536");
+                c.fail(field, format!("{v:?}"), "must hold at least one width, each in 1..=65536");
             }
         }
-        if !(self.scale_softplus_at_zero.is_finite() && self.scale_softplus_at_zero > 0.0) {
-            fail("scale_softplus_at_zero", self.scale_softplus_at_zero.to_string(), "must be a finite number > 0");
-        }
-        if !(self.scale_min.is_finite() && self.scale_min > 0.0) {
-            fail("scale_min", self.scale_min.to_string(), "must be a finite number > 0");
-        }
-        errors
+        c.positive("scale_softplus_at_zero", self.scale_softplus_at_zero);
+        c.positive("scale_min", self.scale_min);
+        c.into_errors()
     }
 }
 

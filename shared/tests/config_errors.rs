@@ -103,3 +103,17 @@ fn an_arena_too_small_for_the_gaps_fails_fast_with_a_clear_error() {
 fn malformed_toml_is_refused_with_its_location() {
     assert_err("[env\ndt = 0.1\n", &["test.toml", "not valid TOML", "line 1"]);
 }
+
+#[test]
+fn learning_sections_are_validated_with_their_paths() {
+    assert_err("[mappo]\ngamma = 1.5\n", &["mappo.gamma = 1.5: must lie in [0, 1]"]);
+    assert_err("[mappo]\nlr = -1e-4\n", &["mappo.lr = -0.0001: must be a finite number > 0"]);
+    assert_err(
+        "[train]\nn_envs = 7\n",
+        &["train.frames_per_batch = 12000: must be a positive multiple of train.n_envs = 7"],
+    );
+    assert_err("[mappo]\nminibatch_size = 7000\n", &["must be a multiple of mappo.minibatch_size = 7000"]);
+    assert_err("[model]\nhead_hidden = []\n", &["model.head_hidden = []: must hold at least one width"]);
+    assert_err("[model]\ncritic_output = \"pooled\"\n", &["model.critic_output", "per_agent", "shared"]);
+    assert_err("[train]\nseeds = 3\n", &["unknown field `seeds`"]);
+}

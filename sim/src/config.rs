@@ -337,36 +337,51 @@ pub const MAX_TARGETS: u32 = 1024;
 /// Most rays and message entries per agent.
 pub const MAX_RAYS_OR_COMM: u32 = 4096;
 
-/// Collects refusals with their paths.
-struct Checker {
+/// Collects refusals with their paths (`prefix` + field), for every config section.
+pub struct FieldChecker {
     prefix: &'static str,
     errors: Vec<ConfigError>,
 }
 
-impl Checker {
-    fn fail(&mut self, field: &str, value: impl fmt::Display, rule: impl Into<String>) {
+impl FieldChecker {
+    /// Field paths start with `prefix`, e.g. `"env."`.
+    pub fn new(prefix: &'static str) -> Self {
+        FieldChecker { prefix, errors: Vec::new() }
+    }
+
+    /// The refusals collected.
+    pub fn into_errors(self) -> Vec<ConfigError> {
+        self.errors
+    }
+
+    /// Refuses `field` = `value` for breaking `rule`.
+    pub fn fail(&mut self, field: &str, value: impl fmt::Display, rule: impl Into<String>) {
         self.errors.push(ConfigError {
             path: format!("{}{}", self.prefix, field),
             value: value.to_string(),
             rule: rule.into(),
         });
     }
-    fn positive(&mut self, field: &str, v: f64) {
+    /// A finite number > 0.
+    pub fn positive(&mut self, field: &str, v: f64) {
         if !(v.is_finite() && v > 0.0) {
             self.fail(field, v, "must be a finite number > 0");
         }
     }
-    fn non_negative(&mut self, field: &str, v: f64) {
+    /// A finite number >= 0.
+    pub fn non_negative(&mut self, field: &str, v: f64) {
         if !(v.is_finite() && v >= 0.0) {
             self.fail(field, v, "must be a finite number >= 0");
         }
     }
-    fn finite(&mut self, field: &str, v: f64) {
+    /// A finite number.
+    pub fn finite(&mut self, field: &str, v: f64) {
         if !v.is_finite() {
             self.fail(field, v, "must be a finite number");
         }
     }
-    fn count(&mut self, field: &str, v: u32, min: u32, max: u32) {
+    /// A count within [min, max].
+    pub fn count<T: PartialOrd + fmt::Display>(&mut self, field: &str, v: T, min: T, max: T) {
         if v < min {
             self.fail(field, v, format!("must be >= {min}"));
         } else if v > max {
@@ -380,7 +395,7 @@ impl EnvConfig {
     /// config sits under `[env]`). Spawning is probed too: a config whose gaps cannot be
     /// met in the arena is refused here rather than failing at the first reset.
     pub fn validate(&self, prefix: &'static str) -> Result<(), ConfigErrors> {
-        let mut c = Checker { prefix, errors: Vec::new() };
+        let mut c = FieldChecker::new(prefix);
         c.positive("arena_size", self.arena_size);
         c.positive("dt", self.dt);
         c.count("max_steps", self.max_steps, 1, u32::MAX);

@@ -35,3 +35,25 @@ pub fn uniform(rng: &mut Pcg64, lo: f64, hi: f64) -> f64 {
     let u = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
     lo + (hi - lo) * u
 }
+
+/// Two independent N(0, 1) draws (Box-Muller on two uniforms).
+#[inline]
+pub fn normal_pair(rng: &mut Pcg64) -> (f64, f64) {
+    use rand::Rng;
+    let u1 = ((rng.next_u64() >> 11) as f64 + 1.0) * (1.0 / (1u64 << 53) as f64); // (0, 1]
+    let u2 = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
+/// Fills `out` with N(0, 1) draws from `rng`.
+pub fn fill_normal(rng: &mut Pcg64, out: &mut [f32]) {
+    for pair in out.chunks_mut(2) {
+        let (a, b) = normal_pair(rng);
+        pair[0] = a as f32;
+        if pair.len() > 1 {
+            pair[1] = b as f32;
+        }
+    }
+}
