@@ -250,6 +250,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     );
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
+    let learner_pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.train.learner_threads)
+        .build()
+        .context("cannot start the learner's threads")?;
     let bar = indicatif::ProgressBar::new(iterations);
     bar.set_position(start - 1);
     bar.set_style(
@@ -260,8 +264,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let episodes = collector.collect(&mappo.policy, &mut chunk)?;
         let collect_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
-        let (stats, _) = mappo.update(&batch)?;
+        // candle's element-wise ops and gemm split work over the current rayon pool.
+        let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
+            let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
+            let stats = mappo.update(&batch)?;
+            Ok((batch, stats))
+        })?;
         let learn_s = t1.elapsed().as_secs_f64();
         frames += batch.frames as u64;
         let ev = explained_variance(&batch.values, &batch.returns_vec);

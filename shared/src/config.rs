@@ -37,11 +37,22 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Write a checkpoint every this many iterations (and at the end). Default 50.
     pub checkpoint_every: u64,
+    /// Threads of the MAPPO update (0: all cores). Default 1: on 2 cores one thread was as
+    /// fast as two or faster (`skein bench learner-step`, median 76 vs 94 ms), and results
+    /// are the same either way; collection keeps all cores.
+    pub learner_threads: usize,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { n_envs: 600, frames_per_batch: 12000, iterations: 834, seed: 0, checkpoint_every: 50 }
+        TrainConfig {
+            n_envs: 600,
+            frames_per_batch: 12000,
+            iterations: 834,
+            seed: 0,
+            checkpoint_every: 50,
+            learner_threads: 1,
+        }
     }
 }
 
@@ -112,6 +123,7 @@ impl TrainConfig {
         }
         c.count("iterations", self.iterations, 1, u64::MAX);
         c.count("checkpoint_every", self.checkpoint_every, 1, u64::MAX);
+        c.count("learner_threads", self.learner_threads, 0, 1024);
         c.into_errors()
     }
 }
