@@ -379,8 +379,9 @@ impl Env {
             match a.kind {
                 AgentKind::Holonomic => rest[2..].fill(0.0),
                 AgentKind::DiffDrive => {
-                    rest[2] = a.heading.cos() as f32;
-                    rest[3] = a.heading.sin() as f32;
+                    // The lidar frame is (cos θ, sin θ): computed once above.
+                    rest[2] = frame.0 as f32;
+                    rest[3] = frame.1 as f32;
                     rest[4] = a.omega as f32;
                 }
             }
