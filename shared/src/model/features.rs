@@ -38,6 +38,19 @@ pub struct GraphBatch {
     pub critic_in: Tensor,
 }
 
+/// One batch of graphs as plain arrays, in the shapes of `GraphBatch`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GraphArrays {
+    /// [B, N, obs_dim + 2].
+    pub nodes: Vec<f32>,
+    /// [B, N(i), N(j), 5].
+    pub edges: Vec<f32>,
+    /// [B, N(i), N(j)].
+    pub mask: Vec<u8>,
+    /// [B, N, obs_dim + 2 + 4].
+    pub critic_in: Vec<f32>,
+}
+
 impl Features {
     /// The feature shapes of an env config.
     pub fn new(cfg: &EnvConfig) -> Self {
@@ -76,6 +89,26 @@ impl Features {
         dtype: DType,
         device: &Device,
     ) -> Result<GraphBatch> {
+        let a = self.build_arrays(b, obs, pos, vel, adjacency, agent_type);
+        let (n, nd, cd) = (self.n_agents, self.node_dim(), self.critic_dim());
+        Ok(GraphBatch {
+            nodes: Tensor::from_vec(a.nodes, (b, n, nd), device)?.to_dtype(dtype)?,
+            edges: Tensor::from_vec(a.edges, (b, n, n, EDGE_DIM), device)?.to_dtype(dtype)?,
+            mask: Tensor::from_vec(a.mask, (b, n, n), device)?,
+            critic_in: Tensor::from_vec(a.critic_in, (b, n, cd), device)?.to_dtype(dtype)?,
+        })
+    }
+
+    /// The arrays of `build`, without making tensors of them.
+    pub fn build_arrays(
+        &self,
+        b: usize,
+        obs: &[f32],
+        pos: &[f32],
+        vel: &[f32],
+        adjacency: &[u8],
+        agent_type: &[u8],
+    ) -> GraphArrays {
         let n = self.n_agents;
         let (nd, cd) = (self.node_dim(), self.critic_dim());
         let mut nodes = vec![0f32; b * n * nd];
@@ -120,11 +153,6 @@ impl Features {
                 }
             }
         }
-        Ok(GraphBatch {
-            nodes: Tensor::from_vec(nodes, (b, n, nd), device)?.to_dtype(dtype)?,
-            edges: Tensor::from_vec(edges, (b, n, n, EDGE_DIM), device)?.to_dtype(dtype)?,
-            mask: Tensor::from_vec(mask, (b, n, n), device)?,
-            critic_in: Tensor::from_vec(critic, (b, n, cd), device)?.to_dtype(dtype)?,
-        })
+        GraphArrays { nodes, edges, mask, critic_in: critic }
     }
 }

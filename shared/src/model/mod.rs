@@ -4,6 +4,7 @@
 
 pub mod affine;
 pub mod critic;
+pub mod dense;
 pub mod elu;
 pub mod features;
 pub mod gatv2;

@@ -1,0 +1,212 @@
+//! The dense kernels of the hand-differentiated networks: matrix products through the
+//! `gemm` crate (the kernels candle itself calls, here into preallocated buffers), the
+//! linear layer's forward and backward, ELU with a vectorisable exp, and buffer sizing.
+
+use gemm::{Parallelism, gemm};
+
+/// A view of a row-major matrix, or of its transpose.
+#[derive(Debug, Clone, Copy)]
+pub struct Mat<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    row_stride: isize,
+    col_stride: isize,
+}
+
+impl<'a> Mat<'a> {
+    /// The first `rows * cols` values of `data`, row-major.
+    pub fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        assert!(data.len() >= rows * cols, "matrix of {rows}x{cols} over {} values", data.len());
+        Mat { data, rows, cols, row_stride: cols as isize, col_stride: 1 }
+    }
+
+    /// The transpose (no copy).
+    pub fn t(self) -> Self {
+        Mat { rows: self.cols, cols: self.rows, row_stride: self.col_stride, col_stride: self.row_stride, ..self }
+    }
+}
+
+/// `dst` [m, n] row-major = a b (a [m, k], b [k, n]), or `dst` += a b when `accumulate`.
+pub fn matmul(dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+    assert_eq!(a.cols, b.rows, "inner dimensions of a product");
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert!(dst.len() >= m * n, "product of {m}x{n} into {} values", dst.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: every index the kernel touches lies inside the slices: the views were
+    // checked to cover rows x cols values (transposing keeps the set of indices) and
+    // `dst` holds m x n values with row stride n; `dst` is a unique borrow, so it does
+    // not alias `a` or `b`.
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.col_stride,
+            a.row_stride,
+            b.data.as_ptr(),
+            b.col_stride,
+            b.row_stride,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+/// A linear layer's parameters inside a flat parameter vector: `w` [out, in] (torch's
+/// and candle's layout), `b` [out].
+#[derive(Debug, Clone)]
+pub struct LinearSlot {
+    /// Offset range of the weight.
+    pub w: std::ops::Range<usize>,
+    /// Offset range of the bias, if any.
+    pub b: Option<std::ops::Range<usize>>,
+    /// Input width.
+    pub in_dim: usize,
+    /// Output width.
+    pub out_dim: usize,
+}
+
+impl LinearSlot {
+    /// y [rows, out] = x [rows, in] W^T + b.
+    pub fn forward(&self, params: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
+        let (i, o) = (self.in_dim, self.out_dim);
+        let y = &mut y[..rows * o];
+        let w = Mat::new(&params[self.w.clone()], o, i).t();
+        match &self.b {
+            Some(b) => {
+                let b = &params[b.clone()];
+                for row in y.chunks_exact_mut(o) {
+                    row.copy_from_slice(b);
+                }
+                matmul(y, Mat::new(x, rows, i), w, true);
+            }
+            None => matmul(y, Mat::new(x, rows, i), w, false),
+        }
+    }
+
+    /// Accumulates dW += dy^T x and db += Σ_rows dy into `grads` (laid out as `params`),
+    /// and writes dx = dy W when asked.
+    pub fn backward(
+        &self,
+        params: &[f32],
+        x: &[f32],
+        rows: usize,
+        dy: &[f32],
+        grads: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
+        let (i, o) = (self.in_dim, self.out_dim);
+        let dy = &dy[..rows * o];
+        matmul(&mut grads[self.w.clone()], Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
+        if let Some(b) = &self.b {
+            let db = &mut grads[b.clone()];
+            for row in dy.chunks_exact(o) {
+                for (g, d) in db.iter_mut().zip(row) {
+                    *g += d;
+                }
+            }
+        }
+        if let Some(dx) = dx {
+            matmul(&mut dx[..rows * i], Mat::new(dy, rows, o), Mat::new(&params[self.w.clone()], o, i), false);
+        }
+    }
+}
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// e^x for x <= 0 (inputs below -87 give e^-87), within ~2 ulp: Cephes' expf with the
+/// rounding done by the 1.5 * 2^23 trick, so that a loop over it vectorises (libm's
+/// expf does not, and ELU spends most of its time there).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 0.0);
+    const MAGIC: f32 = 12_582_912.0;
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 0.166_666_66;
+    let p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    let bits = (t.to_bits() as i32 - MAGIC.to_bits() as i32 + 127) << 23;
+    e * f32::from_bits(bits as u32)
+}
+
+/// ELU (α = 1) in place: x for x > 0, e^x - 1 otherwise.
+pub fn elu_inplace(v: &mut [f32]) {
+    for x in v {
+        let e = exp_nonpositive(*x) - 1.0;
+        *x = if *x > 0.0 { *x } else { e };
+    }
+}
+
+/// dy *= elu'(x) given y = elu(x): 1 where y > 0, y + 1 otherwise.
+pub fn elu_backward_inplace(dy: &mut [f32], y: &[f32]) {
+    for (d, &y) in dy.iter_mut().zip(y) {
+        *d *= if y > 0.0 { 1.0 } else { y + 1.0 };
+    }
+}
+
+/// Grows `v` to at least `n` values (never shrinks, so buffers stop allocating after
+/// the largest batch) and returns its first `n`.
+pub fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm_over_the_negative_range() {
+        let mut worst = 0f32;
+        for k in 0..200_000 {
+            let x = -87.0 * k as f32 / 200_000.0;
+            let (a, b) = (exp_nonpositive(x), x.exp());
+            worst = worst.max((a - b).abs() / b.max(f32::MIN_POSITIVE));
+        }
+        assert!(worst < 4e-7, "relative error {worst}");
+        assert_eq!(exp_nonpositive(-1000.0), exp_nonpositive(-87.0));
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+    }
+
+    #[test]
+    fn matmul_of_transposed_views() {
+        // a [2, 3], b [3, 2].
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let b = [7.0, 8.0, 9.0, 10.0, 11.0, 12.0];
+        let mut c = [0.0; 4];
+        matmul(&mut c, Mat::new(&a, 2, 3), Mat::new(&b, 3, 2), false);
+        assert_eq!(c, [58.0, 64.0, 139.0, 154.0]);
+        // a^T a [3, 3] accumulated onto ones.
+        let mut d = [1.0; 9];
+        matmul(&mut d, Mat::new(&a, 2, 3).t(), Mat::new(&a, 2, 3), true);
+        assert_eq!(d, [18.0, 23.0, 28.0, 23.0, 30.0, 37.0, 28.0, 37.0, 46.0]);
+    }
+}

@@ -1,0 +1,60 @@
+//! The TanhNormal log-probability of `model::tanh_normal` per agent, with its gradient
+//! with respect to loc μ and scale σ: z ~ N(μ, σ), a = tanh(z),
+//! log π(a) = Σ_a [-((z - μ)/σ)² / 2 - ln σ - ln(2π)/2 - ln(1 - tanh(z)²)].
+
+/// ln(2π) / 2.
+const HALF_LN_2PI: f32 = 0.918_938_5;
+
+/// ln(1 - tanh(z)²) = 2 (ln 2 - z - softplus(-2z)), stable for large |z|.
+fn log_jacobian(z: f32) -> f32 {
+    let m = -2.0 * z;
+    let softplus = m.max(0.0) + (-m.abs()).exp().ln_1p();
+    2.0 * (std::f32::consts::LN_2 - z - softplus)
+}
+
+/// log π of the pre-tanh sample `z` (one agent's A entries).
+pub fn log_prob(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
+    let mut s = 0.0;
+    for a in 0..z.len() {
+        let u = (z[a] - loc[a]) / scale[a];
+        s += -0.5 * u * u - scale[a].ln() - HALF_LN_2PI - log_jacobian(z[a]);
+    }
+    s
+}
+
+/// d_loc += g ∂log π(z)/∂μ = g (z - μ)/σ², d_scale += g ∂log π(z)/∂σ = g ((z - μ)²/σ³ - 1/σ).
+pub fn log_prob_backward(loc: &[f32], scale: &[f32], z: &[f32], g: f32, d_loc: &mut [f32], d_scale: &mut [f32]) {
+    for a in 0..z.len() {
+        let (d, s) = (z[a] - loc[a], scale[a]);
+        d_loc[a] += g * d / (s * s);
+        d_scale[a] += g * (d * d / (s * s * s) - 1.0 / s);
+    }
+}
+
+/// log π of the reparameterised sample z = μ + σ ε (one agent), which is
+/// Σ [-ε²/2 - ln σ - ln(2π)/2 - ln(1 - tanh(z)²)].
+pub fn log_prob_reparam(loc: &[f32], scale: &[f32], eps: &[f32]) -> f32 {
+    let mut s = 0.0;
+    for a in 0..eps.len() {
+        let z = loc[a] + scale[a] * eps[a];
+        s += -0.5 * eps[a] * eps[a] - scale[a].ln() - HALF_LN_2PI - log_jacobian(z);
+    }
+    s
+}
+
+/// The gradient of `log_prob_reparam` through z = μ + σ ε (d ln(1 - tanh²z)/dz = -2 tanh z):
+/// d_loc += g 2 tanh z, d_scale += g (2 ε tanh z - 1/σ).
+pub fn log_prob_reparam_backward(
+    loc: &[f32],
+    scale: &[f32],
+    eps: &[f32],
+    g: f32,
+    d_loc: &mut [f32],
+    d_scale: &mut [f32],
+) {
+    for a in 0..eps.len() {
+        let t = (loc[a] + scale[a] * eps[a]).tanh();
+        d_loc[a] += g * 2.0 * t;
+        d_scale[a] += g * (2.0 * eps[a] * t - 1.0 / scale[a]);
+    }
+}
