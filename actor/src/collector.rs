@@ -3,10 +3,11 @@
 
 use crate::episode_stats::EpisodeStats;
 use crate::sampler::Sampler;
-use candle_core::{DType, Device, Tensor};
 use shared::config::Config;
-use shared::model::tanh_normal::log_prob;
-use shared::model::{Features, Policy};
+use shared::model::Features;
+use shared::model::dense::tanh_normal::log_prob;
+use shared::model::dense::{PolicyInput, PolicyRef, PolicyWork};
+use shared::model::features::GraphArrays;
 use shared::rollout::{ChunkLayout, Section};
 use sim::{AgentKind, SimError, StepOutput, VecEnv};
 use std::ops::Range;
@@ -17,9 +18,9 @@ pub enum CollectError {
     /// The simulator refused (config, spawn).
     #[error(transparent)]
     Sim(#[from] SimError),
-    /// The policy's forward pass failed.
-    #[error("policy inference: {0}")]
-    Candle(#[from] candle_core::Error),
+    /// The policy was built for another team or action size.
+    #[error("the policy acts for {got} action entries per agent, the envs take {expected}")]
+    ActDim { got: usize, expected: usize },
     /// The caller's chunk buffer has the wrong size.
     #[error("chunk buffer holds {got} values, the layout needs {expected}")]
     ChunkSize { got: usize, expected: usize },
@@ -43,8 +44,9 @@ pub struct Collector {
     kinds: Vec<AgentKind>,
     actions: Vec<f32>,
     noise: Vec<f32>,
+    graph: GraphArrays,
+    work: PolicyWork,
     layout: ChunkLayout,
-    device: Device,
 }
 
 impl Collector {
@@ -63,6 +65,8 @@ impl Collector {
             kinds,
             actions: vec![0.0; lay.actions_len()],
             noise: vec![0.0; lay.actions_len()],
+            graph: GraphArrays::default(),
+            work: PolicyWork::default(),
             layout: ChunkLayout {
                 n_steps,
                 n_envs: lay.n_envs,
@@ -72,7 +76,6 @@ impl Collector {
             },
             envs: vec_env,
             out,
-            device: Device::Cpu,
         })
     }
 
@@ -116,37 +119,38 @@ impl Collector {
 
     /// Runs `n_steps` steps with `policy` and writes them into `chunk` (the layout of
     /// [`Collector::chunk_layout`]). Returns the episodes that finished meanwhile.
-    pub fn collect(&mut self, policy: &Policy, chunk: &mut [f32]) -> Result<EpisodeStats, CollectError> {
+    pub fn collect(&mut self, policy: PolicyRef<'_>, chunk: &mut [f32]) -> Result<EpisodeStats, CollectError> {
         let l = self.layout;
         if chunk.len() != l.len() {
             return Err(CollectError::ChunkSize { got: chunk.len(), expected: l.len() });
+        }
+        if policy.net.act_dim() != l.act_dim {
+            return Err(CollectError::ActDim { got: policy.net.act_dim(), expected: l.act_dim });
         }
         let (e, n, a) = (l.n_envs, l.n_agents, l.act_dim);
         let mut stats = EpisodeStats::default();
         for t in 0..l.n_steps {
             self.write_state(chunk, t);
             let o = &self.out;
-            let g = self.features.build(
-                e,
-                &o.obs,
-                &o.pos,
-                &o.vel,
-                &o.adjacency,
-                &o.agent_type,
-                DType::F32,
-                &self.device,
-            )?;
-            let (loc, scale) = policy.forward(&g)?;
+            self.features.build_into(e, &o.obs, &o.pos, &o.vel, &o.adjacency, &o.agent_type, &mut self.graph);
+            let g = &self.graph;
+            let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
+            policy.net.forward(policy.params, &input, &mut self.work);
             self.sampler.fill_normal(&mut self.noise, n * a);
-            let eps = Tensor::from_slice(&self.noise, (e, n, a), &self.device)?;
-            let z = (&loc + (&scale * eps)?)?;
-            let logp = log_prob(&loc, &scale, &z)?;
-            let z = z.flatten_all()?.to_vec1::<f32>()?;
-            for (act, zv) in self.actions.iter_mut().zip(&z) {
-                *act = zv.tanh();
+            // z = loc + scale ε and its log-probability, straight into the chunk.
+            let (loc, scale) = (&self.work.loc, &self.work.scale);
+            let zr = l.step_range(Section::Z, t);
+            let z = &mut chunk[zr.clone()];
+            for (k, zv) in z.iter_mut().enumerate() {
+                *zv = loc[k] + scale[k] * self.noise[k];
+                self.actions[k] = zv.tanh();
             }
-            chunk[l.step_range(Section::Z, t)].copy_from_slice(&z);
-            chunk[l.step_range(Section::LogProb, t)].copy_from_slice(&logp.flatten_all()?.to_vec1::<f32>()?);
+            let lr = l.step_range(Section::LogProb, t);
+            for q in 0..e * n {
+                let s = q * a..(q + 1) * a;
+                chunk[lr.start + q] =
+                    log_prob(&loc[s.clone()], &scale[s.clone()], &chunk[zr.start + s.start..zr.start + s.end]);
+            }
             self.envs.step(&self.actions, self.out.buffers())?;
             let o = &self.out;
             chunk[l.step_range(Section::Reward, t)].copy_from_slice(&o.reward);

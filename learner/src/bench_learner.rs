@@ -4,10 +4,11 @@
 use crate::bench_sim::median;
 use crate::mappo::Mappo;
 use actor::Collector;
-use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 use shared::config::Config;
 use shared::model::Features;
+use shared::model::dense::{PolicyInput, PolicyWork};
+use shared::model::features::GraphArrays;
 use shared::rollout::Chunk;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -21,9 +22,17 @@ pub struct BenchLearnerArgs {
     /// Timed repetitions; the median is reported.
     #[arg(long, default_value_t = 20)]
     pub steps: usize,
+    /// Threads (learner-step: default `train.learner_threads` of the config; inference: 1).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
+}
+
+fn pool(threads: usize) -> anyhow::Result<rayon::ThreadPool> {
+    anyhow::ensure!(threads >= 1, "--threads must be >= 1");
+    Ok(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)
 }
 
 #[derive(Serialize)]
@@ -41,31 +50,39 @@ struct LearnerStepResult {
 /// actor and critic.
 pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
-    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let mut cfg = Config::resolve(args.config.as_deref(), &[])?;
+    if let Some(t) = args.threads {
+        anyhow::ensure!(t >= 1, "--threads must be >= 1");
+        cfg.train.learner_threads = t;
+    }
     let mb = cfg.mappo.minibatch_size;
     let steps_per_env = 20.min(mb);
     let envs = mb.div_ceil(steps_per_env);
+    let threads = crate::mappo::learner_threads(&cfg);
     let mut collector = Collector::new(&cfg, 0..envs as u64, steps_per_env)?;
     let mut mappo = Mappo::new(&cfg)?;
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
-    collector.collect(&mappo.policy, &mut chunk)?;
+    collector.collect(mappo.policy(), &mut chunk)?;
     let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
-    let idx = Tensor::from_vec((0..mb as u32).collect::<Vec<_>>(), mb, &Device::Cpu)?;
-    for _ in 0..3 {
-        mappo.minibatch_step(&batch, &idx)?;
-    }
-    let mut times = Vec::with_capacity(args.steps);
-    for _ in 0..args.steps {
-        let t = Instant::now();
-        mappo.minibatch_step(&batch, &idx)?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
-    }
+    let idx: Vec<u32> = (0..mb as u32).collect();
+    let times = pool(threads)?.install(|| -> anyhow::Result<Vec<f64>> {
+        for _ in 0..3 {
+            mappo.minibatch_step(&batch, &idx)?;
+        }
+        let mut times = Vec::with_capacity(args.steps);
+        for _ in 0..args.steps {
+            let t = Instant::now();
+            mappo.minibatch_step(&batch, &idx)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(times)
+    })?;
     let res = LearnerStepResult {
         bench: "learner-step",
         frames_per_minibatch: mb,
         agents: layout.n_agents,
-        threads: candle_core::utils::get_num_threads(),
+        threads,
         ms_per_step_min: times.iter().copied().fold(f64::INFINITY, f64::min),
         ms_per_step: median(times),
         steps: args.steps,
@@ -101,34 +118,30 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     envs.observe(out.buffers())?;
     let mappo = Mappo::new(&cfg)?;
     let features = Features::new(&cfg.env);
-    let forward = || -> anyhow::Result<()> {
-        let g = features.build(
-            n_envs,
-            &out.obs,
-            &out.pos,
-            &out.vel,
-            &out.adjacency,
-            &out.agent_type,
-            DType::F32,
-            &Device::Cpu,
-        )?;
-        let (loc, _scale) = mappo.policy.forward(&g)?;
-        loc.flatten_all()?.to_vec1::<f32>()?;
-        Ok(())
+    let threads = args.threads.unwrap_or(1);
+    let (mut graph, mut work) = (GraphArrays::default(), PolicyWork::default());
+    let policy = mappo.policy();
+    let mut forward = || {
+        features.build_into(n_envs, &out.obs, &out.pos, &out.vel, &out.adjacency, &out.agent_type, &mut graph);
+        let input = PolicyInput { frames: n_envs, nodes: &graph.nodes, edges: &graph.edges, mask: &graph.mask };
+        policy.net.forward(policy.params, &input, &mut work);
     };
-    forward()?;
-    let mut times = Vec::with_capacity(args.steps);
-    for _ in 0..args.steps {
-        let t = Instant::now();
-        forward()?;
-        times.push(t.elapsed().as_secs_f64());
-    }
+    let times = pool(threads)?.install(|| {
+        forward();
+        let mut times = Vec::with_capacity(args.steps);
+        for _ in 0..args.steps {
+            let t = Instant::now();
+            forward();
+            times.push(t.elapsed().as_secs_f64());
+        }
+        times
+    });
     let s = median(times);
     let res = InferenceResult {
         bench: "inference",
         n_envs,
         agents: envs.layout().n_agents,
-        threads: candle_core::utils::get_num_threads(),
+        threads,
         ms_per_forward: s * 1e3,
         frames_per_s: n_envs as f64 / s,
     };

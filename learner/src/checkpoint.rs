@@ -8,7 +8,6 @@ use actor::Collector;
 use actor::collector::CollectorSnapshot;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
-use candle_nn::VarMap;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -36,25 +35,14 @@ pub struct CheckpointMeta {
     pub collector: CollectorSnapshot,
 }
 
-/// Variable names in order. Takes the VarMap's lock: never call it while holding it.
-fn sorted_names(vm: &VarMap) -> Vec<String> {
-    let mut names: Vec<String> = vm.data().lock().expect("varmap lock").keys().cloned().collect();
-    names.sort();
-    names
-}
-
 /// The tensors a checkpoint holds, by name.
 fn tensors(mappo: &Mappo) -> anyhow::Result<HashMap<String, Tensor>> {
     let mut out = HashMap::new();
-    for (prefix, vm, opt) in
-        [("actor", &mappo.actor_vars, &mappo.actor_opt), ("critic", &mappo.critic_vars, &mappo.critic_opt)]
-    {
-        let names = sorted_names(vm);
-        let data = vm.data().lock().expect("varmap lock");
-        for (k, name) in names.iter().enumerate() {
-            out.insert(format!("{prefix}/{name}"), data[name].as_tensor().clone());
-            out.insert(format!("{prefix}_adam_m/{name}"), opt.m[k].clone());
-            out.insert(format!("{prefix}_adam_v/{name}"), opt.v[k].clone());
+    for (prefix, p, opt) in [("actor", &mappo.actor, &mappo.actor_opt), ("critic", &mappo.critic, &mappo.critic_opt)] {
+        for (k, name) in p.names().iter().enumerate() {
+            out.insert(format!("{prefix}/{name}"), p.tensor_of(&p.data, k)?);
+            out.insert(format!("{prefix}_adam_m/{name}"), p.tensor_of(&opt.m, k)?);
+            out.insert(format!("{prefix}_adam_v/{name}"), p.tensor_of(&opt.v, k)?);
         }
     }
     Ok(out)
@@ -144,15 +132,18 @@ pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: &mut Collector) -> anyhow
     if let Some(extra) = stored.keys().find(|k| !expected.contains_key(*k)) {
         bail!("{}: unexpected tensor {extra}: the checkpoint is of another architecture", wpath.display());
     }
-    for (prefix, vm, opt) in
-        [("actor", &mappo.actor_vars, &mut mappo.actor_opt), ("critic", &mappo.critic_vars, &mut mappo.critic_opt)]
+    let values = |name: &str| -> anyhow::Result<Vec<f32>> {
+        stored[name].flatten_all()?.to_vec1::<f32>().with_context(|| format!("{}: {name} is not f32", wpath.display()))
+    };
+    for (prefix, p, opt) in
+        [("actor", &mut mappo.actor, &mut mappo.actor_opt), ("critic", &mut mappo.critic, &mut mappo.critic_opt)]
     {
-        let names = sorted_names(vm);
-        let data = vm.data().lock().expect("varmap lock");
-        for (k, name) in names.iter().enumerate() {
-            data[name].set(&stored[&format!("{prefix}/{name}")])?;
-            opt.m[k] = stored[&format!("{prefix}_adam_m/{name}")].clone();
-            opt.v[k] = stored[&format!("{prefix}_adam_v/{name}")].clone();
+        for k in 0..p.names().len() {
+            let name = p.names()[k].clone();
+            let r = p.range_of(k);
+            p.data[r.clone()].copy_from_slice(&values(&format!("{prefix}/{name}"))?);
+            opt.m[r.clone()].copy_from_slice(&values(&format!("{prefix}_adam_m/{name}"))?);
+            opt.v[r].copy_from_slice(&values(&format!("{prefix}_adam_v/{name}"))?);
         }
     }
     mappo.actor_opt.t = meta.adam_steps[0];

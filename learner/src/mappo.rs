@@ -2,30 +2,44 @@
 //! then `epochs` passes of shuffled minibatches with the clipped surrogate, the value
 //! MSE and the (optional) entropy bonus, separate Adam optimisers for actor and critic,
 //! each with global gradient-norm clipping.
+//!
+//! The networks run as `shared::model::dense` code (hand-written backward, checked
+//! against candle's autograd in `shared/tests/model_dense.rs`); the actor's and the
+//! critic's forward and backward are independent, so they run side by side on the
+//! learner's rayon pool.
 
-use crate::adam::{Adam, clip_factor};
+use crate::adam::{Adam, clip_factor, grad_norm};
 use crate::gae::{GaeInputs, GaeShape, gae};
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
 use rand::Rng;
 use rand_pcg::Pcg64;
-use shared::config::Config;
-use shared::model::tanh_normal::log_prob;
-use shared::model::{Critic, Features, GraphBatch, Policy};
+use rayon::prelude::*;
+use shared::config::{Config, MappoConfig};
+use shared::model::dense::kernels::{Grads, sized};
+use shared::model::dense::tanh_normal::{
+    log_jacobian_sum, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
+};
+use shared::model::dense::{
+    CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork,
+};
+use shared::model::features::{EDGE_DIM, GraphArrays};
+use shared::model::{Critic, Features, Policy};
 use shared::rollout::{Chunk, Section};
 use sim::seeding::{Stream, env_rng, fill_normal, uniform};
+
+/// Frames per block when the critic evaluates a whole chunk's states.
+const VALUE_BLOCK: usize = 1024;
 
 /// The learner's networks and optimisers.
 pub struct Mappo {
     cfg: Config,
-    /// The policy (shared by all agents).
-    pub policy: Policy,
-    /// The critic.
-    pub critic: Critic,
-    /// The policy's parameters.
-    pub actor_vars: VarMap,
-    /// The critic's parameters.
-    pub critic_vars: VarMap,
+    /// The policy's parameters (names and shapes of `shared::model::Policy`).
+    pub actor: FlatParams,
+    /// The critic's parameters (names and shapes of `shared::model::Critic`).
+    pub critic: FlatParams,
+    policy_net: DensePolicy,
+    critic_net: DenseCritic,
     /// Adam of the actor.
     pub actor_opt: Adam,
     /// Adam of the critic.
@@ -34,27 +48,30 @@ pub struct Mappo {
     n_holonomic: usize,
     /// Shuffling and the entropy estimate's fresh samples.
     pub rng: Pcg64,
-    device: Device,
+    /// One per learner thread: each computes the gradients of its share of a minibatch.
+    shards: Vec<Shard>,
+    /// ε of the entropy estimate's fresh samples [M, N, A].
+    noise: Vec<f32>,
 }
 
-/// A prepared batch: every tensor has the frames on dim 0.
+/// A prepared batch: every array has the frames first.
 pub struct Batch {
     /// Network inputs of the states actions were chosen in.
-    pub graph: GraphBatch,
+    pub graph: GraphArrays,
     /// Pre-tanh actions [F, N, A].
-    pub z: Tensor,
+    pub z: Vec<f32>,
+    /// Σ_a ln(1 - tanh(z)²) [F, N]: the part of log π(z) that no parameter changes.
+    pub log_jac: Vec<f32>,
     /// Behaviour log-probabilities [F, N].
-    pub logp_old: Tensor,
+    pub logp_old: Vec<f32>,
     /// Advantages [F, N].
-    pub advantages: Tensor,
+    pub advantages: Vec<f32>,
     /// GAE returns (value targets) [F, N].
-    pub returns: Tensor,
+    pub returns: Vec<f32>,
+    /// V(s_t) at collection [F, N] (for explained variance).
+    pub values: Vec<f32>,
     /// Frames in the batch.
     pub frames: usize,
-    /// V(s_t) at collection, [F * N] (for explained variance).
-    pub values: Vec<f32>,
-    /// The returns, [F * N].
-    pub returns_vec: Vec<f32>,
 }
 
 /// What one minibatch step measured.
@@ -76,21 +93,55 @@ pub struct StepStats {
     pub grad_norm: [f64; 2],
 }
 
-/// One chunk's share of a batch, before concatenation.
-struct ChunkPart {
-    graph: GraphBatch,
-    z: Tensor,
-    logp: Tensor,
+/// The frames of one shard of a minibatch, gathered from a batch (buffers reused
+/// across steps).
+#[derive(Default)]
+struct Minibatch {
+    frames: usize,
+    graph: GraphArrays,
+    z: Vec<f32>,
+    log_jac: Vec<f32>,
+    logp_old: Vec<f32>,
     adv: Vec<f32>,
     ret: Vec<f32>,
 }
 
-fn u8_of(v: &[f32]) -> Vec<u8> {
-    v.iter().map(|&x| (x != 0.0) as u8).collect()
+/// A learner thread's share of a minibatch step: its frames, activations, gradients
+/// and loss sums.
+#[derive(Default)]
+struct Shard {
+    mb: Minibatch,
+    actor: PolicyWork,
+    actor_grads: Vec<f32>,
+    d_loc: Vec<f32>,
+    d_scale: Vec<f32>,
+    critic: CriticWork,
+    critic_grads: Vec<f32>,
+    d_values: Vec<f32>,
+    sums: [TypeSums; 2],
+    value_sq: f64,
 }
 
-fn mean_of(t: &Tensor) -> Result<f64> {
-    t.mean_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()
+/// Sums over one agent type's samples.
+#[derive(Default, Clone, Copy)]
+struct TypeSums {
+    objective: f64,
+    entropy: f64,
+    kl: f64,
+    clipped: f64,
+    ratio: f64,
+    count: usize,
+}
+
+/// What every shard needs besides its own frames.
+struct StepContext<'a> {
+    policy: &'a DensePolicy,
+    actor: &'a [f32],
+    critic_net: &'a DenseCritic,
+    critic: &'a [f32],
+    m: &'a MappoConfig,
+    /// Agent-samples in the whole minibatch (losses are means over all of them).
+    count: usize,
 }
 
 impl Mappo {
@@ -100,9 +151,9 @@ impl Mappo {
         let features = Features::new(&cfg.env);
         let lay = sim::Layout::new(&cfg.env, 1);
         let (n_h, n_d) = (cfg.env.agents.n_holonomic as usize, cfg.env.agents.n_diff_drive as usize);
-        let actor_vars = VarMap::new();
-        let critic_vars = VarMap::new();
-        let policy = Policy::new(
+        // The candle networks define the parameters' names and shapes.
+        let (actor_vars, critic_vars) = (VarMap::new(), VarMap::new());
+        Policy::new(
             &cfg.model,
             &features,
             n_h,
@@ -110,67 +161,106 @@ impl Mappo {
             lay.act_dim,
             VarBuilder::from_varmap(&actor_vars, DType::F32, &device),
         )?;
-        let critic = Critic::new(&cfg.model, &features, VarBuilder::from_varmap(&critic_vars, DType::F32, &device))?;
+        Critic::new(&cfg.model, &features, VarBuilder::from_varmap(&critic_vars, DType::F32, &device))?;
+        let mut actor = FlatParams::from_varmap(&actor_vars)?;
+        let mut critic = FlatParams::from_varmap(&critic_vars)?;
         let mut init_rng = env_rng(cfg.train.seed, u64::MAX, Stream::Policy);
-        for vm in [&actor_vars, &critic_vars] {
-            reinit(vm, &mut init_rng)?;
+        for p in [&mut actor, &mut critic] {
+            reinit(p, &mut init_rng);
         }
         let m = &cfg.mappo;
-        let actor_opt = Adam::new(sorted_vars(&actor_vars), m.lr, m.adam_eps)?;
-        let critic_opt = Adam::new(sorted_vars(&critic_vars), m.lr, m.adam_eps)?;
         Ok(Mappo {
             cfg: cfg.clone(),
-            policy,
+            policy_net: DensePolicy::new(&cfg.model, &features, n_h, n_d, lay.act_dim, &actor)?,
+            critic_net: DenseCritic::new(&cfg.model, &features, &critic)?,
+            actor_opt: Adam::new(actor.len(), m.lr, m.adam_eps),
+            critic_opt: Adam::new(critic.len(), m.lr, m.adam_eps),
+            actor,
             critic,
-            actor_vars,
-            critic_vars,
-            actor_opt,
-            critic_opt,
             features,
             n_holonomic: n_h,
             rng: env_rng(cfg.train.seed, u64::MAX - 1, Stream::Policy),
-            device,
+            shards: (0..learner_threads(cfg)).map(|_| Shard::default()).collect(),
+            noise: Vec::new(),
         })
+    }
+
+    /// The current policy, to act with.
+    pub fn policy(&self) -> PolicyRef<'_> {
+        PolicyRef { net: &self.policy_net, params: &self.actor.data }
     }
 
     /// Parameters of the policy and of the critic.
     pub fn parameter_counts(&self) -> (usize, usize) {
-        let count = |vm: &VarMap| vm.all_vars().iter().map(|v| v.elem_count()).sum();
-        (count(&self.actor_vars), count(&self.critic_vars))
+        (self.actor.len(), self.critic.len())
     }
 
-    fn graph_of(&self, frames: usize, obs: &[f32], pos: &[f32], vel: &[f32], adj: &[u8]) -> Result<GraphBatch> {
+    fn graph_of(&self, frames: usize, obs: &[f32], pos: &[f32], vel: &[f32], adj: &[u8]) -> GraphArrays {
         let n = self.features.n_agents;
         let types: Vec<u8> = (0..frames * n).map(|k| ((k % n) >= self.n_holonomic) as u8).collect();
-        self.features.build(frames, obs, pos, vel, adj, &types, DType::F32, &self.device)
+        self.features.build_arrays(frames, obs, pos, vel, adj, &types)
     }
 
-    /// Values, GAE and the training tensors of a batch made of `chunks`.
-    pub fn prepare(&self, chunks: &[Chunk<'_>]) -> Result<Batch> {
-        let m = &self.cfg.mappo;
-        let mut parts: Vec<ChunkPart> = Vec::new();
-        let mut frames = 0;
-        let (mut all_values, mut all_returns) = (Vec::new(), Vec::new());
+    /// V of every agent of `frames` frames of critic input.
+    fn values_of(&mut self, critic_in: &[f32], frames: usize) -> Vec<f32> {
+        let n = self.features.n_agents;
+        let width = self.features.critic_dim() * n;
+        let mut out = Vec::with_capacity(frames * n);
+        let mut work = CriticWork::default();
+        for start in (0..frames).step_by(VALUE_BLOCK) {
+            let len = VALUE_BLOCK.min(frames - start);
+            self.critic_net.forward(
+                &self.critic.data,
+                &critic_in[start * width..(start + len) * width],
+                len,
+                &mut work,
+            );
+            out.extend_from_slice(&work.values[..len * n]);
+        }
+        out
+    }
+
+    /// Values, GAE and the training arrays of a batch made of `chunks`.
+    pub fn prepare(&mut self, chunks: &[Chunk<'_>]) -> Result<Batch> {
+        let m = self.cfg.mappo.clone();
+        let f = &self.features;
+        let (n, nd, cd) = (f.n_agents, f.node_dim(), f.critic_dim());
+        let mut batch = Batch {
+            graph: GraphArrays::default(),
+            z: Vec::new(),
+            log_jac: Vec::new(),
+            logp_old: Vec::new(),
+            advantages: Vec::new(),
+            returns: Vec::new(),
+            values: Vec::new(),
+            frames: 0,
+        };
         for c in chunks {
             let l = c.layout;
-            let (t_n, e, n) = (l.n_steps, l.n_envs, l.n_agents);
+            if l.n_agents != n || l.obs_dim != self.features.obs_dim || l.act_dim != self.policy_net.act_dim() {
+                candle_core::bail!(
+                    "a chunk of {} agents, obs {} and actions {} does not fit this learner ({n} agents, obs {}, actions {})",
+                    l.n_agents,
+                    l.obs_dim,
+                    l.act_dim,
+                    self.features.obs_dim,
+                    self.policy_net.act_dim()
+                );
+            }
+            let (t_n, e) = (l.n_steps, l.n_envs);
             let states = (t_n + 1) * e;
-            let g = self.graph_of(
-                states,
-                c.section(Section::Obs),
-                c.section(Section::Pos),
-                c.section(Section::Vel),
-                &u8_of(c.section(Section::Adjacency)),
-            )?;
-            let v_states = self.critic.forward(&g.critic_in)?.detach().flatten_all()?.to_vec1::<f32>()?;
+            let adj: Vec<u8> = c.section(Section::Adjacency).iter().map(|&x| (x != 0.0) as u8).collect();
+            let g =
+                self.graph_of(states, c.section(Section::Obs), c.section(Section::Pos), c.section(Section::Vel), &adj);
+            let v_states = self.values_of(&g.critic_in, states);
             let fin = self.graph_of(
                 t_n * e,
                 c.section(Section::FinalObs),
                 c.section(Section::FinalPos),
                 c.section(Section::FinalVel),
                 &vec![0u8; t_n * e * n * n],
-            )?;
-            let v_final = self.critic.forward(&fin.critic_in)?.detach().flatten_all()?.to_vec1::<f32>()?;
+            );
+            let v_final = self.values_of(&fin.critic_in, t_n * e);
             let per_t = e * n;
             let truncated = c.section(Section::Truncated);
             let terminated = c.section(Section::Terminated);
@@ -194,97 +284,95 @@ impl Mappo {
                 done: &done,
             };
             gae(GaeShape { steps: t_n, envs: e, agents: n }, &inputs, m.gamma, m.gae_lambda, &mut adv, &mut ret);
-            let f = t_n * e;
-            let train_graph = GraphBatch {
-                nodes: g.nodes.narrow(0, 0, f)?,
-                edges: g.edges.narrow(0, 0, f)?,
-                mask: g.mask.narrow(0, 0, f)?,
-                critic_in: g.critic_in.narrow(0, 0, f)?,
-            };
-            let z = Tensor::from_slice(c.section(Section::Z), (f, n, l.act_dim), &self.device)?;
-            let logp = Tensor::from_slice(c.section(Section::LogProb), (f, n), &self.device)?;
-            all_values.extend_from_slice(values);
-            all_returns.extend_from_slice(&ret);
-            parts.push(ChunkPart { graph: train_graph, z, logp, adv, ret });
-            frames += f;
+            // The states actions were taken in: the first T of the T + 1.
+            let frames = t_n * e;
+            batch.graph.nodes.extend_from_slice(&g.nodes[..frames * n * nd]);
+            batch.graph.edges.extend_from_slice(&g.edges[..frames * n * n * EDGE_DIM]);
+            batch.graph.mask.extend_from_slice(&g.mask[..frames * n * n]);
+            batch.graph.critic_in.extend_from_slice(&g.critic_in[..frames * n * cd]);
+            batch.z.extend_from_slice(c.section(Section::Z));
+            batch.log_jac.extend(c.section(Section::Z).chunks_exact(l.act_dim).map(log_jacobian_sum));
+            batch.logp_old.extend_from_slice(c.section(Section::LogProb));
+            batch.values.extend_from_slice(values);
+            batch.advantages.extend(adv);
+            batch.returns.extend(ret);
+            batch.frames += frames;
         }
-        let n = self.features.n_agents;
-        let cat = |pick: &dyn Fn(&ChunkPart) -> Tensor| Tensor::cat(&parts.iter().map(pick).collect::<Vec<_>>(), 0);
-        let adv: Vec<f32> = parts.iter().flat_map(|p| p.adv.iter().copied()).collect();
-        let ret: Vec<f32> = parts.iter().flat_map(|p| p.ret.iter().copied()).collect();
-        Ok(Batch {
-            graph: GraphBatch {
-                nodes: cat(&|p| p.graph.nodes.clone())?,
-                edges: cat(&|p| p.graph.edges.clone())?,
-                mask: cat(&|p| p.graph.mask.clone())?,
-                critic_in: cat(&|p| p.graph.critic_in.clone())?,
-            },
-            z: cat(&|p| p.z.clone())?,
-            logp_old: cat(&|p| p.logp.clone())?,
-            advantages: Tensor::from_vec(adv, (frames, n), &self.device)?,
-            returns: Tensor::from_vec(ret, (frames, n), &self.device)?,
-            frames,
-            values: all_values,
-            returns_vec: all_returns,
-        })
+        Ok(batch)
     }
 
     /// One gradient step on the frames `idx` of `batch`.
-    pub fn minibatch_step(&mut self, batch: &Batch, idx: &Tensor) -> Result<StepStats> {
+    pub fn minibatch_step(&mut self, batch: &Batch, idx: &[u32]) -> Result<StepStats> {
+        if idx.is_empty() {
+            candle_core::bail!("an empty minibatch");
+        }
+        if let Some(&bad) = idx.iter().find(|&&i| i as usize >= batch.frames) {
+            candle_core::bail!("minibatch index {bad} outside a batch of {} frames", batch.frames);
+        }
         let m = self.cfg.mappo.clone();
-        let pick = |t: &Tensor| t.index_select(idx, 0);
-        let g = GraphBatch {
-            nodes: pick(&batch.graph.nodes)?,
-            edges: pick(&batch.graph.edges)?,
-            mask: pick(&batch.graph.mask)?,
-            critic_in: pick(&batch.graph.critic_in)?,
+        let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
+        let adv_norm = if m.normalize_advantage { advantage_norm(&batch.advantages, idx, n) } else { (0.0, 1.0) };
+        let noise = sized(&mut self.noise, idx.len() * n * a);
+        fill_normal(&mut self.rng, noise);
+        let ctx = StepContext {
+            policy: &self.policy_net,
+            actor: &self.actor.data,
+            critic_net: &self.critic_net,
+            critic: &self.critic.data,
+            m: &m,
+            count: idx.len() * n,
         };
-        let (z, logp_old, mut adv, ret) =
-            (pick(&batch.z)?, pick(&batch.logp_old)?, pick(&batch.advantages)?, pick(&batch.returns)?);
-        if m.normalize_advantage {
-            let mean = adv.mean_all()?;
-            let std = adv.broadcast_sub(&mean)?.sqr()?.mean_all()?.sqrt()?;
-            adv = adv.broadcast_sub(&mean)?.broadcast_div(&(std + 1e-8)?)?;
+        // Contiguous shares of the minibatch, one per shard (the last ones may be empty).
+        let k = self.shards.len();
+        let per = idx.len().div_ceil(k);
+        let features = &self.features;
+        let noise = &self.noise;
+        self.shards.par_iter_mut().enumerate().for_each(|(s, shard)| {
+            let lo = (s * per).min(idx.len());
+            let hi = ((s + 1) * per).min(idx.len());
+            shard.gather(batch, &idx[lo..hi], features, a, adv_norm);
+            shard.step(&ctx, &noise[lo * n * a..hi * n * a]);
+        });
+        // Sum the shards' gradients into the first, then one Adam step per network.
+        let (first, rest) = self.shards.split_first_mut().expect("at least one shard");
+        for other in rest.iter().filter(|s| s.mb.frames > 0) {
+            add_into(&mut first.actor_grads, &other.actor_grads);
+            add_into(&mut first.critic_grads, &other.critic_grads);
         }
-        // Clipped surrogate.
-        let (loc, scale) = self.policy.forward(&g)?;
-        let logp = log_prob(&loc, &scale, &z)?;
-        let ratio = (&logp - &logp_old)?.exp()?;
-        let surr1 = (&ratio * &adv)?;
-        let surr2 = (ratio.clamp(1.0 - m.clip_epsilon, 1.0 + m.clip_epsilon)? * &adv)?;
-        let policy_loss = surr1.minimum(&surr2)?.mean_all()?.neg()?;
-        // Entropy estimate: -log π of one fresh (reparameterised) sample per agent.
-        let mut noise = vec![0f32; loc.elem_count()];
-        fill_normal(&mut self.rng, &mut noise);
-        let fresh = (&loc + (&scale * Tensor::from_vec(noise, loc.shape(), &self.device)?)?)?;
-        let neg_logp = log_prob(&loc, &scale, &fresh)?.neg()?; // [M, N]
-        let entropy = neg_logp.mean_all()?;
-        // Values.
-        let values = self.critic.forward(&g.critic_in)?;
-        let value_loss = (&values - &ret)?.sqr()?.mean_all()?;
-        let mut loss = (&policy_loss + (&value_loss * m.critic_coef)?)?;
-        if m.entropy_coef > 0.0 {
-            loss = (loss - (&entropy * m.entropy_coef)?)?;
+        let (actor_opt, critic_opt) = (&mut self.actor_opt, &mut self.critic_opt);
+        let (actor, critic) = (&mut self.actor.data, &mut self.critic.data);
+        let (ag, cg) = (&first.actor_grads, &first.critic_grads);
+        let max = m.max_grad_norm;
+        let (na, nc) = rayon::join(
+            || {
+                let norm = grad_norm(ag);
+                actor_opt.step(actor, ag, clip_factor(norm, max));
+                norm
+            },
+            || {
+                let norm = grad_norm(cg);
+                critic_opt.step(critic, cg, clip_factor(norm, max));
+                norm
+            },
+        );
+        let mut t = [TypeSums::default(); 2];
+        let mut value_sq = 0.0;
+        for sh in &self.shards {
+            for (tt, st) in t.iter_mut().zip(&sh.sums) {
+                tt.add(st);
+            }
+            value_sq += sh.value_sq;
         }
-        let grads = loss.backward()?;
-        let norms = [self.actor_opt.grad_norm(&grads)?, self.critic_opt.grad_norm(&grads)?];
-        self.actor_opt.step(&grads, clip_factor(norms[0], m.max_grad_norm))?;
-        self.critic_opt.step(&grads, clip_factor(norms[1], m.max_grad_norm))?;
-
-        let n_h = self.n_holonomic;
-        let n = neg_logp.dim(1)?;
-        let ent_type = |start: usize, count: usize| -> Result<f64> {
-            if count == 0 { Ok(f64::NAN) } else { mean_of(&neg_logp.narrow(1, start, count)?.detach()) }
-        };
-        let dev = (&ratio - 1.0)?.abs()?;
+        let c = (idx.len() * n) as f64;
+        let entropy = |s: &TypeSums| if s.count == 0 { f64::NAN } else { s.entropy / s.count as f64 };
         Ok(StepStats {
-            policy_loss: mean_of(&policy_loss)?,
-            value_loss: mean_of(&value_loss)?,
-            entropy: [ent_type(0, n_h)?, ent_type(n_h, n - n_h)?],
-            approx_kl: mean_of(&(&logp_old - &logp)?)?,
-            clip_fraction: mean_of(&dev.gt(m.clip_epsilon)?.to_dtype(DType::F32)?)?,
-            ratio_mean: mean_of(&ratio)?,
-            grad_norm: norms,
+            policy_loss: -(t[0].objective + t[1].objective) / c,
+            value_loss: value_sq / c,
+            entropy: [entropy(&t[0]), entropy(&t[1])],
+            approx_kl: (t[0].kl + t[1].kl) / c,
+            clip_fraction: (t[0].clipped + t[1].clipped) / c,
+            ratio_mean: (t[0].ratio + t[1].ratio) / c,
+            grad_norm: [na, nc],
         })
     }
 
@@ -293,6 +381,9 @@ impl Mappo {
     pub fn update(&mut self, batch: &Batch) -> Result<(StepStats, StepStats)> {
         let m = self.cfg.mappo.clone();
         let mb = m.minibatch_size.min(batch.frames);
+        if mb == 0 {
+            candle_core::bail!("an empty batch cannot be trained on");
+        }
         let per_epoch = batch.frames / mb;
         let mut order: Vec<u32> = (0..batch.frames as u32).collect();
         let mut sum = StepStats::default();
@@ -305,8 +396,7 @@ impl Mappo {
                 order.swap(k, j);
             }
             for b in 0..per_epoch {
-                let idx = Tensor::from_slice(&order[b * mb..(b + 1) * mb], mb, &self.device)?;
-                let s = self.minibatch_step(batch, &idx)?;
+                let s = self.minibatch_step(batch, &order[b * mb..(b + 1) * mb])?;
                 first.get_or_insert(s);
                 sum.policy_loss += s.policy_loss;
                 sum.value_loss += s.value_loss;
@@ -333,6 +423,177 @@ impl Mappo {
     }
 }
 
+/// The learner's thread count: `train.learner_threads`, 0 meaning every core.
+pub fn learner_threads(cfg: &Config) -> usize {
+    match cfg.train.learner_threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        t => t,
+    }
+}
+
+impl TypeSums {
+    fn add(&mut self, o: &TypeSums) {
+        self.objective += o.objective;
+        self.entropy += o.entropy;
+        self.kl += o.kl;
+        self.clipped += o.clipped;
+        self.ratio += o.ratio;
+        self.count += o.count;
+    }
+}
+
+/// (mean, 1 / (std + 1e-8)) of the advantages of the frames `idx`.
+fn advantage_norm(adv: &[f32], idx: &[u32], n: usize) -> (f32, f32) {
+    let values = || idx.iter().flat_map(|&i| adv[i as usize * n..(i as usize + 1) * n].iter().map(|&x| x as f64));
+    let len = (idx.len() * n).max(1) as f64;
+    let mean = values().sum::<f64>() / len;
+    let var = values().map(|x| (x - mean).powi(2)).sum::<f64>() / len;
+    (mean as f32, (1.0 / (var.sqrt() + 1e-8)) as f32)
+}
+
+fn add_into(dst: &mut [f32], src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d += s;
+    }
+}
+
+impl Shard {
+    /// Copies the frames `idx` of `batch` into this shard's buffers.
+    fn gather(&mut self, batch: &Batch, idx: &[u32], f: &Features, a: usize, adv_norm: (f32, f32)) {
+        let n = f.n_agents;
+        fn pick<T: Copy>(dst: &mut Vec<T>, src: &[T], idx: &[u32], width: usize) {
+            dst.clear();
+            for &i in idx {
+                let i = i as usize;
+                dst.extend_from_slice(&src[i * width..(i + 1) * width]);
+            }
+        }
+        let mb = &mut self.mb;
+        mb.frames = idx.len();
+        pick(&mut mb.graph.nodes, &batch.graph.nodes, idx, n * f.node_dim());
+        pick(&mut mb.graph.edges, &batch.graph.edges, idx, n * n * EDGE_DIM);
+        pick(&mut mb.graph.mask, &batch.graph.mask, idx, n * n);
+        pick(&mut mb.graph.critic_in, &batch.graph.critic_in, idx, n * f.critic_dim());
+        pick(&mut mb.z, &batch.z, idx, n * a);
+        pick(&mut mb.log_jac, &batch.log_jac, idx, n);
+        pick(&mut mb.logp_old, &batch.logp_old, idx, n);
+        pick(&mut mb.adv, &batch.advantages, idx, n);
+        pick(&mut mb.ret, &batch.returns, idx, n);
+        let (mean, inv) = adv_norm;
+        if (mean, inv) != (0.0, 1.0) {
+            for x in &mut mb.adv {
+                *x = (*x - mean) * inv;
+            }
+        }
+    }
+
+    /// Gradients of this shard's share of the loss (a mean over the whole minibatch):
+    /// the actor's into `actor_grads`, the critic's into `critic_grads`.
+    fn step(&mut self, ctx: &StepContext<'_>, noise: &[f32]) {
+        self.sums = [TypeSums::default(); 2];
+        self.value_sq = 0.0;
+        let grads = sized(&mut self.actor_grads, ctx.actor.len());
+        grads.fill(0.0);
+        let grads = sized(&mut self.critic_grads, ctx.critic.len());
+        grads.fill(0.0);
+        if self.mb.frames == 0 {
+            return;
+        }
+        self.actor_step(ctx, noise);
+        self.critic_step(ctx);
+    }
+
+    /// The clipped surrogate (and entropy bonus) and its gradient: the GATv2 forward,
+    /// each type's head with its loss terms, then the GATv2 backward.
+    fn actor_step(&mut self, ctx: &StepContext<'_>, noise: &[f32]) {
+        let Shard { mb, actor: work, actor_grads, d_loc, d_scale, sums, .. } = self;
+        let (net, params) = (ctx.policy, ctx.actor);
+        let input =
+            PolicyInput { frames: mb.frames, nodes: &mb.graph.nodes, edges: &mb.graph.edges, mask: &mb.graph.mask };
+        net.forward_graph(params, &input, work);
+        let (mut g_gat, g_heads) = net.split_grads(actor_grads);
+        for (t, g) in g_heads.into_iter().enumerate() {
+            let Some(mut g) = g else { continue };
+            sums[t] = type_step(ctx, t, mb, &mut work.heads[t], d_loc, d_scale, noise, &mut g);
+        }
+        net.backward_graph(params, &input, work, &mut g_gat);
+    }
+
+    /// The value loss Σ (V - ret)² and `critic_coef` times the gradient of its mean.
+    fn critic_step(&mut self, ctx: &StepContext<'_>) {
+        let (mb, work) = (&self.mb, &mut self.critic);
+        ctx.critic_net.forward(ctx.critic, &mb.graph.critic_in, mb.frames, work);
+        let d = sized(&mut self.d_values, mb.ret.len());
+        let scale = (2.0 * ctx.m.critic_coef / ctx.count as f64) as f32;
+        let mut sq = 0.0f64;
+        for q in 0..mb.ret.len() {
+            let diff = work.values[q] - mb.ret[q];
+            sq += (diff as f64) * (diff as f64);
+            d[q] = scale * diff;
+        }
+        self.value_sq = sq;
+        ctx.critic_net.backward(ctx.critic, &mb.graph.critic_in, mb.frames, work, d, &mut self.critic_grads);
+    }
+}
+
+/// Type `t`'s head on a shard: its loss terms, their gradients with respect to loc and
+/// scale, and the head's backward (into its part of the gradients).
+#[allow(clippy::too_many_arguments)]
+fn type_step(
+    ctx: &StepContext<'_>,
+    t: usize,
+    mb: &Minibatch,
+    hw: &mut HeadWork,
+    d_loc: &mut Vec<f32>,
+    d_scale: &mut Vec<f32>,
+    noise: &[f32],
+    grads: &mut Grads<'_>,
+) -> TypeSums {
+    let (net, params, m) = (ctx.policy, ctx.actor, ctx.m);
+    let mut sums = TypeSums::default();
+    let (f, a) = (mb.frames, net.act_dim());
+    let (start, count) = net.type_rows(t);
+    let n = mb.logp_old.len() / f.max(1);
+    net.forward_head(t, params, f, hw);
+    let rows = f * count;
+    let d_loc = sized(d_loc, rows * a);
+    let d_scale = sized(d_scale, rows * a);
+    d_loc.fill(0.0);
+    d_scale.fill(0.0);
+    let (lo, hi) = ((1.0 - m.clip_epsilon) as f32, (1.0 + m.clip_epsilon) as f32);
+    let inv = 1.0 / ctx.count as f32;
+    let ent_coef = m.entropy_coef as f32;
+    for fr in 0..f {
+        for c in 0..count {
+            // q: the agent-sample in the shard; h: its row in this head.
+            let (q, h) = (fr * n + start + c, fr * count + c);
+            let (hr, qr) = (h * a..(h + 1) * a, q * a..(q + 1) * a);
+            let (loc, scale, z) = (&hw.loc[hr.clone()], &hw.scale[hr.clone()], &mb.z[qr.clone()]);
+            let lp = log_prob_normal(loc, scale, z) - mb.log_jac[q];
+            let ratio = (lp - mb.logp_old[q]).exp();
+            let adv = mb.adv[q];
+            let (surr1, surr2) = (ratio * adv, ratio.clamp(lo, hi) * adv);
+            sums.objective += surr1.min(surr2) as f64;
+            // min(surr1, surr2) follows surr1 where it is the smaller; surr2 is flat in θ
+            // wherever it is the smaller one (the ratio is then outside the clip range).
+            if surr1 <= surr2 {
+                log_prob_backward(loc, scale, z, -adv * ratio * inv, &mut d_loc[hr.clone()], &mut d_scale[hr.clone()]);
+            }
+            let eps = &noise[qr];
+            sums.entropy -= log_prob_reparam(loc, scale, eps) as f64;
+            if ent_coef > 0.0 {
+                log_prob_reparam_backward(loc, scale, eps, ent_coef * inv, &mut d_loc[hr.clone()], &mut d_scale[hr]);
+            }
+            sums.kl += (mb.logp_old[q] - lp) as f64;
+            sums.clipped += f64::from(u8::from((ratio - 1.0).abs() > m.clip_epsilon as f32));
+            sums.ratio += ratio as f64;
+            sums.count += 1;
+        }
+    }
+    net.backward_head(t, params, f, hw, d_loc, d_scale, grads);
+    sums
+}
+
 /// Explained variance 1 - Var(ret - V) / Var(ret).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     let n = returns.len().max(1) as f64;
@@ -344,28 +605,16 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     if var_r == 0.0 { f64::NAN } else { 1.0 - var_d / var_r }
 }
 
-/// The variables of a VarMap in name order (a stable order for optimisers and files).
-pub fn sorted_vars(vm: &VarMap) -> Vec<candle_core::Var> {
-    let data = vm.data().lock().expect("varmap lock");
-    let mut named: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named.into_iter().map(|(_, v)| v).collect()
-}
-
-/// Re-draws every weight from our own seeded stream (candle's initialisers draw from a
-/// global RNG): weights uniform in ±1/sqrt(fan_in) as torch's Linear, biases 0,
-/// attention vectors ±1/sqrt(width).
-fn reinit(vm: &VarMap, rng: &mut Pcg64) -> Result<()> {
-    let data = vm.data().lock().expect("varmap lock");
-    let mut names: Vec<_> = data.keys().cloned().collect();
-    names.sort();
-    for name in names {
-        let var = &data[&name];
-        let dims = var.dims().to_vec();
-        let fan_in = *dims.last().unwrap_or(&1) as f64;
-        let bound = if name.ends_with("bias") { 0.0 } else { 1.0 / fan_in.sqrt() };
-        let vals: Vec<f32> = (0..var.elem_count()).map(|_| uniform(rng, -bound, bound) as f32).collect();
-        var.set(&Tensor::from_vec(vals, dims, &Device::Cpu)?)?;
+/// Draws every weight from our own seeded stream, in name order (candle's initialisers
+/// draw from a global RNG): weights uniform in ±1/sqrt(fan_in) as torch's Linear, biases
+/// 0, attention vectors ±1/sqrt(width).
+fn reinit(p: &mut FlatParams, rng: &mut Pcg64) {
+    for k in 0..p.names().len() {
+        let fan_in = *p.shape_of(k).last().unwrap_or(&1) as f64;
+        let bound = if p.names()[k].ends_with("bias") { 0.0 } else { 1.0 / fan_in.sqrt() };
+        let r = p.range_of(k);
+        for v in &mut p.data[r] {
+            *v = uniform(rng, -bound, bound) as f32;
+        }
     }
-    Ok(())
 }

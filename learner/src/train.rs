@@ -251,7 +251,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
     let learner_pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(cfg.train.learner_threads)
+        .num_threads(crate::mappo::learner_threads(&cfg))
         .build()
         .context("cannot start the learner's threads")?;
     let bar = indicatif::ProgressBar::new(iterations);
@@ -261,10 +261,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     );
     for it in start..=iterations {
         let t0 = Instant::now();
-        let episodes = collector.collect(&mappo.policy, &mut chunk)?;
+        let episodes = collector.collect(mappo.policy(), &mut chunk)?;
         let collect_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        // candle's element-wise ops and gemm split work over the current rayon pool.
+        // Each learner thread takes a share of every minibatch.
         let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
             let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
             let stats = mappo.update(&batch)?;
@@ -272,7 +272,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         })?;
         let learn_s = t1.elapsed().as_secs_f64();
         frames += batch.frames as u64;
-        let ev = explained_variance(&batch.values, &batch.returns_vec);
+        let ev = explained_variance(&batch.values, &batch.returns);
         let time = IterationTime { frames: batch.frames, collect_s, learn_s };
         let row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
         metrics.write(&row)?;

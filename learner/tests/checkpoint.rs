@@ -27,14 +27,10 @@ fn trained(c: &Config) -> (Mappo, Collector) {
     let mut mappo = Mappo::new(c).unwrap();
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
-    collector.collect(&mappo.policy, &mut chunk).unwrap();
+    collector.collect(mappo.policy(), &mut chunk).unwrap();
     let batch = mappo.prepare(&[shared::rollout::Chunk { layout, data: &chunk }]).unwrap();
     mappo.update(&batch).unwrap();
     (mappo, collector)
-}
-
-fn flat(vm: &candle_nn::VarMap) -> Vec<f32> {
-    learner::mappo::sorted_vars(vm).iter().flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect()
 }
 
 #[test]
@@ -45,18 +41,14 @@ fn checkpoint_round_trip_is_exact() {
     let path = checkpoint::save(&dir, &mappo, &collector, 1, 2560, &c.to_toml().unwrap()).unwrap();
     let mut fresh = Mappo::new(&c).unwrap();
     let mut fresh_collector = Collector::new(&c, 0..64, 40).unwrap();
-    assert_ne!(flat(&fresh.actor_vars), flat(&mappo.actor_vars));
+    assert_ne!(fresh.actor.data, mappo.actor.data);
     let meta = checkpoint::load(&path, &mut fresh, &mut fresh_collector).unwrap();
     assert_eq!(meta.iteration, 1);
-    assert_eq!(flat(&fresh.actor_vars), flat(&mappo.actor_vars));
-    assert_eq!(flat(&fresh.critic_vars), flat(&mappo.critic_vars));
+    assert_eq!(fresh.actor.data, mappo.actor.data);
+    assert_eq!(fresh.critic.data, mappo.critic.data);
     assert_eq!(fresh.actor_opt.t, mappo.actor_opt.t);
-    for (a, b) in fresh.actor_opt.m.iter().zip(&mappo.actor_opt.m) {
-        assert_eq!(
-            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-        );
-    }
+    assert_eq!(fresh.actor_opt, mappo.actor_opt);
+    assert_eq!(fresh.critic_opt, mappo.critic_opt);
     assert_eq!(fresh_collector.snapshot(), collector.snapshot());
     assert_eq!(checkpoint::latest(&dir).unwrap(), Some(path));
 }

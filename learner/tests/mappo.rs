@@ -2,7 +2,6 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use candle_core::Tensor;
 use learner::mappo::Mappo;
 use shared::config::Config;
 use shared::rollout::Chunk;
@@ -25,7 +24,7 @@ fn first_minibatch_of_an_iteration_has_ratio_one_and_no_clipping() {
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
     for iteration in 0..2 {
-        collector.collect(&mappo.policy, &mut chunk).unwrap();
+        collector.collect(mappo.policy(), &mut chunk).unwrap();
         let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
         let (mean, first) = mappo.update(&batch).unwrap();
         assert!((first.ratio_mean - 1.0).abs() < 1e-5, "iteration {iteration}: first ratio {}", first.ratio_mean);
@@ -43,10 +42,9 @@ fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
     let mut mappo = Mappo::new(&cfg).unwrap();
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
-    collector.collect(&mappo.policy, &mut chunk).unwrap();
+    collector.collect(mappo.policy(), &mut chunk).unwrap();
     let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
-    let idx = Tensor::from_vec((0..batch.frames as u32).collect::<Vec<_>>(), batch.frames, &candle_core::Device::Cpu)
-        .unwrap();
+    let idx: Vec<u32> = (0..batch.frames as u32).collect();
     let first = mappo.minibatch_step(&batch, &idx).unwrap();
     let mut last = first;
     for _ in 0..30 {
@@ -90,7 +88,7 @@ fn training_on_a_small_problem_clearly_beats_the_random_policy() {
     let mut chunk = vec![0f32; layout.len()];
     let mut history = Vec::new();
     for _ in 0..cfg.train.iterations {
-        let ep = collector.collect(&mappo.policy, &mut chunk).unwrap();
+        let ep = collector.collect(mappo.policy(), &mut chunk).unwrap();
         history.push((ep.mean(ep.return_sum), ep.mean(ep.targets)));
         let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
         mappo.update(&batch).unwrap();

@@ -37,9 +37,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Write a checkpoint every this many iterations (and at the end). Default 50.
     pub checkpoint_every: u64,
-    /// Threads of the MAPPO update (0: all cores). Default 1: on 2 cores one thread was as
-    /// fast as two or faster (`skein bench learner-step`, median 76 vs 94 ms), and results
-    /// are the same either way; collection keeps all cores.
+    /// Threads of the MAPPO update (0: all cores). Each computes the gradients of an equal
+    /// share of every minibatch, so the result depends on this number (the gradient sum
+    /// runs in another order) but not on the machine. Default 2: `skein bench
+    /// learner-step` on 2 cores, 8-14 ms per step against 14-16 ms on one thread.
     pub learner_threads: usize,
 }
 
@@ -51,7 +52,7 @@ impl Default for TrainConfig {
             iterations: 834,
             seed: 0,
             checkpoint_every: 50,
-            learner_threads: 1,
+            learner_threads: 2,
         }
     }
 }

@@ -109,12 +109,36 @@ impl Features {
         adjacency: &[u8],
         agent_type: &[u8],
     ) -> GraphArrays {
+        let mut out = GraphArrays::default();
+        self.build_into(b, obs, pos, vel, adjacency, agent_type, &mut out);
+        out
+    }
+
+    /// The arrays of `build` into `out`, whose vectors are reused (no allocation once
+    /// they have held a batch this large).
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_into(
+        &self,
+        b: usize,
+        obs: &[f32],
+        pos: &[f32],
+        vel: &[f32],
+        adjacency: &[u8],
+        agent_type: &[u8],
+        out: &mut GraphArrays,
+    ) {
         let n = self.n_agents;
         let (nd, cd) = (self.node_dim(), self.critic_dim());
-        let mut nodes = vec![0f32; b * n * nd];
-        let mut critic = vec![0f32; b * n * cd];
-        let mut edges = vec![0f32; b * n * n * EDGE_DIM];
-        let mut mask = vec![0u8; b * n * n];
+        let reset = |v: &mut Vec<f32>, len: usize| {
+            v.clear();
+            v.resize(len, 0.0);
+        };
+        reset(&mut out.nodes, b * n * nd);
+        reset(&mut out.critic_in, b * n * cd);
+        reset(&mut out.edges, b * n * n * EDGE_DIM);
+        out.mask.clear();
+        out.mask.resize(b * n * n, 0);
+        let GraphArrays { nodes, edges, mask, critic_in: critic } = out;
         let rc = self.comm_radius as f32;
         for e in 0..b {
             for i in 0..n {
@@ -153,6 +177,5 @@ impl Features {
                 }
             }
         }
-        GraphArrays { nodes, edges, mask, critic_in: critic }
     }
 }

@@ -2,7 +2,7 @@
 //! φ on every agent's critic input, the mean over the env's N agents, ρ once per frame,
 //! then V_i = w_ρ · ρ + w_φ · φ_i + b (`per_agent`) or V = w_ρ · ρ + b (`shared`).
 
-use super::kernels::sized;
+use super::kernels::{Grads, sized};
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
 use crate::config::{CriticOutput, ModelConfig};
@@ -100,6 +100,7 @@ impl DenseCritic {
         d_values: &[f32],
         grads: &mut [f32],
     ) {
+        let mut grads = Grads::all(grads);
         let (n, rows) = (self.n, frames * self.n);
         let (po, ro) = (self.phi.out_dim(), self.rho.out_dim());
         let phi = work.phi.output(rows * po);
@@ -109,13 +110,13 @@ impl DenseCritic {
         let d_rho = sized(&mut work.d_rho, frames * ro);
         let d_phi = sized(&mut work.d_phi, rows * po);
         {
-            let (gw, gb) = (self.out_w.clone(), self.out_b.start);
+            let (gw, gb) = (self.out_w.clone(), self.out_b.clone());
             for fr in 0..frames {
                 let dv = &d_values[fr * n..(fr + 1) * n];
                 let sum: f32 = dv.iter().sum();
-                grads[gb] += sum;
+                grads.at(gb.clone())[0] += sum;
                 let rr = &rho[fr * ro..(fr + 1) * ro];
-                for (c, g) in grads[gw.start..gw.start + ro].iter_mut().enumerate() {
+                for (c, g) in grads.at(gw.start..gw.start + ro).iter_mut().enumerate() {
                     *g += sum * rr[c];
                 }
                 for (d, wv) in d_rho[fr * ro..(fr + 1) * ro].iter_mut().zip(w_rho) {
@@ -127,7 +128,7 @@ impl DenseCritic {
                     match self.output {
                         CriticOutput::PerAgent => {
                             let pr = &phi[r * po..(r + 1) * po];
-                            for (c, g) in grads[gw.start + ro..gw.end].iter_mut().enumerate() {
+                            for (c, g) in grads.at(gw.start + ro..gw.end).iter_mut().enumerate() {
                                 *g += dv[i] * pr[c];
                             }
                             for (d, wv) in dp.iter_mut().zip(w_phi) {
@@ -140,7 +141,7 @@ impl DenseCritic {
             }
         }
         let d_pool = sized(&mut work.d_pool, frames * po);
-        self.rho.backward(params, &work.pool, frames, &mut work.rho, d_rho, grads, Some(d_pool));
+        self.rho.backward(params, &work.pool, frames, &mut work.rho, d_rho, &mut grads, Some(d_pool));
         let inv_n = 1.0 / n as f32;
         for (r, dp) in d_phi.chunks_exact_mut(po).enumerate() {
             let src = &d_pool[(r / n) * po..(r / n + 1) * po];
@@ -148,7 +149,7 @@ impl DenseCritic {
                 *d += s * inv_n;
             }
         }
-        self.phi.backward(params, critic_in, rows, &mut work.phi, d_phi, grads, None);
+        self.phi.backward(params, critic_in, rows, &mut work.phi, d_phi, &mut grads, None);
     }
 }
 

@@ -70,6 +70,52 @@ pub fn matmul(dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
     }
 }
 
+/// A contiguous part of a gradient vector laid out as the parameters: the values of the
+/// parameter offsets `base..base + len`. Disjoint parts can be filled in parallel.
+#[derive(Debug)]
+pub struct Grads<'a> {
+    data: &'a mut [f32],
+    base: usize,
+}
+
+impl<'a> Grads<'a> {
+    /// The whole vector.
+    pub fn all(data: &'a mut [f32]) -> Self {
+        Grads { data, base: 0 }
+    }
+
+    /// The values at parameter offsets `r` (which must lie inside this part).
+    pub fn at(&mut self, r: std::ops::Range<usize>) -> &mut [f32] {
+        assert!(r.start >= self.base, "offsets {r:?} below this part ({})", self.base);
+        &mut self.data[r.start - self.base..r.end - self.base]
+    }
+
+    /// This part cut at parameter offset `at`.
+    pub fn split_off(self, at: usize) -> (Grads<'a>, Grads<'a>) {
+        assert!(at >= self.base && at <= self.base + self.data.len(), "cut at {at} outside this part");
+        let base = self.base;
+        let (a, b) = self.data.split_at_mut(at - base);
+        (Grads { data: a, base }, Grads { data: b, base: at })
+    }
+
+    /// Disjoint parts for the offset ranges given (`None` gives `None`); panics if two
+    /// ranges overlap.
+    pub fn split_many<const K: usize>(self, ranges: &[Option<std::ops::Range<usize>>; K]) -> [Option<Grads<'a>>; K] {
+        let mut order: [usize; K] = std::array::from_fn(|k| k);
+        order.sort_by_key(|&k| ranges[k].as_ref().map_or(usize::MAX, |r| r.start));
+        let mut out: [Option<Grads<'a>>; K] = std::array::from_fn(|_| None);
+        let mut rest = self;
+        for k in order {
+            let Some(r) = &ranges[k] else { continue };
+            let (_, tail) = rest.split_off(r.start);
+            let (part, tail) = tail.split_off(r.end);
+            out[k] = Some(part);
+            rest = tail;
+        }
+        out
+    }
+}
+
 /// A linear layer's parameters inside a flat parameter vector: `w` [out, in] (torch's
 /// and candle's layout), `b` [out].
 #[derive(Debug, Clone)]
@@ -102,22 +148,22 @@ impl LinearSlot {
         }
     }
 
-    /// Accumulates dW += dy^T x and db += Σ_rows dy into `grads` (laid out as `params`),
-    /// and writes dx = dy W when asked.
+    /// Accumulates dW += dy^T x and db += Σ_rows dy into `grads`, and writes dx = dy W
+    /// when asked.
     pub fn backward(
         &self,
         params: &[f32],
         x: &[f32],
         rows: usize,
         dy: &[f32],
-        grads: &mut [f32],
+        grads: &mut Grads<'_>,
         dx: Option<&mut [f32]>,
     ) {
         let (i, o) = (self.in_dim, self.out_dim);
         let dy = &dy[..rows * o];
-        matmul(&mut grads[self.w.clone()], Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
+        matmul(grads.at(self.w.clone()), Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
         if let Some(b) = &self.b {
-            let db = &mut grads[b.clone()];
+            let db = grads.at(b.clone());
             for row in dy.chunks_exact(o) {
                 for (g, d) in db.iter_mut().zip(row) {
                     *g += d;
@@ -153,6 +199,36 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     let e = p * r * r + r + 1.0;
     let bits = (t.to_bits() as i32 - MAGIC.to_bits() as i32 + 127) << 23;
     e * f32::from_bits(bits as u32)
+}
+
+/// ln(1 + u) for u in [0, 1] (within ~2e-7): 2 atanh(s) with s = u / (2 + u) <= 1/3,
+/// summed to s^13; no cancellation near 0 and, unlike libm's log1pf, vectorisable.
+#[inline(always)]
+pub fn ln_1p_unit(u: f32) -> f32 {
+    let s = u / (2.0 + u);
+    let s2 = s * s;
+    let p = 1.0 / 13.0f32;
+    let p = p * s2 + 1.0 / 11.0;
+    let p = p * s2 + 1.0 / 9.0;
+    let p = p * s2 + 1.0 / 7.0;
+    let p = p * s2 + 1.0 / 5.0;
+    let p = p * s2 + 1.0 / 3.0;
+    let p = p * s2 + 1.0;
+    2.0 * s * p
+}
+
+/// softplus(x) = ln(1 + e^x) = max(x, 0) + ln(1 + e^{-|x|}), vectorisable.
+#[inline(always)]
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + ln_1p_unit(exp_nonpositive(-x.abs()))
+}
+
+/// The logistic sigmoid 1 / (1 + e^{-x}), vectorisable.
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    let e = exp_nonpositive(-x.abs());
+    let r = 1.0 / (1.0 + e);
+    if x >= 0.0 { r } else { e * r }
 }
 
 /// ELU (α = 1) in place: x for x > 0, e^x - 1 otherwise.
@@ -194,6 +270,17 @@ mod tests {
         assert!(worst < 4e-7, "relative error {worst}");
         assert_eq!(exp_nonpositive(-1000.0), exp_nonpositive(-87.0));
         assert_eq!(exp_nonpositive(0.0), 1.0);
+    }
+
+    #[test]
+    fn softplus_and_sigmoid_match_their_definitions() {
+        for k in -4000..=4000 {
+            let x = k as f32 / 100.0;
+            let (sp, sg) = ((x as f64).exp().ln_1p(), 1.0 / (1.0 + (-x as f64).exp()));
+            assert!((softplus(x) as f64 - sp).abs() < 3e-7 * (1.0 + sp), "softplus({x}) = {} vs {sp}", softplus(x));
+            assert!((sigmoid(x) as f64 - sg).abs() < 3e-7, "sigmoid({x})");
+        }
+        assert!(ln_1p_unit(1e-9) > 0.0 && (ln_1p_unit(1.0) - std::f32::consts::LN_2).abs() < 2e-7);
     }
 
     #[test]

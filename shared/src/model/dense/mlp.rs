@@ -1,7 +1,7 @@
 //! The MLP of `model::mlp` (linear layers, ELU after every hidden layer and optionally
 //! after the last) as dense code with its backward.
 
-use super::kernels::{LinearSlot, elu_backward_inplace, elu_inplace, sized};
+use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sized};
 use super::params::FlatParams;
 use candle_core::Result;
 
@@ -48,6 +48,13 @@ impl DenseMlp {
         Ok(DenseMlp { layers, elu_out })
     }
 
+    /// The offsets of all its parameters (one contiguous range: they share a prefix).
+    pub fn param_range(&self) -> std::ops::Range<usize> {
+        let starts = self.layers.iter().flat_map(|l| [l.w.start].into_iter().chain(l.b.as_ref().map(|b| b.start)));
+        let ends = self.layers.iter().flat_map(|l| [l.w.end].into_iter().chain(l.b.as_ref().map(|b| b.end)));
+        starts.min().unwrap_or(0)..ends.max().unwrap_or(0)
+    }
+
     /// Output width.
     pub fn out_dim(&self) -> usize {
         self.layers[self.layers.len() - 1].out_dim
@@ -83,7 +90,7 @@ impl DenseMlp {
         rows: usize,
         work: &mut MlpWork,
         dy: &[f32],
-        grads: &mut [f32],
+        grads: &mut Grads<'_>,
         dx: Option<&mut [f32]>,
     ) {
         let mut cur = std::mem::take(&mut work.d_a);

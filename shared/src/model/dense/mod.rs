@@ -14,4 +14,4 @@ pub mod tanh_normal;
 
 pub use critic::{CriticWork, DenseCritic};
 pub use params::FlatParams;
-pub use policy::{DensePolicy, PolicyInput, PolicyWork};
+pub use policy::{DensePolicy, HeadWork, PolicyInput, PolicyRef, PolicyWork};

@@ -74,6 +74,11 @@ impl FlatParams {
         self.data.is_empty()
     }
 
+    /// Shape of the `k`-th parameter.
+    pub fn shape_of(&self, k: usize) -> &[usize] {
+        &self.shapes[k]
+    }
+
     /// Offsets of the `k`-th parameter.
     pub fn range_of(&self, k: usize) -> Range<usize> {
         self.offsets[k]..self.offsets[k + 1]

@@ -6,7 +6,7 @@
 //! s_ij = W_s x_j + W_t x_i + W_e e_ji, l_ij = LeakyReLU(s_ij), e_ij = a_k · l_ij,
 //! α_ij = softmax_{j ∈ N(i)} e_ij, h_i = Σ_j α_ij W_s x_j + b, then ELU.
 
-use super::kernels::{LinearSlot, elu_backward_inplace, elu_inplace, sized};
+use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sigmoid, sized, softplus};
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
 use crate::config::ModelConfig;
@@ -35,6 +35,15 @@ pub struct DensePolicy {
     scale_min: f32,
 }
 
+/// A policy ready to act: its layout and the values of its parameters.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyRef<'a> {
+    /// Where each parameter lies.
+    pub net: &'a DensePolicy,
+    /// The flat parameter values.
+    pub params: &'a [f32],
+}
+
 /// One batch of graphs in the layout of `Features::build_arrays`.
 #[derive(Debug, Clone, Copy)]
 pub struct PolicyInput<'a> {
@@ -48,6 +57,20 @@ pub struct PolicyInput<'a> {
     pub mask: &'a [u8],
 }
 
+/// One type's head: its input rows, activations, outputs and gradients, in head-row
+/// order q = f count + c for the type's agents c.
+#[derive(Debug, Default, Clone)]
+pub struct HeadWork {
+    input: Vec<f32>,
+    mlp: MlpWork,
+    /// TanhNormal loc [F count, A].
+    pub loc: Vec<f32>,
+    /// TanhNormal scale [F count, A].
+    pub scale: Vec<f32>,
+    d_out: Vec<f32>,
+    d_in: Vec<f32>,
+}
+
 /// Activations of one forward, the outputs, and the backward's scratch.
 #[derive(Debug, Default, Clone)]
 pub struct PolicyWork {
@@ -56,27 +79,19 @@ pub struct PolicyWork {
     pair: Vec<f32>,
     alpha: Vec<f32>,
     gat: Vec<f32>,
-    head_in: [Vec<f32>; 2],
-    head: [MlpWork; 2],
-    /// TanhNormal loc [F, N, A] of the last forward.
+    /// Per type [holonomic, differential drive].
+    pub heads: [HeadWork; 2],
+    /// TanhNormal loc [F, N, A] of the last `forward`.
     pub loc: Vec<f32>,
-    /// TanhNormal scale [F, N, A] of the last forward.
+    /// TanhNormal scale [F, N, A] of the last `forward`.
     pub scale: Vec<f32>,
     d_gat: Vec<f32>,
     d_src: Vec<f32>,
     d_tgt: Vec<f32>,
     d_pair: Vec<f32>,
-    d_out: Vec<f32>,
-    d_head_in: Vec<f32>,
-}
-
-/// softplus(x) = ln(1 + e^x), stable for large |x|.
-fn softplus(x: f32) -> f32 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    d_logit: Vec<f32>,
+    d_loc_t: Vec<f32>,
+    d_scale_t: Vec<f32>,
 }
 
 impl DensePolicy {
@@ -126,9 +141,27 @@ impl DensePolicy {
         self.act_dim
     }
 
-    /// (first agent, agent count) of each type's head.
-    fn type_rows(&self) -> [(usize, usize); 2] {
-        [(0, self.n_holonomic), (self.n_holonomic, self.n - self.n_holonomic)]
+    /// (first agent, agent count) of type `t`'s head (count 0: the team has none).
+    pub fn type_rows(&self, t: usize) -> (usize, usize) {
+        [(0, self.n_holonomic), (self.n_holonomic, self.n - self.n_holonomic)][t]
+    }
+
+    /// Splits a gradient vector into the GATv2's part and each head's, which the staged
+    /// backward fills independently.
+    pub fn split_grads<'a>(&self, grads: &'a mut [f32]) -> (Grads<'a>, [Option<Grads<'a>>; 2]) {
+        let parts = [self.w_s.w.clone(), self.w_t.w.clone(), self.w_e.w.clone(), self.att.clone(), self.bias.clone()]
+            .into_iter()
+            .chain(self.w_s.b.clone())
+            .chain(self.w_t.b.clone());
+        let (lo, hi) = parts.fold((usize::MAX, 0), |(lo, hi), r| (lo.min(r.start), hi.max(r.end)));
+        let gat = lo..hi;
+        let ranges = [
+            Some(gat),
+            self.type_heads[0].as_ref().map(|h| h.param_range()),
+            self.type_heads[1].as_ref().map(|h| h.param_range()),
+        ];
+        let [g, h0, h1] = Grads::all(grads).split_many(&ranges);
+        (g.expect("the GATv2 has parameters"), [h0, h1])
     }
 
     fn check(&self, x: &PolicyInput<'_>) {
@@ -140,6 +173,59 @@ impl DensePolicy {
 
     /// loc and scale of every agent into `work.loc` / `work.scale` ([F, N, A]).
     pub fn forward(&self, params: &[f32], x: &PolicyInput<'_>, work: &mut PolicyWork) {
+        self.forward_graph(params, x, work);
+        let (f, n, a_n) = (x.frames, self.n, self.act_dim);
+        sized(&mut work.loc, f * n * a_n);
+        sized(&mut work.scale, f * n * a_n);
+        for t in 0..2 {
+            let (start, count) = self.type_rows(t);
+            if count == 0 {
+                continue;
+            }
+            self.forward_head(t, params, f, &mut work.heads[t]);
+            let hw = &work.heads[t];
+            for fr in 0..f {
+                for c in 0..count {
+                    let (r, q) = (fr * n + start + c, fr * count + c);
+                    work.loc[r * a_n..(r + 1) * a_n].copy_from_slice(&hw.loc[q * a_n..(q + 1) * a_n]);
+                    work.scale[r * a_n..(r + 1) * a_n].copy_from_slice(&hw.scale[q * a_n..(q + 1) * a_n]);
+                }
+            }
+        }
+    }
+
+    /// Accumulates into `grads` the gradient of a loss whose gradients with respect to
+    /// the last `forward`'s loc and scale are `d_loc` and `d_scale` ([F, N, A]).
+    pub fn backward(
+        &self,
+        params: &[f32],
+        x: &PolicyInput<'_>,
+        work: &mut PolicyWork,
+        d_loc: &[f32],
+        d_scale: &[f32],
+        grads: &mut [f32],
+    ) {
+        let (f, n, a_n) = (x.frames, self.n, self.act_dim);
+        let (mut g_gat, g_heads) = self.split_grads(grads);
+        for (t, g) in g_heads.into_iter().enumerate() {
+            let Some(mut g) = g else { continue };
+            let (start, count) = self.type_rows(t);
+            let dl = sized(&mut work.d_loc_t, f * count * a_n);
+            let ds = sized(&mut work.d_scale_t, f * count * a_n);
+            for fr in 0..f {
+                for c in 0..count {
+                    let (r, q) = (fr * n + start + c, fr * count + c);
+                    dl[q * a_n..(q + 1) * a_n].copy_from_slice(&d_loc[r * a_n..(r + 1) * a_n]);
+                    ds[q * a_n..(q + 1) * a_n].copy_from_slice(&d_scale[r * a_n..(r + 1) * a_n]);
+                }
+            }
+            self.backward_head(t, params, f, &mut work.heads[t], dl, ds, &mut g);
+        }
+        self.backward_graph(params, x, work, &mut g_gat);
+    }
+
+    /// Stage 1 of `forward`: the GATv2 and its ELU, and each head's input rows.
+    pub fn forward_graph(&self, params: &[f32], x: &PolicyInput<'_>, work: &mut PolicyWork) {
         self.check(x);
         let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
         let (kh, rows, pairs) = (k * h, f * n, f * n * n);
@@ -211,68 +297,78 @@ impl DensePolicy {
             }
         }
         elu_inplace(gat);
-        // The heads, one per agent type, over that type's rows.
-        let a_n = self.act_dim;
-        let loc = sized(&mut work.loc, rows * a_n);
-        let scale = sized(&mut work.scale, rows * a_n);
-        for (t, (start, count)) in self.type_rows().into_iter().enumerate() {
-            let Some(head) = &self.type_heads[t] else { continue };
-            let hr = f * count;
-            let hin = sized(&mut work.head_in[t], hr * kh);
-            for fr in 0..f {
-                for c in 0..count {
-                    let r = fr * n + start + c;
-                    hin[(fr * count + c) * kh..(fr * count + c + 1) * kh].copy_from_slice(&gat[r * kh..(r + 1) * kh]);
-                }
-            }
-            let out = head.forward(params, hin, hr, &mut work.head[t]);
+        for t in 0..2 {
+            let (start, count) = self.type_rows(t);
+            let hin = sized(&mut work.heads[t].input, f * count * kh);
             for fr in 0..f {
                 for c in 0..count {
                     let (r, q) = (fr * n + start + c, fr * count + c);
-                    let o = &out[q * 2 * a_n..(q + 1) * 2 * a_n];
-                    loc[r * a_n..(r + 1) * a_n].copy_from_slice(&o[..a_n]);
-                    for a in 0..a_n {
-                        scale[r * a_n + a] = softplus(o[a_n + a] + self.scale_bias).max(self.scale_min);
-                    }
+                    hin[q * kh..(q + 1) * kh].copy_from_slice(&gat[r * kh..(r + 1) * kh]);
                 }
             }
         }
     }
 
-    /// Accumulates into `grads` the gradient of a loss whose gradients with respect to
-    /// the last forward's loc and scale are `d_loc` and `d_scale` ([F, N, A]).
-    pub fn backward(
+    /// Stage 2 of `forward`, one per type and independent of the other: type `t`'s head
+    /// over the input rows `forward_graph` left in `hw`, into `hw.loc` / `hw.scale`.
+    pub fn forward_head(&self, t: usize, params: &[f32], frames: usize, hw: &mut HeadWork) {
+        let Some(head) = &self.type_heads[t] else { return };
+        let (a_n, rows) = (self.act_dim, frames * self.type_rows(t).1);
+        let out = head.forward(params, &hw.input, rows, &mut hw.mlp);
+        let loc = sized(&mut hw.loc, rows * a_n);
+        for q in 0..rows {
+            loc[q * a_n..(q + 1) * a_n].copy_from_slice(&out[q * 2 * a_n..q * 2 * a_n + a_n]);
+        }
+        let scale = sized(&mut hw.scale, rows * a_n);
+        for q in 0..rows {
+            for a in 0..a_n {
+                scale[q * a_n + a] = softplus(out[q * 2 * a_n + a_n + a] + self.scale_bias).max(self.scale_min);
+            }
+        }
+    }
+
+    /// Backward of `forward_head`: accumulates the head's parameter gradients into
+    /// `grads` (its part, from `split_grads`) and leaves its input's gradient in `hw`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_head(
         &self,
+        t: usize,
         params: &[f32],
-        x: &PolicyInput<'_>,
-        work: &mut PolicyWork,
+        frames: usize,
+        hw: &mut HeadWork,
         d_loc: &[f32],
         d_scale: &[f32],
-        grads: &mut [f32],
+        grads: &mut Grads<'_>,
     ) {
+        let Some(head) = &self.type_heads[t] else { return };
+        let (a_n, rows, kh) = (self.act_dim, frames * self.type_rows(t).1, self.heads * self.hidden);
+        let out = hw.mlp.output(rows * 2 * a_n);
+        let d_out = sized(&mut hw.d_out, rows * 2 * a_n);
+        for q in 0..rows {
+            for a in 0..a_n {
+                d_out[q * 2 * a_n + a] = d_loc[q * a_n + a];
+                let z = out[q * 2 * a_n + a_n + a] + self.scale_bias;
+                let floored = softplus(z) <= self.scale_min;
+                d_out[q * 2 * a_n + a_n + a] = if floored { 0.0 } else { d_scale[q * a_n + a] * sigmoid(z) };
+            }
+        }
+        let d_in = sized(&mut hw.d_in, rows * kh);
+        head.backward(params, &hw.input, rows, &mut hw.mlp, d_out, grads, Some(d_in));
+    }
+
+    /// Stage 3, the backward of `forward_graph` once every head's backward has run:
+    /// accumulates the GATv2's gradients into `grads` (its part, from `split_grads`).
+    pub fn backward_graph(&self, params: &[f32], x: &PolicyInput<'_>, work: &mut PolicyWork, grads: &mut Grads<'_>) {
         self.check(x);
         let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
-        let (kh, rows, pairs, a_n) = (k * h, f * n, f * n * n, self.act_dim);
-        // Heads: d of [loc, scale pre-activation] per type, back to the GAT's output.
+        let (kh, rows, pairs) = (k * h, f * n, f * n * n);
         let d_gat = sized(&mut work.d_gat, rows * kh);
-        for (t, (start, count)) in self.type_rows().into_iter().enumerate() {
-            let Some(head) = &self.type_heads[t] else { continue };
-            let hr = f * count;
-            let out = work.head[t].output(hr * 2 * a_n);
-            let d_out = sized(&mut work.d_out, hr * 2 * a_n);
-            for fr in 0..f {
-                for c in 0..count {
-                    let (r, q) = (fr * n + start + c, fr * count + c);
-                    for a in 0..a_n {
-                        d_out[q * 2 * a_n + a] = d_loc[r * a_n + a];
-                        let z = out[q * 2 * a_n + a_n + a] + self.scale_bias;
-                        let floored = softplus(z) <= self.scale_min;
-                        d_out[q * 2 * a_n + a_n + a] = if floored { 0.0 } else { d_scale[r * a_n + a] * sigmoid(z) };
-                    }
-                }
+        for t in 0..2 {
+            let (start, count) = self.type_rows(t);
+            if self.type_heads[t].is_none() || count == 0 {
+                continue;
             }
-            let d_in = sized(&mut work.d_head_in, hr * kh);
-            head.backward(params, &work.head_in[t], hr, &mut work.head[t], d_out, grads, Some(d_in));
+            let d_in = &work.heads[t].d_in;
             for fr in 0..f {
                 for c in 0..count {
                     let (r, q) = (fr * n + start + c, fr * count + c);
@@ -283,7 +379,7 @@ impl DensePolicy {
         elu_backward_inplace(d_gat, &work.gat[..rows * kh]);
         // h_i = Σ_j α_ij s_j + b.
         {
-            let db = &mut grads[self.bias.clone()];
+            let db = grads.at(self.bias.clone());
             for row in d_gat.chunks_exact(kh) {
                 for (g, d) in db.iter_mut().zip(row) {
                     *g += d;
@@ -295,8 +391,8 @@ impl DensePolicy {
         let d_tgt = sized(&mut work.d_tgt, rows * kh);
         d_tgt.fill(0.0);
         let alpha = &work.alpha[..pairs * k];
-        // dα, then d_logit in place: [P, K] in the heads' (now free) output scratch.
-        let d_logit = sized(&mut work.d_out, pairs * k);
+        // dα, then d_logit in place.
+        let d_logit = sized(&mut work.d_logit, pairs * k);
         for p in 0..pairs {
             if x.mask[p] == 0 {
                 d_logit[p * k..(p + 1) * k].fill(0.0);
@@ -330,7 +426,6 @@ impl DensePolicy {
         // e = a · LeakyReLU(s), s = src_j + tgt_i + W_e e_ji.
         let att = &params[self.att.clone()];
         let d_pair = sized(&mut work.d_pair, pairs * kh);
-        let a0 = self.att.start;
         for p in 0..pairs {
             let dp = &mut d_pair[p * kh..(p + 1) * kh];
             if x.mask[p] == 0 {
@@ -338,7 +433,7 @@ impl DensePolicy {
                 continue;
             }
             let l = &work.pair[p * kh..(p + 1) * kh];
-            let d_att = &mut grads[a0..a0 + kh];
+            let d_att = grads.at(self.att.clone());
             for head in 0..k {
                 let dl = d_logit[p * k + head];
                 for c in head * h..(head + 1) * h {

@@ -5,21 +5,31 @@
 /// ln(2π) / 2.
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
+use super::kernels::softplus;
+
 /// ln(1 - tanh(z)²) = 2 (ln 2 - z - softplus(-2z)), stable for large |z|.
 fn log_jacobian(z: f32) -> f32 {
-    let m = -2.0 * z;
-    let softplus = m.max(0.0) + (-m.abs()).exp().ln_1p();
-    2.0 * (std::f32::consts::LN_2 - z - softplus)
+    2.0 * (std::f32::consts::LN_2 - z - softplus(-2.0 * z))
+}
+
+/// Σ_a ln(1 - tanh(z_a)²): the part of log π that does not depend on the parameters.
+pub fn log_jacobian_sum(z: &[f32]) -> f32 {
+    z.iter().map(|&v| log_jacobian(v)).sum()
+}
+
+/// Σ_a [-((z - μ)/σ)² / 2 - ln σ - ln(2π)/2]: log π without the tanh Jacobian.
+pub fn log_prob_normal(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
+    let mut s = 0.0;
+    for a in 0..z.len() {
+        let u = (z[a] - loc[a]) / scale[a];
+        s += -0.5 * u * u - scale[a].ln() - HALF_LN_2PI;
+    }
+    s
 }
 
 /// log π of the pre-tanh sample `z` (one agent's A entries).
 pub fn log_prob(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
-    let mut s = 0.0;
-    for a in 0..z.len() {
-        let u = (z[a] - loc[a]) / scale[a];
-        s += -0.5 * u * u - scale[a].ln() - HALF_LN_2PI - log_jacobian(z[a]);
-    }
-    s
+    log_prob_normal(loc, scale, z) - log_jacobian_sum(z)
 }
 
 /// d_loc += g ∂log π(z)/∂μ = g (z - μ)/σ², d_scale += g ∂log π(z)/∂σ = g ((z - μ)²/σ³ - 1/σ).
