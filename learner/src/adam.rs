@@ -2,6 +2,8 @@
 //! its moments exposed so that checkpoints can hold them, and global gradient-norm
 //! clipping.
 
+use shared::model::dense::kernels::simd;
+
 /// One Adam optimiser; `m` and `v` share the layout of the parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Adam {
@@ -35,18 +37,37 @@ impl Adam {
         let step = (self.lr / bc1) as f32;
         let inv_sqrt_bc2 = (1.0 / bc2.sqrt()) as f32;
         let (eps, scale) = (self.eps as f32, scale as f32);
-        for (((p, &g), m), v) in params.iter_mut().zip(grads).zip(&mut self.m).zip(&mut self.v) {
-            let g = g * scale;
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-        }
+        let (ms, vs) = (&mut self.m, &mut self.v);
+        simd(
+            #[inline(always)]
+            || {
+                for (((p, &g), m), v) in params.iter_mut().zip(grads).zip(ms.iter_mut()).zip(vs.iter_mut()) {
+                    let g = g * scale;
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *p -= step * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+                }
+            },
+        )
     }
 }
 
-/// sqrt(Σ g²), accumulated in f64.
+/// sqrt(Σ g²), accumulated in f64 (in 8 lanes, so that it vectorises).
 pub fn grad_norm(grads: &[f32]) -> f64 {
-    grads.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt()
+    simd(
+        #[inline(always)]
+        || {
+            let mut lanes = [0f64; 8];
+            let chunks = grads.chunks_exact(8);
+            let tail: f64 = chunks.remainder().iter().map(|&g| (g as f64) * (g as f64)).sum();
+            for c in chunks {
+                for (l, &g) in lanes.iter_mut().zip(c) {
+                    *l += (g as f64) * (g as f64);
+                }
+            }
+            (lanes.iter().sum::<f64>() + tail).sqrt()
+        },
+    )
 }
 
 /// The factor that brings a gradient of norm `norm` down to `max_norm` (1 when below).

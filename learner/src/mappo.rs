@@ -16,7 +16,7 @@ use rand::Rng;
 use rand_pcg::Pcg64;
 use rayon::prelude::*;
 use shared::config::{Config, MappoConfig};
-use shared::model::dense::kernels::{Grads, sized};
+use shared::model::dense::kernels::{Grads, add_into, simd, sized};
 use shared::model::dense::tanh_normal::{
     log_jacobian_sum, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
 };
@@ -451,12 +451,6 @@ fn advantage_norm(adv: &[f32], idx: &[u32], n: usize) -> (f32, f32) {
     (mean as f32, (1.0 / (var.sqrt() + 1e-8)) as f32)
 }
 
-fn add_into(dst: &mut [f32], src: &[f32]) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d += s;
-    }
-}
-
 impl Shard {
     /// Copies the frames `idx` of `batch` into this shard's buffers.
     fn gather(&mut self, batch: &Batch, idx: &[u32], f: &Features, a: usize, adv_norm: (f32, f32)) {
@@ -563,33 +557,52 @@ fn type_step(
     let (lo, hi) = ((1.0 - m.clip_epsilon) as f32, (1.0 + m.clip_epsilon) as f32);
     let inv = 1.0 / ctx.count as f32;
     let ent_coef = m.entropy_coef as f32;
-    for fr in 0..f {
-        for c in 0..count {
-            // q: the agent-sample in the shard; h: its row in this head.
-            let (q, h) = (fr * n + start + c, fr * count + c);
-            let (hr, qr) = (h * a..(h + 1) * a, q * a..(q + 1) * a);
-            let (loc, scale, z) = (&hw.loc[hr.clone()], &hw.scale[hr.clone()], &mb.z[qr.clone()]);
-            let lp = log_prob_normal(loc, scale, z) - mb.log_jac[q];
-            let ratio = (lp - mb.logp_old[q]).exp();
-            let adv = mb.adv[q];
-            let (surr1, surr2) = (ratio * adv, ratio.clamp(lo, hi) * adv);
-            sums.objective += surr1.min(surr2) as f64;
-            // min(surr1, surr2) follows surr1 where it is the smaller; surr2 is flat in θ
-            // wherever it is the smaller one (the ratio is then outside the clip range).
-            if surr1 <= surr2 {
-                log_prob_backward(loc, scale, z, -adv * ratio * inv, &mut d_loc[hr.clone()], &mut d_scale[hr.clone()]);
+    simd(
+        #[inline(always)]
+        || {
+            for fr in 0..f {
+                for c in 0..count {
+                    // q: the agent-sample in the shard; h: its row in this head.
+                    let (q, h) = (fr * n + start + c, fr * count + c);
+                    let (hr, qr) = (h * a..(h + 1) * a, q * a..(q + 1) * a);
+                    let (loc, scale, z) = (&hw.loc[hr.clone()], &hw.scale[hr.clone()], &mb.z[qr.clone()]);
+                    let lp = log_prob_normal(loc, scale, z) - mb.log_jac[q];
+                    let ratio = (lp - mb.logp_old[q]).exp();
+                    let adv = mb.adv[q];
+                    let (surr1, surr2) = (ratio * adv, ratio.clamp(lo, hi) * adv);
+                    sums.objective += surr1.min(surr2) as f64;
+                    // min(surr1, surr2) follows surr1 where it is the smaller; surr2 is flat in θ
+                    // wherever it is the smaller one (the ratio is then outside the clip range).
+                    if surr1 <= surr2 {
+                        log_prob_backward(
+                            loc,
+                            scale,
+                            z,
+                            -adv * ratio * inv,
+                            &mut d_loc[hr.clone()],
+                            &mut d_scale[hr.clone()],
+                        );
+                    }
+                    let eps = &noise[qr];
+                    sums.entropy -= log_prob_reparam(loc, scale, eps) as f64;
+                    if ent_coef > 0.0 {
+                        log_prob_reparam_backward(
+                            loc,
+                            scale,
+                            eps,
+                            ent_coef * inv,
+                            &mut d_loc[hr.clone()],
+                            &mut d_scale[hr],
+                        );
+                    }
+                    sums.kl += (mb.logp_old[q] - lp) as f64;
+                    sums.clipped += f64::from(u8::from((ratio - 1.0).abs() > m.clip_epsilon as f32));
+                    sums.ratio += ratio as f64;
+                    sums.count += 1;
+                }
             }
-            let eps = &noise[qr];
-            sums.entropy -= log_prob_reparam(loc, scale, eps) as f64;
-            if ent_coef > 0.0 {
-                log_prob_reparam_backward(loc, scale, eps, ent_coef * inv, &mut d_loc[hr.clone()], &mut d_scale[hr]);
-            }
-            sums.kl += (mb.logp_old[q] - lp) as f64;
-            sums.clipped += f64::from(u8::from((ratio - 1.0).abs() > m.clip_epsilon as f32));
-            sums.ratio += ratio as f64;
-            sums.count += 1;
-        }
-    }
+        },
+    );
     net.backward_head(t, params, f, hw, d_loc, d_scale, grads);
     sums
 }

@@ -4,6 +4,14 @@
 
 use gemm::{Parallelism, gemm};
 
+/// Runs `f` compiled for the widest instruction set this CPU has (AVX-512, AVX2 + FMA, or
+/// the baseline), chosen at run time: the loops inlined into `f` vectorise to that width.
+/// Callers mark `f` `#[inline(always)]`.
+#[inline(always)]
+pub fn simd<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
 /// A view of a row-major matrix, or of its transpose.
 #[derive(Debug, Clone, Copy)]
 pub struct Mat<'a> {
@@ -133,19 +141,34 @@ pub struct LinearSlot {
 impl LinearSlot {
     /// y [rows, out] = x [rows, in] W^T + b.
     pub fn forward(&self, params: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
+        self.forward_act(params, x, rows, y, false);
+    }
+
+    /// y = x W^T + b, then ELU when `elu`: the bias and the activation in one pass.
+    pub fn forward_act(&self, params: &[f32], x: &[f32], rows: usize, y: &mut [f32], elu: bool) {
         let (i, o) = (self.in_dim, self.out_dim);
         let y = &mut y[..rows * o];
         let w = Mat::new(&params[self.w.clone()], o, i).t();
-        match &self.b {
-            Some(b) => {
-                let b = &params[b.clone()];
+        matmul(y, Mat::new(x, rows, i), w, false);
+        let b = self.b.as_ref().map(|b| &params[b.clone()]);
+        simd(
+            #[inline(always)]
+            || {
                 for row in y.chunks_exact_mut(o) {
-                    row.copy_from_slice(b);
+                    if let Some(b) = b {
+                        for (v, bv) in row.iter_mut().zip(b) {
+                            *v += bv;
+                        }
+                    }
+                    if elu {
+                        for v in row.iter_mut() {
+                            let e = exp_nonpositive(*v) - 1.0;
+                            *v = if *v > 0.0 { *v } else { e };
+                        }
+                    }
                 }
-                matmul(y, Mat::new(x, rows, i), w, true);
-            }
-            None => matmul(y, Mat::new(x, rows, i), w, false),
-        }
+            },
+        )
     }
 
     /// Accumulates dW += dy^T x and db += Σ_rows dy into `grads`, and writes dx = dy W
@@ -163,12 +186,7 @@ impl LinearSlot {
         let dy = &dy[..rows * o];
         matmul(grads.at(self.w.clone()), Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
         if let Some(b) = &self.b {
-            let db = grads.at(b.clone());
-            for row in dy.chunks_exact(o) {
-                for (g, d) in db.iter_mut().zip(row) {
-                    *g += d;
-                }
-            }
+            add_rows(grads.at(b.clone()), dy);
         }
         if let Some(dx) = dx {
             matmul(&mut dx[..rows * i], Mat::new(dy, rows, o), Mat::new(&params[self.w.clone()], o, i), false);
@@ -233,17 +251,54 @@ pub fn sigmoid(x: f32) -> f32 {
 
 /// ELU (α = 1) in place: x for x > 0, e^x - 1 otherwise.
 pub fn elu_inplace(v: &mut [f32]) {
-    for x in v {
-        let e = exp_nonpositive(*x) - 1.0;
-        *x = if *x > 0.0 { *x } else { e };
-    }
+    simd(
+        #[inline(always)]
+        || {
+            for x in v {
+                let e = exp_nonpositive(*x) - 1.0;
+                *x = if *x > 0.0 { *x } else { e };
+            }
+        },
+    )
 }
 
 /// dy *= elu'(x) given y = elu(x): 1 where y > 0, y + 1 otherwise.
 pub fn elu_backward_inplace(dy: &mut [f32], y: &[f32]) {
-    for (d, &y) in dy.iter_mut().zip(y) {
-        *d *= if y > 0.0 { 1.0 } else { y + 1.0 };
-    }
+    simd(
+        #[inline(always)]
+        || {
+            for (d, &y) in dy.iter_mut().zip(y) {
+                *d *= if y > 0.0 { 1.0 } else { y + 1.0 };
+            }
+        },
+    )
+}
+
+/// acc[c] += Σ_rows m[row][c] for `m` of rows of acc.len() values.
+pub fn add_rows(acc: &mut [f32], m: &[f32]) {
+    let w = acc.len();
+    simd(
+        #[inline(always)]
+        || {
+            for row in m.chunks_exact(w) {
+                for (a, v) in acc.iter_mut().zip(row) {
+                    *a += v;
+                }
+            }
+        },
+    )
+}
+
+/// dst += src.
+pub fn add_into(dst: &mut [f32], src: &[f32]) {
+    simd(
+        #[inline(always)]
+        || {
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d += s;
+            }
+        },
+    )
 }
 
 /// Grows `v` to at least `n` values (never shrinks, so buffers stop allocating after

@@ -1,7 +1,7 @@
 //! The MLP of `model::mlp` (linear layers, ELU after every hidden layer and optionally
 //! after the last) as dense code with its backward.
 
-use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sized};
+use super::kernels::{Grads, LinearSlot, elu_backward_inplace, sized};
 use super::params::FlatParams;
 use candle_core::Result;
 
@@ -71,10 +71,7 @@ impl DenseMlp {
             let (before, rest) = work.acts.split_at_mut(k);
             let input: &[f32] = if k == 0 { x } else { &before[k - 1] };
             let y = sized(&mut rest[0], rows * l.out_dim);
-            l.forward(params, input, rows, y);
-            if self.elu_after(k) {
-                elu_inplace(y);
-            }
+            l.forward_act(params, input, rows, y, self.elu_after(k));
         }
         &work.acts[self.layers.len() - 1][..rows * self.out_dim()]
     }

@@ -6,7 +6,7 @@
 //! s_ij = W_s x_j + W_t x_i + W_e e_ji, l_ij = LeakyReLU(s_ij), e_ij = a_k · l_ij,
 //! α_ij = softmax_{j ∈ N(i)} e_ij, h_i = Σ_j α_ij W_s x_j + b, then ELU.
 
-use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sigmoid, sized, softplus};
+use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sigmoid, simd, sized, softplus};
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
 use crate::config::ModelConfig;
@@ -226,105 +226,115 @@ impl DensePolicy {
 
     /// Stage 1 of `forward`: the GATv2 and its ELU, and each head's input rows.
     pub fn forward_graph(&self, params: &[f32], x: &PolicyInput<'_>, work: &mut PolicyWork) {
-        self.check(x);
-        let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
-        let (kh, rows, pairs) = (k * h, f * n, f * n * n);
-        self.w_s.forward(params, x.nodes, rows, sized(&mut work.src, rows * kh));
-        self.w_t.forward(params, x.nodes, rows, sized(&mut work.tgt, rows * kh));
-        let pair = sized(&mut work.pair, pairs * kh);
-        self.w_e.forward(params, x.edges, pairs, pair);
-        let alpha = sized(&mut work.alpha, pairs * k);
-        let att = &params[self.att.clone()];
-        let slope = self.slope;
-        for p in 0..pairs {
-            if x.mask[p] == 0 {
-                continue;
-            }
-            let (fi, j) = (p / n, p % n);
-            let fj = (fi / n) * n + j;
-            let row = &mut pair[p * kh..(p + 1) * kh];
-            let (s, t) = (&work.src[fj * kh..(fj + 1) * kh], &work.tgt[fi * kh..(fi + 1) * kh]);
-            for c in 0..kh {
-                let v = row[c] + s[c] + t[c];
-                row[c] = if v > 0.0 { v } else { slope * v };
-            }
-            for head in 0..k {
-                let r = &row[head * h..(head + 1) * h];
-                alpha[p * k + head] = r.iter().zip(&att[head * h..(head + 1) * h]).map(|(a, b)| a * b).sum();
-            }
-        }
-        // Softmax over the sources j of each (frame, target, head).
-        for fi in 0..rows {
-            for head in 0..k {
-                let at = |j: usize| (fi * n + j) * k + head;
-                let mut max = f32::NEG_INFINITY;
-                for j in 0..n {
-                    if x.mask[fi * n + j] != 0 {
-                        max = max.max(alpha[at(j)]);
+        simd(
+            #[inline(always)]
+            || {
+                self.check(x);
+                let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
+                let (kh, rows, pairs) = (k * h, f * n, f * n * n);
+                self.w_s.forward(params, x.nodes, rows, sized(&mut work.src, rows * kh));
+                self.w_t.forward(params, x.nodes, rows, sized(&mut work.tgt, rows * kh));
+                let pair = sized(&mut work.pair, pairs * kh);
+                self.w_e.forward(params, x.edges, pairs, pair);
+                let alpha = sized(&mut work.alpha, pairs * k);
+                let att = &params[self.att.clone()];
+                let slope = self.slope;
+                for p in 0..pairs {
+                    if x.mask[p] == 0 {
+                        continue;
+                    }
+                    let (fi, j) = (p / n, p % n);
+                    let fj = (fi / n) * n + j;
+                    let row = &mut pair[p * kh..(p + 1) * kh];
+                    let (s, t) = (&work.src[fj * kh..(fj + 1) * kh], &work.tgt[fi * kh..(fi + 1) * kh]);
+                    for c in 0..kh {
+                        let v = row[c] + s[c] + t[c];
+                        row[c] = if v > 0.0 { v } else { slope * v };
+                    }
+                    for head in 0..k {
+                        let r = &row[head * h..(head + 1) * h];
+                        alpha[p * k + head] = r.iter().zip(&att[head * h..(head + 1) * h]).map(|(a, b)| a * b).sum();
                     }
                 }
-                let mut sum = 0.0;
-                for j in 0..n {
-                    let e = if x.mask[fi * n + j] != 0 { (alpha[at(j)] - max).exp() } else { 0.0 };
-                    alpha[at(j)] = e;
-                    sum += e;
-                }
-                let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-                for j in 0..n {
-                    alpha[at(j)] *= inv;
-                }
-            }
-        }
-        // h_i = Σ_j α_ij W_s x_j + b, then ELU.
-        let gat = sized(&mut work.gat, rows * kh);
-        let bias = &params[self.bias.clone()];
-        for fi in 0..rows {
-            let out = &mut gat[fi * kh..(fi + 1) * kh];
-            out.copy_from_slice(bias);
-            let f0 = (fi / n) * n;
-            for j in 0..n {
-                let p = fi * n + j;
-                if x.mask[p] == 0 {
-                    continue;
-                }
-                let s = &work.src[(f0 + j) * kh..(f0 + j + 1) * kh];
-                for head in 0..k {
-                    let a = alpha[p * k + head];
-                    for c in head * h..(head + 1) * h {
-                        out[c] += a * s[c];
+                // Softmax over the sources j of each (frame, target, head).
+                for fi in 0..rows {
+                    for head in 0..k {
+                        let at = |j: usize| (fi * n + j) * k + head;
+                        let mut max = f32::NEG_INFINITY;
+                        for j in 0..n {
+                            if x.mask[fi * n + j] != 0 {
+                                max = max.max(alpha[at(j)]);
+                            }
+                        }
+                        let mut sum = 0.0;
+                        for j in 0..n {
+                            let e = if x.mask[fi * n + j] != 0 { (alpha[at(j)] - max).exp() } else { 0.0 };
+                            alpha[at(j)] = e;
+                            sum += e;
+                        }
+                        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+                        for j in 0..n {
+                            alpha[at(j)] *= inv;
+                        }
                     }
                 }
-            }
-        }
-        elu_inplace(gat);
-        for t in 0..2 {
-            let (start, count) = self.type_rows(t);
-            let hin = sized(&mut work.heads[t].input, f * count * kh);
-            for fr in 0..f {
-                for c in 0..count {
-                    let (r, q) = (fr * n + start + c, fr * count + c);
-                    hin[q * kh..(q + 1) * kh].copy_from_slice(&gat[r * kh..(r + 1) * kh]);
+                // h_i = Σ_j α_ij W_s x_j + b, then ELU.
+                let gat = sized(&mut work.gat, rows * kh);
+                let bias = &params[self.bias.clone()];
+                for fi in 0..rows {
+                    let out = &mut gat[fi * kh..(fi + 1) * kh];
+                    out.copy_from_slice(bias);
+                    let f0 = (fi / n) * n;
+                    for j in 0..n {
+                        let p = fi * n + j;
+                        if x.mask[p] == 0 {
+                            continue;
+                        }
+                        let s = &work.src[(f0 + j) * kh..(f0 + j + 1) * kh];
+                        for head in 0..k {
+                            let a = alpha[p * k + head];
+                            for c in head * h..(head + 1) * h {
+                                out[c] += a * s[c];
+                            }
+                        }
+                    }
                 }
-            }
-        }
+                elu_inplace(gat);
+                for t in 0..2 {
+                    let (start, count) = self.type_rows(t);
+                    let hin = sized(&mut work.heads[t].input, f * count * kh);
+                    for fr in 0..f {
+                        for c in 0..count {
+                            let (r, q) = (fr * n + start + c, fr * count + c);
+                            hin[q * kh..(q + 1) * kh].copy_from_slice(&gat[r * kh..(r + 1) * kh]);
+                        }
+                    }
+                }
+            },
+        )
     }
 
     /// Stage 2 of `forward`, one per type and independent of the other: type `t`'s head
     /// over the input rows `forward_graph` left in `hw`, into `hw.loc` / `hw.scale`.
     pub fn forward_head(&self, t: usize, params: &[f32], frames: usize, hw: &mut HeadWork) {
-        let Some(head) = &self.type_heads[t] else { return };
-        let (a_n, rows) = (self.act_dim, frames * self.type_rows(t).1);
-        let out = head.forward(params, &hw.input, rows, &mut hw.mlp);
-        let loc = sized(&mut hw.loc, rows * a_n);
-        for q in 0..rows {
-            loc[q * a_n..(q + 1) * a_n].copy_from_slice(&out[q * 2 * a_n..q * 2 * a_n + a_n]);
-        }
-        let scale = sized(&mut hw.scale, rows * a_n);
-        for q in 0..rows {
-            for a in 0..a_n {
-                scale[q * a_n + a] = softplus(out[q * 2 * a_n + a_n + a] + self.scale_bias).max(self.scale_min);
-            }
-        }
+        simd(
+            #[inline(always)]
+            || {
+                let Some(head) = &self.type_heads[t] else { return };
+                let (a_n, rows) = (self.act_dim, frames * self.type_rows(t).1);
+                let out = head.forward(params, &hw.input, rows, &mut hw.mlp);
+                let loc = sized(&mut hw.loc, rows * a_n);
+                for q in 0..rows {
+                    loc[q * a_n..(q + 1) * a_n].copy_from_slice(&out[q * 2 * a_n..q * 2 * a_n + a_n]);
+                }
+                let scale = sized(&mut hw.scale, rows * a_n);
+                for q in 0..rows {
+                    for a in 0..a_n {
+                        scale[q * a_n + a] = softplus(out[q * 2 * a_n + a_n + a] + self.scale_bias).max(self.scale_min);
+                    }
+                }
+            },
+        )
     }
 
     /// Backward of `forward_head`: accumulates the head's parameter gradients into
@@ -340,117 +350,127 @@ impl DensePolicy {
         d_scale: &[f32],
         grads: &mut Grads<'_>,
     ) {
-        let Some(head) = &self.type_heads[t] else { return };
-        let (a_n, rows, kh) = (self.act_dim, frames * self.type_rows(t).1, self.heads * self.hidden);
-        let out = hw.mlp.output(rows * 2 * a_n);
-        let d_out = sized(&mut hw.d_out, rows * 2 * a_n);
-        for q in 0..rows {
-            for a in 0..a_n {
-                d_out[q * 2 * a_n + a] = d_loc[q * a_n + a];
-                let z = out[q * 2 * a_n + a_n + a] + self.scale_bias;
-                let floored = softplus(z) <= self.scale_min;
-                d_out[q * 2 * a_n + a_n + a] = if floored { 0.0 } else { d_scale[q * a_n + a] * sigmoid(z) };
-            }
-        }
-        let d_in = sized(&mut hw.d_in, rows * kh);
-        head.backward(params, &hw.input, rows, &mut hw.mlp, d_out, grads, Some(d_in));
+        simd(
+            #[inline(always)]
+            || {
+                let Some(head) = &self.type_heads[t] else { return };
+                let (a_n, rows, kh) = (self.act_dim, frames * self.type_rows(t).1, self.heads * self.hidden);
+                let out = hw.mlp.output(rows * 2 * a_n);
+                let d_out = sized(&mut hw.d_out, rows * 2 * a_n);
+                for q in 0..rows {
+                    for a in 0..a_n {
+                        d_out[q * 2 * a_n + a] = d_loc[q * a_n + a];
+                        let z = out[q * 2 * a_n + a_n + a] + self.scale_bias;
+                        let floored = softplus(z) <= self.scale_min;
+                        d_out[q * 2 * a_n + a_n + a] = if floored { 0.0 } else { d_scale[q * a_n + a] * sigmoid(z) };
+                    }
+                }
+                let d_in = sized(&mut hw.d_in, rows * kh);
+                head.backward(params, &hw.input, rows, &mut hw.mlp, d_out, grads, Some(d_in));
+            },
+        )
     }
 
     /// Stage 3, the backward of `forward_graph` once every head's backward has run:
     /// accumulates the GATv2's gradients into `grads` (its part, from `split_grads`).
     pub fn backward_graph(&self, params: &[f32], x: &PolicyInput<'_>, work: &mut PolicyWork, grads: &mut Grads<'_>) {
-        self.check(x);
-        let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
-        let (kh, rows, pairs) = (k * h, f * n, f * n * n);
-        let d_gat = sized(&mut work.d_gat, rows * kh);
-        for t in 0..2 {
-            let (start, count) = self.type_rows(t);
-            if self.type_heads[t].is_none() || count == 0 {
-                continue;
-            }
-            let d_in = &work.heads[t].d_in;
-            for fr in 0..f {
-                for c in 0..count {
-                    let (r, q) = (fr * n + start + c, fr * count + c);
-                    d_gat[r * kh..(r + 1) * kh].copy_from_slice(&d_in[q * kh..(q + 1) * kh]);
+        simd(
+            #[inline(always)]
+            || {
+                self.check(x);
+                let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
+                let (kh, rows, pairs) = (k * h, f * n, f * n * n);
+                let d_gat = sized(&mut work.d_gat, rows * kh);
+                for t in 0..2 {
+                    let (start, count) = self.type_rows(t);
+                    if self.type_heads[t].is_none() || count == 0 {
+                        continue;
+                    }
+                    let d_in = &work.heads[t].d_in;
+                    for fr in 0..f {
+                        for c in 0..count {
+                            let (r, q) = (fr * n + start + c, fr * count + c);
+                            d_gat[r * kh..(r + 1) * kh].copy_from_slice(&d_in[q * kh..(q + 1) * kh]);
+                        }
+                    }
                 }
-            }
-        }
-        elu_backward_inplace(d_gat, &work.gat[..rows * kh]);
-        // h_i = Σ_j α_ij s_j + b.
-        {
-            let db = grads.at(self.bias.clone());
-            for row in d_gat.chunks_exact(kh) {
-                for (g, d) in db.iter_mut().zip(row) {
-                    *g += d;
+                elu_backward_inplace(d_gat, &work.gat[..rows * kh]);
+                // h_i = Σ_j α_ij s_j + b.
+                {
+                    let db = grads.at(self.bias.clone());
+                    for row in d_gat.chunks_exact(kh) {
+                        for (g, d) in db.iter_mut().zip(row) {
+                            *g += d;
+                        }
+                    }
                 }
-            }
-        }
-        let d_src = sized(&mut work.d_src, rows * kh);
-        d_src.fill(0.0);
-        let d_tgt = sized(&mut work.d_tgt, rows * kh);
-        d_tgt.fill(0.0);
-        let alpha = &work.alpha[..pairs * k];
-        // dα, then d_logit in place.
-        let d_logit = sized(&mut work.d_logit, pairs * k);
-        for p in 0..pairs {
-            if x.mask[p] == 0 {
-                d_logit[p * k..(p + 1) * k].fill(0.0);
-                continue;
-            }
-            let (fi, j) = (p / n, p % n);
-            let fj = (fi / n) * n + j;
-            let dh = &d_gat[fi * kh..(fi + 1) * kh];
-            let s = &work.src[fj * kh..(fj + 1) * kh];
-            let ds = &mut d_src[fj * kh..(fj + 1) * kh];
-            for head in 0..k {
-                let a = alpha[p * k + head];
-                let mut dot = 0.0;
-                for c in head * h..(head + 1) * h {
-                    dot += dh[c] * s[c];
-                    ds[c] += a * dh[c];
+                let d_src = sized(&mut work.d_src, rows * kh);
+                d_src.fill(0.0);
+                let d_tgt = sized(&mut work.d_tgt, rows * kh);
+                d_tgt.fill(0.0);
+                let alpha = &work.alpha[..pairs * k];
+                // dα, then d_logit in place.
+                let d_logit = sized(&mut work.d_logit, pairs * k);
+                for p in 0..pairs {
+                    if x.mask[p] == 0 {
+                        d_logit[p * k..(p + 1) * k].fill(0.0);
+                        continue;
+                    }
+                    let (fi, j) = (p / n, p % n);
+                    let fj = (fi / n) * n + j;
+                    let dh = &d_gat[fi * kh..(fi + 1) * kh];
+                    let s = &work.src[fj * kh..(fj + 1) * kh];
+                    let ds = &mut d_src[fj * kh..(fj + 1) * kh];
+                    for head in 0..k {
+                        let a = alpha[p * k + head];
+                        let mut dot = 0.0;
+                        for c in head * h..(head + 1) * h {
+                            dot += dh[c] * s[c];
+                            ds[c] += a * dh[c];
+                        }
+                        d_logit[p * k + head] = dot;
+                    }
                 }
-                d_logit[p * k + head] = dot;
-            }
-        }
-        // Softmax backward: dlogit_j = α_j (dα_j - Σ_j' α_j' dα_j').
-        for fi in 0..rows {
-            for head in 0..k {
-                let at = |j: usize| (fi * n + j) * k + head;
-                let s: f32 = (0..n).map(|j| alpha[at(j)] * d_logit[at(j)]).sum();
-                for j in 0..n {
-                    d_logit[at(j)] = alpha[at(j)] * (d_logit[at(j)] - s);
+                // Softmax backward: dlogit_j = α_j (dα_j - Σ_j' α_j' dα_j').
+                for fi in 0..rows {
+                    for head in 0..k {
+                        let at = |j: usize| (fi * n + j) * k + head;
+                        let s: f32 = (0..n).map(|j| alpha[at(j)] * d_logit[at(j)]).sum();
+                        for j in 0..n {
+                            d_logit[at(j)] = alpha[at(j)] * (d_logit[at(j)] - s);
+                        }
+                    }
                 }
-            }
-        }
-        // e = a · LeakyReLU(s), s = src_j + tgt_i + W_e e_ji.
-        let att = &params[self.att.clone()];
-        let d_pair = sized(&mut work.d_pair, pairs * kh);
-        for p in 0..pairs {
-            let dp = &mut d_pair[p * kh..(p + 1) * kh];
-            if x.mask[p] == 0 {
-                dp.fill(0.0);
-                continue;
-            }
-            let l = &work.pair[p * kh..(p + 1) * kh];
-            let d_att = grads.at(self.att.clone());
-            for head in 0..k {
-                let dl = d_logit[p * k + head];
-                for c in head * h..(head + 1) * h {
-                    d_att[c] += dl * l[c];
-                    let d = dl * att[c];
-                    dp[c] = if l[c] > 0.0 { d } else { d * self.slope };
+                // e = a · LeakyReLU(s), s = src_j + tgt_i + W_e e_ji.
+                let att = &params[self.att.clone()];
+                let d_pair = sized(&mut work.d_pair, pairs * kh);
+                for p in 0..pairs {
+                    let dp = &mut d_pair[p * kh..(p + 1) * kh];
+                    if x.mask[p] == 0 {
+                        dp.fill(0.0);
+                        continue;
+                    }
+                    let l = &work.pair[p * kh..(p + 1) * kh];
+                    let d_att = grads.at(self.att.clone());
+                    for head in 0..k {
+                        let dl = d_logit[p * k + head];
+                        for c in head * h..(head + 1) * h {
+                            d_att[c] += dl * l[c];
+                            let d = dl * att[c];
+                            dp[c] = if l[c] > 0.0 { d } else { d * self.slope };
+                        }
+                    }
+                    let (fi, j) = (p / n, p % n);
+                    let fj = (fi / n) * n + j;
+                    for c in 0..kh {
+                        d_src[fj * kh + c] += dp[c];
+                        d_tgt[fi * kh + c] += dp[c];
+                    }
                 }
-            }
-            let (fi, j) = (p / n, p % n);
-            let fj = (fi / n) * n + j;
-            for c in 0..kh {
-                d_src[fj * kh + c] += dp[c];
-                d_tgt[fi * kh + c] += dp[c];
-            }
-        }
-        self.w_e.backward(params, x.edges, pairs, d_pair, grads, None);
-        self.w_s.backward(params, x.nodes, rows, d_src, grads, None);
-        self.w_t.backward(params, x.nodes, rows, d_tgt, grads, None);
+                self.w_e.backward(params, x.edges, pairs, d_pair, grads, None);
+                self.w_s.backward(params, x.nodes, rows, d_src, grads, None);
+                self.w_t.backward(params, x.nodes, rows, d_tgt, grads, None);
+            },
+        )
     }
 }

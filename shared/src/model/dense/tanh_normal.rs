@@ -8,16 +8,19 @@ const HALF_LN_2PI: f32 = 0.918_938_5;
 use super::kernels::softplus;
 
 /// ln(1 - tanh(z)²) = 2 (ln 2 - z - softplus(-2z)), stable for large |z|.
+#[inline(always)]
 fn log_jacobian(z: f32) -> f32 {
     2.0 * (std::f32::consts::LN_2 - z - softplus(-2.0 * z))
 }
 
 /// Σ_a ln(1 - tanh(z_a)²): the part of log π that does not depend on the parameters.
+#[inline(always)]
 pub fn log_jacobian_sum(z: &[f32]) -> f32 {
     z.iter().map(|&v| log_jacobian(v)).sum()
 }
 
 /// Σ_a [-((z - μ)/σ)² / 2 - ln σ - ln(2π)/2]: log π without the tanh Jacobian.
+#[inline(always)]
 pub fn log_prob_normal(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
     let mut s = 0.0;
     for a in 0..z.len() {
@@ -28,11 +31,13 @@ pub fn log_prob_normal(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
 }
 
 /// log π of the pre-tanh sample `z` (one agent's A entries).
+#[inline(always)]
 pub fn log_prob(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
     log_prob_normal(loc, scale, z) - log_jacobian_sum(z)
 }
 
 /// d_loc += g ∂log π(z)/∂μ = g (z - μ)/σ², d_scale += g ∂log π(z)/∂σ = g ((z - μ)²/σ³ - 1/σ).
+#[inline(always)]
 pub fn log_prob_backward(loc: &[f32], scale: &[f32], z: &[f32], g: f32, d_loc: &mut [f32], d_scale: &mut [f32]) {
     for a in 0..z.len() {
         let (d, s) = (z[a] - loc[a], scale[a]);
@@ -43,6 +48,7 @@ pub fn log_prob_backward(loc: &[f32], scale: &[f32], z: &[f32], g: f32, d_loc: &
 
 /// log π of the reparameterised sample z = μ + σ ε (one agent), which is
 /// Σ [-ε²/2 - ln σ - ln(2π)/2 - ln(1 - tanh(z)²)].
+#[inline(always)]
 pub fn log_prob_reparam(loc: &[f32], scale: &[f32], eps: &[f32]) -> f32 {
     let mut s = 0.0;
     for a in 0..eps.len() {
@@ -54,6 +60,7 @@ pub fn log_prob_reparam(loc: &[f32], scale: &[f32], eps: &[f32]) -> f32 {
 
 /// The gradient of `log_prob_reparam` through z = μ + σ ε (d ln(1 - tanh²z)/dz = -2 tanh z):
 /// d_loc += g 2 tanh z, d_scale += g (2 ε tanh z - 1/σ).
+#[inline(always)]
 pub fn log_prob_reparam_backward(
     loc: &[f32],
     scale: &[f32],
