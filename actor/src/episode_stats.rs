@@ -75,6 +75,45 @@ impl EpisodeStats {
         self.length += o.length;
     }
 
+    /// The sums as the numbers a rollout header carries (`shared::wire::EPISODE_FIELDS`).
+    pub fn to_array(&self) -> [f64; shared::wire::EPISODE_FIELDS] {
+        let t = &self.return_terms;
+        [
+            self.episodes as f64,
+            self.return_sum,
+            self.return_holonomic.0,
+            self.return_holonomic.1 as f64,
+            self.return_diff_drive.0,
+            self.return_diff_drive.1 as f64,
+            t[0],
+            t[1],
+            t[2],
+            t[3],
+            self.targets,
+            self.collisions,
+            self.interventions,
+            self.infeasible,
+            self.length,
+            0.0,
+        ]
+    }
+
+    /// The inverse of `to_array`.
+    pub fn from_array(a: &[f64; shared::wire::EPISODE_FIELDS]) -> Self {
+        EpisodeStats {
+            episodes: a[0] as u64,
+            return_sum: a[1],
+            return_holonomic: (a[2], a[3] as u64),
+            return_diff_drive: (a[4], a[5] as u64),
+            return_terms: [a[6], a[7], a[8], a[9]],
+            targets: a[10],
+            collisions: a[11],
+            interventions: a[12],
+            infeasible: a[13],
+            length: a[14],
+        }
+    }
+
     /// Mean of a sum over episodes (NaN with no episode).
     pub fn mean(&self, sum: f64) -> f64 {
         if self.episodes == 0 { f64::NAN } else { sum / self.episodes as f64 }

@@ -5,6 +5,7 @@
 pub mod collector;
 pub mod episode_stats;
 pub mod sampler;
+pub mod worker;
 
 pub use collector::Collector;
 pub use episode_stats::EpisodeStats;

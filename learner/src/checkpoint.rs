@@ -31,8 +31,10 @@ pub struct CheckpointMeta {
     pub adam_steps: [u64; 2],
     /// The learner's shuffling / entropy stream.
     pub learner_rng: Pcg64,
-    /// Envs and sampling streams.
-    pub collector: CollectorSnapshot,
+    /// Envs and sampling streams of an in-process run (`--workers 0`); worker processes
+    /// keep their envs, and a resumed multi-process run starts them afresh.
+    #[serde(default)]
+    pub collector: Option<CollectorSnapshot>,
 }
 
 /// The tensors a checkpoint holds, by name.
@@ -52,7 +54,7 @@ fn tensors(mappo: &Mappo) -> anyhow::Result<HashMap<String, Tensor>> {
 pub fn save(
     dir: &Path,
     mappo: &Mappo,
-    collector: &Collector,
+    collector: Option<&Collector>,
     iteration: u64,
     frames: u64,
     config_toml: &str,
@@ -71,7 +73,7 @@ pub fn save(
         config_toml: config_toml.to_string(),
         adam_steps: [mappo.actor_opt.t, mappo.critic_opt.t],
         learner_rng: mappo.rng.clone(),
-        collector: collector.snapshot(),
+        collector: collector.map(Collector::snapshot),
     };
     std::fs::write(tmp.join("meta.json"), serde_json::to_vec(&meta)?).context("cannot write meta.json")?;
     if dst.exists() {
@@ -107,7 +109,7 @@ pub fn read_meta(ckpt: &Path) -> anyhow::Result<CheckpointMeta> {
 }
 
 /// Loads a checkpoint into networks, optimisers and collector built from its config.
-pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: &mut Collector) -> anyhow::Result<CheckpointMeta> {
+pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: Option<&mut Collector>) -> anyhow::Result<CheckpointMeta> {
     let meta = read_meta(ckpt)?;
     let wpath = ckpt.join("weights.safetensors");
     let stored = candle_core::safetensors::load(&wpath, &Device::Cpu)
@@ -149,6 +151,8 @@ pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: &mut Collector) -> anyhow
     mappo.actor_opt.t = meta.adam_steps[0];
     mappo.critic_opt.t = meta.adam_steps[1];
     mappo.rng = meta.learner_rng.clone();
-    collector.restore(meta.collector.clone()).context("checkpoint does not fit the envs of its config")?;
+    if let (Some(c), Some(snap)) = (collector, meta.collector.clone()) {
+        c.restore(snap).context("checkpoint does not fit the envs of its config")?;
+    }
     Ok(meta)
 }

@@ -16,6 +16,16 @@ pub struct Cli {
 pub enum Command {
     /// Train the team with MAPPO (default: the embedded paper config, R4).
     Train(crate::train::TrainArgs),
+    /// An environment worker: joins the run RUN_ID on this machine and collects rollouts
+    /// for it until the learner stops it or goes away.
+    Worker {
+        /// The run to join (printed by `skein train`).
+        #[arg(long)]
+        run: String,
+        /// Worker id (default: this process's id).
+        #[arg(long)]
+        worker_id: Option<u32>,
+    },
     /// Benchmarks that print machine-readable results.
     Bench {
         #[command(subcommand)]
@@ -56,6 +66,12 @@ pub enum ConfigCommand {
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Train(args) => crate::train::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Worker { run, worker_id } => {
+            let id = worker_id.unwrap_or_else(std::process::id);
+            let report = actor::worker::run(&run, id)?;
+            eprintln!("skein worker {id}: {} chunks; {}", report.chunks, report.reason);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::LearnerStep(args) } => {
             crate::bench_learner::learner_step(&args).map(|_| ExitCode::SUCCESS)

@@ -6,6 +6,7 @@ pub mod bench_learner;
 pub mod bench_sim;
 pub mod checkpoint;
 pub mod cli;
+pub mod cluster;
 pub mod config_cmd;
 pub mod gae;
 pub mod mappo;

@@ -8,6 +8,7 @@ use clap::Parser;
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> std::process::ExitCode {
+    shared::services::quiet_logs();
     let cli = learner::cli::Cli::parse();
     match learner::cli::run(cli) {
         Ok(code) => code,

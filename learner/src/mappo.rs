@@ -10,21 +10,21 @@
 
 use crate::adam::{Adam, clip_factor, grad_norm};
 use crate::gae::{GaeInputs, GaeShape, gae};
-use candle_core::{DType, Device, Result};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::Result;
 use rand::Rng;
 use rand_pcg::Pcg64;
 use rayon::prelude::*;
 use shared::config::{Config, MappoConfig};
+use shared::model::Features;
 use shared::model::dense::kernels::{Grads, add_into, simd, sized};
 use shared::model::dense::tanh_normal::{
     log_jacobian_sum, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
 };
 use shared::model::dense::{
-    CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork,
+    CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork, build_critic,
+    build_policy,
 };
 use shared::model::features::{EDGE_DIM, GraphArrays};
-use shared::model::{Critic, Features, Policy};
 use shared::rollout::{Chunk, Section};
 use sim::seeding::{Stream, env_rng, fill_normal, uniform};
 
@@ -147,23 +147,10 @@ struct StepContext<'a> {
 impl Mappo {
     /// Fresh networks initialised from `cfg.train.seed` and their optimisers.
     pub fn new(cfg: &Config) -> Result<Self> {
-        let device = Device::Cpu;
         let features = Features::new(&cfg.env);
-        let lay = sim::Layout::new(&cfg.env, 1);
-        let (n_h, n_d) = (cfg.env.agents.n_holonomic as usize, cfg.env.agents.n_diff_drive as usize);
-        // The candle networks define the parameters' names and shapes.
-        let (actor_vars, critic_vars) = (VarMap::new(), VarMap::new());
-        Policy::new(
-            &cfg.model,
-            &features,
-            n_h,
-            n_d,
-            lay.act_dim,
-            VarBuilder::from_varmap(&actor_vars, DType::F32, &device),
-        )?;
-        Critic::new(&cfg.model, &features, VarBuilder::from_varmap(&critic_vars, DType::F32, &device))?;
-        let mut actor = FlatParams::from_varmap(&actor_vars)?;
-        let mut critic = FlatParams::from_varmap(&critic_vars)?;
+        let n_h = cfg.env.agents.n_holonomic as usize;
+        let (mut actor, policy_net) = build_policy(cfg)?;
+        let (mut critic, critic_net) = build_critic(cfg)?;
         let mut init_rng = env_rng(cfg.train.seed, u64::MAX, Stream::Policy);
         for p in [&mut actor, &mut critic] {
             reinit(p, &mut init_rng);
@@ -171,8 +158,8 @@ impl Mappo {
         let m = &cfg.mappo;
         Ok(Mappo {
             cfg: cfg.clone(),
-            policy_net: DensePolicy::new(&cfg.model, &features, n_h, n_d, lay.act_dim, &actor)?,
-            critic_net: DenseCritic::new(&cfg.model, &features, &critic)?,
+            policy_net,
+            critic_net,
             actor_opt: Adam::new(actor.len(), m.lr, m.adam_eps),
             critic_opt: Adam::new(critic.len(), m.lr, m.adam_eps),
             actor,
@@ -284,18 +271,30 @@ impl Mappo {
                 done: &done,
             };
             gae(GaeShape { steps: t_n, envs: e, agents: n }, &inputs, m.gamma, m.gae_lambda, &mut adv, &mut ret);
-            // The states actions were taken in: the first T of the T + 1.
+            // The states actions were taken in (the first T of the T + 1), env-major:
+            // frame (env, t), so that a batch made of several workers' chunks (sorted by
+            // first env) is the same batch as one chunk of all the envs.
+            let z = c.section(Section::Z);
+            let logp = c.section(Section::LogProb);
+            let a = l.act_dim;
+            for env in 0..e {
+                for t in 0..t_n {
+                    let s = t * e + env;
+                    let row = |w: usize| s * w..(s + 1) * w;
+                    batch.graph.nodes.extend_from_slice(&g.nodes[row(n * nd)]);
+                    batch.graph.edges.extend_from_slice(&g.edges[row(n * n * EDGE_DIM)]);
+                    batch.graph.mask.extend_from_slice(&g.mask[row(n * n)]);
+                    batch.graph.critic_in.extend_from_slice(&g.critic_in[row(n * cd)]);
+                    let zs = &z[row(n * a)];
+                    batch.z.extend_from_slice(zs);
+                    batch.log_jac.extend(zs.chunks_exact(a).map(log_jacobian_sum));
+                    batch.logp_old.extend_from_slice(&logp[row(n)]);
+                    batch.values.extend_from_slice(&values[row(n)]);
+                    batch.advantages.extend_from_slice(&adv[row(n)]);
+                    batch.returns.extend_from_slice(&ret[row(n)]);
+                }
+            }
             let frames = t_n * e;
-            batch.graph.nodes.extend_from_slice(&g.nodes[..frames * n * nd]);
-            batch.graph.edges.extend_from_slice(&g.edges[..frames * n * n * EDGE_DIM]);
-            batch.graph.mask.extend_from_slice(&g.mask[..frames * n * n]);
-            batch.graph.critic_in.extend_from_slice(&g.critic_in[..frames * n * cd]);
-            batch.z.extend_from_slice(c.section(Section::Z));
-            batch.log_jac.extend(c.section(Section::Z).chunks_exact(l.act_dim).map(log_jacobian_sum));
-            batch.logp_old.extend_from_slice(c.section(Section::LogProb));
-            batch.values.extend_from_slice(values);
-            batch.advantages.extend(adv);
-            batch.returns.extend(ret);
             batch.frames += frames;
         }
         Ok(batch)

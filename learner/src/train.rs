@@ -2,11 +2,12 @@
 //! per iteration to `metrics.csv` and `metrics.jsonl` in the run directory.
 
 use crate::checkpoint;
+use crate::cluster::{Cluster, ClusterOptions};
 use crate::mappo::{Mappo, StepStats, explained_variance};
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
 use serde::Serialize;
-use shared::config::Config;
+use shared::config::{Config, TrainMode};
 use shared::rollout::Chunk;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,54 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last checkpoint (its own config).
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir"])]
     pub resume: Option<PathBuf>,
+    /// Worker processes on this machine (default: `workers` of
+    /// configs/machines/<hostname>.toml, else the number of cores). 0 collects in the
+    /// learner's own process (and checkpoints the envs, so a resume is exact).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Envs per worker: sets train.n_envs to workers x this (frames_per_batch follows,
+    /// keeping the steps per env).
+    #[arg(long)]
+    pub envs_per_worker: Option<usize>,
+    /// Start a new worker in place of one that dies.
+    #[arg(long)]
+    pub respawn: bool,
+}
+
+/// `configs/machines/<hostname>.toml`: how many workers this machine runs.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MachineFile {
+    /// Worker processes.
+    workers: Option<usize>,
+    /// Envs per worker.
+    envs_per_worker: Option<usize>,
+}
+
+fn hostname() -> Option<String> {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").ok().map(|s| s.trim().to_string()).filter(|s| !s.is_empty())
+}
+
+/// Workers and envs per worker: the flags, else the machine file, else one per core.
+fn machine_plan(args: &TrainArgs) -> anyhow::Result<(usize, Option<usize>)> {
+    let file = match hostname() {
+        Some(h) => {
+            let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
+            if path.exists() {
+                let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+                Some(toml::from_str::<MachineFile>(&text).with_context(|| {
+                    format!("{} is not a machine file (fields: workers, envs_per_worker)", path.display())
+                })?)
+            } else {
+                None
+            }
+        }
+        None => None,
+    };
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let workers = args.workers.or(file.as_ref().and_then(|f| f.workers)).unwrap_or(cores);
+    let envs = args.envs_per_worker.or(file.as_ref().and_then(|f| f.envs_per_worker));
+    Ok((workers, envs))
 }
 
 /// One row of `metrics.csv` / `metrics.jsonl`.
@@ -63,6 +112,8 @@ pub struct MetricsRow {
     pub collect_s: f64,
     pub learn_s: f64,
     pub policy_lag: u64,
+    /// Workers that contributed, and their frames: "id:frames;id:frames".
+    pub frames_by_worker: String,
 }
 
 impl MetricsRow {
@@ -96,6 +147,7 @@ impl MetricsRow {
             collect_s: time.collect_s,
             learn_s: time.learn_s,
             policy_lag: 0,
+            frames_by_worker: String::new(),
         }
     }
 }
@@ -186,7 +238,7 @@ impl MetricsWriter {
 
 /// Runs `skein train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    let (cfg, run_dir) = match &args.resume {
+    let (mut cfg, run_dir) = match &args.resume {
         Some(dir) => {
             let cfg =
                 Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
@@ -205,6 +257,15 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             (cfg, dir)
         }
     };
+    let (workers, envs_per_worker) = machine_plan(args)?;
+    if let (Some(e), true, None) = (envs_per_worker, workers > 0, &args.resume) {
+        if e == 0 {
+            bail!("--envs-per-worker must be >= 1");
+        }
+        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+        cfg.train.n_envs = workers * e;
+        cfg.train.frames_per_batch = cfg.train.n_envs * steps;
+    }
     let iterations = args.iterations.unwrap_or(cfg.train.iterations);
     if iterations == 0 {
         bail!("--iterations must be >= 1");
@@ -214,13 +275,14 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let config_toml = cfg.to_toml()?;
 
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-    let mut collector = Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?;
+    let mut collector =
+        if workers == 0 { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
     let mut mappo = Mappo::new(&cfg)?;
     let (mut start, mut frames) = (1u64, 0u64);
     let mut metrics = if args.resume.is_some() {
         let ckpt = checkpoint::latest(&ckpt_dir)?
             .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
-        let meta = checkpoint::load(&ckpt, &mut mappo, &mut collector)?;
+        let meta = checkpoint::load(&ckpt, &mut mappo, collector.as_mut())?;
         if meta.config_toml != config_toml {
             bail!(
                 "{}: the checkpoint was written with another config than {}",
@@ -238,7 +300,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let (pa, pc) = mappo.parameter_counts();
     eprintln!(
-        "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; run directory {}",
+        "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; {}; run directory {}",
         cfg.train.n_envs,
         steps,
         cfg.train.frames_per_batch,
@@ -246,14 +308,30 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         iterations,
         pa,
         pc,
+        if workers == 0 { "collecting in this process".to_string() } else { format!("{workers} worker processes") },
         run_dir.display()
     );
-    let layout = collector.chunk_layout();
-    let mut chunk = vec![0f32; layout.len()];
     let learner_pool = rayon::ThreadPoolBuilder::new()
         .num_threads(crate::mappo::learner_threads(&cfg))
         .build()
         .context("cannot start the learner's threads")?;
+    let mut cluster = if workers > 0 {
+        let run_id = run_id_of(&run_dir);
+        let opts = ClusterOptions {
+            workers,
+            respawn: args.respawn,
+            mode: u32::from(cfg.train.mode == TrainMode::Async),
+            max_policy_lag: cfg.train.max_policy_lag,
+        };
+        let schema = actor::worker::policy_schema(&mappo.actor);
+        let c = Cluster::start(&cfg, &config_toml, &run_id, schema, mappo.actor.len(), opts)?;
+        eprintln!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
+        c.publish_weights(start - 1, &mappo.actor.data)?;
+        Some(c)
+    } else {
+        None
+    };
+    let mut chunk = collector.as_ref().map(|c| vec![0f32; c.chunk_layout().len()]).unwrap_or_default();
     let bar = indicatif::ProgressBar::new(iterations);
     bar.set_position(start - 1);
     bar.set_style(
@@ -261,31 +339,78 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     );
     for it in start..=iterations {
         let t0 = Instant::now();
-        let episodes = collector.collect(mappo.policy(), &mut chunk)?;
-        let collect_s = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        // Each learner thread takes a share of every minibatch.
-        let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
-            let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
-            let stats = mappo.update(&batch)?;
-            Ok((batch, stats))
-        })?;
-        let learn_s = t1.elapsed().as_secs_f64();
+        let (batch, stats, episodes, by_worker, lag, collect_s, learn_s) = match (&mut collector, &mut cluster) {
+            (Some(col), _) => {
+                let episodes = col.collect(mappo.policy(), &mut chunk)?;
+                let collect_s = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let layout = col.chunk_layout();
+                let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
+                    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
+                    let stats = mappo.update(&batch)?;
+                    Ok((batch, stats))
+                })?;
+                (batch, stats, episodes, String::new(), 0, collect_s, t1.elapsed().as_secs_f64())
+            }
+            (None, Some(cl)) => {
+                let gathered = cl.gather(it - 1)?;
+                let collect_s = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let mut episodes = EpisodeStats::default();
+                for (h, _, _) in &gathered.chunks {
+                    episodes.merge(&EpisodeStats::from_array(&h.episodes));
+                }
+                let views = gathered.views();
+                let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
+                    let batch = mappo.prepare(&views)?;
+                    let stats = mappo.update(&batch)?;
+                    Ok((batch, stats))
+                })?;
+                let by_worker =
+                    gathered.frames_by_worker.iter().map(|(w, f)| format!("{w}:{f}")).collect::<Vec<_>>().join(";");
+                let lag = gathered.max_lag;
+                drop(views);
+                drop(gathered);
+                cl.publish_weights(it, &mappo.actor.data)?;
+                (batch, stats, episodes, by_worker, lag, collect_s, t1.elapsed().as_secs_f64())
+            }
+            (None, None) => unreachable!("either collector or cluster"),
+        };
         frames += batch.frames as u64;
         let ev = explained_variance(&batch.values, &batch.returns);
         let time = IterationTime { frames: batch.frames, collect_s, learn_s };
-        let row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
+        let mut row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
+        row.policy_lag = lag;
+        row.frames_by_worker = by_worker;
         metrics.write(&row)?;
         if it % cfg.train.checkpoint_every == 0 || it == iterations {
-            checkpoint::save(&ckpt_dir, &mappo, &collector, it, frames, &config_toml)?;
+            checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), it, frames, &config_toml)?;
         }
+        let workers_msg = cluster.as_ref().map_or(String::new(), |c| {
+            format!("  workers {}  lag {}  [{}]", c.live_workers().len(), row.policy_lag, row.frames_by_worker)
+        });
         bar.set_message(format!(
-            "{:.0} frames/s  return {:.2}  targets {:.2}",
+            "{:.0} frames/s  return {:.2}  targets {:.2}{workers_msg}",
             row.frames_per_s, row.return_mean, row.targets_acquired
         ));
         bar.inc(1);
     }
     bar.finish();
+    if let Some(mut c) = cluster {
+        c.stop();
+    }
     eprintln!("skein train: done, {frames} frames; metrics in {}", run_dir.join("metrics.csv").display());
     Ok(())
+}
+
+/// The run id of a run directory: its name, reduced to [A-Za-z0-9_-].
+pub fn run_id_of(dir: &Path) -> String {
+    let name = dir.canonicalize().ok().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()));
+    let id: String = name
+        .unwrap_or_else(|| "run".into())
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .take(40)
+        .collect();
+    if id.is_empty() { "run".into() } else { id }
 }

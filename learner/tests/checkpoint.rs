@@ -38,11 +38,11 @@ fn checkpoint_round_trip_is_exact() {
     let c = cfg(&[]);
     let (mappo, collector) = trained(&c);
     let dir = tmp("roundtrip");
-    let path = checkpoint::save(&dir, &mappo, &collector, 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let path = checkpoint::save(&dir, &mappo, Some(&collector), 1, 2560, &c.to_toml().unwrap()).unwrap();
     let mut fresh = Mappo::new(&c).unwrap();
     let mut fresh_collector = Collector::new(&c, 0..64, 40).unwrap();
     assert_ne!(fresh.actor.data, mappo.actor.data);
-    let meta = checkpoint::load(&path, &mut fresh, &mut fresh_collector).unwrap();
+    let meta = checkpoint::load(&path, &mut fresh, Some(&mut fresh_collector)).unwrap();
     assert_eq!(meta.iteration, 1);
     assert_eq!(fresh.actor.data, mappo.actor.data);
     assert_eq!(fresh.critic.data, mappo.critic.data);
@@ -58,11 +58,11 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
     let c = cfg(&[]);
     let (mappo, collector) = trained(&c);
     let dir = tmp("bad");
-    let path = checkpoint::save(&dir, &mappo, &collector, 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let path = checkpoint::save(&dir, &mappo, Some(&collector), 1, 2560, &c.to_toml().unwrap()).unwrap();
     let other = cfg(&["model.gat_hidden=64"]);
     let mut m = Mappo::new(&other).unwrap();
     let mut col = Collector::new(&other, 0..64, 40).unwrap();
-    let e = format!("{:#}", checkpoint::load(&path, &mut m, &mut col).unwrap_err());
+    let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
     assert!(
         e.contains("another architecture")
             && e.contains("actor/gat.att has shape [1, 128], this config builds [1, 64]"),
@@ -74,13 +74,13 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
     let w = path.join("weights.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
-    let e = format!("{:#}", checkpoint::load(&path, &mut m, &mut col).unwrap_err());
+    let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
     assert!(e.contains("weights.safetensors is truncated or not a safetensors file"), "{e}");
 
     let meta = path.join("meta.json");
     let bytes = std::fs::read(&meta).unwrap();
     std::fs::write(&meta, &bytes[..bytes.len() / 2]).unwrap();
-    let e = format!("{:#}", checkpoint::load(&path, &mut m, &mut col).unwrap_err());
+    let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
     assert!(e.contains("meta.json is truncated or not a skein checkpoint sidecar"), "{e}");
 }
 
@@ -92,7 +92,8 @@ fn skein(args: &[&str]) -> std::process::Output {
 fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
     let (a, b) = (tmp("whole"), tmp("resumed"));
-    let common = ["train", "--config", config, "--set", "mappo.epochs=1", "--set", "train.checkpoint_every=2"];
+    let common =
+        ["train", "--workers", "0", "--config", config, "--set", "mappo.epochs=1", "--set", "train.checkpoint_every=2"];
     let run = |dir: &Path, iters: &str| {
         let mut args = common.to_vec();
         args.extend(["--iterations", iters, "--run-dir", dir.to_str().unwrap()]);
@@ -102,7 +103,7 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     run(&a, "4");
     run(&b, "2");
     // A row written after the checkpoint (as a crash mid-iteration would leave) is redone.
-    let out = skein(&["train", "--resume", b.to_str().unwrap(), "--iterations", "4"]);
+    let out = skein(&["train", "--workers", "0", "--resume", b.to_str().unwrap(), "--iterations", "4"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stderr).contains("resuming"));
     let wa = std::fs::read(a.join("checkpoints/00000004/weights.safetensors")).unwrap();

@@ -42,6 +42,22 @@ pub struct TrainConfig {
     /// runs in another order) but not on the machine. Default 2: `skein bench
     /// learner-step` on 2 cores, 8-14 ms per step against 14-16 ms on one thread.
     pub learner_threads: usize,
+    /// `sync` (default): every chunk of an iteration is collected with the newest
+    /// weights, exactly on-policy. `async`: workers never wait for weights; chunks whose
+    /// policy lag exceeds `max_policy_lag` are dropped.
+    pub mode: TrainMode,
+    /// Most policy versions a chunk may lag behind in `async` mode. Default 1.
+    pub max_policy_lag: u64,
+}
+
+/// How collection and learning take turns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainMode {
+    /// Workers collect with weights version k; the learner trains on exactly those.
+    Sync,
+    /// Workers keep collecting; the learner takes chunks up to `max_policy_lag` old.
+    Async,
 }
 
 impl Default for TrainConfig {
@@ -53,6 +69,8 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 50,
             learner_threads: 2,
+            mode: TrainMode::Sync,
+            max_policy_lag: 1,
         }
     }
 }

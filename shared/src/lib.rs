@@ -12,3 +12,5 @@
 pub mod config;
 pub mod model;
 pub mod rollout;
+pub mod services;
+pub mod wire;

@@ -70,6 +70,12 @@ pub struct ChunkLayout {
 }
 
 impl ChunkLayout {
+    /// The layout of chunks of `n_envs` envs x `n_steps` steps of the team of `cfg`.
+    pub fn for_config(cfg: &crate::config::Config, n_envs: usize, n_steps: usize) -> Self {
+        let l = sim::Layout::new(&cfg.env, 1);
+        ChunkLayout { n_steps, n_envs, n_agents: l.n_agents, obs_dim: l.obs_dim, act_dim: l.act_dim }
+    }
+
     /// Values per step of a section (per state for the state sections).
     pub fn per_step(&self, s: Section) -> usize {
         let (e, n) = (self.n_envs, self.n_agents);

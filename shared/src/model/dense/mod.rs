@@ -15,3 +15,31 @@ pub mod tanh_normal;
 pub use critic::{CriticWork, DenseCritic};
 pub use params::FlatParams;
 pub use policy::{DensePolicy, HeadWork, PolicyInput, PolicyRef, PolicyWork};
+
+use crate::config::Config;
+use crate::model::{Critic, Features, Policy};
+use candle_core::{DType, Device, Result};
+use candle_nn::{VarBuilder, VarMap};
+
+/// The policy of `cfg`: its parameters as the candle reference network names and shapes
+/// them (values: candle's initialisation) and their layout.
+pub fn build_policy(cfg: &Config) -> Result<(FlatParams, DensePolicy)> {
+    let f = Features::new(&cfg.env);
+    let lay = sim::Layout::new(&cfg.env, 1);
+    let (n_h, n_d) = (cfg.env.agents.n_holonomic as usize, cfg.env.agents.n_diff_drive as usize);
+    let vm = VarMap::new();
+    Policy::new(&cfg.model, &f, n_h, n_d, lay.act_dim, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    let p = FlatParams::from_varmap(&vm)?;
+    let net = DensePolicy::new(&cfg.model, &f, n_h, n_d, lay.act_dim, &p)?;
+    Ok((p, net))
+}
+
+/// The critic of `cfg`, as `build_policy`.
+pub fn build_critic(cfg: &Config) -> Result<(FlatParams, DenseCritic)> {
+    let f = Features::new(&cfg.env);
+    let vm = VarMap::new();
+    Critic::new(&cfg.model, &f, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    let p = FlatParams::from_varmap(&vm)?;
+    let net = DenseCritic::new(&cfg.model, &f, &p)?;
+    Ok((p, net))
+}

@@ -1,0 +1,173 @@
+//! `skein worker`: an environment-worker process. It joins a run's services, takes the
+//! config, the work plan and the weights the learner publishes, and publishes rollout
+//! chunks: it loans each chunk's shared-memory sample first, and the sim and the policy
+//! write straight into it (no copy on this side).
+
+use crate::Collector;
+use anyhow::{Context, bail};
+use iceoryx2::prelude::*;
+use shared::config::Config;
+use shared::model::dense::{PolicyRef, build_policy};
+use shared::rollout::ChunkLayout;
+use shared::services::{RunServices, node, rollout_backpressure};
+use shared::wire::{self, MAGIC, Plan, RolloutHeader};
+use std::time::{Duration, Instant};
+
+/// How long a worker waits for a run's config before it gives up.
+const JOIN_TIMEOUT: Duration = Duration::from_secs(10);
+/// How often a worker looks at the node list for its learner.
+const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
+/// A worker leaves this long after its learner's node stops being alive.
+const LEARNER_GRACE: Duration = Duration::from_millis(1500);
+
+/// What a worker did, for its last log line and for tests.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct WorkerReport {
+    /// Chunks published.
+    pub chunks: u64,
+    /// Bytes copied into chunks from other buffers (0: the chunk is written in place).
+    pub bytes_copied: u64,
+    /// Why it stopped.
+    pub reason: String,
+}
+
+/// Runs worker `id` of run `run` until the learner stops it or goes away.
+pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
+    let node = node(&wire::worker_node(run, id))?;
+    let services = RunServices::open_or_create(&node, run)?;
+    let config_sub =
+        services.config.subscriber_builder().create().map_err(|e| anyhow::anyhow!("config subscriber: {e:?}"))?;
+    let plan_sub =
+        services.plan.subscriber_builder().create().map_err(|e| anyhow::anyhow!("plan subscriber: {e:?}"))?;
+    let weights_sub =
+        services.weights.subscriber_builder().create().map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?;
+    let run_hash = wire::run_hash(run);
+
+    // The config, from the learner's history.
+    let t0 = Instant::now();
+    let cfg = loop {
+        if let Some(s) = config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+            let text = std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?;
+            break Config::from_toml_str(text, &wire::service(run, "config"))?;
+        }
+        if t0.elapsed() > JOIN_TIMEOUT {
+            bail!("no training with run id {run} is running here (nothing on {})", wire::service(run, "config"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let (mut params, policy) = build_policy(&cfg)?;
+    let schema = policy_schema(&params);
+    let max_chunk = ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps_per_chunk(&cfg)).len();
+    let publisher = services
+        .rollouts
+        .publisher_builder()
+        .initial_max_slice_len(max_chunk)
+        .max_loaned_samples(1)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(rollout_backpressure)
+        .create()
+        .map_err(|e| anyhow::anyhow!("rollout publisher: {e:?}"))?;
+
+    let mut plan: Option<Plan> = None;
+    let mut version: Option<u64> = None;
+    let mut collector: Option<(wire::Assignment, u32, Collector)> = None;
+    let mut last_done: Option<(u64, u64)> = None;
+    let mut report = WorkerReport::default();
+    let mut last_check = Instant::now() - LIVENESS_PERIOD;
+    let mut learner_seen = Instant::now();
+    let mut seq = 0u64;
+    loop {
+        if last_check.elapsed() >= LIVENESS_PERIOD {
+            last_check = Instant::now();
+            if wire::scan(run).learner {
+                learner_seen = Instant::now();
+            } else if learner_seen.elapsed() > LEARNER_GRACE {
+                report.reason = "the learner is gone".into();
+                return Ok(report);
+            }
+        }
+        while let Some(s) = plan_sub.receive().map_err(|e| anyhow::anyhow!("plan: {e:?}"))? {
+            let p = *s.payload();
+            if p.magic == MAGIC && p.run == run_hash {
+                plan = Some(p);
+            } else {
+                eprintln!("skein worker {id}: refused a plan of another run or version");
+            }
+        }
+        while let Some(s) = weights_sub.receive().map_err(|e| anyhow::anyhow!("weights: {e:?}"))? {
+            let h = *s.user_header();
+            let w = s.payload();
+            let ok = h.magic == MAGIC
+                && h.run == run_hash
+                && h.schema == schema
+                && h.n_params as usize == params.len()
+                && w.len() == params.len()
+                && wire::checksum(w) == h.checksum;
+            if ok {
+                params.data.copy_from_slice(w);
+                version = Some(h.version);
+            } else {
+                eprintln!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len());
+            }
+        }
+        let Some(p) = plan else {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        if p.stop != 0 {
+            report.reason = "stopped by the learner".into();
+            return Ok(report);
+        }
+        let (Some(v), Some(a)) = (version, p.assignment(id)) else {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        // Sync: one chunk per (plan, weights version). Async: never wait.
+        if p.mode == 0 && last_done == Some((p.epoch, v)) {
+            std::thread::sleep(Duration::from_micros(200));
+            continue;
+        }
+        if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
+            let range = a.env_start as u64..(a.env_start + a.n_envs) as u64;
+            collector = Some((a, p.n_steps, Collector::new(&cfg, range, p.n_steps as usize)?));
+        }
+        let (_, _, col) = collector.as_mut().expect("just built");
+        let layout = col.chunk_layout();
+        let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        let episodes = col.collect(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut())?;
+        *sample.user_header_mut() = RolloutHeader {
+            magic: MAGIC,
+            schema: wire::rollout_schema(&layout),
+            run: run_hash,
+            worker: id,
+            n_steps: layout.n_steps as u32,
+            seq,
+            policy_version: v,
+            plan_epoch: p.epoch,
+            env_start: a.env_start,
+            n_envs: layout.n_envs as u32,
+            n_agents: layout.n_agents as u32,
+            obs_dim: layout.obs_dim as u32,
+            act_dim: layout.act_dim as u32,
+            reserved: 0,
+            payload_len: layout.len() as u64,
+            episodes: episodes.to_array(),
+        };
+        if let Err(e) = sample.send() {
+            eprintln!("skein worker {id}: chunk {seq} not delivered ({e:?})");
+        }
+        seq += 1;
+        report.chunks += 1;
+        last_done = Some((p.epoch, v));
+    }
+}
+
+/// The schema hash of the actor's weights.
+pub fn policy_schema(p: &shared::model::dense::FlatParams) -> u64 {
+    wire::weights_schema((0..p.names().len()).map(|k| (p.names()[k].as_str(), p.shape_of(k))))
+}
+
+/// Steps per env per chunk: frames_per_batch / n_envs.
+pub fn steps_per_chunk(cfg: &Config) -> usize {
+    cfg.train.frames_per_batch / cfg.train.n_envs
+}

@@ -1,0 +1,363 @@
+//! The learner's side of a multi-process run: it creates the run's services, starts
+//! worker processes (`skein worker`, this binary), publishes the config, the work plan
+//! and the weights, watches the workers through iceoryx2's node list (joins, leaves,
+//! deaths), re-splits the envs when they change, and gathers the rollout chunks of one
+//! iteration, checked header by header and read in place.
+
+use anyhow::{Context, bail};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use shared::config::Config;
+use shared::rollout::{Chunk, ChunkLayout};
+use shared::services::{RunServices, node};
+use shared::wire::{self, MAGIC, Plan, RolloutHeader, WeightsHeader};
+use std::collections::{BTreeMap, BTreeSet};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+/// How often the node list is read while waiting for chunks.
+const MEMBERSHIP_PERIOD: Duration = Duration::from_millis(50);
+/// Workers get this long to exit after a stop before they are killed.
+const STOP_GRACE: Duration = Duration::from_secs(5);
+
+/// A received chunk, held in shared memory until dropped.
+pub type ChunkSample = Sample<ipc::Service, [f32], RolloutHeader>;
+
+/// How a run's workers are started.
+#[derive(Debug, Clone)]
+pub struct ClusterOptions {
+    /// Worker processes to start on this machine.
+    pub workers: usize,
+    /// Start a new worker in place of one that died.
+    pub respawn: bool,
+    /// `sync` (0) or `async` (1).
+    pub mode: u32,
+    /// Chunks older than this many policy versions are dropped (async).
+    pub max_policy_lag: u64,
+}
+
+/// Counters of what the learner received.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct ClusterCounters {
+    /// Chunks refused for a bad header.
+    pub rejected: u64,
+    /// Chunks of an old plan or version, dropped.
+    pub stale: u64,
+    /// Workers that joined / left (or died).
+    pub joins: u64,
+    /// Workers that left or died.
+    pub leaves: u64,
+    /// Bytes the learner copied out of chunks before training (it reads them in place).
+    pub bytes_copied: u64,
+}
+
+/// One iteration's chunks, sorted by first env.
+pub struct Gathered {
+    /// (header, layout, sample) per chunk.
+    pub chunks: Vec<(RolloutHeader, ChunkLayout, ChunkSample)>,
+    /// Frames per worker id, for the progress line.
+    pub frames_by_worker: BTreeMap<u32, usize>,
+    /// Largest policy lag among the chunks.
+    pub max_lag: u64,
+}
+
+impl Gathered {
+    /// The chunks as the learner reads them, in place.
+    pub fn views(&self) -> Vec<Chunk<'_>> {
+        self.chunks.iter().map(|(_, l, s)| Chunk { layout: *l, data: s.payload() }).collect()
+    }
+}
+
+/// The learner's ports and its workers.
+pub struct Cluster {
+    run: String,
+    run_hash: u64,
+    _node: Node<ipc::Service>,
+    weights: Publisher<ipc::Service, [f32], WeightsHeader>,
+    plan_pub: Publisher<ipc::Service, Plan, ()>,
+    config_pub: Publisher<ipc::Service, [u8], ()>,
+    rollouts: Subscriber<ipc::Service, [f32], RolloutHeader>,
+    children: BTreeMap<u32, Child>,
+    next_id: u32,
+    live: BTreeSet<u32>,
+    plan: Plan,
+    opts: ClusterOptions,
+    n_envs: usize,
+    per_env: ChunkLayout,
+    weights_schema: u64,
+    last_scan: Instant,
+    /// What was received.
+    pub counters: ClusterCounters,
+}
+
+impl Cluster {
+    /// Creates the services of `run` and starts `opts.workers` workers.
+    pub fn start(
+        cfg: &Config,
+        config_toml: &str,
+        run: &str,
+        weights_schema: u64,
+        n_params: usize,
+        opts: ClusterOptions,
+    ) -> anyhow::Result<Self> {
+        if opts.workers > wire::MAX_WORKERS {
+            bail!("--workers {}: at most {} workers per run", opts.workers, wire::MAX_WORKERS);
+        }
+        if config_toml.len() > shared::services::MAX_CONFIG_BYTES {
+            bail!(
+                "the resolved config is {} bytes, the config service carries {}",
+                config_toml.len(),
+                shared::services::MAX_CONFIG_BYTES
+            );
+        }
+        let node = node(&wire::learner_node(run))?;
+        // Stale resources of a killed run with this id go first.
+        let _ = wire::scan(run);
+        let services = RunServices::open_or_create(&node, run)?;
+        let weights = services
+            .weights
+            .publisher_builder()
+            .initial_max_slice_len(n_params)
+            .create()
+            .map_err(|e| anyhow::anyhow!("weights publisher: {e:?}"))?;
+        let plan_pub =
+            services.plan.publisher_builder().create().map_err(|e| anyhow::anyhow!("plan publisher: {e:?}"))?;
+        let config_pub = services
+            .config
+            .publisher_builder()
+            .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
+            .create()
+            .map_err(|e| anyhow::anyhow!("config publisher: {e:?}"))?;
+        let rollouts = services
+            .rollouts
+            .subscriber_builder()
+            .buffer_size(2)
+            .create()
+            .map_err(|e| anyhow::anyhow!("rollout subscriber: {e:?}"))?;
+        let sample = config_pub.loan_slice_uninit(config_toml.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
+        sample.send().map_err(|e| anyhow::anyhow!("cannot publish the config: {e:?}"))?;
+        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+        let mut c = Cluster {
+            run: run.to_string(),
+            run_hash: wire::run_hash(run),
+            _node: node,
+            weights,
+            plan_pub,
+            config_pub,
+            rollouts,
+            children: BTreeMap::new(),
+            next_id: 0,
+            live: BTreeSet::new(),
+            plan: Plan { run: wire::run_hash(run), n_steps: steps as u32, mode: opts.mode, ..Plan::default() },
+            n_envs: cfg.train.n_envs,
+            per_env: ChunkLayout::for_config(cfg, 1, steps),
+            weights_schema,
+            last_scan: Instant::now() - MEMBERSHIP_PERIOD,
+            opts,
+            counters: ClusterCounters::default(),
+        };
+        for _ in 0..c.opts.workers {
+            c.spawn()?;
+        }
+        Ok(c)
+    }
+
+    /// The run id.
+    pub fn run_id(&self) -> &str {
+        &self.run
+    }
+
+    /// Workers alive now.
+    pub fn live_workers(&self) -> &BTreeSet<u32> {
+        &self.live
+    }
+
+    fn spawn(&mut self) -> anyhow::Result<u32> {
+        let id = self.next_id;
+        self.next_id += 1;
+        let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
+        let child = Command::new(exe)
+            .args(["worker", "--run", &self.run, "--worker-id", &id.to_string()])
+            .spawn()
+            .context("cannot start a worker process")?;
+        self.children.insert(id, child);
+        Ok(id)
+    }
+
+    /// Publishes `params` as policy `version` (workers take the newest).
+    pub fn publish_weights(&self, version: u64, params: &[f32]) -> anyhow::Result<()> {
+        let mut s = self.weights.loan_slice_uninit(params.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        *s.user_header_mut() = WeightsHeader {
+            magic: MAGIC,
+            schema: self.weights_schema,
+            run: self.run_hash,
+            version,
+            n_params: params.len() as u64,
+            checksum: wire::checksum(params),
+        };
+        let s = s.write_from_slice(params);
+        s.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
+        Ok(())
+    }
+
+    fn publish_plan(&self) -> anyhow::Result<()> {
+        let s = self.plan_pub.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        s.write_payload(self.plan).send().map_err(|e| anyhow::anyhow!("cannot publish the plan: {e:?}"))?;
+        Ok(())
+    }
+
+    /// Reads the node list: logs joins and leaves, cleans up after dead workers, starts
+    /// replacements (with `respawn`), and re-splits the envs when the set changed.
+    /// Returns whether the plan changed.
+    pub fn refresh(&mut self) -> anyhow::Result<bool> {
+        self.last_scan = Instant::now();
+        // History (config, plan, weights) reaches a new subscriber only when the
+        // publisher updates its connections.
+        let _ = self.config_pub.update_connections();
+        let _ = self.plan_pub.update_connections();
+        let _ = self.weights.update_connections();
+        let peers = wire::scan(&self.run);
+        // Reap children that exited.
+        let mut exited = Vec::new();
+        for (id, child) in self.children.iter_mut() {
+            if let Ok(Some(status)) = child.try_wait() {
+                exited.push((*id, status));
+            }
+        }
+        for (id, status) in &exited {
+            self.children.remove(id);
+            if !peers.workers.contains(id) {
+                eprintln!("skein train: worker {id} exited ({status})");
+            }
+        }
+        let now = peers.workers.clone();
+        for w in now.difference(&self.live) {
+            eprintln!("skein train: worker {w} joined");
+            self.counters.joins += 1;
+        }
+        let gone: Vec<u32> = self.live.difference(&now).copied().collect();
+        for w in &gone {
+            eprintln!("skein train: worker {w} left");
+            self.counters.leaves += 1;
+        }
+        if self.opts.respawn {
+            let died = gone.iter().filter(|w| !self.children.contains_key(w)).count();
+            for _ in 0..died {
+                let id = self.spawn()?;
+                eprintln!("skein train: started worker {id} in place of one that left");
+            }
+        }
+        let changed = now != self.live;
+        self.live = now;
+        if changed || self.plan.epoch == 0 {
+            let ids: Vec<u32> = self.live.iter().copied().collect();
+            let split = wire::split_envs(self.n_envs, &ids);
+            self.plan.epoch += 1;
+            self.plan.n_workers = split.len() as u32;
+            self.plan.workers = [wire::Assignment::default(); wire::MAX_WORKERS];
+            self.plan.workers[..split.len()].copy_from_slice(&split);
+            self.publish_plan()?;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// Waits for the chunks of policy `version` that cover every env once (sync), or
+    /// for any chunks within the lag limit that cover every env (async).
+    pub fn gather(&mut self, version: u64) -> anyhow::Result<Gathered> {
+        let mut chunks: BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)> = BTreeMap::new();
+        let mut waiting_since = Instant::now();
+        loop {
+            if self.last_scan.elapsed() >= MEMBERSHIP_PERIOD && self.refresh()? {
+                // A new plan: chunks of the old split no longer tile the envs.
+                self.counters.stale += chunks.len() as u64;
+                chunks.clear();
+            }
+            while let Some(sample) = self.rollouts.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? {
+                let h = *sample.user_header();
+                let layout = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
+                    Ok(l) => l,
+                    Err(e) => {
+                        self.counters.rejected += 1;
+                        eprintln!("skein train: refused a chunk from worker {}: {e}", h.worker);
+                        continue;
+                    }
+                };
+                let lag = version.saturating_sub(h.policy_version);
+                let current = h.plan_epoch == self.plan.epoch
+                    && self
+                        .plan
+                        .assignment(h.worker)
+                        .is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs)
+                    && layout.n_steps == self.plan.n_steps as usize;
+                let fresh =
+                    if self.opts.mode == 0 { h.policy_version == version } else { lag <= self.opts.max_policy_lag };
+                if !(current && fresh) {
+                    self.counters.stale += 1;
+                    continue;
+                }
+                chunks.insert(h.env_start, (h, layout, sample));
+            }
+            if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
+                break;
+            }
+            if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn {
+                bail!("no worker is alive to collect rollouts (start one with `skein worker --run {}`)", self.run);
+            }
+            if waiting_since.elapsed() > Duration::from_secs(30) {
+                eprintln!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
+                waiting_since = Instant::now();
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        let mut frames_by_worker = BTreeMap::new();
+        let mut max_lag = 0;
+        for (h, l, _) in chunks.values() {
+            *frames_by_worker.entry(h.worker).or_insert(0) += l.n_steps * l.n_envs;
+            max_lag = max_lag.max(version.saturating_sub(h.policy_version));
+        }
+        Ok(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag })
+    }
+
+    /// Tells every worker to stop, waits up to 5 s for the ones it started, kills the rest.
+    pub fn stop(&mut self) {
+        self.plan.stop = 1;
+        self.plan.epoch += 1;
+        let _ = self.publish_plan();
+        let t = Instant::now();
+        while !self.children.is_empty() && t.elapsed() < STOP_GRACE {
+            self.children.retain(|_, c| !matches!(c.try_wait(), Ok(Some(_))));
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        for (id, c) in self.children.iter_mut() {
+            eprintln!("skein train: worker {id} did not stop in time; killing it");
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        self.children.clear();
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        if self.plan.stop == 0 {
+            self.stop();
+        }
+    }
+}
+
+/// Do the chunks (by first env) cover envs 0..n exactly once?
+fn tiles(chunks: &BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)>, n: usize) -> bool {
+    let mut next = 0usize;
+    for (start, (_, l, _)) in chunks {
+        if *start as usize != next {
+            return false;
+        }
+        next += l.n_envs;
+    }
+    next == n
+}

@@ -1,0 +1,114 @@
+//! The run's iceoryx2 services, built with the same settings on every side (iceoryx2
+//! refuses to open a service whose settings differ). See `wire` for what they carry.
+
+use crate::wire::{self, Plan, RolloutHeader, WeightsHeader};
+use anyhow::Context;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use std::time::Duration;
+
+/// Workers one run may have at once (publishers of `rollouts`, subscribers of the rest).
+pub const MAX_PEERS: usize = wire::MAX_WORKERS + 2;
+/// Bytes of the largest config text the `config` service carries.
+pub const MAX_CONFIG_BYTES: usize = 256 * 1024;
+/// A rollout publisher retries this long for a full subscriber, then gives the chunk up
+/// (a dead or stuck learner must never hold a worker forever).
+pub const ROLLOUT_SEND_TIMEOUT: Duration = Duration::from_millis(1000);
+
+/// The run's services, opened or created by one node.
+pub struct RunServices {
+    /// Rollout chunks, workers -> learner.
+    pub rollouts: PortFactory<ipc::Service, [f32], RolloutHeader>,
+    /// Actor weights, learner -> workers (history 1).
+    pub weights: PortFactory<ipc::Service, [f32], WeightsHeader>,
+    /// The work plan, learner -> workers (history 1).
+    pub plan: PortFactory<ipc::Service, Plan, ()>,
+    /// The resolved config as TOML, learner -> workers (history 1).
+    pub config: PortFactory<ipc::Service, [u8], ()>,
+}
+
+/// Silences iceoryx2's "no config file" notice unless IOX2_LOG_LEVEL asks for more.
+pub fn quiet_logs() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+fn name(run: &str, what: &str) -> anyhow::Result<ServiceName> {
+    let n = wire::service(run, what);
+    ServiceName::new(&n).map_err(|e| anyhow::anyhow!("{n} is not a valid service name: {e:?}"))
+}
+
+/// A node named `node_name`.
+pub fn node(node_name: &str) -> anyhow::Result<Node<ipc::Service>> {
+    let n = NodeName::new(node_name).map_err(|e| anyhow::anyhow!("{node_name} is not a valid node name: {e:?}"))?;
+    NodeBuilder::new()
+        .name(&n)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("cannot create node {node_name}: {e:?}"))
+}
+
+impl RunServices {
+    /// Opens the services of `run`, creating those that do not exist yet.
+    pub fn open_or_create(node: &Node<ipc::Service>, run: &str) -> anyhow::Result<Self> {
+        let peers = MAX_PEERS;
+        let rollouts = node
+            .service_builder(&name(run, "rollouts")?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<RolloutHeader>()
+            .max_publishers(peers)
+            .max_subscribers(1)
+            .subscriber_max_buffer_size(2)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "rollouts")))?;
+        let weights = node
+            .service_builder(&name(run, "weights")?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .max_publishers(2)
+            .max_subscribers(peers)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "weights")))?;
+        let plan = node
+            .service_builder(&name(run, "plan")?)
+            .publish_subscribe::<Plan>()
+            .max_publishers(2)
+            .max_subscribers(peers)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "plan")))?;
+        let config = node
+            .service_builder(&name(run, "config")?)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(2)
+            .max_subscribers(peers)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "config")))?;
+        Ok(RunServices { rollouts, weights, plan, config })
+    }
+}
+
+/// The backpressure rule of rollout publishers: retry while the learner's buffer is full,
+/// give the chunk up after [`ROLLOUT_SEND_TIMEOUT`].
+pub fn rollout_backpressure(i: &BackpressureInfo) -> BackpressureAction {
+    if i.elapsed_time > ROLLOUT_SEND_TIMEOUT {
+        BackpressureAction::DiscardDataAndFail
+    } else {
+        BackpressureAction::Retry
+    }
+}

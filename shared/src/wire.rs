@@ -1,0 +1,390 @@
+//! The wire protocol between a learner and its workers (DESIGN.md, "Processes and
+//! services"): service and node names, the headers of rollout chunks and weights, the
+//! work plan, the schema hash, and the checks a receiver makes before reading a payload.
+//!
+//! Services, all `skein/<run-id>/<name>`:
+//! - `rollouts`: `[f32]` chunks in the layout of [`ChunkLayout`] with a [`RolloutHeader`];
+//!   many workers -> the learner.
+//! - `weights`: `[f32]` actor parameters (name order) with a [`WeightsHeader`]; history 1
+//!   so a worker that joins late gets the latest at once.
+//! - `plan`: one [`Plan`] (which worker simulates which envs, steps per chunk, stop);
+//!   history 1.
+//!
+//! Liveness is iceoryx2's node list: the learner's node is `skein-<run>-learner`, a
+//! worker's `skein-<run>-worker-<id>`.
+
+use crate::rollout::ChunkLayout;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// First 8 bytes of every header: "SKEINv01".
+pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv01");
+/// Most workers one plan can name.
+pub const MAX_WORKERS: usize = 64;
+/// Values of an `EpisodeStats` carried in a rollout header.
+pub const EPISODE_FIELDS: usize = 16;
+
+/// FNV-1a, 64 bit: stable across builds and machines (std's hasher is not).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The hash of a run id, carried in every header.
+pub fn run_hash(run_id: &str) -> u64 {
+    fnv1a(run_id.as_bytes())
+}
+
+/// The schema hash of rollout chunks: the section order and the per-env shapes (agents,
+/// observation and action widths), which the config fields of the team, the sensing and
+/// the messages determine.
+pub fn rollout_schema(layout: &ChunkLayout) -> u64 {
+    let s = format!(
+        "skein-rollout-1|obs,pos,vel,adjacency,z,logp,reward,terminated,truncated,final_obs,final_pos,final_vel|agents={}|obs={}|act={}",
+        layout.n_agents, layout.obs_dim, layout.act_dim
+    );
+    fnv1a(s.as_bytes())
+}
+
+/// The schema hash of weights: every parameter's name and shape, in order.
+pub fn weights_schema<'a>(params: impl Iterator<Item = (&'a str, &'a [usize])>) -> u64 {
+    let mut s = String::from("skein-weights-1");
+    for (name, shape) in params {
+        s.push_str(&format!("|{name}:{shape:?}"));
+    }
+    fnv1a(s.as_bytes())
+}
+
+/// A checksum of a weights payload (FNV-1a over the values' bits).
+pub fn checksum(values: &[f32]) -> u64 {
+    values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| (h ^ v.to_bits() as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// Service name `skein/<run>/<name>`.
+pub fn service(run_id: &str, name: &str) -> String {
+    format!("skein/{run_id}/{name}")
+}
+
+/// The learner's node name.
+pub fn learner_node(run_id: &str) -> String {
+    format!("skein-{run_id}-learner")
+}
+
+/// A worker's node name.
+pub fn worker_node(run_id: &str, worker: u32) -> String {
+    format!("skein-{run_id}-worker-{worker}")
+}
+
+/// The worker id in a node name of this run, if it is one.
+pub fn worker_of_node(run_id: &str, node: &str) -> Option<u32> {
+    node.strip_prefix(&format!("skein-{run_id}-worker-"))?.parse().ok()
+}
+
+/// The header of a rollout chunk.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct RolloutHeader {
+    /// [`MAGIC`].
+    pub magic: u64,
+    /// [`rollout_schema`] of the chunk's layout.
+    pub schema: u64,
+    /// [`run_hash`] of the run.
+    pub run: u64,
+    /// The sending worker.
+    pub worker: u32,
+    /// Steps T of the chunk.
+    pub n_steps: u32,
+    /// Chunk number of this worker, from 0.
+    pub seq: u64,
+    /// The weights version the actions were sampled with.
+    pub policy_version: u64,
+    /// The plan the envs were assigned by.
+    pub plan_epoch: u64,
+    /// First global env index of the chunk.
+    pub env_start: u32,
+    /// Envs in the chunk.
+    pub n_envs: u32,
+    /// Agents per env.
+    pub n_agents: u32,
+    /// Observation width.
+    pub obs_dim: u32,
+    /// Action width.
+    pub act_dim: u32,
+    /// Always 0 (alignment).
+    pub reserved: u32,
+    /// f32 values in the payload.
+    pub payload_len: u64,
+    /// The episodes that finished during the chunk (`EpisodeStats` as numbers).
+    pub episodes: [f64; EPISODE_FIELDS],
+}
+
+/// The header of a weights message.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct WeightsHeader {
+    /// [`MAGIC`].
+    pub magic: u64,
+    /// [`weights_schema`] of the actor.
+    pub schema: u64,
+    /// [`run_hash`] of the run.
+    pub run: u64,
+    /// Policy version (the learner's completed iterations).
+    pub version: u64,
+    /// f32 values in the payload.
+    pub n_params: u64,
+    /// [`checksum`] of the payload.
+    pub checksum: u64,
+}
+
+/// One worker's share of the envs.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct Assignment {
+    /// Worker id.
+    pub worker: u32,
+    /// First global env index.
+    pub env_start: u32,
+    /// Envs.
+    pub n_envs: u32,
+    /// Always 0.
+    pub reserved: u32,
+}
+
+/// Who simulates what: published by the learner whenever the live workers change.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct Plan {
+    /// [`MAGIC`].
+    pub magic: u64,
+    /// [`run_hash`] of the run.
+    pub run: u64,
+    /// Increases with every new plan.
+    pub epoch: u64,
+    /// Steps per chunk.
+    pub n_steps: u32,
+    /// 1: every worker exits.
+    pub stop: u32,
+    /// 0: sync (one chunk per weights version), 1: async (workers never wait).
+    pub mode: u32,
+    /// Valid entries of `workers`.
+    pub n_workers: u32,
+    /// The assignments; the first `n_workers` are valid.
+    pub workers: [Assignment; MAX_WORKERS],
+}
+
+impl Default for Plan {
+    fn default() -> Self {
+        Plan {
+            magic: MAGIC,
+            run: 0,
+            epoch: 0,
+            n_steps: 0,
+            stop: 0,
+            mode: 0,
+            n_workers: 0,
+            workers: [Assignment::default(); MAX_WORKERS],
+        }
+    }
+}
+
+impl Plan {
+    /// The assignment of `worker`, if it has one.
+    pub fn assignment(&self, worker: u32) -> Option<Assignment> {
+        self.workers[..(self.n_workers as usize).min(MAX_WORKERS)].iter().copied().find(|a| a.worker == worker)
+    }
+}
+
+/// Splits `n_envs` envs into contiguous ranges, one per worker in `workers` order; the
+/// first `n_envs % k` workers get one env more.
+pub fn split_envs(n_envs: usize, workers: &[u32]) -> Vec<Assignment> {
+    let k = workers.len().max(1);
+    let (base, extra) = (n_envs / k, n_envs % k);
+    let mut start = 0;
+    workers
+        .iter()
+        .enumerate()
+        .map(|(i, &w)| {
+            let n = base + usize::from(i < extra);
+            let a = Assignment { worker: w, env_start: start as u32, n_envs: n as u32, reserved: 0 };
+            start += n;
+            a
+        })
+        .collect()
+}
+
+/// Why a chunk was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Rejected {
+    /// Not a skein chunk.
+    #[error("bad magic {0:#x} (not a skein rollout chunk)")]
+    Magic(u64),
+    /// Another run's chunk.
+    #[error("run hash {got:#x}, this run is {expected:#x}")]
+    Run { got: u64, expected: u64 },
+    /// Another layout or team.
+    #[error("schema hash {got:#x}, this run expects {expected:#x} (another team, sensing or version of skein)")]
+    Schema { got: u64, expected: u64 },
+    /// Shapes that do not match the schema.
+    #[error("shapes agents={agents} obs={obs} act={act}, this run has agents={e_agents} obs={e_obs} act={e_act}")]
+    Shapes { agents: u32, obs: u32, act: u32, e_agents: u32, e_obs: u32, e_act: u32 },
+    /// A size field that does not match the payload or the shapes.
+    #[error(
+        "header says {declared} values for {n_envs} envs x {n_steps} steps ({expected} expected), payload holds {actual}"
+    )]
+    Size { declared: u64, expected: u64, actual: u64, n_envs: u32, n_steps: u32 },
+}
+
+/// Checks a rollout header against the run and the payload it came with; on success the
+/// chunk's layout, which indexes the payload within its bounds.
+pub fn check_rollout(
+    h: &RolloutHeader,
+    payload_len: usize,
+    run: u64,
+    expected: &ChunkLayout,
+) -> Result<ChunkLayout, Rejected> {
+    if h.magic != MAGIC {
+        return Err(Rejected::Magic(h.magic));
+    }
+    if h.run != run {
+        return Err(Rejected::Run { got: h.run, expected: run });
+    }
+    let schema = rollout_schema(expected);
+    if h.schema != schema {
+        return Err(Rejected::Schema { got: h.schema, expected: schema });
+    }
+    if (h.n_agents as usize, h.obs_dim as usize, h.act_dim as usize)
+        != (expected.n_agents, expected.obs_dim, expected.act_dim)
+    {
+        return Err(Rejected::Shapes {
+            agents: h.n_agents,
+            obs: h.obs_dim,
+            act: h.act_dim,
+            e_agents: expected.n_agents as u32,
+            e_obs: expected.obs_dim as u32,
+            e_act: expected.act_dim as u32,
+        });
+    }
+    let layout = ChunkLayout { n_steps: h.n_steps as usize, n_envs: h.n_envs as usize, ..*expected };
+    let want = layout.len() as u64;
+    if h.payload_len != want || payload_len as u64 != want || h.n_envs == 0 || h.n_steps == 0 {
+        return Err(Rejected::Size {
+            declared: h.payload_len,
+            expected: want,
+            actual: payload_len as u64,
+            n_envs: h.n_envs,
+            n_steps: h.n_steps,
+        });
+    }
+    Ok(layout)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layout() -> ChunkLayout {
+        ChunkLayout { n_steps: 4, n_envs: 3, n_agents: 3, obs_dim: 37, act_dim: 18 }
+    }
+
+    fn header(l: &ChunkLayout) -> RolloutHeader {
+        RolloutHeader {
+            magic: MAGIC,
+            schema: rollout_schema(l),
+            run: run_hash("r"),
+            n_steps: l.n_steps as u32,
+            n_envs: l.n_envs as u32,
+            n_agents: l.n_agents as u32,
+            obs_dim: l.obs_dim as u32,
+            act_dim: l.act_dim as u32,
+            payload_len: l.len() as u64,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_matching_header_gives_its_layout() {
+        let l = layout();
+        assert_eq!(check_rollout(&header(&l), l.len(), run_hash("r"), &l), Ok(l));
+    }
+
+    #[test]
+    fn wrong_magic_run_schema_or_sizes_are_refused() {
+        let l = layout();
+        let run = run_hash("r");
+        let mut h = header(&l);
+        h.magic = 7;
+        assert!(matches!(check_rollout(&h, l.len(), run, &l), Err(Rejected::Magic(7))));
+        let h = header(&l);
+        assert!(matches!(check_rollout(&h, l.len(), run_hash("other"), &l), Err(Rejected::Run { .. })));
+        let mut h = header(&l);
+        h.schema ^= 1;
+        let e = check_rollout(&h, l.len(), run, &l).unwrap_err();
+        assert!(e.to_string().contains("schema hash"), "{e}");
+        // A lying size field: more envs than the payload holds.
+        let mut h = header(&l);
+        h.n_envs = 1000;
+        let e = check_rollout(&h, l.len(), run, &l).unwrap_err();
+        assert!(matches!(e, Rejected::Size { .. }), "{e}");
+        let mut h = header(&l);
+        h.payload_len += 1;
+        assert!(matches!(check_rollout(&h, l.len(), run, &l), Err(Rejected::Size { .. })));
+        // Same schema, other obs width in the header.
+        let mut h = header(&l);
+        h.obs_dim = 5;
+        assert!(matches!(check_rollout(&h, l.len(), run, &l), Err(Rejected::Shapes { .. })));
+    }
+
+    #[test]
+    fn envs_split_into_contiguous_ranges_covering_all() {
+        let a = split_envs(10, &[4, 9, 2]);
+        assert_eq!(
+            a.iter().map(|a| (a.worker, a.env_start, a.n_envs)).collect::<Vec<_>>(),
+            [(4, 0, 4), (9, 4, 3), (2, 7, 3)]
+        );
+        assert_eq!(rollout_schema(&layout()), rollout_schema(&ChunkLayout { n_envs: 99, ..layout() }));
+        assert_ne!(rollout_schema(&layout()), rollout_schema(&ChunkLayout { obs_dim: 36, ..layout() }));
+    }
+}
+
+/// The processes of a run that iceoryx2's node list shows.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Peers {
+    /// The learner's node is alive.
+    pub learner: bool,
+    /// Workers whose nodes are alive.
+    pub workers: std::collections::BTreeSet<u32>,
+    /// Workers whose nodes died (their stale resources are removed on the way).
+    pub dead_workers: Vec<u32>,
+}
+
+/// Lists the run's nodes, cleaning the resources of any that died.
+pub fn scan(run_id: &str) -> Peers {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let learner = learner_node(run_id);
+    let mut peers = Peers::default();
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        match state {
+            NodeState::Alive(view) => {
+                if let Some(d) = view.details() {
+                    let name = d.name().as_str();
+                    if name == learner {
+                        peers.learner = true;
+                    } else if let Some(w) = worker_of_node(run_id, name) {
+                        peers.workers.insert(w);
+                    }
+                }
+            }
+            NodeState::Dead(view) => {
+                let name = view.details().as_ref().map(|d| d.name().as_str().to_string());
+                if let Some(w) = name.as_deref().and_then(|n| worker_of_node(run_id, n)) {
+                    peers.dead_workers.push(w);
+                }
+                if name.as_deref().is_some_and(|n| n.starts_with(&format!("skein-{run_id}-"))) {
+                    let _ = view.try_remove_stale_resources();
+                }
+            }
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    peers
+}
