@@ -6,7 +6,7 @@ use crate::sampler::Sampler;
 use shared::config::Config;
 use shared::model::Features;
 use shared::model::dense::tanh_normal::log_prob;
-use shared::model::dense::{PolicyInput, PolicyRef, PolicyWork};
+use shared::model::dense::{BlockedPolicyWork, PolicyInput, PolicyRef};
 use shared::model::features::GraphArrays;
 use shared::rollout::{ChunkLayout, Section};
 use sim::{AgentKind, SimError, StepOutput, VecEnv};
@@ -45,7 +45,7 @@ pub struct Collector {
     actions: Vec<f32>,
     noise: Vec<f32>,
     graph: GraphArrays,
-    work: PolicyWork,
+    work: BlockedPolicyWork,
     layout: ChunkLayout,
 }
 
@@ -66,7 +66,7 @@ impl Collector {
             actions: vec![0.0; lay.actions_len()],
             noise: vec![0.0; lay.actions_len()],
             graph: GraphArrays::default(),
-            work: PolicyWork::default(),
+            work: BlockedPolicyWork::default(),
             layout: ChunkLayout {
                 n_steps,
                 n_envs: lay.n_envs,
@@ -135,7 +135,7 @@ impl Collector {
             self.features.build_into(e, &o.obs, &o.pos, &o.vel, &o.adjacency, &o.agent_type, &mut self.graph);
             let g = &self.graph;
             let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
-            policy.net.forward(policy.params, &input, &mut self.work);
+            policy.net.forward_blocked(policy.params, &input, &mut self.work);
             self.sampler.fill_normal(&mut self.noise, n * a);
             // z = loc + scale ε and its log-probability, straight into the chunk.
             let (loc, scale) = (&self.work.loc, &self.work.scale);

@@ -83,3 +83,16 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),
     }
 }
+
+/// The whole `skein` program: parse the command line, run it, print an error and exit 2
+/// on failure. The `skein` binary is this function (and so is the test crate's copy).
+pub fn main() -> ExitCode {
+    shared::services::quiet_logs();
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -20,6 +20,8 @@ use std::time::{Duration, Instant};
 
 /// How often the node list is read while waiting for chunks.
 const MEMBERSHIP_PERIOD: Duration = Duration::from_millis(50);
+/// How long the learner waits for the workers it started before the first plan.
+const START_TIMEOUT: Duration = Duration::from_secs(20);
 /// Workers get this long to exit after a stop before they are killed.
 const STOP_GRACE: Duration = Duration::from_secs(5);
 
@@ -162,6 +164,19 @@ impl Cluster {
         };
         for _ in 0..c.opts.workers {
             c.spawn()?;
+        }
+        // The first plan waits for the workers started here (so that their first chunks
+        // split the envs as every later iteration does), or for START_TIMEOUT.
+        let t = Instant::now();
+        while t.elapsed() < START_TIMEOUT {
+            let peers = wire::scan(&c.run);
+            if peers.workers.len() >= c.opts.workers {
+                break;
+            }
+            if c.children.values_mut().all(|ch| matches!(ch.try_wait(), Ok(Some(_)))) && c.opts.workers > 0 {
+                bail!("every worker process exited before joining the run");
+            }
+            std::thread::sleep(Duration::from_millis(5));
         }
         Ok(c)
     }

@@ -28,9 +28,6 @@ use shared::model::features::{EDGE_DIM, GraphArrays};
 use shared::rollout::{Chunk, Section};
 use sim::seeding::{Stream, env_rng, fill_normal, uniform};
 
-/// Frames per block when the critic evaluates a whole chunk's states.
-const VALUE_BLOCK: usize = 1024;
-
 /// The learner's networks and optimisers.
 pub struct Mappo {
     cfg: Config,
@@ -190,21 +187,7 @@ impl Mappo {
 
     /// V of every agent of `frames` frames of critic input.
     fn values_of(&mut self, critic_in: &[f32], frames: usize) -> Vec<f32> {
-        let n = self.features.n_agents;
-        let width = self.features.critic_dim() * n;
-        let mut out = Vec::with_capacity(frames * n);
-        let mut work = CriticWork::default();
-        for start in (0..frames).step_by(VALUE_BLOCK) {
-            let len = VALUE_BLOCK.min(frames - start);
-            self.critic_net.forward(
-                &self.critic.data,
-                &critic_in[start * width..(start + len) * width],
-                len,
-                &mut work,
-            );
-            out.extend_from_slice(&work.values[..len * n]);
-        }
-        out
+        self.critic_net.values_blocked(&self.critic.data, critic_in, frames, &mut CriticWork::default())
     }
 
     /// Values, GAE and the training arrays of a batch made of `chunks`.

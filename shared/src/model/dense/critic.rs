@@ -167,3 +167,32 @@ impl DenseCritic {
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
+
+/// Frames per call of [`DenseCritic::values_blocked`].
+pub const VALUE_BLOCK: usize = 256;
+
+impl DenseCritic {
+    /// V [F, N] of `critic_in`, `forward` in zero-padded blocks of [`VALUE_BLOCK`] frames
+    /// (as `DensePolicy::forward_blocked`, so that a value does not depend on the
+    /// number of frames evaluated with it).
+    pub fn values_blocked(&self, params: &[f32], critic_in: &[f32], frames: usize, work: &mut CriticWork) -> Vec<f32> {
+        let (n, w, b) = (self.n, self.n * self.in_dim, VALUE_BLOCK);
+        let mut out = Vec::with_capacity(frames * n);
+        let mut pad = Vec::new();
+        for start in (0..frames).step_by(b) {
+            let len = b.min(frames - start);
+            let x = &critic_in[start * w..(start + len) * w];
+            let x = if len == b {
+                x
+            } else {
+                pad.clear();
+                pad.extend_from_slice(x);
+                pad.resize(b * w, 0.0);
+                &pad
+            };
+            self.forward(params, x, b, work);
+            out.extend_from_slice(&work.values[..len * n]);
+        }
+        out
+    }
+}

@@ -14,7 +14,7 @@ pub mod tanh_normal;
 
 pub use critic::{CriticWork, DenseCritic};
 pub use params::FlatParams;
-pub use policy::{DensePolicy, HeadWork, PolicyInput, PolicyRef, PolicyWork};
+pub use policy::{BlockedPolicyWork, DensePolicy, HeadWork, PolicyInput, PolicyRef, PolicyWork};
 
 use crate::config::Config;
 use crate::model::{Critic, Features, Policy};

@@ -474,3 +474,59 @@ impl DensePolicy {
         )
     }
 }
+
+/// Frames per call of [`DensePolicy::forward_blocked`].
+pub const INFERENCE_BLOCK: usize = 50;
+
+/// Scratch and outputs of [`DensePolicy::forward_blocked`].
+#[derive(Debug, Default, Clone)]
+pub struct BlockedPolicyWork {
+    work: PolicyWork,
+    nodes: Vec<f32>,
+    edges: Vec<f32>,
+    mask: Vec<u8>,
+    /// loc [F, N, A].
+    pub loc: Vec<f32>,
+    /// scale [F, N, A].
+    pub scale: Vec<f32>,
+}
+
+impl DensePolicy {
+    /// `forward` in blocks of [`INFERENCE_BLOCK`] frames, the last one zero-padded: every
+    /// product then has the same shape whatever the number of frames, so an agent's
+    /// result does not depend on how many envs a worker simulates (gemm's blocking, and
+    /// with it the rounding, depends on the matrix sizes). Results in `out.loc`/`out.scale`.
+    pub fn forward_blocked(&self, params: &[f32], x: &PolicyInput<'_>, out: &mut BlockedPolicyWork) {
+        let (n, a, b) = (self.n, self.act_dim, INFERENCE_BLOCK);
+        let (wn, we, wm) = (n * self.node_dim, n * n * EDGE_DIM, n * n);
+        sized(&mut out.loc, x.frames * n * a);
+        sized(&mut out.scale, x.frames * n * a);
+        for start in (0..x.frames).step_by(b) {
+            let len = b.min(x.frames - start);
+            let block = start..start + len;
+            let input = if len == b {
+                PolicyInput {
+                    frames: b,
+                    nodes: &x.nodes[block.start * wn..block.end * wn],
+                    edges: &x.edges[block.start * we..block.end * we],
+                    mask: &x.mask[block.start * wm..block.end * wm],
+                }
+            } else {
+                let nodes = sized(&mut out.nodes, b * wn);
+                nodes.fill(0.0);
+                nodes[..len * wn].copy_from_slice(&x.nodes[block.start * wn..block.end * wn]);
+                let edges = sized(&mut out.edges, b * we);
+                edges.fill(0.0);
+                edges[..len * we].copy_from_slice(&x.edges[block.start * we..block.end * we]);
+                out.mask.clear();
+                out.mask.resize(b * wm, 0);
+                out.mask[..len * wm].copy_from_slice(&x.mask[block.start * wm..block.end * wm]);
+                PolicyInput { frames: b, nodes: &out.nodes, edges: &out.edges, mask: &out.mask }
+            };
+            self.forward(params, &input, &mut out.work);
+            let r = block.start * n * a..block.end * n * a;
+            out.loc[r.clone()].copy_from_slice(&out.work.loc[..len * n * a]);
+            out.scale[r].copy_from_slice(&out.work.scale[..len * n * a]);
+        }
+    }
+}

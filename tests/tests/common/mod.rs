@@ -1,0 +1,100 @@
+#![allow(dead_code)]
+//! Helpers of the multi-process integration tests: the binary under test, scratch
+//! run directories, the small test config, and process lookups.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// `skein` as built for these tests (workers it starts are the same binary).
+pub fn skein() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_skein-e2e"))
+}
+
+/// The small learning config of `configs/tests/`.
+pub fn small_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/learn_single.toml")
+}
+
+/// A fresh directory under the system temp dir, unique to this process and `name`.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("skein-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// The metrics rows of a run, as JSON.
+pub fn metrics(run_dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Worker ids of a metrics row's `frames_by_worker`, with their frames.
+pub fn frames_by_worker(row: &serde_json::Value) -> Vec<(u32, u64)> {
+    row["frames_by_worker"]
+        .as_str()
+        .unwrap_or("")
+        .split(';')
+        .filter_map(|p| {
+            let (w, f) = p.split_once(':')?;
+            Some((w.parse().ok()?, f.parse().ok()?))
+        })
+        .collect()
+}
+
+/// Pids of the processes whose command line holds every one of `words`.
+pub fn pids_with(words: &[&str]) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        if words.iter().all(|w| args.iter().any(|a| a == w)) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// Whether process `pid` still runs (zombies count as gone).
+pub fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| s.rsplit(')').next().is_some_and(|rest| !rest.trim_start().starts_with('Z')))
+        .unwrap_or(false)
+}
+
+/// SIGKILL.
+pub fn kill9(pid: u32) {
+    let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+}
+
+/// Waits until `cond` holds or `timeout` passes; returns whether it held.
+pub fn wait_for(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < timeout {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    cond()
+}
+
+/// Starts `skein train` on the small config with `args` into `run_dir`, stderr piped.
+pub fn start_train(run_dir: &Path, args: &[&str]) -> Child {
+    let cfg = small_config();
+    let mut cmd = skein();
+    cmd.args(["train", "--config", cfg.to_str().expect("utf-8 path"), "--run-dir", run_dir.to_str().expect("utf-8")]);
+    cmd.args(args).stderr(Stdio::piped()).stdout(Stdio::null());
+    cmd.spawn().expect("skein train starts")
+}
+
+/// Waits for a child and returns (success, stderr).
+pub fn finish(child: Child) -> (bool, String) {
+    let out = child.wait_with_output().expect("wait");
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}

@@ -1,0 +1,119 @@
+//! Training as users run it: a learner process and worker processes over iceoryx2, with
+//! workers that die, join late, and learners that die. Every test uses its own run
+//! directory, hence its own run id and services, so tests run in parallel.
+
+mod common;
+use common::*;
+use std::time::Duration;
+
+#[test]
+fn a_learner_and_two_workers_train_and_both_contribute_frames() {
+    let dir = scratch("two");
+    let (ok, err) = finish(start_train(&dir, &["--workers", "2", "--iterations", "3"]));
+    assert!(ok, "{err}");
+    let rows = metrics(&dir);
+    assert_eq!(rows.len(), 3, "{err}");
+    for r in &rows {
+        let by = frames_by_worker(r);
+        assert_eq!(by.len(), 2, "row {r}: {err}");
+        assert_eq!(by.iter().map(|(_, f)| f).sum::<u64>(), 2560);
+    }
+    assert!(err.contains("worker 0 joined") && err.contains("worker 1 joined"), "{err}");
+}
+
+#[test]
+fn one_worker_and_three_workers_give_the_same_weights() {
+    let (a, b) = (scratch("one"), scratch("three"));
+    let ca = start_train(&a, &["--workers", "1", "--iterations", "2"]);
+    let cb = start_train(&b, &["--workers", "3", "--iterations", "2"]);
+    let ((oka, ea), (okb, eb)) = (finish(ca), finish(cb));
+    assert!(oka && okb, "{ea}\n{eb}");
+    let w =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/00000002/weights.safetensors")).expect("checkpoint");
+    assert!(w(&a) == w(&b), "1 worker and 3 workers trained different weights");
+    let (ra, rb) = (metrics(&a), metrics(&b));
+    assert_eq!(frames_by_worker(&rb[0]).len(), 3);
+    for (x, y) in ra.iter().zip(&rb) {
+        assert_eq!(x["policy_loss"], y["policy_loss"]);
+        assert_eq!(x["value_loss"], y["value_loss"]);
+        // Episode sums arrive in other groupings: equal up to the order of additions.
+        let (p, q) = (x["return_mean"].as_f64().unwrap(), y["return_mean"].as_f64().unwrap());
+        assert!((p - q).abs() <= 1e-9 * (1.0 + p.abs()), "{p} vs {q}");
+    }
+}
+
+#[test]
+fn a_worker_killed_mid_run_is_replaced_and_the_run_completes() {
+    let dir = scratch("kill-worker");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "25", "--respawn"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let victims = pids_with(&["worker", "--run", &run, "--worker-id", "0"]);
+    assert_eq!(victims.len(), 1, "worker 0 of run {run}: {victims:?}");
+    kill9(victims[0]);
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("worker 0 left"), "{err}");
+    assert!(err.contains("in place of one that left"), "{err}");
+    let rows = metrics(&dir);
+    assert_eq!(rows.len(), 25);
+    // Every iteration trained on exactly one batch's frames: no partial chunk went in.
+    for r in &rows {
+        assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
+    }
+    assert!(frames_by_worker(rows.last().unwrap()).iter().any(|(w, _)| *w >= 2), "the replacement never contributed");
+}
+
+#[test]
+fn a_worker_started_by_hand_joins_and_contributes() {
+    let dir = scratch("join");
+    let child = start_train(&dir, &["--workers", "1", "--iterations", "30"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
+    let mut extra = skein().args(["worker", "--run", &run]).spawn().expect("worker starts");
+    let (ok, err) = finish(child);
+    let _ = extra.wait();
+    assert!(ok, "{err}");
+    let rows = metrics(&dir);
+    let last = frames_by_worker(rows.last().unwrap());
+    assert_eq!(last.len(), 2, "the hand-started worker did not contribute: {last:?}\n{err}");
+    assert_eq!(frames_by_worker(&rows[0]).len(), 1);
+}
+
+#[test]
+fn workers_exit_when_the_learner_is_killed_and_the_run_resumes() {
+    let dir = scratch("kill-learner");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "40", "--set", "train.checkpoint_every=1"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let workers = pids_with(&["worker", "--run", &run]);
+    assert_eq!(workers.len(), 2, "{workers:?}");
+    kill9(child.id());
+    let _ = finish(child);
+    assert!(wait_for(Duration::from_secs(5), || workers.iter().all(|&p| !alive(p))), "workers outlived their learner");
+    let done = metrics(&dir).len();
+    let cmd = skein()
+        .args(["train", "--resume", dir.to_str().unwrap(), "--workers", "2", "--iterations", &(done + 2).to_string()])
+        .output()
+        .expect("resume runs");
+    let err = String::from_utf8_lossy(&cmd.stderr);
+    assert!(cmd.status.success(), "{err}");
+    assert!(err.contains("resuming"), "{err}");
+    assert_eq!(metrics(&dir).len(), done + 2, "{err}");
+}
+
+#[test]
+fn two_runs_at_once_do_not_see_each_other() {
+    let (a, b) = (scratch("run-a"), scratch("run-b"));
+    let ca = start_train(&a, &["--workers", "2", "--iterations", "3"]);
+    let cb = start_train(&b, &["--workers", "1", "--iterations", "3", "--set", "train.seed=99"]);
+    let ((oka, ea), (okb, eb)) = (finish(ca), finish(cb));
+    assert!(oka && okb, "{ea}\n{eb}");
+    for r in metrics(&a) {
+        assert_eq!(frames_by_worker(&r).len(), 2, "{r}");
+    }
+    for r in metrics(&b) {
+        assert_eq!(frames_by_worker(&r).len(), 1, "{r}");
+    }
+    assert!(!ea.contains("refused") && !eb.contains("refused"), "{ea}\n{eb}");
+}
