@@ -117,3 +117,62 @@ fn two_runs_at_once_do_not_see_each_other() {
     }
     assert!(!ea.contains("refused") && !eb.contains("refused"), "{ea}\n{eb}");
 }
+
+#[test]
+fn async_mode_trains_with_bounded_policy_lag() {
+    let dir = scratch("async");
+    let (ok, err) = finish(start_train(
+        &dir,
+        &["--workers", "2", "--iterations", "4", "--set", "train.mode=\"async\"", "--set", "train.max_policy_lag=2"],
+    ));
+    assert!(ok, "{err}");
+    let rows = metrics(&dir);
+    assert_eq!(rows.len(), 4);
+    assert!(rows.iter().all(|r| r["policy_lag"].as_u64().unwrap() <= 2), "{rows:?}");
+}
+
+/// Publishes one chunk into `run`'s rollouts as a foreign process would, with a header
+/// that `spoil` changes.
+fn send_foreign_chunk(run: &str, spoil: impl Fn(&mut shared::wire::RolloutHeader)) {
+    use shared::rollout::ChunkLayout;
+    use shared::wire;
+    let cfg = shared::config::Config::load(&small_config()).unwrap();
+    let node = shared::services::node(&format!("skein-{run}-intruder")).unwrap();
+    let services = shared::services::RunServices::open_or_create(&node, run).unwrap();
+    let layout = ChunkLayout::for_config(&cfg, 2, 40);
+    let publisher = services.rollouts.publisher_builder().initial_max_slice_len(layout.len()).create().unwrap();
+    let mut h = wire::RolloutHeader {
+        magic: wire::MAGIC,
+        schema: wire::rollout_schema(&layout),
+        run: wire::run_hash(run),
+        worker: 4242,
+        n_steps: 40,
+        n_envs: 2,
+        n_agents: layout.n_agents as u32,
+        obs_dim: layout.obs_dim as u32,
+        act_dim: layout.act_dim as u32,
+        payload_len: layout.len() as u64,
+        ..Default::default()
+    };
+    spoil(&mut h);
+    let mut s = publisher.loan_slice(layout.len()).unwrap();
+    *s.user_header_mut() = h;
+    s.send().unwrap();
+    // Keep the publisher until the learner has looked.
+    std::thread::sleep(Duration::from_secs(3));
+}
+
+#[test]
+fn chunks_with_a_wrong_schema_or_a_lying_size_are_refused() {
+    let dir = scratch("foreign");
+    let child = start_train(&dir, &["--workers", "1", "--iterations", "60"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
+    send_foreign_chunk(&run, |h| h.schema ^= 0xdead);
+    send_foreign_chunk(&run, |h| h.n_envs = 1000);
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("refused a chunk from worker 4242: schema hash"), "{err}");
+    assert!(err.contains("refused a chunk from worker 4242: header says"), "{err}");
+    assert_eq!(metrics(&dir).len(), 60);
+}
