@@ -20,6 +20,9 @@ const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 /// A worker leaves this long after its learner's node stops being alive.
 const LEARNER_GRACE: Duration = Duration::from_millis(1500);
 
+/// Sleep between looks at the plan and the weights while there is nothing to collect.
+const IDLE_SLEEP: Duration = Duration::from_millis(2);
+
 /// What a worker did, for its last log line and for tests.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct WorkerReport {
@@ -111,7 +114,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             }
         }
         let Some(p) = plan else {
-            std::thread::sleep(Duration::from_millis(1));
+            std::thread::sleep(IDLE_SLEEP);
             continue;
         };
         if p.stop != 0 {
@@ -119,12 +122,13 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             return Ok(report);
         }
         let (Some(v), Some(a)) = (version, p.assignment(id)) else {
-            std::thread::sleep(Duration::from_millis(1));
+            std::thread::sleep(IDLE_SLEEP);
             continue;
         };
         // Sync: one chunk per (plan, weights version). Async: never wait.
         if p.mode == 0 && last_done == Some((p.epoch, v)) {
-            std::thread::sleep(Duration::from_micros(200));
+            // Waiting for the learner to train: a coarse sleep leaves it the cores.
+            std::thread::sleep(IDLE_SLEEP);
             continue;
         }
         if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {

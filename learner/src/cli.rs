@@ -46,6 +46,10 @@ pub enum BenchCommand {
     LearnerStep(crate::bench_learner::BenchLearnerArgs),
     /// One policy forward over train.n_envs envs.
     Inference(crate::bench_learner::BenchLearnerArgs),
+    /// One rollout chunk (a worker's share of the config) through iceoryx2.
+    Transport(crate::bench_dist::BenchTransportArgs),
+    /// Whole training iterations with worker processes.
+    Train(crate::bench_dist::BenchTrainArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -78,6 +82,12 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Bench { what: BenchCommand::Inference(args) } => {
             crate::bench_learner::inference(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::Transport(args) } => {
+            crate::bench_dist::transport(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::Train(args) } => {
+            crate::bench_dist::train(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
         Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),

@@ -1,7 +1,8 @@
-//! skein's learner process and the `skein` command line. For now it holds the CLI,
-//! the config commands and the simulator benchmark; MAPPO joins in a later issue.
+//! skein's learner process and the `skein` command line: MAPPO, the cluster of worker
+//! processes, checkpoints, metrics, benchmarks and the config commands.
 
 pub mod adam;
+pub mod bench_dist;
 pub mod bench_learner;
 pub mod bench_sim;
 pub mod checkpoint;
