@@ -80,6 +80,10 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     let mut learner_seen = Instant::now();
     let mut seq = 0u64;
     loop {
+        if shared::services::stop_requested() {
+            report.reason = "interrupted".into();
+            return Ok(report);
+        }
         if last_check.elapsed() >= LIVENESS_PERIOD {
             last_check = Instant::now();
             if wire::scan(run).learner {

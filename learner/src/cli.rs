@@ -98,6 +98,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 /// on failure. The `skein` binary is this function (and so is the test crate's copy).
 pub fn main() -> ExitCode {
     shared::services::quiet_logs();
+    if let Err(e) = shared::services::install_stop_handler() {
+        eprintln!("warning: {e:#}");
+    }
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {

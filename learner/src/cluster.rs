@@ -282,8 +282,9 @@ impl Cluster {
     }
 
     /// Waits for the chunks of policy `version` that cover every env once (sync), or
-    /// for any chunks within the lag limit that cover every env (async).
-    pub fn gather(&mut self, version: u64) -> anyhow::Result<Gathered> {
+    /// for any chunks within the lag limit that cover every env (async). `None` when
+    /// Ctrl-C or SIGTERM arrived meanwhile.
+    pub fn gather(&mut self, version: u64) -> anyhow::Result<Option<Gathered>> {
         let mut chunks: BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)> = BTreeMap::new();
         let mut waiting_since = Instant::now();
         loop {
@@ -320,6 +321,9 @@ impl Cluster {
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
                 break;
             }
+            if shared::services::stop_requested() {
+                return Ok(None);
+            }
             if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn {
                 bail!("no worker is alive to collect rollouts (start one with `skein worker --run {}`)", self.run);
             }
@@ -335,7 +339,7 @@ impl Cluster {
             *frames_by_worker.entry(h.worker).or_insert(0) += l.n_steps * l.n_envs;
             max_lag = max_lag.max(version.saturating_sub(h.policy_version));
         }
-        Ok(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag })
+        Ok(Some(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag }))
     }
 
     /// Tells every worker to stop, waits up to 5 s for the ones it started, kills the rest.

@@ -337,7 +337,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  ETA {eta}").expect("a valid template"),
     );
+    let mut last_saved = start - 1;
+    let mut completed = start - 1;
     for it in start..=iterations {
+        if shared::services::stop_requested() {
+            break;
+        }
         let t0 = Instant::now();
         let (batch, stats, episodes, by_worker, lag, collect_s, learn_s) = match (&mut collector, &mut cluster) {
             (Some(col), _) => {
@@ -353,7 +358,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                 (batch, stats, episodes, String::new(), 0, collect_s, t1.elapsed().as_secs_f64())
             }
             (None, Some(cl)) => {
-                let gathered = cl.gather(it - 1)?;
+                let Some(gathered) = cl.gather(it - 1)? else { break };
                 let collect_s = t0.elapsed().as_secs_f64();
                 let t1 = Instant::now();
                 let mut episodes = EpisodeStats::default();
@@ -383,8 +388,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         row.policy_lag = lag;
         row.frames_by_worker = by_worker;
         metrics.write(&row)?;
+        completed = it;
         if it % cfg.train.checkpoint_every == 0 || it == iterations {
             checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), it, frames, &config_toml)?;
+            last_saved = it;
         }
         let workers_msg = cluster.as_ref().map_or(String::new(), |c| {
             format!("  workers {}  lag {}  [{}]", c.live_workers().len(), row.policy_lag, row.frames_by_worker)
@@ -398,6 +405,16 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     bar.finish();
     if let Some(mut c) = cluster {
         c.stop();
+    }
+    if shared::services::stop_requested() {
+        if completed > last_saved {
+            checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), completed, frames, &config_toml)?;
+        }
+        eprintln!(
+            "skein train: interrupted after iteration {completed}; `skein train --resume {}` continues",
+            run_dir.display()
+        );
+        return Ok(());
     }
     eprintln!("skein train: done, {frames} frames; metrics in {}", run_dir.join("metrics.csv").display());
     Ok(())

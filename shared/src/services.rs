@@ -28,6 +28,20 @@ pub struct RunServices {
     pub config: PortFactory<ipc::Service, [u8], ()>,
 }
 
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Makes Ctrl-C and SIGTERM set the flag [`stop_requested`] reads instead of killing the
+/// process, so that learner and workers can stop cleanly.
+pub fn install_stop_handler() -> anyhow::Result<()> {
+    ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::SeqCst))
+        .context("cannot install the Ctrl-C handler")
+}
+
+/// Whether Ctrl-C or SIGTERM arrived.
+pub fn stop_requested() -> bool {
+    STOP.load(std::sync::atomic::Ordering::SeqCst)
+}
+
 /// Silences iceoryx2's "no config file" notice unless IOX2_LOG_LEVEL asks for more.
 pub fn quiet_logs() {
     set_log_level_from_env_or(LogLevel::Error);

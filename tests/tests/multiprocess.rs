@@ -176,3 +176,20 @@ fn chunks_with_a_wrong_schema_or_a_lying_size_are_refused() {
     assert!(err.contains("refused a chunk from worker 4242: header says"), "{err}");
     assert_eq!(metrics(&dir).len(), 60);
 }
+
+#[test]
+fn ctrl_c_stops_every_process_with_a_final_checkpoint() {
+    let dir = scratch("ctrl-c");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "200"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let workers = pids_with(&["worker", "--run", &run]);
+    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("interrupted after iteration"), "{err}");
+    let done = metrics(&dir).len();
+    assert!(done < 200);
+    assert!(dir.join(format!("checkpoints/{done:08}/weights.safetensors")).exists(), "no final checkpoint\n{err}");
+    assert!(wait_for(Duration::from_secs(5), || workers.iter().all(|&p| !alive(p))), "workers left behind");
+}
