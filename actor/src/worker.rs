@@ -36,6 +36,9 @@ pub struct WorkerReport {
 
 /// Runs worker `id` of run `run` until the learner stops it or goes away.
 pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
+    // One thread per worker process (DESIGN.md, hot-path rules): a machine runs one
+    // worker per core, and their sims must not compete for every core each.
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
     let node = node(&wire::worker_node(run, id))?;
     let services = RunServices::open_or_create(&node, run)?;
     let config_sub =
