@@ -9,7 +9,7 @@ use shared::model::dense::tanh_normal::log_prob;
 use shared::model::dense::{BlockedPolicyWork, PolicyInput, PolicyRef};
 use shared::model::features::GraphArrays;
 use shared::rollout::{ChunkLayout, Section};
-use sim::{AgentKind, SimError, StepOutput, VecEnv};
+use sim::{AgentKind, SimError, StepBuffers, StepOutput, VecEnv};
 use std::ops::Range;
 
 /// Why collection failed.
@@ -47,6 +47,7 @@ pub struct Collector {
     graph: GraphArrays,
     work: BlockedPolicyWork,
     layout: ChunkLayout,
+    bytes_copied: u64,
 }
 
 impl Collector {
@@ -76,6 +77,7 @@ impl Collector {
             },
             envs: vec_env,
             out,
+            bytes_copied: 0,
         })
     }
 
@@ -107,18 +109,16 @@ impl Collector {
         &self.kinds
     }
 
-    fn write_state(&self, chunk: &mut [f32], t: usize) {
-        let l = &self.layout;
-        chunk[l.step_range(Section::Obs, t)].copy_from_slice(&self.out.obs);
-        chunk[l.step_range(Section::Pos, t)].copy_from_slice(&self.out.pos);
-        chunk[l.step_range(Section::Vel, t)].copy_from_slice(&self.out.vel);
-        for (d, s) in chunk[l.step_range(Section::Adjacency, t)].iter_mut().zip(&self.out.adjacency) {
-            *d = *s as f32;
-        }
+    /// Bytes written into chunks from other buffers so far: the u8 adjacency and done
+    /// flags converted to f32. Everything else the sim and the policy write in place.
+    pub fn bytes_copied(&self) -> u64 {
+        self.bytes_copied
     }
 
     /// Runs `n_steps` steps with `policy` and writes them into `chunk` (the layout of
-    /// [`Collector::chunk_layout`]). Returns the episodes that finished meanwhile.
+    /// [`Collector::chunk_layout`]): the sim observes and steps straight into the
+    /// chunk's state, reward and final-state sections, the policy's samples go straight
+    /// into z and log π. Returns the episodes that finished meanwhile.
     pub fn collect(&mut self, policy: PolicyRef<'_>, chunk: &mut [f32]) -> Result<EpisodeStats, CollectError> {
         let l = self.layout;
         if chunk.len() != l.len() {
@@ -128,70 +128,93 @@ impl Collector {
             return Err(CollectError::ActDim { got: policy.net.act_dim(), expected: l.act_dim });
         }
         let (e, n, a) = (l.n_envs, l.n_agents, l.act_dim);
+        let (so, sp, sa) = (l.per_step(Section::Obs), l.per_step(Section::Pos), l.per_step(Section::Adjacency));
+        let (sz, sl, sf) = (l.per_step(Section::Z), l.per_step(Section::LogProb), l.per_step(Section::Terminated));
         let mut stats = EpisodeStats::default();
+        let [obs, pos, vel, adj, z, logp, reward, term, trunc, f_obs, f_pos, f_vel] = l.sections_mut(chunk);
+        // State 0: observed into the chunk (observing is a pure function of the envs).
+        {
+            let o = &mut self.out;
+            let bufs = StepBuffers {
+                obs: &mut obs[..so],
+                pos: &mut pos[..sp],
+                vel: &mut vel[..sp],
+                agent_type: &mut o.agent_type,
+                adjacency: &mut o.adjacency,
+                reward: &mut o.reward,
+                reward_terms: &mut o.reward_terms,
+                done: &mut o.done,
+                terminated: &mut o.terminated,
+                truncated: &mut o.truncated,
+                final_obs: &mut o.final_obs,
+                final_pos: &mut o.final_pos,
+                final_vel: &mut o.final_vel,
+                alpha: &mut o.alpha,
+                infeasible: &mut o.infeasible,
+            };
+            self.envs.observe(bufs)?;
+        }
+        for (d, s) in adj[..sa].iter_mut().zip(&self.out.adjacency) {
+            *d = *s as f32;
+        }
+        self.bytes_copied += (sa * 4) as u64;
         for t in 0..l.n_steps {
-            self.write_state(chunk, t);
             let o = &self.out;
-            self.features.build_into(e, &o.obs, &o.pos, &o.vel, &o.adjacency, &o.agent_type, &mut self.graph);
+            let (ot, pt, vt) = (&obs[t * so..(t + 1) * so], &pos[t * sp..(t + 1) * sp], &vel[t * sp..(t + 1) * sp]);
+            self.features.build_into(e, ot, pt, vt, &o.adjacency, &o.agent_type, &mut self.graph);
             let g = &self.graph;
             let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
             policy.net.forward_blocked(policy.params, &input, &mut self.work);
             self.sampler.fill_normal(&mut self.noise, n * a);
             // z = loc + scale ε and its log-probability, straight into the chunk.
             let (loc, scale) = (&self.work.loc, &self.work.scale);
-            let zr = l.step_range(Section::Z, t);
-            let z = &mut chunk[zr.clone()];
-            for (k, zv) in z.iter_mut().enumerate() {
+            let zt = &mut z[t * sz..(t + 1) * sz];
+            for (k, zv) in zt.iter_mut().enumerate() {
                 *zv = loc[k] + scale[k] * self.noise[k];
                 self.actions[k] = zv.tanh();
             }
-            let lr = l.step_range(Section::LogProb, t);
             for q in 0..e * n {
-                let s = q * a..(q + 1) * a;
-                chunk[lr.start + q] =
-                    log_prob(&loc[s.clone()], &scale[s.clone()], &chunk[zr.start + s.start..zr.start + s.end]);
+                let r = q * a..(q + 1) * a;
+                logp[t * sl + q] = log_prob(&loc[r.clone()], &scale[r.clone()], &zt[r]);
             }
-            self.envs.step(&self.actions, self.out.buffers())?;
+            // The step writes state t + 1, reward t and final states t in place.
+            let fr = t * so..(t + 1) * so;
+            let fp = t * sp..(t + 1) * sp;
+            f_obs[fr.clone()].fill(0.0);
+            f_pos[fp.clone()].fill(0.0);
+            f_vel[fp.clone()].fill(0.0);
+            let o = &mut self.out;
+            let bufs = StepBuffers {
+                obs: &mut obs[(t + 1) * so..(t + 2) * so],
+                pos: &mut pos[(t + 1) * sp..(t + 2) * sp],
+                vel: &mut vel[(t + 1) * sp..(t + 2) * sp],
+                agent_type: &mut o.agent_type,
+                adjacency: &mut o.adjacency,
+                reward: &mut reward[t * sl..(t + 1) * sl],
+                reward_terms: &mut o.reward_terms,
+                done: &mut o.done,
+                terminated: &mut o.terminated,
+                truncated: &mut o.truncated,
+                final_obs: &mut f_obs[fr],
+                final_pos: &mut f_pos[fp.clone()],
+                final_vel: &mut f_vel[fp],
+                alpha: &mut o.alpha,
+                infeasible: &mut o.infeasible,
+            };
+            self.envs.step(&self.actions, bufs)?;
             let o = &self.out;
-            chunk[l.step_range(Section::Reward, t)].copy_from_slice(&o.reward);
-            for (d, s) in chunk[l.step_range(Section::Terminated, t)].iter_mut().zip(&o.terminated) {
+            for (d, s) in adj[(t + 1) * sa..(t + 2) * sa].iter_mut().zip(&o.adjacency) {
                 *d = *s as f32;
             }
-            for (d, s) in chunk[l.step_range(Section::Truncated, t)].iter_mut().zip(&o.truncated) {
-                *d = *s as f32;
-            }
-            let (fo, fp, fv) = (
-                l.step_range(Section::FinalObs, t),
-                l.step_range(Section::FinalPos, t),
-                l.step_range(Section::FinalVel, t),
-            );
-            let od = n * l.obs_dim;
             for env in 0..e {
-                let done = o.done[env] == 1;
-                let dst = &mut chunk[fo.start + env * od..fo.start + (env + 1) * od];
-                if done {
-                    dst.copy_from_slice(&o.final_obs[env * od..(env + 1) * od])
-                } else {
-                    dst.fill(0.0)
-                }
-                let dst = &mut chunk[fp.start + env * 2 * n..fp.start + (env + 1) * 2 * n];
-                if done {
-                    dst.copy_from_slice(&o.final_pos[env * 2 * n..(env + 1) * 2 * n])
-                } else {
-                    dst.fill(0.0)
-                }
-                let dst = &mut chunk[fv.start + env * 2 * n..fv.start + (env + 1) * 2 * n];
-                if done {
-                    dst.copy_from_slice(&o.final_vel[env * 2 * n..(env + 1) * 2 * n])
-                } else {
-                    dst.fill(0.0)
-                }
-                if done {
+                term[t * sf + env] = o.terminated[env] as f32;
+                trunc[t * sf + env] = o.truncated[env] as f32;
+                if o.done[env] == 1 {
                     stats.add(self.envs.last_episode(env), &self.kinds);
                 }
             }
+            self.bytes_copied += ((sa + 2 * sf) * 4) as u64;
         }
-        self.write_state(chunk, l.n_steps);
         Ok(stats)
     }
 }

@@ -28,7 +28,7 @@ const IDLE_SLEEP: Duration = Duration::from_millis(2);
 pub struct WorkerReport {
     /// Chunks published.
     pub chunks: u64,
-    /// Bytes copied into chunks from other buffers (0: the chunk is written in place).
+    /// Bytes copied into chunks from other buffers (the u8 adjacency and flags).
     pub bytes_copied: u64,
     /// Why it stopped.
     pub reason: String,
@@ -145,7 +145,9 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         let (_, _, col) = collector.as_mut().expect("just built");
         let layout = col.chunk_layout();
         let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        let copied_before = col.bytes_copied();
         let episodes = col.collect(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut())?;
+        let copied = col.bytes_copied() - copied_before;
         *sample.user_header_mut() = RolloutHeader {
             magic: MAGIC,
             schema: wire::rollout_schema(&layout),
@@ -160,7 +162,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             n_agents: layout.n_agents as u32,
             obs_dim: layout.obs_dim as u32,
             act_dim: layout.act_dim as u32,
-            reserved: 0,
+            bytes_copied: copied.min(u32::MAX as u64) as u32,
             payload_len: layout.len() as u64,
             episodes: episodes.to_array(),
         };
@@ -169,6 +171,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         }
         seq += 1;
         report.chunks += 1;
+        report.bytes_copied += copied;
         last_done = Some((p.epoch, v));
     }
 }

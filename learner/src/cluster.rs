@@ -67,6 +67,13 @@ pub struct Gathered {
 }
 
 impl Gathered {
+    /// Bytes the workers copied into these chunks, and the chunks' bytes.
+    pub fn copy_counts(&self) -> (u64, u64) {
+        self.chunks.iter().fold((0, 0), |(c, b), (h, l, _)| (c + h.bytes_copied as u64, b + 4 * l.len() as u64))
+    }
+}
+
+impl Gathered {
     /// The chunks as the learner reads them, in place.
     pub fn views(&self) -> Vec<Chunk<'_>> {
         self.chunks.iter().map(|(_, l, s)| Chunk { layout: *l, data: s.payload() }).collect()

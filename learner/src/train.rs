@@ -114,6 +114,11 @@ pub struct MetricsRow {
     pub policy_lag: u64,
     /// Workers that contributed, and their frames: "id:frames;id:frames".
     pub frames_by_worker: String,
+    /// Bytes of this iteration's rollout chunks.
+    pub chunk_bytes: u64,
+    /// Bytes the collectors copied into them from other buffers (the sim and the policy
+    /// write everything else in place; the learner reads the chunks in place).
+    pub collector_bytes_copied: u64,
 }
 
 impl MetricsRow {
@@ -148,6 +153,8 @@ impl MetricsRow {
             learn_s: time.learn_s,
             policy_lag: 0,
             frames_by_worker: String::new(),
+            chunk_bytes: 0,
+            collector_bytes_copied: 0,
         }
     }
 }
@@ -344,9 +351,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             break;
         }
         let t0 = Instant::now();
-        let (batch, stats, episodes, by_worker, lag, collect_s, learn_s) = match (&mut collector, &mut cluster) {
+        let (batch, stats, episodes, by_worker, lag, copies, collect_s, learn_s) = match (&mut collector, &mut cluster)
+        {
             (Some(col), _) => {
+                let before = col.bytes_copied();
                 let episodes = col.collect(mappo.policy(), &mut chunk)?;
+                let copies = (col.bytes_copied() - before, 4 * chunk.len() as u64);
                 let collect_s = t0.elapsed().as_secs_f64();
                 let t1 = Instant::now();
                 let layout = col.chunk_layout();
@@ -355,7 +365,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                     let stats = mappo.update(&batch)?;
                     Ok((batch, stats))
                 })?;
-                (batch, stats, episodes, String::new(), 0, collect_s, t1.elapsed().as_secs_f64())
+                (batch, stats, episodes, String::new(), 0, copies, collect_s, t1.elapsed().as_secs_f64())
             }
             (None, Some(cl)) => {
                 let Some(gathered) = cl.gather(it - 1)? else { break };
@@ -374,10 +384,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                 let by_worker =
                     gathered.frames_by_worker.iter().map(|(w, f)| format!("{w}:{f}")).collect::<Vec<_>>().join(";");
                 let lag = gathered.max_lag;
+                let copies = gathered.copy_counts();
                 drop(views);
                 drop(gathered);
                 cl.publish_weights(it, &mappo.actor.data)?;
-                (batch, stats, episodes, by_worker, lag, collect_s, t1.elapsed().as_secs_f64())
+                (batch, stats, episodes, by_worker, lag, copies, collect_s, t1.elapsed().as_secs_f64())
             }
             (None, None) => unreachable!("either collector or cluster"),
         };
@@ -387,6 +398,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let mut row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
         row.policy_lag = lag;
         row.frames_by_worker = by_worker;
+        (row.collector_bytes_copied, row.chunk_bytes) = copies;
         metrics.write(&row)?;
         completed = it;
         if it % cfg.train.checkpoint_every == 0 || it == iterations {

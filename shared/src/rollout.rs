@@ -118,6 +118,18 @@ impl ChunkLayout {
         r.start + t * k..r.start + (t + 1) * k
     }
 
+    /// Every section of `chunk` at once, mutably, in payload order (so that the sim and
+    /// the policy can each write their part of a step in place).
+    pub fn sections_mut<'a>(&self, chunk: &'a mut [f32]) -> [&'a mut [f32]; 12] {
+        assert_eq!(chunk.len(), self.len(), "chunk of another layout");
+        let mut rest = chunk;
+        SECTIONS.map(|s| {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(self.range(s).len());
+            rest = tail;
+            head
+        })
+    }
+
     /// Values in a whole chunk.
     pub fn len(&self) -> usize {
         self.range(Section::FinalVel).end

@@ -108,8 +108,9 @@ pub struct RolloutHeader {
     pub obs_dim: u32,
     /// Action width.
     pub act_dim: u32,
-    /// Always 0 (alignment).
-    pub reserved: u32,
+    /// Bytes the worker copied into this chunk from other buffers (the sim and the
+    /// policy write the rest in place).
+    pub bytes_copied: u32,
     /// f32 values in the payload.
     pub payload_len: u64,
     /// The episodes that finished during the chunk (`EpisodeStats` as numbers).

@@ -19,6 +19,13 @@ fn a_learner_and_two_workers_train_and_both_contribute_frames() {
         assert_eq!(by.iter().map(|(_, f)| f).sum::<u64>(), 2560);
     }
     assert!(err.contains("worker 0 joined") && err.contains("worker 1 joined"), "{err}");
+    // Zero copy: the workers copy only the u8 adjacency and the two done flags into a
+    // chunk, converted to f32 ((T + 1) E N² + 2 T E values; T = 40, E = 64, N = 1);
+    // the sim and the policy write everything else in place.
+    for r in &rows {
+        assert_eq!(r["collector_bytes_copied"].as_u64(), Some(((41 * 64) + 2 * 40 * 64) * 4), "{r}");
+        assert!(r["chunk_bytes"].as_u64().unwrap() > 15 * r["collector_bytes_copied"].as_u64().unwrap());
+    }
 }
 
 #[test]
