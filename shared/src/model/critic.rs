@@ -18,17 +18,37 @@ pub struct Critic {
     output: CriticOutput,
 }
 
-impl Critic {
-    /// Builds the parameters under `vb` (`phi.*`, `rho.*`, `out.*`).
-    pub fn new(m: &ModelConfig, f: &Features, vb: VarBuilder) -> Result<Self> {
-        let phi_dims: Vec<usize> = std::iter::once(f.critic_dim()).chain(m.critic_phi_hidden.iter().copied()).collect();
-        let phi_out = *phi_dims.last().expect("validated non-empty");
-        let rho_dims: Vec<usize> = std::iter::once(phi_out).chain(m.critic_rho_hidden.iter().copied()).collect();
-        let rho_out = *rho_dims.last().expect("validated non-empty");
+/// The critic's layer widths: φ `[critic_dim, hidden..]`, ρ `[φ out, hidden..]`, and the
+/// output layer's input width (ρ out, plus φ out for `per_agent`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CriticDims {
+    /// φ's widths.
+    pub phi: Vec<usize>,
+    /// ρ's widths.
+    pub rho: Vec<usize>,
+    /// Inputs of the output layer.
+    pub out_in: usize,
+}
+
+impl CriticDims {
+    /// The widths of `m` over inputs of `f`.
+    pub fn new(m: &ModelConfig, f: &Features) -> Self {
+        let phi: Vec<usize> = std::iter::once(f.critic_dim()).chain(m.critic_phi_hidden.iter().copied()).collect();
+        let phi_out = *phi.last().expect("validated non-empty");
+        let rho: Vec<usize> = std::iter::once(phi_out).chain(m.critic_rho_hidden.iter().copied()).collect();
+        let rho_out = *rho.last().expect("validated non-empty");
         let out_in = match m.critic_output {
             CriticOutput::PerAgent => rho_out + phi_out,
             CriticOutput::Shared => rho_out,
         };
+        CriticDims { phi, rho, out_in }
+    }
+}
+
+impl Critic {
+    /// Builds the parameters under `vb` (`phi.*`, `rho.*`, `out.*`).
+    pub fn new(m: &ModelConfig, f: &Features, vb: VarBuilder) -> Result<Self> {
+        let CriticDims { phi: phi_dims, rho: rho_dims, out_in } = CriticDims::new(m, f);
         Ok(Critic {
             phi: Mlp::new(&phi_dims, true, vb.pp("phi"))?,
             rho: Mlp::new(&rho_dims, true, vb.pp("rho"))?,

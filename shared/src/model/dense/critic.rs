@@ -6,6 +6,7 @@ use super::kernels::{Grads, simd, sized};
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
 use crate::config::{CriticOutput, ModelConfig};
+use crate::model::critic::CriticDims;
 use crate::model::features::Features;
 use candle_core::Result;
 use std::ops::Range;
@@ -38,14 +39,7 @@ pub struct CriticWork {
 impl DenseCritic {
     /// The layout of the critic that `model::Critic::new` builds, found by name in `p`.
     pub fn new(m: &ModelConfig, f: &Features, p: &FlatParams) -> Result<Self> {
-        let phi_dims: Vec<usize> = std::iter::once(f.critic_dim()).chain(m.critic_phi_hidden.iter().copied()).collect();
-        let phi_out = *phi_dims.last().expect("validated non-empty");
-        let rho_dims: Vec<usize> = std::iter::once(phi_out).chain(m.critic_rho_hidden.iter().copied()).collect();
-        let rho_out = *rho_dims.last().expect("validated non-empty");
-        let out_in = match m.critic_output {
-            CriticOutput::PerAgent => rho_out + phi_out,
-            CriticOutput::Shared => rho_out,
-        };
+        let CriticDims { phi: phi_dims, rho: rho_dims, out_in } = CriticDims::new(m, f);
         Ok(DenseCritic {
             n: f.n_agents,
             in_dim: f.critic_dim(),
