@@ -200,3 +200,32 @@ fn ctrl_c_stops_every_process_with_a_final_checkpoint() {
     assert!(dir.join(format!("checkpoints/{done:08}/weights.safetensors")).exists(), "no final checkpoint\n{err}");
     assert!(wait_for(Duration::from_secs(5), || workers.iter().all(|&p| !alive(p))), "workers left behind");
 }
+
+#[test]
+fn the_machine_file_sets_the_worker_count_and_a_bad_one_is_refused() {
+    let dir = scratch("machine");
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap().trim().to_string();
+    let machines = dir.join("configs/machines");
+    std::fs::create_dir_all(&machines).unwrap();
+    std::fs::write(machines.join(format!("{host}.toml")), "workers = 1\n").unwrap();
+    let run = dir.join("run");
+    let cfg = small_config();
+    let out = skein()
+        .current_dir(&dir)
+        .args(["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--iterations", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("1 worker processes"), "{err}");
+    assert_eq!(frames_by_worker(&metrics(&run)[0]).len(), 1);
+    std::fs::write(machines.join(format!("{host}.toml")), "wrokers = 1\n").unwrap();
+    let out = skein()
+        .current_dir(&dir)
+        .args(["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--iterations", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("is not a machine file") && err.contains("wrokers"), "{err}");
+}
