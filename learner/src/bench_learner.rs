@@ -7,7 +7,7 @@ use actor::Collector;
 use serde::Serialize;
 use shared::config::Config;
 use shared::model::Features;
-use shared::model::dense::{PolicyInput, PolicyWork};
+use shared::model::dense::{BlockedPolicyWork, PolicyInput};
 use shared::model::features::GraphArrays;
 use shared::rollout::Chunk;
 use std::path::PathBuf;
@@ -108,7 +108,8 @@ struct InferenceResult {
     frames_per_s: f64,
 }
 
-/// The policy forward for `train.n_envs` envs (features included).
+/// The policy forward for `train.n_envs` envs (features included), in the fixed-shape
+/// blocks the collector uses.
 pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
     let cfg = Config::resolve(args.config.as_deref(), &[])?;
@@ -119,12 +120,12 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     let mappo = Mappo::new(&cfg)?;
     let features = Features::new(&cfg.env);
     let threads = args.threads.unwrap_or(1);
-    let (mut graph, mut work) = (GraphArrays::default(), PolicyWork::default());
+    let (mut graph, mut work) = (GraphArrays::default(), BlockedPolicyWork::default());
     let policy = mappo.policy();
     let mut forward = || {
         features.build_into(n_envs, &out.obs, &out.pos, &out.vel, &out.adjacency, &out.agent_type, &mut graph);
         let input = PolicyInput { frames: n_envs, nodes: &graph.nodes, edges: &graph.edges, mask: &graph.mask };
-        policy.net.forward(policy.params, &input, &mut work);
+        policy.net.forward_blocked(policy.params, &input, &mut work);
     };
     let times = pool(threads)?.install(|| {
         forward();
