@@ -48,12 +48,10 @@ pub struct ClusterCounters {
     pub rejected: u64,
     /// Chunks of an old plan or version, dropped.
     pub stale: u64,
-    /// Workers that joined / left (or died).
+    /// Workers that joined.
     pub joins: u64,
     /// Workers that left or died.
     pub leaves: u64,
-    /// Bytes the learner copied out of chunks before training (it reads them in place).
-    pub bytes_copied: u64,
 }
 
 /// One iteration's chunks, sorted by first env.
@@ -186,11 +184,6 @@ impl Cluster {
             std::thread::sleep(Duration::from_millis(5));
         }
         Ok(c)
-    }
-
-    /// The run id.
-    pub fn run_id(&self) -> &str {
-        &self.run
     }
 
     /// Workers alive now.
@@ -351,6 +344,10 @@ impl Cluster {
 
     /// Tells every worker to stop, waits up to 5 s for the ones it started, kills the rest.
     pub fn stop(&mut self) {
+        let c = &self.counters;
+        if c.rejected + c.stale > 0 {
+            eprintln!("skein train: {} chunks with a bad header, {} stale chunks dropped", c.rejected, c.stale);
+        }
         self.plan.stop = 1;
         self.plan.epoch += 1;
         let _ = self.publish_plan();

@@ -94,6 +94,17 @@ pub struct PolicyWork {
     d_scale_t: Vec<f32>,
 }
 
+/// (agent row r = f N + start + c, head row q = f count + c) of every agent of one type,
+/// frame by frame.
+pub fn type_row_pairs(frames: usize, n: usize, start: usize, count: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..frames).flat_map(move |fr| (0..count).map(move |c| (fr * n + start + c, fr * count + c)))
+}
+
+/// Row `dr` of `dst` = row `sr` of `src`, rows of `w` values.
+fn copy_row(dst: &mut [f32], dr: usize, src: &[f32], sr: usize, w: usize) {
+    dst[dr * w..(dr + 1) * w].copy_from_slice(&src[sr * w..(sr + 1) * w]);
+}
+
 impl DensePolicy {
     /// The layout of the policy that `model::Policy::new` builds with the same arguments,
     /// found by name in `p`.
@@ -184,12 +195,9 @@ impl DensePolicy {
             }
             self.forward_head(t, params, f, &mut work.heads[t]);
             let hw = &work.heads[t];
-            for fr in 0..f {
-                for c in 0..count {
-                    let (r, q) = (fr * n + start + c, fr * count + c);
-                    work.loc[r * a_n..(r + 1) * a_n].copy_from_slice(&hw.loc[q * a_n..(q + 1) * a_n]);
-                    work.scale[r * a_n..(r + 1) * a_n].copy_from_slice(&hw.scale[q * a_n..(q + 1) * a_n]);
-                }
+            for (r, q) in type_row_pairs(f, n, start, count) {
+                copy_row(&mut work.loc, r, &hw.loc, q, a_n);
+                copy_row(&mut work.scale, r, &hw.scale, q, a_n);
             }
         }
     }
@@ -212,12 +220,9 @@ impl DensePolicy {
             let (start, count) = self.type_rows(t);
             let dl = sized(&mut work.d_loc_t, f * count * a_n);
             let ds = sized(&mut work.d_scale_t, f * count * a_n);
-            for fr in 0..f {
-                for c in 0..count {
-                    let (r, q) = (fr * n + start + c, fr * count + c);
-                    dl[q * a_n..(q + 1) * a_n].copy_from_slice(&d_loc[r * a_n..(r + 1) * a_n]);
-                    ds[q * a_n..(q + 1) * a_n].copy_from_slice(&d_scale[r * a_n..(r + 1) * a_n]);
-                }
+            for (r, q) in type_row_pairs(f, n, start, count) {
+                copy_row(dl, q, d_loc, r, a_n);
+                copy_row(ds, q, d_scale, r, a_n);
             }
             self.backward_head(t, params, f, &mut work.heads[t], dl, ds, &mut g);
         }
@@ -303,11 +308,8 @@ impl DensePolicy {
                 for t in 0..2 {
                     let (start, count) = self.type_rows(t);
                     let hin = sized(&mut work.heads[t].input, f * count * kh);
-                    for fr in 0..f {
-                        for c in 0..count {
-                            let (r, q) = (fr * n + start + c, fr * count + c);
-                            hin[q * kh..(q + 1) * kh].copy_from_slice(&gat[r * kh..(r + 1) * kh]);
-                        }
+                    for (r, q) in type_row_pairs(f, n, start, count) {
+                        copy_row(hin, q, gat, r, kh);
                     }
                 }
             },
@@ -387,11 +389,8 @@ impl DensePolicy {
                         continue;
                     }
                     let d_in = &work.heads[t].d_in;
-                    for fr in 0..f {
-                        for c in 0..count {
-                            let (r, q) = (fr * n + start + c, fr * count + c);
-                            d_gat[r * kh..(r + 1) * kh].copy_from_slice(&d_in[q * kh..(q + 1) * kh]);
-                        }
+                    for (r, q) in type_row_pairs(f, n, start, count) {
+                        copy_row(d_gat, r, d_in, q, kh);
                     }
                 }
                 elu_backward_inplace(d_gat, &work.gat[..rows * kh]);
