@@ -5,6 +5,7 @@ use crate::episode_stats::EpisodeStats;
 use crate::sampler::Sampler;
 use shared::config::Config;
 use shared::model::Features;
+use shared::model::dense::kernels::{simd, tanh};
 use shared::model::dense::tanh_normal::log_prob;
 use shared::model::dense::{BlockedPolicyWork, PolicyInput, PolicyRef};
 use shared::model::features::GraphArrays;
@@ -46,6 +47,8 @@ pub struct Collector {
     noise: Vec<f32>,
     graph: GraphArrays,
     work: BlockedPolicyWork,
+    /// Frames per policy forward (`train.inference_block`).
+    block: usize,
     layout: ChunkLayout,
     bytes_copied: u64,
 }
@@ -68,6 +71,7 @@ impl Collector {
             noise: vec![0.0; lay.actions_len()],
             graph: GraphArrays::default(),
             work: BlockedPolicyWork::default(),
+            block: cfg.train.inference_block,
             layout: ChunkLayout {
                 n_steps,
                 n_envs: lay.n_envs,
@@ -164,19 +168,25 @@ impl Collector {
             self.features.build_into(e, ot, pt, vt, &o.adjacency, &o.agent_type, &mut self.graph);
             let g = &self.graph;
             let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
-            policy.net.forward_blocked(policy.params, &input, &mut self.work);
+            policy.net.forward_blocked(policy.params, &input, self.block, &mut self.work);
             self.sampler.fill_normal(&mut self.noise, n * a);
             // z = loc + scale ε and its log-probability, straight into the chunk.
             let (loc, scale) = (&self.work.loc, &self.work.scale);
             let zt = &mut z[t * sz..(t + 1) * sz];
-            for (k, zv) in zt.iter_mut().enumerate() {
-                *zv = loc[k] + scale[k] * self.noise[k];
-                self.actions[k] = zv.tanh();
-            }
-            for q in 0..e * n {
-                let r = q * a..(q + 1) * a;
-                logp[t * sl + q] = log_prob(&loc[r.clone()], &scale[r.clone()], &zt[r]);
-            }
+            let (noise, actions, lp) = (&self.noise, &mut self.actions, &mut logp[t * sl..(t + 1) * sl]);
+            simd(
+                #[inline(always)]
+                || {
+                    for (k, zv) in zt.iter_mut().enumerate() {
+                        *zv = loc[k] + scale[k] * noise[k];
+                        actions[k] = tanh(*zv);
+                    }
+                    for (q, lq) in lp[..e * n].iter_mut().enumerate() {
+                        let r = q * a..(q + 1) * a;
+                        *lq = log_prob(&loc[r.clone()], &scale[r.clone()], &zt[r]);
+                    }
+                },
+            );
             // The step writes state t + 1, reward t and final states t in place.
             let fr = t * so..(t + 1) * so;
             let fp = t * sp..(t + 1) * sp;

@@ -9,7 +9,8 @@ use iceoryx2::prelude::*;
 use shared::config::Config;
 use shared::model::dense::{PolicyRef, build_policy};
 use shared::rollout::ChunkLayout;
-use shared::services::{RunServices, node, rollout_backpressure};
+use shared::services::{Control, ControlPorts, RunServices, node, rollout_backpressure};
+use shared::stats::WorkerStats;
 use shared::wire::{self, MAGIC, Plan, RolloutHeader};
 use std::time::{Duration, Instant};
 
@@ -20,8 +21,11 @@ const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 /// A worker leaves this long after its learner's node stops being alive.
 const LEARNER_GRACE: Duration = Duration::from_millis(1500);
 
-/// Sleep between looks at the plan and the weights while there is nothing to collect.
-const IDLE_SLEEP: Duration = Duration::from_millis(2);
+/// The longest a waiting worker sleeps on the `control` service before it looks at the
+/// plan, the weights and its learner's liveness again (an event wakes it sooner).
+const IDLE_WAIT: Duration = LIVENESS_PERIOD;
+/// A waiting worker publishes a heartbeat on `stats` this often.
+const HEARTBEAT: Duration = Duration::from_secs(1);
 
 /// What a worker did, for its last log line and for tests.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -47,6 +51,9 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         services.plan.subscriber_builder().create().map_err(|e| anyhow::anyhow!("plan subscriber: {e:?}"))?;
     let weights_sub =
         services.weights.subscriber_builder().create().map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?;
+    let stats_pub =
+        services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let control = ControlPorts::new(&services)?;
     let run_hash = wire::run_hash(run);
 
     // The config, from the learner's history.
@@ -82,7 +89,14 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     let mut last_check = Instant::now() - LIVENESS_PERIOD;
     let mut learner_seen = Instant::now();
     let mut seq = 0u64;
+    let mut stats = WorkerStats::default();
+    let mut last_stats = Instant::now() - HEARTBEAT;
     loop {
+        if last_stats.elapsed() >= HEARTBEAT {
+            stats.busy = 0.0;
+            let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
+            last_stats = Instant::now();
+        }
         if shared::services::stop_requested() {
             report.reason = "interrupted".into();
             return Ok(report);
@@ -121,7 +135,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             }
         }
         let Some(p) = plan else {
-            std::thread::sleep(IDLE_SLEEP);
+            control.wait(IDLE_WAIT);
             continue;
         };
         if p.stop != 0 {
@@ -129,13 +143,13 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             return Ok(report);
         }
         let (Some(v), Some(a)) = (version, p.assignment(id)) else {
-            std::thread::sleep(IDLE_SLEEP);
+            control.wait(IDLE_WAIT);
             continue;
         };
         // Sync: one chunk per (plan, weights version). Async: never wait.
         if p.mode == 0 && last_done == Some((p.epoch, v)) {
-            // Waiting for the learner to train: a coarse sleep leaves it the cores.
-            std::thread::sleep(IDLE_SLEEP);
+            // Waiting for the learner to train: asleep until it publishes weights.
+            control.wait(IDLE_WAIT);
             continue;
         }
         if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
@@ -146,6 +160,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         let layout = col.chunk_layout();
         let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
         let copied_before = col.bytes_copied();
+        let t_collect = Instant::now();
         let episodes = col.collect(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut())?;
         let copied = col.bytes_copied() - copied_before;
         *sample.user_header_mut() = RolloutHeader {
@@ -166,12 +181,28 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             payload_len: layout.len() as u64,
             episodes: episodes.to_array(),
         };
+        let collect_s = t_collect.elapsed().as_secs_f64();
         if let Err(e) = sample.send() {
             eprintln!("skein worker {id}: chunk {seq} not delivered ({e:?})");
         }
+        control.notify(Control::Rollout);
         seq += 1;
         report.chunks += 1;
         report.bytes_copied += copied;
+        let frames = (layout.n_envs * layout.n_steps) as f64;
+        stats = WorkerStats {
+            env_start: a.env_start as f64,
+            n_envs: a.n_envs as f64,
+            chunks: report.chunks as f64,
+            frames: stats.frames + frames,
+            collect_s,
+            frames_per_s: frames / collect_s.max(1e-9),
+            policy_version: v as f64,
+            episodes: episodes.episodes as f64,
+            busy: 1.0,
+        };
+        let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
+        last_stats = Instant::now();
         last_done = Some((p.epoch, v));
     }
 }

@@ -134,6 +134,9 @@ struct TrainResult {
     collection_s: f64,
     learner_s: f64,
     collection_frames_per_s: f64,
+    /// Σ over workers of each one's frames/s while collecting its chunk (its own clock:
+    /// sim + filter + inference, without waiting for weights or the learner).
+    workers_frames_per_s: f64,
 }
 
 /// Trains `iterations` iterations into a temporary run directory and reports medians.
@@ -167,6 +170,14 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         collection_s: median(c.clone()),
         learner_s: median(l),
         collection_frames_per_s: median(c.iter().map(|s| frames / s).collect()),
+        workers_frames_per_s: median(
+            rows.iter()
+                .map(|r| {
+                    let each = r["worker_frames_per_s"].as_str().unwrap_or("");
+                    each.split(';').filter_map(|p| p.split_once(':')?.1.parse::<f64>().ok()).sum()
+                })
+                .collect(),
+        ),
     };
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {

@@ -1,4 +1,4 @@
-//! `skein bench learner-step` and `skein bench inference`: the cost of one MAPPO
+//! `skein bench learner-step`, `inference` and `collect`: the cost of one MAPPO
 //! minibatch step and of one policy forward over a batch of envs, on real collected data.
 
 use crate::bench_sim::median;
@@ -125,7 +125,7 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     let mut forward = || {
         features.build_into(n_envs, &out.obs, &out.pos, &out.vel, &out.adjacency, &out.agent_type, &mut graph);
         let input = PolicyInput { frames: n_envs, nodes: &graph.nodes, edges: &graph.edges, mask: &graph.mask };
-        policy.net.forward_blocked(policy.params, &input, &mut work);
+        policy.net.forward_blocked(policy.params, &input, cfg.train.inference_block, &mut work);
     };
     let times = pool(threads)?.install(|| {
         forward();
@@ -152,6 +152,81 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
         println!(
             "inference: {} envs x {} agents: {:.2} ms per forward, {:.0} frames/s on {} threads",
             res.n_envs, res.agents, res.ms_per_forward, res.frames_per_s, res.threads
+        );
+    }
+    Ok(())
+}
+
+/// Options of `skein bench collect`.
+#[derive(Debug, clap::Args)]
+pub struct BenchCollectArgs {
+    /// Config file (default: the embedded paper config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Envs of the one collector (default: train.n_envs / 2, one worker's share of two).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Timed chunks; the median is reported.
+    #[arg(long, default_value_t = 10)]
+    pub chunks: usize,
+    /// Print one JSON object instead of a summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct CollectResult {
+    bench: &'static str,
+    n_envs: usize,
+    n_steps: usize,
+    chunks: usize,
+    s_per_chunk: f64,
+    frames_per_s: f64,
+    us_per_frame: f64,
+}
+
+/// What one worker does per chunk, on one thread: sim, safety filter, features, policy
+/// forward, sampling and log-probs, written into a chunk buffer.
+pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.chunks >= 1, "--chunks must be >= 1");
+    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let n_envs = args.envs.unwrap_or((cfg.train.n_envs / 2).max(1));
+    anyhow::ensure!(n_envs >= 1, "--envs must be >= 1");
+    let n_steps = actor::worker::steps_per_chunk(&cfg);
+    let mappo = Mappo::new(&cfg)?;
+    let mut col = Collector::new(&cfg, 0..n_envs as u64, n_steps)?;
+    let mut chunk = vec![0f32; col.chunk_layout().len()];
+    let times = pool(1)?.install(|| -> anyhow::Result<Vec<f64>> {
+        col.collect(mappo.policy(), &mut chunk)?;
+        let mut times = Vec::with_capacity(args.chunks);
+        for _ in 0..args.chunks {
+            let t = Instant::now();
+            col.collect(mappo.policy(), &mut chunk)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        Ok(times)
+    })?;
+    let s = median(times);
+    let frames = (n_envs * n_steps) as f64;
+    let res = CollectResult {
+        bench: "collect",
+        n_envs,
+        n_steps,
+        chunks: args.chunks,
+        s_per_chunk: s,
+        frames_per_s: frames / s,
+        us_per_frame: s / frames * 1e6,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&res)?);
+    } else {
+        println!(
+            "collect: {} envs x {} steps: {:.1} ms per chunk, {:.0} frames/s ({:.1} us per frame) on 1 thread",
+            res.n_envs,
+            res.n_steps,
+            res.s_per_chunk * 1e3,
+            res.frames_per_s,
+            res.us_per_frame
         );
     }
     Ok(())

@@ -46,6 +46,8 @@ pub enum BenchCommand {
     LearnerStep(crate::bench_learner::BenchLearnerArgs),
     /// One policy forward over train.n_envs envs.
     Inference(crate::bench_learner::BenchLearnerArgs),
+    /// One worker's chunk collection (sim, filter, inference, sampling) on one thread.
+    Collect(crate::bench_learner::BenchCollectArgs),
     /// One rollout chunk (a worker's share of the config) through iceoryx2.
     Transport(crate::bench_dist::BenchTransportArgs),
     /// Whole training iterations with worker processes.
@@ -82,6 +84,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Bench { what: BenchCommand::Inference(args) } => {
             crate::bench_learner::inference(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::Collect(args) } => {
+            crate::bench_learner::collect(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Transport(args) } => {
             crate::bench_dist::transport(&args).map(|_| ExitCode::SUCCESS)

@@ -12,7 +12,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use shared::config::Config;
 use shared::rollout::{Chunk, ChunkLayout};
-use shared::services::{RunServices, node};
+use shared::services::{Control, ControlPorts, RunServices, node};
+use shared::stats::{IterationStats, StatsRecord, WorkerStats};
 use shared::wire::{self, MAGIC, Plan, RolloutHeader, WeightsHeader};
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::{Child, Command};
@@ -87,6 +88,11 @@ pub struct Cluster {
     plan_pub: Publisher<ipc::Service, Plan, ()>,
     config_pub: Publisher<ipc::Service, [u8], ()>,
     rollouts: Subscriber<ipc::Service, [f32], RolloutHeader>,
+    stats_pub: Publisher<ipc::Service, StatsRecord, ()>,
+    stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
+    control: ControlPorts,
+    /// The newest throughput record of each worker, and when it arrived.
+    worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
     children: BTreeMap<u32, Child>,
     next_id: u32,
     live: BTreeSet<u32>,
@@ -144,6 +150,11 @@ impl Cluster {
             .buffer_size(2)
             .create()
             .map_err(|e| anyhow::anyhow!("rollout subscriber: {e:?}"))?;
+        let stats_pub =
+            services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+        let stats_sub =
+            services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
+        let control = ControlPorts::new(&services)?;
         let sample = config_pub.loan_slice_uninit(config_toml.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
         sample.send().map_err(|e| anyhow::anyhow!("cannot publish the config: {e:?}"))?;
@@ -156,6 +167,10 @@ impl Cluster {
             plan_pub,
             config_pub,
             rollouts,
+            stats_pub,
+            stats_sub,
+            control,
+            worker_stats: BTreeMap::new(),
             children: BTreeMap::new(),
             next_id: 0,
             live: BTreeSet::new(),
@@ -216,13 +231,41 @@ impl Cluster {
         };
         let s = s.write_from_slice(params);
         s.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
+        self.control.notify(Control::Weights);
         Ok(())
     }
 
     fn publish_plan(&self) -> anyhow::Result<()> {
         let s = self.plan_pub.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         s.write_payload(self.plan).send().map_err(|e| anyhow::anyhow!("cannot publish the plan: {e:?}"))?;
+        self.control.notify(Control::Plan);
         Ok(())
+    }
+
+    /// Publishes the summary of an iteration on `stats` (for monitors; never blocks).
+    pub fn publish_iteration(&self, it: &IterationStats) {
+        let _ = self.stats_pub.send_copy(it.to_record(self.run_hash, u32::MAX));
+    }
+
+    /// Reads the `stats` records that arrived; keeps each live worker's newest.
+    fn read_stats(&mut self) {
+        while let Ok(Some(s)) = self.stats_sub.receive() {
+            let r = *s.payload();
+            if r.source == u32::MAX {
+                continue;
+            }
+            if let Ok(w) = WorkerStats::from_record(&r, self.run_hash) {
+                self.worker_stats.insert(r.source, (w, Instant::now()));
+            }
+        }
+    }
+
+    /// The newest throughput of each live worker: (id, record).
+    pub fn worker_throughput(&mut self) -> Vec<(u32, WorkerStats)> {
+        self.read_stats();
+        let live = &self.live;
+        self.worker_stats.retain(|w, _| live.contains(w));
+        self.worker_stats.iter().map(|(w, (s, _))| (*w, *s)).collect()
     }
 
     /// Reads the node list: logs joins and leaves, cleans up after dead workers, starts
@@ -331,7 +374,8 @@ impl Cluster {
                 eprintln!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
                 waiting_since = Instant::now();
             }
-            std::thread::sleep(Duration::from_micros(200));
+            // Asleep until a worker announces a chunk (or the next membership look).
+            self.control.wait(MEMBERSHIP_PERIOD.saturating_sub(self.last_scan.elapsed()));
         }
         let mut frames_by_worker = BTreeMap::new();
         let mut max_lag = 0;

@@ -9,9 +9,10 @@ use anyhow::{Context, bail};
 use serde::Serialize;
 use shared::config::{Config, TrainMode};
 use shared::rollout::Chunk;
+use shared::stats::IterationStats;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// Options of `skein train`.
 #[derive(Debug, Clone, clap::Args)]
@@ -114,6 +115,9 @@ pub struct MetricsRow {
     pub policy_lag: u64,
     /// Workers that contributed, and their frames: "id:frames;id:frames".
     pub frames_by_worker: String,
+    /// Each worker's own frames/s over its last chunk (sim + filter + inference):
+    /// "id:frames_per_s;...".
+    pub worker_frames_per_s: String,
     /// Bytes of this iteration's rollout chunks.
     pub chunk_bytes: u64,
     /// Bytes the collectors copied into them from other buffers (the sim and the policy
@@ -153,8 +157,45 @@ impl MetricsRow {
             learn_s: time.learn_s,
             policy_lag: 0,
             frames_by_worker: String::new(),
+            worker_frames_per_s: String::new(),
             chunk_bytes: 0,
             collector_bytes_copied: 0,
+        }
+    }
+}
+
+impl MetricsRow {
+    /// The record the learner publishes on `stats` for monitors.
+    fn iteration_stats(&self, iterations: u64, version: u64, live: usize, elapsed: Duration) -> IterationStats {
+        IterationStats {
+            iteration: self.iteration as f64,
+            iterations: iterations as f64,
+            frames: self.frames as f64,
+            episodes: self.episodes as f64,
+            return_mean: self.return_mean,
+            return_holonomic: self.return_holonomic,
+            return_diff_drive: self.return_diff_drive,
+            return_dist: self.return_dist,
+            return_goal: self.return_goal,
+            return_coll: self.return_coll,
+            return_comm: self.return_comm,
+            targets_acquired: self.targets_acquired,
+            collisions: self.collisions,
+            filter_interventions: self.filter_interventions,
+            infeasible: self.infeasible,
+            entropy_holonomic: self.entropy_holonomic,
+            entropy_diff_drive: self.entropy_diff_drive,
+            policy_loss: self.policy_loss,
+            value_loss: self.value_loss,
+            approx_kl: self.approx_kl,
+            clip_fraction: self.clip_fraction,
+            frames_per_s: self.frames_per_s,
+            collect_s: self.collect_s,
+            learn_s: self.learn_s,
+            policy_version: version as f64,
+            policy_lag: self.policy_lag as f64,
+            live_workers: live as f64,
+            elapsed_s: elapsed.as_secs_f64(),
         }
     }
 }
@@ -346,6 +387,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     );
     let mut last_saved = start - 1;
     let mut completed = start - 1;
+    let started = Instant::now();
     for it in start..=iterations {
         if shared::services::stop_requested() {
             break;
@@ -398,6 +440,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let mut row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
         row.policy_lag = lag;
         row.frames_by_worker = by_worker;
+        let throughput = cluster.as_mut().map(|c| c.worker_throughput()).unwrap_or_default();
+        row.worker_frames_per_s =
+            throughput.iter().map(|(w, s)| format!("{w}:{:.0}", s.frames_per_s)).collect::<Vec<_>>().join(";");
         (row.collector_bytes_copied, row.chunk_bytes) = copies;
         metrics.write(&row)?;
         completed = it;
@@ -406,8 +451,16 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             last_saved = it;
         }
         let workers_msg = cluster.as_ref().map_or(String::new(), |c| {
-            format!("  workers {}  lag {}  [{}]", c.live_workers().len(), row.policy_lag, row.frames_by_worker)
+            let each = throughput
+                .iter()
+                .map(|(w, s)| format!("w{w} {:.1}k/s", s.frames_per_s / 1e3))
+                .collect::<Vec<_>>()
+                .join(", ");
+            format!("  workers {} [{each}]  lag {}", c.live_workers().len(), row.policy_lag)
         });
+        if let Some(c) = &cluster {
+            c.publish_iteration(&row.iteration_stats(iterations, it, c.live_workers().len(), started.elapsed()));
+        }
         bar.set_message(format!(
             "{:.0} frames/s  return {:.2}  targets {:.2}{workers_msg}",
             row.frames_per_s, row.return_mean, row.targets_acquired

@@ -42,6 +42,13 @@ pub struct TrainConfig {
     /// runs in another order) but not on the machine. Default 2: `skein bench
     /// learner-step` on 2 cores, 8-14 ms per step against 14-16 ms on one thread.
     pub learner_threads: usize,
+    /// Frames per policy forward while collecting: a worker's envs go through the
+    /// network in blocks of this many, the last one zero-padded, so every product has
+    /// the same shape and an env's actions do not depend on how the envs are split
+    /// between workers (gemm's blocking, and with it the rounding, follows the matrix
+    /// sizes). Best as a divisor of each worker's share of n_envs. Default 150:
+    /// `skein bench collect` 11.2-11.6 us per frame against 12.2-13.6 with 50.
+    pub inference_block: usize,
     /// `sync` (default): every chunk of an iteration is collected with the newest
     /// weights, exactly on-policy. `async`: workers never wait for weights; chunks whose
     /// policy lag exceeds `max_policy_lag` are dropped.
@@ -69,6 +76,7 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 50,
             learner_threads: 2,
+            inference_block: 150,
             mode: TrainMode::Sync,
             max_policy_lag: 1,
         }
@@ -143,6 +151,7 @@ impl TrainConfig {
         c.count("iterations", self.iterations, 1, u64::MAX);
         c.count("checkpoint_every", self.checkpoint_every, 1, u64::MAX);
         c.count("learner_threads", self.learner_threads, 0, 1024);
+        c.count("inference_block", self.inference_block, 1, 1 << 20);
         c.into_errors()
     }
 }

@@ -13,4 +13,5 @@ pub mod config;
 pub mod model;
 pub mod rollout;
 pub mod services;
+pub mod stats;
 pub mod wire;

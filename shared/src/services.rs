@@ -1,6 +1,7 @@
 //! The run's iceoryx2 services, built with the same settings on every side (iceoryx2
 //! refuses to open a service whose settings differ). See `wire` for what they carry.
 
+use crate::stats::StatsRecord;
 use crate::wire::{self, Plan, RolloutHeader, WeightsHeader};
 use anyhow::Context;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
@@ -26,7 +27,38 @@ pub struct RunServices {
     pub plan: PortFactory<ipc::Service, Plan, ()>,
     /// The resolved config as TOML, learner -> workers (history 1).
     pub config: PortFactory<ipc::Service, [u8], ()>,
+    /// Throughput and iteration records, everyone -> the learner and any monitor.
+    pub stats: PortFactory<ipc::Service, StatsRecord, ()>,
+    /// Wake-ups ([`Control`]): a new chunk, new weights, a new plan.
+    pub control: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
 }
+
+/// The events of the `control` service. A listener wakes on any of them and then looks
+/// at the service the event names (events carry no data, only the wake-up).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(usize)]
+pub enum Control {
+    /// A worker published a rollout chunk.
+    Rollout = 1,
+    /// The learner published weights.
+    Weights = 2,
+    /// The learner published a plan (a new split, or stop).
+    Plan = 3,
+    /// A notifier's process died (iceoryx2 emits it when the dead node is cleaned up).
+    PeerDied = 4,
+}
+
+impl Control {
+    /// Its iceoryx2 event id.
+    pub fn id(self) -> EventId {
+        EventId::new(self as usize)
+    }
+}
+
+/// Records a `stats` subscriber may hold before the oldest are overwritten.
+pub const STATS_BUFFER: usize = 256;
+/// Monitors (and the learner) that may read a run's stats at once.
+pub const MAX_STATS_READERS: usize = 16;
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
@@ -113,7 +145,28 @@ impl RunServices {
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "config")))?;
-        Ok(RunServices { rollouts, weights, plan, config })
+        let stats = node
+            .service_builder(&name(run, "stats")?)
+            .publish_subscribe::<StatsRecord>()
+            .max_publishers(peers)
+            .max_subscribers(MAX_STATS_READERS)
+            .subscriber_max_buffer_size(STATS_BUFFER)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "stats")))?;
+        let control = node
+            .service_builder(&name(run, "control")?)
+            .event()
+            .max_notifiers(peers)
+            .max_listeners(peers + MAX_STATS_READERS)
+            .event_id_max_value(Control::PeerDied as usize)
+            .notifier_dead_event(Control::PeerDied.id())
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("cannot open {}", wire::service(run, "control")))?;
+        Ok(RunServices { rollouts, weights, plan, config, stats, control })
     }
 }
 
@@ -124,5 +177,33 @@ pub fn rollout_backpressure(i: &BackpressureInfo) -> BackpressureAction {
         BackpressureAction::DiscardDataAndFail
     } else {
         BackpressureAction::Retry
+    }
+}
+
+/// One process's ends of the `control` service: it wakes the others and waits for them.
+pub struct ControlPorts {
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+}
+
+impl ControlPorts {
+    /// Opens a notifier and a listener on `services.control`.
+    pub fn new(services: &RunServices) -> anyhow::Result<Self> {
+        let notifier =
+            services.control.notifier_builder().create().map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
+        let listener =
+            services.control.listener_builder().create().map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+        Ok(ControlPorts { notifier, listener })
+    }
+
+    /// Wakes every listener of the run (a lost wake-up costs a waiter one timeout, so a
+    /// failure is not an error).
+    pub fn notify(&self, what: Control) {
+        let _ = self.notifier.notify_with_custom_event_id(what.id());
+    }
+
+    /// Sleeps until any event arrives or `timeout` passes; returns whether one came.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        self.listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
     }
 }

@@ -229,3 +229,41 @@ fn the_machine_file_sets_the_worker_count_and_a_bad_one_is_refused() {
     assert!(!out.status.success());
     assert!(err.contains("is not a machine file") && err.contains("wrokers"), "{err}");
 }
+
+#[test]
+fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
+    use shared::stats::{IterationStats, WorkerStats};
+    let dir = scratch("stats");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "200"]);
+    let run = dir.file_name().unwrap().to_str().unwrap().to_string();
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
+    // A reader of the run's `stats` service, as a monitor is: it may attach at any time.
+    shared::services::quiet_logs();
+    let node = shared::services::node(&format!("skein-test-stats-reader-{}", std::process::id())).unwrap();
+    let services = shared::services::RunServices::open_or_create(&node, &run).unwrap();
+    let sub = services.stats.subscriber_builder().create().unwrap();
+    let run_hash = shared::wire::run_hash(&run);
+    let (mut workers, mut iterations) = (std::collections::BTreeMap::new(), Vec::new());
+    let t = std::time::Instant::now();
+    while t.elapsed() < Duration::from_secs(60) && (workers.len() < 2 || iterations.len() < 3) {
+        while let Some(s) = sub.receive().unwrap() {
+            let r = *s.payload();
+            if let Ok(w) = WorkerStats::from_record(&r, run_hash) {
+                assert!(r.pid > 0 && !r.host().is_empty());
+                workers.insert(r.source, w);
+            } else if let Ok(i) = IterationStats::from_record(&r, run_hash) {
+                iterations.push(i.iteration);
+            } else {
+                panic!("a record of no known kind on {run}'s stats: {r:?}");
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    kill9(child.id());
+    let _ = finish(child);
+    assert_eq!(workers.keys().copied().collect::<Vec<_>>(), vec![0, 1], "workers seen: {workers:?}");
+    for w in workers.values() {
+        assert!(w.chunks >= 1.0 && w.frames_per_s > 0.0 && w.n_envs == 32.0, "{w:?}");
+    }
+    assert!(iterations.len() >= 3 && iterations.windows(2).all(|p| p[1] > p[0]), "iterations seen: {iterations:?}");
+}

@@ -241,6 +241,28 @@ pub fn softplus(x: f32) -> f32 {
     x.max(0.0) + ln_1p_unit(exp_nonpositive(-x.abs()))
 }
 
+/// ln x for a positive normal float (x = m 2^e, m in [√½, √2)), vectorisable; relative
+/// error ~1e-7. Not for 0, subnormals, infinities or NaN.
+#[inline(always)]
+pub fn ln_positive(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 0xff) as i32 - 127;
+    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1;
+    }
+    e as f32 * LN2_HI + (ln_1p_unit(m - 1.0) + e as f32 * LN2_LO)
+}
+
+/// tanh x = sign(x) (1 - e^{-2|x|}) / (1 + e^{-2|x|}), vectorisable; absolute error
+/// ~1e-7 (libm's tanhf is a scalar call through expm1f).
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let e = exp_nonpositive(-2.0 * x.abs());
+    ((1.0 - e) / (1.0 + e)).copysign(x)
+}
+
 /// The logistic sigmoid 1 / (1 + e^{-x}), vectorisable.
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
@@ -336,6 +358,28 @@ mod tests {
             assert!((sigmoid(x) as f64 - sg).abs() < 3e-7, "sigmoid({x})");
         }
         assert!(ln_1p_unit(1e-9) > 0.0 && (ln_1p_unit(1.0) - std::f32::consts::LN_2).abs() < 2e-7);
+    }
+
+    #[test]
+    fn ln_and_tanh_match_libm() {
+        let mut worst_ln = 0f64;
+        for k in 0..100_000 {
+            // 1e-6 .. 1e6, log-uniformly.
+            let x = 10f64.powf(-6.0 + 12.0 * k as f64 / 100_000.0) as f32;
+            let err = (ln_positive(x) as f64 - (x as f64).ln()).abs() / (x as f64).ln().abs().max(1.0);
+            worst_ln = worst_ln.max(err);
+        }
+        assert!(worst_ln < 3e-7, "ln relative error {worst_ln}");
+        assert_eq!(ln_positive(1.0), 0.0);
+        let mut worst_tanh = 0f64;
+        for k in -100_000..=100_000 {
+            let x = k as f32 / 2000.0;
+            worst_tanh = worst_tanh.max((tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst_tanh < 2e-7, "tanh absolute error {worst_tanh}");
+        assert_eq!(tanh(0.0), 0.0);
+        assert_eq!(tanh(100.0), 1.0);
+        assert_eq!(tanh(-100.0), -1.0);
     }
 
     #[test]

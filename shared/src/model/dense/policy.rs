@@ -474,9 +474,6 @@ impl DensePolicy {
     }
 }
 
-/// Frames per call of [`DensePolicy::forward_blocked`].
-pub const INFERENCE_BLOCK: usize = 50;
-
 /// Scratch and outputs of [`DensePolicy::forward_blocked`].
 #[derive(Debug, Default, Clone)]
 pub struct BlockedPolicyWork {
@@ -491,12 +488,12 @@ pub struct BlockedPolicyWork {
 }
 
 impl DensePolicy {
-    /// `forward` in blocks of [`INFERENCE_BLOCK`] frames, the last one zero-padded: every
+    /// `forward` in blocks of `block` frames (`train.inference_block`), the last one zero-padded: every
     /// product then has the same shape whatever the number of frames, so an agent's
     /// result does not depend on how many envs a worker simulates (gemm's blocking, and
     /// with it the rounding, depends on the matrix sizes). Results in `out.loc`/`out.scale`.
-    pub fn forward_blocked(&self, params: &[f32], x: &PolicyInput<'_>, out: &mut BlockedPolicyWork) {
-        let (n, a, b) = (self.n, self.act_dim, INFERENCE_BLOCK);
+    pub fn forward_blocked(&self, params: &[f32], x: &PolicyInput<'_>, block: usize, out: &mut BlockedPolicyWork) {
+        let (n, a, b) = (self.n, self.act_dim, block.max(1));
         let (wn, we, wm) = (n * self.node_dim, n * n * EDGE_DIM, n * n);
         sized(&mut out.loc, x.frames * n * a);
         sized(&mut out.scale, x.frames * n * a);

@@ -5,7 +5,7 @@
 /// ln(2π) / 2.
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
-use super::kernels::softplus;
+use super::kernels::{ln_positive, softplus, tanh};
 
 /// ln(1 - tanh(z)²) = 2 (ln 2 - z - softplus(-2z)), stable for large |z|.
 #[inline(always)]
@@ -25,7 +25,7 @@ pub fn log_prob_normal(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
     let mut s = 0.0;
     for a in 0..z.len() {
         let u = (z[a] - loc[a]) / scale[a];
-        s += -0.5 * u * u - scale[a].ln() - HALF_LN_2PI;
+        s += -0.5 * u * u - ln_positive(scale[a]) - HALF_LN_2PI;
     }
     s
 }
@@ -53,7 +53,7 @@ pub fn log_prob_reparam(loc: &[f32], scale: &[f32], eps: &[f32]) -> f32 {
     let mut s = 0.0;
     for a in 0..eps.len() {
         let z = loc[a] + scale[a] * eps[a];
-        s += -0.5 * eps[a] * eps[a] - scale[a].ln() - HALF_LN_2PI - log_jacobian(z);
+        s += -0.5 * eps[a] * eps[a] - ln_positive(scale[a]) - HALF_LN_2PI - log_jacobian(z);
     }
     s
 }
@@ -70,7 +70,7 @@ pub fn log_prob_reparam_backward(
     d_scale: &mut [f32],
 ) {
     for a in 0..eps.len() {
-        let t = (loc[a] + scale[a] * eps[a]).tanh();
+        let t = tanh(loc[a] + scale[a] * eps[a]);
         d_loc[a] += g * 2.0 * t;
         d_scale[a] += g * (2.0 * eps[a] * t - 1.0 / scale[a]);
     }

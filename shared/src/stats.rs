@@ -1,0 +1,240 @@
+//! The `stats` service's records (DESIGN.md): fixed-size, so a monitor can attach and
+//! leave at any time and a publisher never blocks (the service overflows: a slow reader
+//! loses old records, never stalls a worker).
+//!
+//! One record type, [`StatsRecord`], carries a kind tag and up to [`STATS_VALUES`] values;
+//! the typed views [`WorkerStats`] and [`IterationStats`] convert to and from it and
+//! refuse a record of another kind, run or size.
+
+use crate::wire::{MAGIC, fnv1a};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Values one record carries.
+pub const STATS_VALUES: usize = 48;
+/// Bytes of the host name a record carries (longer names are cut).
+pub const HOST_BYTES: usize = 32;
+
+/// What a record is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StatsKind {
+    /// A worker's throughput after a chunk, or its heartbeat while idle.
+    Worker = 1,
+    /// The learner's summary of one training iteration.
+    Iteration = 2,
+}
+
+/// One record of the `stats` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct StatsRecord {
+    /// [`MAGIC`].
+    pub magic: u64,
+    /// [`crate::wire::run_hash`] of the run.
+    pub run: u64,
+    /// [`StatsKind`] as u32.
+    pub kind: u32,
+    /// The worker id, or `u32::MAX` for the learner.
+    pub source: u32,
+    /// The publishing process.
+    pub pid: u32,
+    /// Valid entries of `values`.
+    pub n_values: u32,
+    /// Hash of the value names of this kind (a reader of another build refuses it).
+    pub schema: u64,
+    /// Milliseconds since the Unix epoch when it was published.
+    pub unix_ms: u64,
+    /// The publisher's host name, NUL-padded.
+    pub host: [u8; HOST_BYTES],
+    /// The values, in the order of the kind's field names.
+    pub values: [f64; STATS_VALUES],
+}
+
+/// Why a record was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StatsError {
+    /// Bad magic or another run.
+    #[error("a stats record of another run or protocol (magic {magic:#x}, run {run:#x})")]
+    Foreign { magic: u64, run: u64 },
+    /// Another kind than the one asked for.
+    #[error("a stats record of kind {got}, expected kind {expected}")]
+    Kind { got: u32, expected: u32 },
+    /// Another set of fields (another build).
+    #[error("a stats record with {got} values of schema {schema:#x}, expected {expected} values")]
+    Schema { got: u32, schema: u64, expected: usize },
+}
+
+/// This machine's host name (`HOSTNAME`, else /etc/hostname, else "localhost").
+pub fn host_name() -> String {
+    std::env::var("HOSTNAME")
+        .ok()
+        .filter(|h| !h.is_empty())
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok().map(|s| s.trim().to_string()))
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+impl StatsRecord {
+    /// The host name it carries.
+    pub fn host(&self) -> String {
+        let end = self.host.iter().position(|&b| b == 0).unwrap_or(HOST_BYTES);
+        String::from_utf8_lossy(&self.host[..end]).into_owned()
+    }
+
+    fn new(run: u64, kind: StatsKind, source: u32, names: &[&str], values: &[f64]) -> Self {
+        let mut host = [0u8; HOST_BYTES];
+        let h = host_name();
+        let n = h.len().min(HOST_BYTES);
+        host[..n].copy_from_slice(&h.as_bytes()[..n]);
+        let mut v = [0.0; STATS_VALUES];
+        v[..values.len()].copy_from_slice(values);
+        StatsRecord {
+            magic: MAGIC,
+            run,
+            kind: kind as u32,
+            source,
+            pid: std::process::id(),
+            n_values: values.len() as u32,
+            schema: fields_schema(names),
+            unix_ms: unix_ms(),
+            host,
+            values: v,
+        }
+    }
+
+    /// The values of a record of `run` and `kind` with the fields `names`.
+    fn checked(&self, run: u64, kind: StatsKind, names: &[&str]) -> Result<&[f64], StatsError> {
+        if self.magic != MAGIC || self.run != run {
+            return Err(StatsError::Foreign { magic: self.magic, run: self.run });
+        }
+        if self.kind != kind as u32 {
+            return Err(StatsError::Kind { got: self.kind, expected: kind as u32 });
+        }
+        if self.n_values as usize != names.len() || self.schema != fields_schema(names) {
+            return Err(StatsError::Schema { got: self.n_values, schema: self.schema, expected: names.len() });
+        }
+        Ok(&self.values[..names.len()])
+    }
+}
+
+fn fields_schema(names: &[&str]) -> u64 {
+    fnv1a(names.join(",").as_bytes())
+}
+
+/// Declares a typed view of a record kind: a struct of f64 fields, their names, and the
+/// conversions to and from [`StatsRecord`].
+macro_rules! stats_view {
+    ($(#[$m:meta])* $name:ident, $kind:expr, { $($(#[$fm:meta])* $field:ident),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, Default, PartialEq)]
+        pub struct $name {
+            $($(#[$fm])* pub $field: f64,)+
+        }
+
+        impl $name {
+            /// The field names, in record order.
+            pub const FIELDS: &'static [&'static str] = &[$(stringify!($field)),+];
+
+            /// The values in record order.
+            pub fn values(&self) -> Vec<f64> {
+                vec![$(self.$field),+]
+            }
+
+            /// As a record of run `run` from `source`.
+            pub fn to_record(&self, run: u64, source: u32) -> StatsRecord {
+                StatsRecord::new(run, $kind, source, Self::FIELDS, &self.values())
+            }
+
+            /// From a record of run `run`; refuses another run, kind or build.
+            pub fn from_record(r: &StatsRecord, run: u64) -> Result<Self, StatsError> {
+                let v = r.checked(run, $kind, Self::FIELDS)?;
+                let mut it = v.iter().copied();
+                Ok($name { $($field: it.next().unwrap_or(0.0),)+ })
+            }
+        }
+    };
+}
+
+stats_view!(
+    /// A worker's throughput, published after every chunk (and every second while it
+    /// waits, as a heartbeat).
+    WorkerStats, StatsKind::Worker, {
+        /// First env of its assignment.
+        env_start,
+        /// Envs it simulates.
+        n_envs,
+        /// Chunks it has published.
+        chunks,
+        /// Frames (env steps) it has published.
+        frames,
+        /// Seconds the last chunk took to collect (sim + filter + inference).
+        collect_s,
+        /// Frames per second of the last chunk (`n_envs * n_steps / collect_s`).
+        frames_per_s,
+        /// Policy version the last chunk was collected with.
+        policy_version,
+        /// Episodes finished in the last chunk.
+        episodes,
+        /// 1 while collecting, 0 while waiting.
+        busy,
+    }
+);
+
+stats_view!(
+    /// The learner's summary of one iteration (the numeric columns of metrics.csv).
+    IterationStats, StatsKind::Iteration, {
+        iteration,
+        iterations,
+        frames,
+        episodes,
+        return_mean,
+        return_holonomic,
+        return_diff_drive,
+        return_dist,
+        return_goal,
+        return_coll,
+        return_comm,
+        targets_acquired,
+        collisions,
+        filter_interventions,
+        infeasible,
+        entropy_holonomic,
+        entropy_diff_drive,
+        policy_loss,
+        value_loss,
+        approx_kl,
+        clip_fraction,
+        frames_per_s,
+        collect_s,
+        learn_s,
+        policy_version,
+        policy_lag,
+        live_workers,
+        elapsed_s,
+    }
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_record_round_trips_and_refuses_others() {
+        let w = WorkerStats { n_envs: 300.0, frames: 6000.0, frames_per_s: 51_000.0, ..Default::default() };
+        let r = w.to_record(7, 3);
+        assert_eq!(r.source, 3);
+        assert_eq!(r.pid, std::process::id());
+        assert_eq!(WorkerStats::from_record(&r, 7), Ok(w));
+        assert!(matches!(WorkerStats::from_record(&r, 8), Err(StatsError::Foreign { .. })));
+        assert!(matches!(IterationStats::from_record(&r, 7), Err(StatsError::Kind { got: 1, expected: 2 })));
+        let mut bad = r;
+        bad.n_values = 3;
+        assert!(matches!(WorkerStats::from_record(&bad, 7), Err(StatsError::Schema { .. })));
+        assert!(IterationStats::FIELDS.len() <= STATS_VALUES);
+        assert_eq!(r.host(), host_name().chars().take(HOST_BYTES).collect::<String>());
+    }
+}
