@@ -1,9 +1,10 @@
 //! skein's acting side: a `sim` VecEnv stepped with the policy, writing rollout chunks in
-//! the layout of `shared::rollout`. For now the learner runs it in-process; the next
-//! issue moves it into worker processes that publish chunks over iceoryx2.
+//! the layout of `shared::rollout` (in-process, or in `skein worker` processes that
+//! publish them over iceoryx2), and policy evaluation (`eval`), which is acting too.
 
 pub mod collector;
 pub mod episode_stats;
+pub mod eval;
 pub mod sampler;
 pub mod worker;
 

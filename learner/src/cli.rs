@@ -26,6 +26,13 @@ pub enum Command {
         #[arg(long)]
         worker_id: Option<u32>,
     },
+    /// Evaluate a trained run (or the random / greedy baseline) with the paper's protocol.
+    Eval(crate::eval_cmd::EvalArgs),
+    /// Redraw a run's training figures from its metrics (also while it trains).
+    Report {
+        /// The run directory.
+        run_dir: PathBuf,
+    },
     /// Benchmarks that print machine-readable results.
     Bench {
         #[command(subcommand)]
@@ -76,6 +83,12 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let id = worker_id.unwrap_or_else(std::process::id);
             let report = actor::worker::run(&run, id)?;
             eprintln!("skein worker {id}: {} chunks; {}", report.chunks, report.reason);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Report { run_dir } => {
+            let files = crate::report::training_figures(&run_dir)?;
+            eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),

@@ -1,5 +1,6 @@
 //! skein's learner process and the `skein` command line: MAPPO, the cluster of worker
-//! processes, checkpoints, metrics, benchmarks and the config commands.
+//! processes, checkpoints, metrics, evaluation, figures, the ablation, rendering,
+//! benchmarks and the config commands.
 
 pub mod adam;
 pub mod bench_dist;
@@ -9,6 +10,9 @@ pub mod checkpoint;
 pub mod cli;
 pub mod cluster;
 pub mod config_cmd;
+pub mod eval_cmd;
+pub mod figures;
 pub mod gae;
 pub mod mappo;
+pub mod report;
 pub mod train;

@@ -471,6 +471,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     if let Some(mut c) = cluster {
         c.stop();
     }
+    // The training figures (`skein report` redraws them at any time).
+    if completed >= start
+        && let Err(e) = crate::report::training_figures(&run_dir)
+    {
+        eprintln!("skein train: could not draw the training figures: {e:#}");
+    }
     if shared::services::stop_requested() {
         if completed > last_saved {
             checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), completed, frames, &config_toml)?;

@@ -1,0 +1,304 @@
+//! `skein eval`: the paper's evaluation protocol on a trained run, or on the random and
+//! greedy baselines; writes `eval/<name>/` (metrics.json and CSVs), draws the evaluation
+//! figures into the run's `figures/`, and prints a summary table.
+
+use crate::checkpoint;
+use crate::figures;
+use crate::mappo::Mappo;
+use actor::eval::{EvalPolicy, EvalSpec, EvalSummary, Evaluation, evaluate};
+use anyhow::{Context, bail};
+use serde::Serialize;
+use shared::config::Config;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Which policy acts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PolicyChoice {
+    /// The run's trained policy, deterministic (a = tanh(μ)).
+    Trained,
+    /// Uniform random actions.
+    Random,
+    /// Head for the nearest target the lidar sees, otherwise explore.
+    Greedy,
+}
+
+/// Options of `skein eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// A run directory (its newest checkpoint) or one checkpoint directory. Optional for
+    /// `--policy random|greedy` (then the envs of --config, or of the paper).
+    pub target: Option<PathBuf>,
+    /// Fresh envs, one episode each.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: usize,
+    /// Steps per episode at most.
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+    /// Seed of the evaluation envs (default: 1000003 + train.seed, scenes training never saw).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Who acts.
+    #[arg(long, value_enum, default_value = "trained")]
+    pub policy: PolicyChoice,
+    /// Override a config field for the evaluation, e.g. --set env.safety.filter=off.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Name of the results directory `eval/<name>` (default: policy, seed and overrides).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Config of the envs when no run is given (random and greedy only).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where `eval/` goes when no run is given (default: the current directory).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print metrics.json to stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What a target path is.
+pub struct Located {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// The checkpoint.
+    pub checkpoint: PathBuf,
+}
+
+/// A run directory (newest checkpoint) or a checkpoint directory.
+pub fn locate(target: &Path) -> anyhow::Result<Located> {
+    if target.join("meta.json").is_file() {
+        let run_dir = match target.parent() {
+            Some(p) if p.file_name().is_some_and(|n| n == "checkpoints") => p.parent().unwrap_or(p).to_path_buf(),
+            _ => target.to_path_buf(),
+        };
+        return Ok(Located { run_dir, checkpoint: target.to_path_buf() });
+    }
+    let ckpts = target.join("checkpoints");
+    if ckpts.is_dir() {
+        let Some(checkpoint) = checkpoint::latest(&ckpts)? else {
+            bail!("{} holds no checkpoint yet (train first, or wait for the first one)", ckpts.display());
+        };
+        return Ok(Located { run_dir: target.to_path_buf(), checkpoint });
+    }
+    bail!("{} is neither a run directory (with checkpoints/) nor a checkpoint (with meta.json)", target.display())
+}
+
+/// metrics.json: the summary and where it came from.
+#[derive(Debug, Serialize)]
+pub struct EvalReport {
+    /// The checkpoint evaluated (trained policy).
+    pub checkpoint: Option<String>,
+    /// Its iteration.
+    pub iteration: Option<u64>,
+    /// `env.safety.filter` during the evaluation.
+    pub filter: String,
+    /// `env.reward.scheme`.
+    pub scheme: String,
+    /// The overrides given.
+    pub sets: Vec<String>,
+    /// Everything measured.
+    #[serde(flatten)]
+    pub summary: EvalSummary,
+}
+
+/// Runs `skein eval`; returns the results directory and the report.
+pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
+    let located = args.target.as_deref().map(locate).transpose()?;
+    if args.policy == PolicyChoice::Trained && located.is_none() {
+        bail!("--policy trained needs a run directory or a checkpoint: `skein eval RUN_DIR`");
+    }
+    if located.is_some() && args.config.is_some() {
+        bail!("give either a run (its own config is used) or --config, not both");
+    }
+    let (cfg, meta) = match &located {
+        Some(l) => {
+            let meta = checkpoint::read_meta(&l.checkpoint)?;
+            let origin = format!("{} (meta.json)", l.checkpoint.display());
+            (Config::from_toml_str_with(&meta.config_toml, &origin, &args.sets)?, Some(meta))
+        }
+        None => (Config::resolve(args.config.as_deref(), &args.sets)?, None),
+    };
+    let spec =
+        EvalSpec { episodes: args.episodes, steps: args.steps, seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed) };
+    let mappo = match (&located, args.policy) {
+        (Some(l), PolicyChoice::Trained) => {
+            let mut m = Mappo::new(&cfg)?;
+            checkpoint::load(&l.checkpoint, &mut m, None)?;
+            Some(m)
+        }
+        _ => None,
+    };
+    let policy = match (&mappo, args.policy) {
+        (Some(m), _) => EvalPolicy::Trained(m.policy()),
+        (None, PolicyChoice::Random) => EvalPolicy::Random,
+        (None, _) => EvalPolicy::Greedy,
+    };
+    let evaluation = evaluate(&cfg, policy, spec)?;
+    let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), spec.seed, &args.sets));
+    let root = match (&located, &args.out) {
+        (_, Some(o)) => o.clone(),
+        (Some(l), None) => l.run_dir.clone(),
+        (None, None) => PathBuf::from("."),
+    };
+    let dir = root.join("eval").join(&name);
+    let report = EvalReport {
+        checkpoint: located.as_ref().filter(|_| mappo.is_some()).map(|l| l.checkpoint.display().to_string()),
+        iteration: meta.as_ref().filter(|_| mappo.is_some()).map(|m| m.iteration),
+        filter: format!("{:?}", cfg.env.safety.filter).to_lowercase(),
+        scheme: format!("{:?}", cfg.env.reward.scheme),
+        sets: args.sets.clone(),
+        summary: evaluation.summary(),
+    };
+    write_results(&dir, &evaluation, &report)?;
+    figures::eval_figures(&root.join("figures"), &name, &report.summary)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", table(&report));
+        eprintln!("skein eval: results in {}, figures in {}", dir.display(), root.join("figures").display());
+    }
+    Ok((dir, report))
+}
+
+/// `trained-seed1000003`, with the overrides appended (`-env.safety.filter=off`).
+fn default_name(policy: &str, seed: u64, sets: &[String]) -> String {
+    let mut name = format!("{policy}-seed{seed}");
+    for s in sets {
+        name.push('-');
+        name.extend(s.chars().map(|c| if c.is_ascii_alphanumeric() || "._=-".contains(c) { c } else { '_' }));
+    }
+    name
+}
+
+/// Writes metrics.json and the CSVs, each through a temporary file.
+pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let s = &report.summary;
+    write_atomic(&dir.join("metrics.json"), &serde_json::to_string_pretty(report)?)?;
+    let mut t = String::from("step,mean,std\n");
+    for (k, (m, d)) in s.targets_mean.iter().zip(&s.targets_std).enumerate() {
+        let _ = writeln!(t, "{},{m},{d}", k + 1);
+    }
+    write_atomic(&dir.join("targets_over_time.csv"), &t)?;
+    let mut p = String::from("targets,probability\n");
+    for (k, v) in s.final_targets_pmf.iter().enumerate() {
+        let _ = writeln!(p, "{k},{v}");
+    }
+    write_atomic(&dir.join("final_targets_pmf.csv"), &p)?;
+    let n = ev.kinds.len();
+    let mut d = String::from("step");
+    for i in 0..n {
+        let _ = write!(d, ",agent_{i}_{}", actor::eval::kind_name(ev.kinds[i]));
+    }
+    d.push('\n');
+    for (k, row) in s.discovery_mean.iter().enumerate() {
+        let _ = write!(d, "{}", k + 1);
+        for v in row {
+            let _ = write!(d, ",{v}");
+        }
+        d.push('\n');
+    }
+    write_atomic(&dir.join("discovery.csv"), &d)?;
+    let mut a = String::from(
+        "agent,kind,return,return_dist,return_goal,return_coll,return_comm,targets,collisions,filter_interventions,infeasible\n",
+    );
+    for g in &s.agents {
+        let r = g.return_terms;
+        let _ = writeln!(
+            a,
+            "{},{},{},{},{},{},{},{},{},{},{}",
+            g.agent,
+            g.kind,
+            g.return_mean,
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+            g.targets,
+            g.collisions,
+            g.interventions,
+            g.infeasible
+        );
+    }
+    write_atomic(&dir.join("agents.csv"), &a)?;
+    let mut e = String::from("env,length,terminated,targets,return_mean,collisions,interventions,min_pair_distance\n");
+    for (k, m) in ev.episodes.iter().enumerate() {
+        let ret = m.returns.iter().sum::<f64>() / m.returns.len().max(1) as f64;
+        let mind = if m.min_pair_distance.is_finite() { m.min_pair_distance.to_string() } else { String::new() };
+        let _ = writeln!(
+            e,
+            "{k},{},{},{},{ret},{},{},{mind}",
+            m.length,
+            m.terminated,
+            m.targets_acquired,
+            m.collisions,
+            m.interventions.iter().sum::<u32>()
+        );
+    }
+    write_atomic(&dir.join("episodes.csv"), &e)?;
+    Ok(())
+}
+
+/// Writes `text` to `path` through a temporary file and a rename.
+pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The short table `skein eval` prints.
+pub fn table(r: &EvalReport) -> String {
+    let s = &r.summary;
+    let mut t = String::new();
+    let _ = writeln!(
+        t,
+        "policy {} ({}), {} episodes x {} steps, seed {}, filter {}, scheme {}: {:.2} s",
+        s.policy,
+        r.iteration.map_or("untrained".to_string(), |i| format!("iteration {i}")),
+        s.spec.episodes,
+        s.spec.steps,
+        s.spec.seed,
+        r.filter,
+        r.scheme,
+        s.seconds
+    );
+    let _ = writeln!(
+        t,
+        "targets acquired at the end  {:.2} ± {:.2} of {}   all acquired in {:.0}% of episodes",
+        s.final_targets_mean,
+        s.final_targets_std,
+        s.n_targets,
+        100.0 * s.terminated_fraction
+    );
+    let _ = writeln!(
+        t,
+        "collisions per episode       {:.2}   episodes with a collision {:.0}%   min pair distance {}",
+        s.collisions_mean,
+        100.0 * s.collision_episode_fraction,
+        s.min_pair_distance.map_or("-".into(), |d| format!("{d:.2} m"))
+    );
+    let _ = writeln!(
+        t,
+        "{:<6} {:<11} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>11} {:>10}",
+        "agent", "kind", "return", "dist", "goal", "coll", "comm", "targets", "collisions", "filter"
+    );
+    for g in &s.agents {
+        let _ = writeln!(
+            t,
+            "{:<6} {:<11} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>11.2} {:>10.2}",
+            g.agent,
+            g.kind,
+            g.return_mean,
+            g.return_terms[0],
+            g.return_terms[1],
+            g.return_terms[2],
+            g.return_terms[3],
+            g.targets,
+            g.collisions,
+            g.interventions
+        );
+    }
+    t
+}
