@@ -177,6 +177,11 @@ pub fn mean_std(xs: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     (m, v.sqrt())
 }
 
+/// Half-width of the normal 95% confidence interval of a mean: 1.96 σ / √n.
+pub fn ci95(std: f64, n: usize) -> f64 {
+    1.96 * std / (n.max(1) as f64).sqrt()
+}
+
 /// Per-agent results, means over episodes.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AgentSummary {
@@ -221,10 +226,18 @@ pub struct EvalSummary {
     pub discovery_mean: Vec<Vec<f64>>,
     /// Mean return per agent averaged over agents (the team's mean return).
     pub return_mean: f64,
+    /// Standard deviation over episodes of the team's mean return.
+    pub return_std: f64,
     /// Per agent.
     pub agents: Vec<AgentSummary>,
     /// Mean collisions (overlapping pairs, summed over steps) per episode.
     pub collisions_mean: f64,
+    /// Standard deviation over episodes of the collisions.
+    pub collisions_std: f64,
+    /// Mean filter interventions per episode (all agents).
+    pub interventions_mean: f64,
+    /// Their standard deviation over episodes.
+    pub interventions_std: f64,
     /// Fraction of episodes with at least one collision.
     pub collision_episode_fraction: f64,
     /// Smallest centre distance between two agents over every episode, m (null with one agent).
@@ -284,7 +297,11 @@ impl Evaluation {
             final_targets_pmf: pmf,
             discovery_mean,
             return_mean: agents.iter().map(|a| a.return_mean).sum::<f64>() / n.max(1) as f64,
+            return_std: mean_std(self.episodes.iter().map(|m| m.returns.iter().sum::<f64>() / n.max(1) as f64)).1,
             agents,
+            collisions_std: mean_std(self.episodes.iter().map(|m| m.collisions as f64)).1,
+            interventions_mean: per(&|m| m.interventions.iter().sum::<u32>() as f64),
+            interventions_std: mean_std(self.episodes.iter().map(|m| m.interventions.iter().sum::<u32>() as f64)).1,
             collisions_mean: per(&|m| m.collisions as f64),
             collision_episode_fraction: per(&|m| f64::from(u8::from(m.collisions > 0))),
             min_pair_distance: mins.iter().copied().reduce(f64::min),

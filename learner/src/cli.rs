@@ -28,6 +28,8 @@ pub enum Command {
     },
     /// Evaluate a trained run (or the random / greedy baseline) with the paper's protocol.
     Eval(crate::eval_cmd::EvalArgs),
+    /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
+    Ablate(crate::ablate::AblateArgs),
     /// Redraw a run's training figures from its metrics (also while it trains).
     Report {
         /// The run directory.
@@ -86,6 +88,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Report { run_dir } => {
             let files = crate::report::training_figures(&run_dir)?;
             eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());

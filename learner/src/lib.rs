@@ -2,6 +2,7 @@
 //! processes, checkpoints, metrics, evaluation, figures, the ablation, rendering,
 //! benchmarks and the config commands.
 
+pub mod ablate;
 pub mod adam;
 pub mod bench_dist;
 pub mod bench_learner;

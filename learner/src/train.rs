@@ -491,14 +491,20 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The run id of a run directory: its name, reduced to [A-Za-z0-9_-].
+/// The run id of a run directory: "<parent>-<name>" of its canonical path, reduced to
+/// [A-Za-z0-9_-], its last 40 characters.
 pub fn run_id_of(dir: &Path) -> String {
-    let name = dir.canonicalize().ok().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()));
-    let id: String = name
-        .unwrap_or_else(|| "run".into())
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
-        .take(40)
-        .collect();
+    // "<parent>-<name>": an ablation's DIR/R1 and another's OTHER/R1 do not meet.
+    let path = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let part = |p: Option<&std::ffi::OsStr>| p.map(|n| n.to_string_lossy().into_owned());
+    let name = part(path.file_name()).unwrap_or_else(|| "run".into());
+    let full = match part(path.parent().and_then(Path::file_name)) {
+        Some(parent) => format!("{parent}-{name}"),
+        None => name,
+    };
+    let id: Vec<char> =
+        full.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    // The last 40 characters: the run's own name is the part that tells runs apart.
+    let id: String = id[id.len().saturating_sub(40)..].iter().collect();
     if id.is_empty() { "run".into() } else { id }
 }

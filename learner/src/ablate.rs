@@ -1,0 +1,306 @@
+//! `skein ablate`: the paper's reward ablation. Trains each scheme into `DIR/<scheme>`
+//! (a finished run is reused, a shorter one resumed, never silently retrained),
+//! evaluates each and the random and greedy baselines with the same seeds, and draws
+//! Figs. 2-4 with the paper's colours plus `summary.md`.
+
+use crate::checkpoint;
+use crate::eval_cmd::{self, EvalArgs, EvalReport, PolicyChoice};
+use crate::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
+use crate::report::{column, read_rows};
+use crate::train::{self, TrainArgs};
+use actor::eval::ci95;
+use anyhow::{Context, bail};
+use shared::config::Config;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Options of `skein ablate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AblateArgs {
+    /// Reward schemes, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "R1,R2,R3,R4")]
+    pub schemes: Vec<String>,
+    /// Training iterations per scheme (default: train.iterations of the config).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Worker processes per training (default as `skein train`).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Output directory: one run per scheme, figures/, summary.md.
+    #[arg(long, default_value = "ablation")]
+    pub out: PathBuf,
+    /// Base config (default: the embedded paper config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config field of every run (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Evaluation envs per scheme.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: usize,
+    /// Evaluation steps per episode.
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+}
+
+/// One scheme's (or baseline's) results.
+struct Entry {
+    label: String,
+    run_dir: Option<PathBuf>,
+    iterations: Option<u64>,
+    report: EvalReport,
+}
+
+/// How a scheme's run directory is brought to `iterations`.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Plan {
+    /// Train from scratch.
+    Train,
+    /// Continue from the checkpoint of this iteration.
+    Resume(u64),
+    /// Done already (its checkpoint's iteration).
+    Reuse(u64),
+}
+
+/// What to do with `run_dir` for `scheme` and `iterations`; refuses a directory that
+/// holds another scheme's run or a run without any checkpoint.
+pub fn plan_run(run_dir: &Path, scheme: &str, iterations: u64) -> anyhow::Result<Plan> {
+    if !run_dir.exists() {
+        return Ok(Plan::Train);
+    }
+    let cfg_path = run_dir.join("config.toml");
+    let cfg = Config::load(&cfg_path).with_context(|| {
+        format!("{} exists but is not a skein run: remove it or choose another --out", run_dir.display())
+    })?;
+    let have = format!("{:?}", cfg.env.reward.scheme);
+    if have != scheme {
+        bail!("{} holds a run of scheme {have}, not {scheme}: remove it or choose another --out", run_dir.display());
+    }
+    let ckpts = run_dir.join("checkpoints");
+    let latest = if ckpts.is_dir() { checkpoint::latest(&ckpts)? } else { None };
+    let Some(latest) = latest else {
+        bail!("{} holds a run without a checkpoint: remove it to train {scheme} again", run_dir.display());
+    };
+    let done = checkpoint::read_meta(&latest)?.iteration;
+    Ok(if done >= iterations { Plan::Reuse(done) } else { Plan::Resume(done) })
+}
+
+/// Runs the ablation.
+pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
+    if args.schemes.is_empty() {
+        bail!("--schemes: name at least one of R1, R2, R3, R4");
+    }
+    for s in &args.schemes {
+        if !["R1", "R2", "R3", "R4"].contains(&s.as_str()) {
+            bail!("--schemes: unknown scheme {s:?} (expected R1, R2, R3 or R4)");
+        }
+    }
+    let base = Config::resolve(args.config.as_deref(), &args.sets)?;
+    let iterations = args.iterations.unwrap_or(base.train.iterations);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut entries = Vec::new();
+    for scheme in &args.schemes {
+        let run_dir = args.out.join(scheme);
+        match plan_run(&run_dir, scheme, iterations)? {
+            Plan::Reuse(done) => {
+                eprintln!("skein ablate: {scheme}: reusing {} (iteration {done})", run_dir.display())
+            }
+            Plan::Resume(done) => {
+                eprintln!(
+                    "skein ablate: {scheme}: resuming {} from iteration {done} to {iterations}",
+                    run_dir.display()
+                );
+                train::run(&TrainArgs {
+                    resume: Some(run_dir.clone()),
+                    iterations: Some(iterations),
+                    workers: args.workers,
+                    ..train_args_base()
+                })?;
+            }
+            Plan::Train => {
+                eprintln!("skein ablate: {scheme}: training {} for {iterations} iterations", run_dir.display());
+                let mut sets = args.sets.clone();
+                sets.push(format!("env.reward.scheme=\"{scheme}\""));
+                train::run(&TrainArgs {
+                    config: args.config.clone(),
+                    sets,
+                    run_dir: Some(run_dir.clone()),
+                    iterations: Some(iterations),
+                    workers: args.workers,
+                    ..train_args_base()
+                })?;
+            }
+        }
+        let (_, report) = eval_cmd::run(&EvalArgs {
+            target: Some(run_dir.clone()),
+            name: Some("ablation".into()),
+            ..eval_base(args)
+        })?;
+        entries.push(Entry { label: scheme.clone(), iterations: report.iteration, run_dir: Some(run_dir), report });
+    }
+    // Baselines on the same scenes, with the first scheme's envs and reward.
+    let first = args.out.join(&args.schemes[0]);
+    for (label, policy) in [("random", PolicyChoice::Random), ("greedy", PolicyChoice::Greedy)] {
+        let (_, report) = eval_cmd::run(&EvalArgs {
+            target: Some(first.clone()),
+            policy,
+            name: Some(format!("ablation-{label}")),
+            ..eval_base(args)
+        })?;
+        entries.push(Entry { label: label.into(), run_dir: None, iterations: None, report });
+    }
+    let figs = draw_figures(&args.out.join("figures"), &entries)?;
+    let summary = summary_md(&entries, iterations);
+    eval_cmd::write_atomic(&args.out.join("summary.md"), &summary)?;
+    print!("{summary}");
+    eprintln!(
+        "skein ablate: {} figure files in {}, summary in {}",
+        figs.len(),
+        args.out.join("figures").display(),
+        args.out.join("summary.md").display()
+    );
+    Ok(())
+}
+
+fn train_args_base() -> TrainArgs {
+    TrainArgs {
+        config: None,
+        sets: Vec::new(),
+        run_dir: None,
+        iterations: None,
+        resume: None,
+        workers: None,
+        envs_per_worker: None,
+        respawn: false,
+    }
+}
+
+fn eval_base(args: &AblateArgs) -> EvalArgs {
+    EvalArgs {
+        target: None,
+        episodes: args.episodes,
+        steps: args.steps,
+        seed: None,
+        policy: PolicyChoice::Trained,
+        sets: Vec::new(),
+        name: None,
+        config: None,
+        out: None,
+        json: false,
+    }
+}
+
+/// Figs. 2, 3 and 4 of the paper for the trained schemes.
+fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
+    let schemes: Vec<(usize, &Entry)> = entries.iter().filter(|e| e.run_dir.is_some()).enumerate().collect();
+    let rows: Vec<Vec<serde_json::Value>> = schemes
+        .iter()
+        .map(|(_, e)| read_rows(e.run_dir.as_deref().expect("a trained scheme")))
+        .collect::<Result<_, _>>()?;
+    let curves = |field: &str| -> Vec<Series> {
+        schemes
+            .iter()
+            .zip(&rows)
+            .map(|((k, e), r)| Series {
+                name: e.label.clone(),
+                color: scheme_color(&e.label, *k),
+                points: column(r, field),
+                band: None,
+            })
+            .collect()
+    };
+    let line = |title: &str, y: &str, series: Vec<Series>| {
+        Panel::Line(LinePanel { title: title.into(), x_label: "iteration".into(), y_label: y.into(), series })
+    };
+    let mut out = Vec::new();
+    let fig2 = [
+        line("(a) Mean episode reward: team", "return per agent", curves("return_mean")),
+        line("(b) Holonomic agents", "return per agent", curves("return_holonomic")),
+        line("(c) Diff-drive agent", "return", curves("return_diff_drive")),
+    ];
+    out.extend(figures::draw(&dir.join("fig2-episode-reward"), &fig2, 3)?);
+    let targets: Vec<Series> = schemes
+        .iter()
+        .map(|(k, e)| figures::targets_series(&e.label, scheme_color(&e.label, *k), &e.report.summary))
+        .collect();
+    let n_t = schemes.first().map_or(0, |(_, e)| e.report.summary.n_targets);
+    let pmf = Panel::Bar(BarPanel {
+        title: "(c) Targets acquired at the final step".into(),
+        x_label: "targets".into(),
+        y_label: "probability".into(),
+        categories: (0..=n_t).map(|k| k.to_string()).collect(),
+        groups: schemes
+            .iter()
+            .map(|(k, e)| (e.label.clone(), scheme_color(&e.label, *k), e.report.summary.final_targets_pmf.clone()))
+            .collect(),
+    });
+    let fig3 = [
+        line("(a) Entropy: holonomic agents", "entropy (nats)", curves("entropy_holonomic")),
+        line("(a) Entropy: diff-drive agent", "entropy (nats)", curves("entropy_diff_drive")),
+        Panel::Line(LinePanel {
+            title: "(b) Targets acquired over time (mean ± std)".into(),
+            x_label: "step".into(),
+            y_label: "targets acquired".into(),
+            series: targets,
+        }),
+        pmf,
+    ];
+    out.extend(figures::draw(&dir.join("fig3-entropy-targets-pmf"), &fig3, 2)?);
+    let fig4: Vec<Panel> = schemes
+        .iter()
+        .map(|(_, e)| {
+            Panel::Line(LinePanel {
+                title: format!("{}: per-agent target discovery", e.label),
+                x_label: "step".into(),
+                y_label: "targets acquired (mean)".into(),
+                series: figures::discovery_series(&e.report.summary),
+            })
+        })
+        .collect();
+    out.extend(figures::draw(&dir.join("fig4-agent-discovery"), &fig4, fig4.len().min(4))?);
+    Ok(out)
+}
+
+/// The table of final metrics, with 95% confidence intervals of the means.
+fn summary_md(entries: &[Entry], iterations: u64) -> String {
+    let mut t = String::new();
+    let first = &entries[0].report.summary;
+    let _ = writeln!(t, "# Reward ablation\n");
+    let _ = writeln!(
+        t,
+        "{iterations} training iterations per scheme; evaluation: {} fresh envs x {} steps, seed {}, deterministic \
+         policy (a = tanh(mu)), filter {}. Intervals: 95% normal confidence intervals of the mean over episodes.\n",
+        first.spec.episodes, first.spec.steps, first.spec.seed, entries[0].report.filter
+    );
+    let _ = writeln!(
+        t,
+        "| policy | iteration | targets at the end | all acquired | team return | collisions / episode | filter interventions / episode | min pair distance (m) |"
+    );
+    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|");
+    for e in entries {
+        let s = &e.report.summary;
+        let n = s.spec.episodes;
+        let _ = writeln!(
+            t,
+            "| {} | {} | {:.2} ± {:.2} (of {}) | {:.0}% | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.1} ± {:.1} | {} |",
+            e.label,
+            e.iterations.map_or("-".into(), |i| i.to_string()),
+            s.final_targets_mean,
+            ci95(s.final_targets_std, n),
+            s.n_targets,
+            100.0 * s.terminated_fraction,
+            s.return_mean,
+            ci95(s.return_std, n),
+            s.collisions_mean,
+            ci95(s.collisions_std, n),
+            s.interventions_mean,
+            ci95(s.interventions_std, n),
+            s.min_pair_distance.map_or("-".into(), |d| format!("{d:.2}")),
+        );
+    }
+    let _ = writeln!(
+        t,
+        "\nFigures: figures/fig2-episode-reward, figures/fig3-entropy-targets-pmf, figures/fig4-agent-discovery (.png, .svg)."
+    );
+    t
+}
