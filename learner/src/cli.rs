@@ -30,6 +30,8 @@ pub enum Command {
     Eval(crate::eval_cmd::EvalArgs),
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
     Ablate(crate::ablate::AblateArgs),
+    /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
+    Render(crate::render::RenderArgs),
     /// Redraw a run's training figures from its metrics (also while it trains).
     Report {
         /// The run directory.
@@ -89,6 +91,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Render(args) => crate::render::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Report { run_dir } => {
             let files = crate::report::training_figures(&run_dir)?;
             eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());

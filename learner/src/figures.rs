@@ -89,7 +89,8 @@ pub enum Panel {
     Bar(BarPanel),
 }
 
-fn register_font() {
+/// Registers the embedded DejaVu Sans as "sans-serif" (once).
+pub fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let font: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");

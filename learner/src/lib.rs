@@ -15,5 +15,6 @@ pub mod eval_cmd;
 pub mod figures;
 pub mod gae;
 pub mod mappo;
+pub mod render;
 pub mod report;
 pub mod train;
