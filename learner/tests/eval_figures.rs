@@ -1,0 +1,199 @@
+//! Evaluation, figures, the ablation and rendering as a user runs them: `skein train` on a
+//! tiny team, then `skein report`, `skein eval`, `skein ablate` and `skein render`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn skein(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_skein")).args(args).output().expect("skein runs")
+}
+
+fn ok(out: Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "skein failed: {err}\n{}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8_lossy(&out.stdout).into_owned() + &err
+}
+
+fn tiny() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/tiny_team.toml").display().to_string()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("skein-eval-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// One trained run of the tiny team (2 iterations), shared by the tests of this file.
+fn trained() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = scratch("run");
+        ok(skein(&["train", "--config", &tiny(), "--workers", "0", "--run-dir", dir.to_str().unwrap()]));
+        dir
+    })
+}
+
+/// A PNG that decodes to `size` and is not blank; its SVG twin parses as SVG.
+fn check_figure(stem: &Path, size: (u32, u32)) {
+    let png = stem.with_extension("png");
+    let img = image::open(&png).unwrap_or_else(|e| panic!("{} does not decode: {e}", png.display())).to_rgb8();
+    assert_eq!(img.dimensions(), size, "{}", png.display());
+    let lum: Vec<f64> = img.pixels().map(|p| (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0).collect();
+    let m = lum.iter().sum::<f64>() / lum.len() as f64;
+    let var = lum.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / lum.len() as f64;
+    assert!(var > 50.0, "{} looks blank (luminance variance {var})", png.display());
+    let svg = stem.with_extension("svg");
+    let text = std::fs::read_to_string(&svg).unwrap_or_else(|e| panic!("{}: {e}", svg.display()));
+    let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{} does not parse: {e}", svg.display()));
+    assert_eq!(doc.root_element().tag_name().name(), "svg", "{}", svg.display());
+    assert!(doc.descendants().filter(|n| n.is_element()).count() > 20, "{} is nearly empty", svg.display());
+}
+
+#[test]
+fn training_and_evaluation_figures_exist_decode_and_are_not_blank() {
+    let run = trained();
+    let r = run.to_str().unwrap();
+    ok(skein(&["report", r]));
+    ok(skein(&["eval", r, "--episodes", "20", "--steps", "50", "--name", "figs"]));
+    let f = run.join("figures");
+    for (stem, size) in [
+        ("training-reward", (640, 420)),
+        ("training-entropy", (640, 420)),
+        ("training-losses", (1280, 420)),
+        ("training-kl-clip", (1280, 420)),
+        ("training-frames-per-s", (640, 420)),
+        ("eval-figs-targets", (640, 420)),
+        ("eval-figs-pmf", (640, 420)),
+        ("eval-figs-discovery", (640, 420)),
+        ("eval-figs-safety", (640, 420)),
+    ] {
+        check_figure(&f.join(stem), size);
+    }
+    // The results directory holds the metrics and every CSV.
+    let e = run.join("eval/figs");
+    for file in [
+        "metrics.json",
+        "targets_over_time.csv",
+        "final_targets_pmf.csv",
+        "discovery.csv",
+        "agents.csv",
+        "episodes.csv",
+    ] {
+        assert!(e.join(file).is_file(), "no {file}");
+    }
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(e.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["iteration"], 2);
+    assert_eq!(m["targets_mean"].as_array().unwrap().len(), 50);
+    assert_eq!(std::fs::read_to_string(e.join("episodes.csv")).unwrap().lines().count(), 21);
+}
+
+#[test]
+fn without_a_filter_the_policy_collides_with_braking_never_and_paper_is_reported() {
+    let run = trained().to_str().unwrap();
+    let eval = |filter: &str| -> serde_json::Value {
+        let out = skein(&[
+            "eval",
+            run,
+            "--json",
+            "--name",
+            &format!("filter-{filter}"),
+            "--set",
+            "env.arena_size=6.0",
+            "--set",
+            &format!("env.safety.filter=\"{filter}\""),
+        ]);
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_str(&stdout).unwrap()
+    };
+    let (off, braking, paper) = (eval("off"), eval("braking"), eval("paper"));
+    assert_eq!(off["filter"], "off");
+    assert!(off["collisions_mean"].as_f64().unwrap() > 0.0, "no collision without a filter: {off}");
+    assert_eq!(braking["collisions_mean"].as_f64().unwrap(), 0.0, "braking let agents collide");
+    assert!(braking["interventions_mean"].as_f64().unwrap() > 0.0);
+    assert!(paper["collisions_mean"].as_f64().is_some() && paper["filter"] == "paper");
+}
+
+#[test]
+fn ablate_produces_every_output_and_reuses_its_runs() {
+    let out = scratch("ablate");
+    let o = out.to_str().unwrap();
+    let args = [
+        "ablate",
+        "--config",
+        &tiny(),
+        "--schemes",
+        "R1,R2",
+        "--iterations",
+        "2",
+        "--workers",
+        "0",
+        "--out",
+        o,
+        "--episodes",
+        "20",
+        "--steps",
+        "40",
+    ];
+    let first = ok(skein(&args));
+    assert!(first.contains("R1: training") && first.contains("R2: training"), "{first}");
+    for s in ["R1", "R2"] {
+        assert!(out.join(s).join("checkpoints").is_dir() && out.join(s).join("eval/ablation/metrics.json").is_file());
+    }
+    check_figure(&out.join("figures/fig2-episode-reward"), (1920, 420));
+    check_figure(&out.join("figures/fig3-entropy-targets-pmf"), (1280, 840));
+    check_figure(&out.join("figures/fig4-agent-discovery"), (1280, 420));
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    for row in ["| R1 |", "| R2 |", "| random |", "| greedy |"] {
+        assert!(summary.contains(row), "summary.md lacks {row}:\n{summary}");
+    }
+    let metrics = std::fs::read_to_string(out.join("R1/metrics.csv")).unwrap();
+    let second = ok(skein(&args));
+    assert!(second.contains("R1: reusing") && second.contains("R2: reusing"), "{second}");
+    assert!(!second.contains("skein train"), "the second call trained again: {second}");
+    assert_eq!(std::fs::read_to_string(out.join("R1/metrics.csv")).unwrap(), metrics);
+    // A directory of another scheme is refused, not overwritten.
+    let bad =
+        skein(&["ablate", "--config", &tiny(), "--schemes", "R3", "--iterations", "2", "--workers", "0", "--out", o]);
+    assert!(bad.status.success(), "{}", String::from_utf8_lossy(&bad.stderr));
+    std::fs::rename(out.join("R1"), out.join("R4")).unwrap();
+    let refused =
+        skein(&["ablate", "--config", &tiny(), "--schemes", "R4", "--iterations", "2", "--workers", "0", "--out", o]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("holds a run of scheme R1, not R4"));
+}
+
+#[test]
+fn render_writes_an_animated_gif_and_an_svg_of_the_episode() {
+    let run = trained().to_str().unwrap();
+    let dir = scratch("render");
+    std::fs::create_dir_all(&dir).unwrap();
+    let gif = dir.join("episode.gif");
+    ok(skein(&["render", run, "--steps", "30", "--out", gif.to_str().unwrap(), "--size", "320"]));
+    let file = std::io::BufReader::new(std::fs::File::open(&gif).unwrap());
+    let frames = image::AnimationDecoder::into_frames(image::codecs::gif::GifDecoder::new(file).unwrap())
+        .collect_frames()
+        .unwrap();
+    assert!((2..=31).contains(&frames.len()), "{} frames", frames.len());
+    assert_eq!(frames[0].buffer().dimensions(), (320, 320));
+    let svg = dir.join("episode.svg");
+    ok(skein(&["render", run, "--steps", "30", "--out", svg.to_str().unwrap()]));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    let doc = roxmltree::Document::parse(&text).unwrap();
+    assert!(doc.descendants().any(|n| n.has_tag_name("circle")), "no agents or targets drawn");
+    let bad = skein(&["render", run, "--out", dir.join("episode.bmp").to_str().unwrap()]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected a .gif, .svg or .png"));
+}
+
+#[test]
+fn eval_refuses_a_path_that_is_no_run_and_trained_without_one() {
+    let nothing = scratch("nothing");
+    std::fs::create_dir_all(&nothing).unwrap();
+    let out = skein(&["eval", nothing.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is neither a run directory"));
+    let out = skein(&["eval"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("needs a run directory"));
+}
