@@ -124,6 +124,17 @@ impl Collector {
     /// chunk's state, reward and final-state sections, the policy's samples go straight
     /// into z and log π. Returns the episodes that finished meanwhile.
     pub fn collect(&mut self, policy: PolicyRef<'_>, chunk: &mut [f32]) -> Result<EpisodeStats, CollectError> {
+        self.collect_with(policy, chunk, |_, _| {})
+    }
+
+    /// [`Collector::collect`], calling `on_step(t, envs)` after every step (a monitor's
+    /// live view).
+    pub fn collect_with(
+        &mut self,
+        policy: PolicyRef<'_>,
+        chunk: &mut [f32],
+        mut on_step: impl FnMut(usize, &VecEnv),
+    ) -> Result<EpisodeStats, CollectError> {
         let l = self.layout;
         if chunk.len() != l.len() {
             return Err(CollectError::ChunkSize { got: chunk.len(), expected: l.len() });
@@ -212,6 +223,7 @@ impl Collector {
                 infeasible: &mut o.infeasible,
             };
             self.envs.step(&self.actions, bufs)?;
+            on_step(t, &self.envs);
             let o = &self.out;
             for (d, s) in adj[(t + 1) * sa..(t + 2) * sa].iter_mut().zip(&o.adjacency) {
                 *d = *s as f32;

@@ -10,7 +10,7 @@ use shared::config::Config;
 use shared::model::dense::{PolicyRef, build_policy};
 use shared::rollout::ChunkLayout;
 use shared::services::{Control, ControlPorts, RunServices, node, rollout_backpressure};
-use shared::stats::WorkerStats;
+use shared::stats::{LiveAgent, LiveEnv, LiveTarget, WorkerStats};
 use shared::wire::{self, MAGIC, Plan, RolloutHeader};
 use std::time::{Duration, Instant};
 
@@ -161,7 +161,16 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
         let copied_before = col.bytes_copied();
         let t_collect = Instant::now();
-        let episodes = col.collect(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut())?;
+        // A monitor besides the learner reads `stats`: stream env 0 of this worker's
+        // range to it, step by step (nothing is sent while no monitor is attached).
+        let watched = services.stats.dynamic_config().number_of_subscribers() > 1;
+        let (arena, comm_radius) = (cfg.env.arena_size, cfg.env.comm.comm_radius);
+        let episodes =
+            col.collect_with(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut(), |_, envs| {
+                if watched && let Some(r) = live_env_of(envs, arena, comm_radius, v).to_record(run_hash, id) {
+                    let _ = stats_pub.send_copy(r);
+                }
+            })?;
         let copied = col.bytes_copied() - copied_before;
         *sample.user_header_mut() = RolloutHeader {
             magic: MAGIC,
@@ -204,6 +213,29 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
         last_stats = Instant::now();
         last_done = Some((p.epoch, v));
+    }
+}
+
+/// Env 0 of `envs` as a monitor's live record.
+pub fn live_env_of(envs: &sim::VecEnv, arena: f64, comm_radius: f64, policy_version: u64) -> LiveEnv {
+    let env = envs.env(0);
+    LiveEnv {
+        env: envs.first_env_index(),
+        t: env.t() as u64,
+        arena,
+        comm_radius,
+        policy_version,
+        agents: env
+            .agents()
+            .iter()
+            .map(|a| LiveAgent {
+                x: a.pos.x,
+                y: a.pos.y,
+                heading: a.heading,
+                diff_drive: a.kind == sim::AgentKind::DiffDrive,
+            })
+            .collect(),
+        targets: env.targets().iter().map(|g| LiveTarget { x: g.pos.x, y: g.pos.y, acquired: g.acquired }).collect(),
     }
 }
 

@@ -172,6 +172,7 @@ fn train_args_base() -> TrainArgs {
         workers: None,
         envs_per_worker: None,
         respawn: false,
+        monitor: false,
     }
 }
 

@@ -169,6 +169,10 @@ pub struct BenchCollectArgs {
     /// Timed chunks; the median is reported.
     #[arg(long, default_value_t = 10)]
     pub chunks: usize,
+    /// Stream env 0 to a subscribed reader of a `stats` service after every step, as a
+    /// worker does while a monitor is attached.
+    #[arg(long)]
+    pub live: bool,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
@@ -180,7 +184,12 @@ struct CollectResult {
     n_envs: usize,
     n_steps: usize,
     chunks: usize,
+    live: bool,
     s_per_chunk: f64,
+    /// Seconds per chunk spent streaming the live env (measured around each record).
+    live_s_per_chunk: f64,
+    /// live_s_per_chunk / s_per_chunk.
+    live_fraction: f64,
     frames_per_s: f64,
     us_per_frame: f64,
 }
@@ -196,16 +205,39 @@ pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
     let mappo = Mappo::new(&cfg)?;
     let mut col = Collector::new(&cfg, 0..n_envs as u64, n_steps)?;
     let mut chunk = vec![0f32; col.chunk_layout().len()];
-    let times = pool(1)?.install(|| -> anyhow::Result<Vec<f64>> {
-        col.collect(mappo.policy(), &mut chunk)?;
-        let mut times = Vec::with_capacity(args.chunks);
-        for _ in 0..args.chunks {
+    // A stats service with a reader (the monitor's part), when streaming.
+    let run = format!("bench-live-{}", std::process::id());
+    let node = shared::services::node(&format!("skein-{run}-bench"))?;
+    let services = shared::services::RunServices::open_or_create(&node, &run)?;
+    let publisher = services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let reader = services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let (arena, rc, hash) = (cfg.env.arena_size, cfg.env.comm.comm_radius, shared::wire::run_hash(&run));
+    let (mut streamed, mut live_s) = (0u64, 0.0f64);
+    let mut one = |col: &mut Collector, chunk: &mut [f32]| -> anyhow::Result<()> {
+        col.collect_with(mappo.policy(), chunk, |_, envs| {
             let t = Instant::now();
-            col.collect(mappo.policy(), &mut chunk)?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        Ok(times)
-    })?;
+            if args.live
+                && let Some(r) = actor::worker::live_env_of(envs, arena, rc, 0).to_record(hash, 0)
+            {
+                let _ = publisher.send_copy(r);
+                streamed += 1;
+            }
+            live_s += t.elapsed().as_secs_f64();
+        })?;
+        while let Ok(Some(_)) = reader.receive() {}
+        Ok(())
+    };
+    // One thread, as in a worker process (whose iceoryx2 ports stay on its thread).
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
+    one(&mut col, &mut chunk)?;
+    let mut times = Vec::with_capacity(args.chunks);
+    for _ in 0..args.chunks {
+        let t = Instant::now();
+        one(&mut col, &mut chunk)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    anyhow::ensure!(!args.live || streamed > 0, "--live streamed nothing");
+    let live_s_per_chunk = live_s / (args.chunks + 1) as f64;
     let s = median(times);
     let frames = (n_envs * n_steps) as f64;
     let res = CollectResult {
@@ -213,7 +245,10 @@ pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
         n_envs,
         n_steps,
         chunks: args.chunks,
+        live: args.live,
         s_per_chunk: s,
+        live_s_per_chunk,
+        live_fraction: live_s_per_chunk / s,
         frames_per_s: frames / s,
         us_per_frame: s / frames * 1e6,
     };

@@ -32,6 +32,21 @@ pub enum Command {
     Ablate(crate::ablate::AblateArgs),
     /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
     Render(crate::render::RenderArgs),
+    /// A live dashboard of a running training: curves, workers, one env's arena.
+    Monitor {
+        /// The run to watch (default: the only one alive here; else they are listed).
+        #[arg(long)]
+        run: Option<String>,
+    },
+    /// A one-shot summary of a running training (iteration, throughput, workers).
+    Status {
+        /// The run (default: the only one alive here).
+        #[arg(long)]
+        run: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Redraw a run's training figures from its metrics (also while it trains).
     Report {
         /// The run directory.
@@ -92,6 +107,10 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Render(args) => crate::render::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Monitor { run } => crate::monitor::monitor(run.as_deref()).map(|_| ExitCode::SUCCESS),
+        Command::Status { run, json } => {
+            crate::monitor::status(run.as_deref(), json, std::time::Duration::from_secs(5)).map(|_| ExitCode::SUCCESS)
+        }
         Command::Report { run_dir } => {
             let files = crate::report::training_figures(&run_dir)?;
             eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());

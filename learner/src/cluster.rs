@@ -88,7 +88,9 @@ pub struct Cluster {
     plan_pub: Publisher<ipc::Service, Plan, ()>,
     config_pub: Publisher<ipc::Service, [u8], ()>,
     rollouts: Subscriber<ipc::Service, [f32], RolloutHeader>,
-    stats_pub: Publisher<ipc::Service, StatsRecord, ()>,
+    /// Iteration records go to the stats relay thread (see [`stats_relay`]).
+    stats_relay: Option<std::sync::mpsc::Sender<StatsRecord>>,
+    stats_relay_thread: Option<std::thread::JoinHandle<()>>,
     stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
     control: ControlPorts,
     /// The newest throughput record of each worker, and when it arrived.
@@ -150,8 +152,16 @@ impl Cluster {
             .buffer_size(2)
             .create()
             .map_err(|e| anyhow::anyhow!("rollout subscriber: {e:?}"))?;
-        let stats_pub =
-            services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+        let (relay_tx, relay_rx) = std::sync::mpsc::channel();
+        let relay_run = run.to_string();
+        let stats_relay_thread = std::thread::Builder::new()
+            .name("skein-stats".into())
+            .spawn(move || {
+                if let Err(e) = stats_relay(&relay_run, relay_rx) {
+                    eprintln!("skein train: the stats relay stopped: {e:#}");
+                }
+            })
+            .context("cannot start the stats relay thread")?;
         let stats_sub =
             services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
         let control = ControlPorts::new(&services)?;
@@ -167,7 +177,8 @@ impl Cluster {
             plan_pub,
             config_pub,
             rollouts,
-            stats_pub,
+            stats_relay: Some(relay_tx),
+            stats_relay_thread: Some(stats_relay_thread),
             stats_sub,
             control,
             worker_stats: BTreeMap::new(),
@@ -244,7 +255,9 @@ impl Cluster {
 
     /// Publishes the summary of an iteration on `stats` (for monitors; never blocks).
     pub fn publish_iteration(&self, it: &IterationStats) {
-        let _ = self.stats_pub.send_copy(it.to_record(self.run_hash, u32::MAX));
+        if let Some(tx) = &self.stats_relay {
+            let _ = tx.send(it.to_record(self.run_hash, u32::MAX));
+        }
     }
 
     /// Reads the `stats` records that arrived; keeps each live worker's newest.
@@ -414,6 +427,32 @@ impl Drop for Cluster {
         if self.plan.stop == 0 {
             self.stop();
         }
+        self.stats_relay = None;
+        if let Some(t) = self.stats_relay_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The learner's `stats` publisher, on its own thread and node (`skein-<run>-learner-stats`;
+/// iceoryx2 ports stay on the thread that made them): it publishes the iteration
+/// records it receives and keeps its connections fresh every 100 ms, so a monitor or
+/// `skein status` that attaches while the learner trains gets the newest record at once
+/// (history 1) instead of after the iteration. Ends when the cluster drops its sender.
+fn stats_relay(run: &str, rx: std::sync::mpsc::Receiver<StatsRecord>) -> anyhow::Result<()> {
+    let node = node(&format!("{}-stats", wire::learner_node(run)))?;
+    let services = RunServices::open_or_create(&node, run)?;
+    let publisher =
+        services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(r) => {
+                let _ = publisher.send_copy(r);
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+        }
+        let _ = publisher.update_connections();
     }
 }
 

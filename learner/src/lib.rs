@@ -15,6 +15,7 @@ pub mod eval_cmd;
 pub mod figures;
 pub mod gae;
 pub mod mappo;
+pub mod monitor;
 pub mod render;
 pub mod report;
 pub mod train;

@@ -44,6 +44,10 @@ pub struct TrainArgs {
     /// Start a new worker in place of one that dies.
     #[arg(long)]
     pub respawn: bool,
+    /// Show the `skein monitor` dashboard in this terminal instead of the progress bar
+    /// (`q` stops the training cleanly, as Ctrl-C does). Needs worker processes.
+    #[arg(long)]
+    pub monitor: bool,
 }
 
 /// `configs/machines/<hostname>.toml`: how many workers this machine runs.
@@ -380,7 +384,26 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         None
     };
     let mut chunk = collector.as_ref().map(|c| vec![0f32; c.chunk_layout().len()]).unwrap_or_default();
-    let bar = indicatif::ProgressBar::new(iterations);
+    if args.monitor && cluster.is_none() {
+        bail!("--monitor shows the workers' stats: it needs worker processes (--workers >= 1)");
+    }
+    let dashboard_done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let dashboard = match (&cluster, args.monitor) {
+        (Some(_), true) => {
+            let (run_id, done) = (run_id_of(&run_dir), dashboard_done.clone());
+            Some(std::thread::Builder::new().name("skein-monitor".into()).spawn(move || {
+                let r = crate::monitor::monitor_until(Some(&run_id), &done);
+                if !done.load(std::sync::atomic::Ordering::SeqCst) {
+                    // Leaving the dashboard stops the training, as Ctrl-C does.
+                    shared::services::request_stop();
+                }
+                r
+            })?)
+        }
+        _ => None,
+    };
+    let bar =
+        if dashboard.is_some() { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(iterations) };
     bar.set_position(start - 1);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  ETA {eta}").expect("a valid template"),
@@ -470,6 +493,14 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     bar.finish();
     if let Some(mut c) = cluster {
         c.stop();
+    }
+    if let Some(d) = dashboard {
+        dashboard_done.store(true, std::sync::atomic::Ordering::SeqCst);
+        match d.join() {
+            Ok(Err(e)) => eprintln!("skein train: the dashboard failed: {e:#}"),
+            Err(_) => eprintln!("skein train: the dashboard thread panicked"),
+            Ok(Ok(())) => {}
+        }
     }
     // The training figures (`skein report` redraws them at any time).
     if completed >= start

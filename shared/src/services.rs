@@ -69,6 +69,11 @@ pub fn install_stop_handler() -> anyhow::Result<()> {
         .context("cannot install the Ctrl-C handler")
 }
 
+/// Asks this process to stop as Ctrl-C would (a dashboard's `q`).
+pub fn request_stop() {
+    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
 /// Whether Ctrl-C or SIGTERM arrived.
 pub fn stop_requested() -> bool {
     STOP.load(std::sync::atomic::Ordering::SeqCst)

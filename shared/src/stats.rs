@@ -22,6 +22,9 @@ pub enum StatsKind {
     Worker = 1,
     /// The learner's summary of one training iteration.
     Iteration = 2,
+    /// One env of a worker after one step, for a monitor's arena view (published only
+    /// while a monitor reads the service).
+    LiveEnv = 3,
 }
 
 /// One record of the `stats` service.
@@ -64,14 +67,18 @@ pub enum StatsError {
     Schema { got: u32, schema: u64, expected: usize },
 }
 
-/// This machine's host name (`HOSTNAME`, else /etc/hostname, else "localhost").
+/// This machine's host name (`HOSTNAME`, else /etc/hostname, else "localhost"), read once.
 pub fn host_name() -> String {
-    std::env::var("HOSTNAME")
-        .ok()
-        .filter(|h| !h.is_empty())
-        .or_else(|| std::fs::read_to_string("/etc/hostname").ok().map(|s| s.trim().to_string()))
-        .filter(|h| !h.is_empty())
-        .unwrap_or_else(|| "localhost".into())
+    static HOST: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    HOST.get_or_init(|| {
+        std::env::var("HOSTNAME")
+            .ok()
+            .filter(|h| !h.is_empty())
+            .or_else(|| std::fs::read_to_string("/etc/hostname").ok().map(|s| s.trim().to_string()))
+            .filter(|h| !h.is_empty())
+            .unwrap_or_else(|| "localhost".into())
+    })
+    .clone()
 }
 
 fn unix_ms() -> u64 {
@@ -218,6 +225,128 @@ stats_view!(
     }
 );
 
+/// One agent in a [`LiveEnv`] record.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LiveAgent {
+    /// Position, m.
+    pub x: f64,
+    /// Position, m.
+    pub y: f64,
+    /// Heading θ, rad (0 for holonomic agents).
+    pub heading: f64,
+    /// Whether it is a differential-drive agent.
+    pub diff_drive: bool,
+}
+
+/// One target in a [`LiveEnv`] record.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LiveTarget {
+    /// Centre, m.
+    pub x: f64,
+    /// Centre, m.
+    pub y: f64,
+    /// Acquired already.
+    pub acquired: bool,
+}
+
+/// The state of one env after a step, as a worker streams it to monitors.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LiveEnv {
+    /// Global index of the env.
+    pub env: u64,
+    /// Steps into its episode.
+    pub t: u64,
+    /// Arena side d, m.
+    pub arena: f64,
+    /// Communication radius r_c, m.
+    pub comm_radius: f64,
+    /// Policy version acting.
+    pub policy_version: u64,
+    /// The agents.
+    pub agents: Vec<LiveAgent>,
+    /// The targets.
+    pub targets: Vec<LiveTarget>,
+}
+
+/// Values before the agents in a [`LiveEnv`] record.
+const LIVE_HEAD: usize = 7;
+const LIVE_NAMES: &[&str] = &["live-env-1"];
+
+impl LiveEnv {
+    /// Whether a team of `agents` and `targets` fits one record.
+    pub fn fits(agents: usize, targets: usize) -> bool {
+        LIVE_HEAD + 4 * agents + 3 * targets <= STATS_VALUES
+    }
+
+    /// As a record of run `run` from worker `source` (None when the team is too big).
+    pub fn to_record(&self, run: u64, source: u32) -> Option<StatsRecord> {
+        if !Self::fits(self.agents.len(), self.targets.len()) {
+            return None;
+        }
+        let mut v = vec![
+            self.env as f64,
+            self.t as f64,
+            self.arena,
+            self.comm_radius,
+            self.policy_version as f64,
+            self.agents.len() as f64,
+            self.targets.len() as f64,
+        ];
+        for a in &self.agents {
+            v.extend([a.x, a.y, a.heading, f64::from(u8::from(a.diff_drive))]);
+        }
+        for g in &self.targets {
+            v.extend([g.x, g.y, f64::from(u8::from(g.acquired))]);
+        }
+        let mut r = StatsRecord::new(run, StatsKind::LiveEnv, source, LIVE_NAMES, &v);
+        r.schema = fields_schema(LIVE_NAMES);
+        Some(r)
+    }
+
+    /// From a record of run `run`; refuses another run or kind, or counts that do not
+    /// match the record's size.
+    pub fn from_record(r: &StatsRecord, run: u64) -> Result<Self, StatsError> {
+        if r.magic != MAGIC || r.run != run {
+            return Err(StatsError::Foreign { magic: r.magic, run: r.run });
+        }
+        if r.kind != StatsKind::LiveEnv as u32 {
+            return Err(StatsError::Kind { got: r.kind, expected: StatsKind::LiveEnv as u32 });
+        }
+        let n = r.n_values as usize;
+        let bad = StatsError::Schema { got: r.n_values, schema: r.schema, expected: LIVE_HEAD };
+        if r.schema != fields_schema(LIVE_NAMES) || !(LIVE_HEAD..=STATS_VALUES).contains(&n) {
+            return Err(bad);
+        }
+        let v = &r.values[..n];
+        let (na, nt) = (v[5] as usize, v[6] as usize);
+        if v[5] < 0.0 || v[6] < 0.0 || LIVE_HEAD + 4 * na + 3 * nt != n {
+            return Err(bad);
+        }
+        let agents = (0..na)
+            .map(|i| {
+                let a = &v[LIVE_HEAD + 4 * i..LIVE_HEAD + 4 * i + 4];
+                LiveAgent { x: a[0], y: a[1], heading: a[2], diff_drive: a[3] != 0.0 }
+            })
+            .collect();
+        let base = LIVE_HEAD + 4 * na;
+        let targets = (0..nt)
+            .map(|k| {
+                let g = &v[base + 3 * k..base + 3 * k + 3];
+                LiveTarget { x: g[0], y: g[1], acquired: g[2] != 0.0 }
+            })
+            .collect();
+        Ok(LiveEnv {
+            env: v[0] as u64,
+            t: v[1] as u64,
+            arena: v[2],
+            comm_radius: v[3],
+            policy_version: v[4] as u64,
+            agents,
+            targets,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -236,5 +365,27 @@ mod tests {
         assert!(matches!(WorkerStats::from_record(&bad, 7), Err(StatsError::Schema { .. })));
         assert!(IterationStats::FIELDS.len() <= STATS_VALUES);
         assert_eq!(r.host(), host_name().chars().take(HOST_BYTES).collect::<String>());
+    }
+
+    #[test]
+    fn a_live_env_round_trips_and_a_lying_count_is_refused() {
+        let live = LiveEnv {
+            env: 5,
+            t: 17,
+            arena: 10.0,
+            comm_radius: 4.5,
+            policy_version: 3,
+            agents: vec![
+                LiveAgent { x: 1.0, y: -2.0, heading: 0.0, diff_drive: false },
+                LiveAgent { x: 0.5, y: 0.25, heading: 1.5, diff_drive: true },
+            ],
+            targets: vec![LiveTarget { x: 3.0, y: 3.0, acquired: true }],
+        };
+        let r = live.to_record(9, 1).unwrap();
+        assert_eq!(LiveEnv::from_record(&r, 9), Ok(live));
+        let mut bad = r;
+        bad.values[5] = 7.0;
+        assert!(matches!(LiveEnv::from_record(&bad, 9), Err(StatsError::Schema { .. })));
+        assert!(!LiveEnv::fits(20, 3));
     }
 }

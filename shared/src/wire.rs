@@ -357,6 +357,25 @@ pub struct Peers {
 }
 
 /// Lists the run's nodes, cleaning the resources of any that died.
+/// The runs whose learner is alive on this machine (from iceoryx2's node list).
+pub fn live_runs() -> Vec<String> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let mut runs = Vec::new();
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = state
+            && let Some(d) = view.details()
+            && let Some(run) = d.name().as_str().strip_prefix("skein-").and_then(|n| n.strip_suffix("-learner"))
+        {
+            runs.push(run.to_string());
+        }
+        CallbackProgression::Continue
+    });
+    runs.sort();
+    runs.dedup();
+    runs
+}
+
 pub fn scan(run_id: &str) -> Peers {
     use iceoryx2::node::NodeView;
     use iceoryx2::prelude::*;

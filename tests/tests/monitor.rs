@@ -1,0 +1,76 @@
+//! `skein monitor` in a real terminal (tmux) against a real training, and `skein status`.
+
+mod common;
+use common::*;
+use std::process::Command;
+use std::time::Duration;
+
+fn tmux(args: &[&str]) -> std::process::Output {
+    Command::new("tmux").args(args).output().expect("tmux is installed (.ci/run installs it)")
+}
+
+fn pane(session: &str) -> String {
+    String::from_utf8_lossy(&tmux(&["capture-pane", "-p", "-t", session]).stdout).into_owned()
+}
+
+/// The iteration the dashboard's header shows.
+fn shown_iteration(screen: &str) -> Option<u64> {
+    let rest = screen.split("iteration ").nth(1)?;
+    rest.split('/').next()?.trim().parse().ok()
+}
+
+#[test]
+fn the_dashboard_follows_a_training_marks_a_killed_worker_dead_and_quits_on_q() {
+    let dir = scratch("monitor");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "400"]);
+    let run = learner::train::run_id_of(&dir);
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
+    let session = format!("skein-test-{}", std::process::id());
+    let exe = env!("CARGO_BIN_EXE_skein-e2e");
+    let started = tmux(&["new-session", "-d", "-s", &session, "-x", "180", "-y", "50", exe, "monitor", "--run", &run]);
+    assert!(started.status.success(), "{}", String::from_utf8_lossy(&started.stderr));
+    let alive_rows = |s: &str| s.lines().filter(|l| l.contains("alive")).count();
+    assert!(
+        wait_for(Duration::from_secs(20), || alive_rows(&pane(&session)) == 2),
+        "no two live workers:\n{}",
+        pane(&session)
+    );
+    let first = shown_iteration(&pane(&session));
+    assert!(first.is_some(), "no iteration in the header:\n{}", pane(&session));
+    assert!(
+        wait_for(Duration::from_secs(30), || shown_iteration(&pane(&session)) > first),
+        "the iteration counter did not advance from {first:?}:\n{}",
+        pane(&session)
+    );
+    // `skein status --json` on the live run reports the current iteration.
+    let out = skein().args(["status", "--run", &run, "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let done = metrics(&dir).len() as u64;
+    let it = st["iteration"].as_u64().expect("an iteration");
+    assert!(it + 1 >= done && it <= done + 1, "status says iteration {it}, metrics hold {done} rows");
+    assert_eq!(st["workers"].as_array().unwrap().len(), 2, "{st}");
+    // Kill a worker: the table marks it dead.
+    let workers = pids_with(&["worker", "--run", &run]);
+    kill9(workers[0]);
+    assert!(
+        wait_for(Duration::from_secs(10), || pane(&session).lines().any(|l| l.contains("dead"))),
+        "the killed worker is not marked dead:\n{}",
+        pane(&session)
+    );
+    let _ = tmux(&["send-keys", "-t", &session, "q"]);
+    assert!(
+        wait_for(Duration::from_secs(5), || !tmux(&["has-session", "-t", &session]).status.success()),
+        "the monitor did not quit on q"
+    );
+    kill9(child.id());
+    let _ = finish(child);
+}
+
+#[test]
+fn status_names_the_runs_alive_when_asked_for_a_dead_one() {
+    let out = skein().args(["status", "--run", "no-such-run-here"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no training with run id no-such-run-here is alive"), "{err}");
+}
