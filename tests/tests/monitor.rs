@@ -74,3 +74,49 @@ fn status_names_the_runs_alive_when_asked_for_a_dead_one() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no training with run id no-such-run-here is alive"), "{err}");
 }
+
+#[test]
+fn train_with_monitor_shows_the_dashboard_and_q_stops_the_training_with_a_checkpoint() {
+    let dir = scratch("train-monitor");
+    let session = format!("skein-test-train-{}", std::process::id());
+    let exe = env!("CARGO_BIN_EXE_skein-e2e");
+    let cfg = small_config();
+    let started = tmux(&[
+        "new-session",
+        "-d",
+        "-s",
+        &session,
+        "-x",
+        "180",
+        "-y",
+        "50",
+        exe,
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--run-dir",
+        dir.to_str().unwrap(),
+        "--workers",
+        "2",
+        "--iterations",
+        "100000",
+        "--monitor",
+    ]);
+    assert!(started.status.success(), "{}", String::from_utf8_lossy(&started.stderr));
+    assert!(
+        wait_for(Duration::from_secs(60), || shown_iteration(&pane(&session)).is_some_and(|i| i >= 2)),
+        "the dashboard never showed an iteration:\n{}",
+        pane(&session)
+    );
+    assert!(pane(&session).contains("workers"), "{}", pane(&session));
+    let _ = tmux(&["send-keys", "-t", &session, "q"]);
+    assert!(
+        wait_for(Duration::from_secs(20), || !tmux(&["has-session", "-t", &session]).status.success()),
+        "q did not stop the training:\n{}",
+        pane(&session)
+    );
+    let done = metrics(&dir).len();
+    assert!(done >= 2 && done < 100000, "{done} iterations");
+    let ckpt = dir.join("checkpoints").join(format!("{done:08}"));
+    assert!(ckpt.join("meta.json").is_file(), "no final checkpoint at {}", ckpt.display());
+}
