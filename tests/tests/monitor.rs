@@ -116,7 +116,7 @@ fn train_with_monitor_shows_the_dashboard_and_q_stops_the_training_with_a_checkp
         pane(&session)
     );
     let done = metrics(&dir).len();
-    assert!(done >= 2 && done < 100000, "{done} iterations");
+    assert!((2..100000).contains(&done), "{done} iterations");
     let ckpt = dir.join("checkpoints").join(format!("{done:08}"));
     assert!(ckpt.join("meta.json").is_file(), "no final checkpoint at {}", ckpt.display());
 }
