@@ -305,6 +305,9 @@ pub fn write(out: &Path, scene: &Scene, frames: &[Frame], size: u32, frame_ms: u
 /// Runs `skein render`.
 pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
+    if !(64..=4096).contains(&args.size) {
+        bail!("--size {}: expected 64 to 4096 pixels", args.size);
+    }
     let located = args.target.as_deref().map(locate).transpose()?;
     if args.policy == PolicyChoice::Trained && located.is_none() {
         bail!("--policy trained needs a run directory or a checkpoint: `skein render RUN_DIR --out episode.gif`");

@@ -185,6 +185,8 @@ fn render_writes_an_animated_gif_and_an_svg_of_the_episode() {
     assert!(doc.descendants().any(|n| n.has_tag_name("circle")), "no agents or targets drawn");
     let bad = skein(&["render", run, "--out", dir.join("episode.bmp").to_str().unwrap()]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected a .gif, .svg or .png"));
+    let bad = skein(&["render", run, "--size", "0", "--out", gif.to_str().unwrap()]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--size 0: expected 64 to 4096"));
 }
 
 #[test]

@@ -243,9 +243,9 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
     let services = shared::services::RunServices::open_or_create(&node, &run).unwrap();
     let sub = services.stats.subscriber_builder().create().unwrap();
     let run_hash = shared::wire::run_hash(&run);
-    let (mut workers, mut iterations) = (std::collections::BTreeMap::new(), Vec::new());
+    let (mut workers, mut iterations, mut live) = (std::collections::BTreeMap::new(), Vec::new(), 0);
     let t = std::time::Instant::now();
-    while t.elapsed() < Duration::from_secs(60) && (workers.len() < 2 || iterations.len() < 3) {
+    while t.elapsed() < Duration::from_secs(60) && (workers.len() < 2 || iterations.len() < 3 || live == 0) {
         while let Some(s) = sub.receive().unwrap() {
             let r = *s.payload();
             if let Ok(w) = WorkerStats::from_record(&r, run_hash) {
@@ -253,6 +253,11 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
                 workers.insert(r.source, w);
             } else if let Ok(i) = IterationStats::from_record(&r, run_hash) {
                 iterations.push(i.iteration);
+            } else if let Ok(l) = shared::stats::LiveEnv::from_record(&r, run_hash) {
+                // A reader besides the learner is attached: the workers stream env 0 of
+                // their range.
+                assert!(l.env == 0 || l.env == 32, "{l:?}");
+                live += 1;
             } else {
                 panic!("a record of no known kind on {run}'s stats: {r:?}");
             }
@@ -266,4 +271,5 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
         assert!(w.chunks >= 1.0 && w.frames_per_s > 0.0 && w.n_envs == 32.0, "{w:?}");
     }
     assert!(iterations.len() >= 3 && iterations.windows(2).all(|p| p[1] > p[0]), "iterations seen: {iterations:?}");
+    assert!(live > 0, "no live env was streamed to an attached reader");
 }
