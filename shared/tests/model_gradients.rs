@@ -52,12 +52,28 @@ fn randn(shape: &[usize], seed: u64) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
+/// Sets every variable of `vm` to fixed pseudo-random values (x `scale`): candle's
+/// initialisation draws from an unseeded RNG, and a random draw now and then puts a
+/// pre-activation within EPS of a kink (leaky ReLU, ELU), where central differences are
+/// wrong.
+fn fix_weights(vm: &VarMap, seed: u64, scale: f64) -> Result<()> {
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for (k, name) in names.into_iter().enumerate() {
+        let var = &data[name];
+        var.set(&(randn(var.dims(), seed + k as u64) * scale)?)?;
+    }
+    Ok(())
+}
+
 #[test]
 fn gatv2_gradients_match_finite_differences_with_edges_and_masking() -> Result<()> {
     let (b, n, f, e, h, k) = (2, 3, 4, 5, 3, 2);
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
     let layer = GatV2::new(f, e, h, k, 0.2, vb)?;
+    fix_weights(&vm, 50, 0.5)?;
     let x = Var::from_tensor(&randn(&[b, n, f], 1))?;
     let edges = Var::from_tensor(&randn(&[b, n, n, e], 2))?;
     // Env 0: a chain 0 - 1 - 2; env 1: agent 2 isolated. Self-loops everywhere.
@@ -148,6 +164,7 @@ fn critic_and_policy_gradients_match_finite_differences() -> Result<()> {
     let vm = VarMap::new();
     let policy = Policy::new(&cfg.model, &f, 2, 1, 18, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("p"))?;
     let critic = Critic::new(&cfg.model, &f, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("c"))?;
+    fix_weights(&vm, 100, 0.5)?;
     let z = randn(&[2, 3, 18], 11);
     let loss = || -> Result<Tensor> {
         let (loc, scale) = policy.forward(&g)?;
