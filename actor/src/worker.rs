@@ -88,6 +88,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     let mut report = WorkerReport::default();
     let mut last_check = Instant::now() - LIVENESS_PERIOD;
     let mut learner_seen = Instant::now();
+    let mut learner_bridge = false;
     let mut seq = 0u64;
     let mut stats = WorkerStats::default();
     let mut last_stats = Instant::now() - HEARTBEAT;
@@ -103,7 +104,9 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         }
         if last_check.elapsed() >= LIVENESS_PERIOD {
             last_check = Instant::now();
-            if wire::scan(run).learner {
+            let peers = wire::scan(run);
+            learner_bridge = peers.learner_bridge;
+            if peers.learner {
                 learner_seen = Instant::now();
             } else if learner_seen.elapsed() > LEARNER_GRACE {
                 report.reason = "the learner is gone".into();
@@ -161,9 +164,11 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
         let copied_before = col.bytes_copied();
         let t_collect = Instant::now();
-        // A monitor besides the learner reads `stats`: stream env 0 of this worker's
+        // A monitor besides the learner (or a worker host's bridge, which stands in for
+        // it) and the learner host's bridge reads `stats`: stream env 0 of this worker's
         // range to it, step by step (nothing is sent while no monitor is attached).
-        let watched = services.stats.dynamic_config().number_of_subscribers() > 1;
+        let readers = 1 + usize::from(learner_bridge);
+        let watched = services.stats.dynamic_config().number_of_subscribers() > readers;
         let (arena, comm_radius) = (cfg.env.arena_size, cfg.env.comm.comm_radius);
         let episodes =
             col.collect_with(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut(), |_, envs| {

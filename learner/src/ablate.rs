@@ -171,8 +171,7 @@ fn train_args_base() -> TrainArgs {
         resume: None,
         workers: None,
         envs_per_worker: None,
-        respawn: false,
-        monitor: false,
+        ..TrainArgs::default()
     }
 }
 

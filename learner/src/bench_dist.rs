@@ -152,8 +152,7 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         resume: None,
         workers: Some(args.workers),
         envs_per_worker: None,
-        respawn: false,
-        monitor: false,
+        ..TrainArgs::default()
     };
     train_run(&targs)?;
     let rows: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))?

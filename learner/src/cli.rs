@@ -23,9 +23,21 @@ pub enum Command {
         #[arg(long)]
         run: String,
         /// Worker id (default: this process's id).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "remote")]
         worker_id: Option<u32>,
+        /// The learner is on another host: relay to its `skein bridge --listen` at this
+        /// endpoint (tcp/HOST:PORT) with a bridge of this host, and run `--workers`
+        /// worker processes here.
+        #[arg(long, value_name = "ENDPOINT")]
+        remote: Option<String>,
+        /// With --remote: worker processes on this host (default: `workers` of
+        /// configs/machines/<hostname>.toml, else the number of cores).
+        #[arg(long, requires = "remote")]
+        workers: Option<usize>,
     },
+    /// Relay a run between hosts over Zenoh: `--listen` on the learner's host,
+    /// `--connect` on a worker host (`skein worker --remote` starts one itself).
+    Bridge(crate::bridge::BridgeArgs),
     /// Evaluate a trained run (or the random / greedy baseline) with the paper's protocol.
     Eval(crate::eval_cmd::EvalArgs),
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
@@ -98,7 +110,12 @@ pub enum ConfigCommand {
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Train(args) => crate::train::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::Worker { run, worker_id } => {
+        Command::Worker { run, remote: Some(endpoint), workers, .. } => {
+            let n = crate::train::machine_workers(workers)?;
+            crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Worker { run, worker_id, remote: None, .. } => {
             let id = worker_id.unwrap_or_else(std::process::id);
             let report = actor::worker::run(&run, id)?;
             eprintln!("skein worker {id}: {} chunks; {}", report.chunks, report.reason);

@@ -40,6 +40,8 @@ pub struct ClusterOptions {
     pub mode: u32,
     /// Chunks older than this many policy versions are dropped (async).
     pub max_policy_lag: u64,
+    /// Start `skein bridge --listen` on this endpoint, for workers on other hosts.
+    pub listen: Option<String>,
 }
 
 /// Counters of what the learner received.
@@ -96,6 +98,8 @@ pub struct Cluster {
     /// The newest throughput record of each worker, and when it arrived.
     worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
     children: BTreeMap<u32, Child>,
+    /// The `skein bridge --listen` process, with `listen`.
+    bridge: Option<Child>,
     next_id: u32,
     live: BTreeSet<u32>,
     plan: Plan,
@@ -183,6 +187,7 @@ impl Cluster {
             control,
             worker_stats: BTreeMap::new(),
             children: BTreeMap::new(),
+            bridge: None,
             next_id: 0,
             live: BTreeSet::new(),
             plan: Plan { run: wire::run_hash(run), n_steps: steps as u32, mode: opts.mode, ..Plan::default() },
@@ -195,6 +200,15 @@ impl Cluster {
         };
         for _ in 0..c.opts.workers {
             c.spawn()?;
+        }
+        if let Some(endpoint) = c.opts.listen.clone() {
+            crate::bridge::check_endpoint(&endpoint)?;
+            let exe = std::env::current_exe().context("cannot find the skein binary to start the bridge")?;
+            let child = Command::new(exe)
+                .args(["bridge", "--run", run, "--listen", &endpoint])
+                .spawn()
+                .context("cannot start `skein bridge`")?;
+            c.bridge = Some(child);
         }
         // The first plan waits for the workers started here (so that their first chunks
         // split the envs as every later iteration does), or for START_TIMEOUT.
@@ -380,7 +394,17 @@ impl Cluster {
             if shared::services::stop_requested() {
                 return Ok(None);
             }
-            if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn {
+            if let Some(b) = &mut self.bridge
+                && let Ok(Some(status)) = b.try_wait()
+            {
+                self.bridge = None;
+                if self.live.is_empty() && self.children.is_empty() {
+                    bail!("`skein bridge` exited ({status}) and no worker is alive here");
+                }
+                eprintln!("skein train: `skein bridge` exited ({status}); workers of other hosts cannot join");
+            }
+            let remote = self.bridge.is_some();
+            if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn && !remote {
                 bail!("no worker is alive to collect rollouts (start one with `skein worker --run {}`)", self.run);
             }
             if waiting_since.elapsed() > Duration::from_secs(30) {
@@ -419,6 +443,18 @@ impl Cluster {
             let _ = c.wait();
         }
         self.children.clear();
+        // The bridge relays the stop to the other hosts and then exits by itself.
+        if let Some(mut b) = self.bridge.take() {
+            let t = Instant::now();
+            while t.elapsed() < STOP_GRACE && matches!(b.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if matches!(b.try_wait(), Ok(None)) {
+                eprintln!("skein train: the bridge did not stop in time; killing it");
+                let _ = b.kill();
+            }
+            let _ = b.wait();
+        }
     }
 }
 

@@ -7,6 +7,7 @@ pub mod adam;
 pub mod bench_dist;
 pub mod bench_learner;
 pub mod bench_sim;
+pub mod bridge;
 pub mod checkpoint;
 pub mod cli;
 pub mod cluster;

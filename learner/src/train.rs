@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 /// Options of `skein train`.
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct TrainArgs {
     /// Config file (default: the embedded paper config, reward scheme R4).
     #[arg(long)]
@@ -44,6 +44,11 @@ pub struct TrainArgs {
     /// Start a new worker in place of one that dies.
     #[arg(long)]
     pub respawn: bool,
+    /// Also take workers from other hosts: start `skein bridge --listen ENDPOINT`
+    /// (tcp/ADDR:PORT) for this run; worker hosts join with `skein worker --run RUN_ID
+    /// --remote tcp/THIS_HOST:PORT`. With `--workers 0` every worker is remote.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
     /// Show the `skein monitor` dashboard in this terminal instead of the progress bar
     /// (`q` stops the training cleanly, as Ctrl-C does). Needs worker processes.
     #[arg(long)]
@@ -64,24 +69,30 @@ fn hostname() -> Option<String> {
     std::fs::read_to_string("/proc/sys/kernel/hostname").ok().map(|s| s.trim().to_string()).filter(|s| !s.is_empty())
 }
 
+/// This machine's `configs/machines/<hostname>.toml`, if it has one.
+fn machine_file() -> anyhow::Result<Option<MachineFile>> {
+    let Some(h) = hostname() else { return Ok(None) };
+    let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file = toml::from_str::<MachineFile>(&text)
+        .with_context(|| format!("{} is not a machine file (fields: workers, envs_per_worker)", path.display()))?;
+    Ok(Some(file))
+}
+
+/// Worker processes this machine runs: `flag`, else `workers` of its machine file, else
+/// one per core.
+pub fn machine_workers(flag: Option<usize>) -> anyhow::Result<usize> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    Ok(flag.or(machine_file()?.and_then(|f| f.workers)).unwrap_or(cores))
+}
+
 /// Workers and envs per worker: the flags, else the machine file, else one per core.
 fn machine_plan(args: &TrainArgs) -> anyhow::Result<(usize, Option<usize>)> {
-    let file = match hostname() {
-        Some(h) => {
-            let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
-            if path.exists() {
-                let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-                Some(toml::from_str::<MachineFile>(&text).with_context(|| {
-                    format!("{} is not a machine file (fields: workers, envs_per_worker)", path.display())
-                })?)
-            } else {
-                None
-            }
-        }
-        None => None,
-    };
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let workers = args.workers.or(file.as_ref().and_then(|f| f.workers)).unwrap_or(cores);
+    let file = machine_file()?;
+    let workers = machine_workers(args.workers)?;
     let envs = args.envs_per_worker.or(file.as_ref().and_then(|f| f.envs_per_worker));
     Ok((workers, envs))
 }
@@ -327,8 +338,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let config_toml = cfg.to_toml()?;
 
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-    let mut collector =
-        if workers == 0 { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
+    // `--workers 0` collects in this process, unless workers come from other hosts.
+    let in_process = workers == 0 && args.listen.is_none();
+    let mut collector = if in_process { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
     let mut mappo = Mappo::new(&cfg)?;
     let (mut start, mut frames) = (1u64, 0u64);
     let mut metrics = if args.resume.is_some() {
@@ -360,20 +372,25 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         iterations,
         pa,
         pc,
-        if workers == 0 { "collecting in this process".to_string() } else { format!("{workers} worker processes") },
+        match (in_process, &args.listen) {
+            (true, _) => "collecting in this process".to_string(),
+            (false, None) => format!("{workers} worker processes"),
+            (false, Some(l)) => format!("{workers} worker processes here, more from other hosts via {l}"),
+        },
         run_dir.display()
     );
     let learner_pool = rayon::ThreadPoolBuilder::new()
         .num_threads(crate::mappo::learner_threads(&cfg))
         .build()
         .context("cannot start the learner's threads")?;
-    let mut cluster = if workers > 0 {
+    let mut cluster = if !in_process {
         let run_id = run_id_of(&run_dir);
         let opts = ClusterOptions {
             workers,
             respawn: args.respawn,
             mode: u32::from(cfg.train.mode == TrainMode::Async),
             max_policy_lag: cfg.train.max_policy_lag,
+            listen: args.listen.clone(),
         };
         let schema = actor::worker::policy_schema(&mappo.actor);
         let c = Cluster::start(&cfg, &config_toml, &run_id, schema, mappo.actor.len(), opts)?;

@@ -9,6 +9,7 @@
 //! assert!(err.to_string().contains("env.sensing.n_rays = 0: must be >= 1"));
 //! ```
 
+pub mod bridge;
 pub mod config;
 pub mod model;
 pub mod rollout;

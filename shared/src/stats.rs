@@ -28,7 +28,7 @@ pub enum StatsKind {
 }
 
 /// One record of the `stats` service.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct StatsRecord {
     /// [`MAGIC`].

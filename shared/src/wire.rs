@@ -73,13 +73,18 @@ pub fn worker_node(run_id: &str, worker: u32) -> String {
     format!("skein-{run_id}-worker-{worker}")
 }
 
+/// The node of `skein bridge` on the learner's host (`learner_side`) or a worker host.
+pub fn bridge_node(run_id: &str, learner_side: bool) -> String {
+    format!("skein-{run_id}-bridge-{}", if learner_side { "l" } else { "w" })
+}
+
 /// The worker id in a node name of this run, if it is one.
 pub fn worker_of_node(run_id: &str, node: &str) -> Option<u32> {
     node.strip_prefix(&format!("skein-{run_id}-worker-"))?.parse().ok()
 }
 
 /// The header of a rollout chunk.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct RolloutHeader {
     /// [`MAGIC`].
@@ -118,7 +123,7 @@ pub struct RolloutHeader {
 }
 
 /// The header of a weights message.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct WeightsHeader {
     /// [`MAGIC`].
@@ -136,7 +141,7 @@ pub struct WeightsHeader {
 }
 
 /// One worker's share of the envs.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Assignment {
     /// Worker id.
@@ -150,7 +155,7 @@ pub struct Assignment {
 }
 
 /// Who simulates what: published by the learner whenever the live workers change.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Plan {
     /// [`MAGIC`].
@@ -354,9 +359,11 @@ pub struct Peers {
     pub workers: std::collections::BTreeSet<u32>,
     /// Workers whose nodes died (their stale resources are removed on the way).
     pub dead_workers: Vec<u32>,
+    /// A `skein bridge` of the learner's side runs here (it reads `stats`, as the
+    /// learner does, to relay them to worker hosts).
+    pub learner_bridge: bool,
 }
 
-/// Lists the run's nodes, cleaning the resources of any that died.
 /// The runs whose learner is alive on this machine (from iceoryx2's node list).
 pub fn live_runs() -> Vec<String> {
     use iceoryx2::node::NodeView;
@@ -376,10 +383,12 @@ pub fn live_runs() -> Vec<String> {
     runs
 }
 
+/// Lists the run's nodes, cleaning the resources of any that died.
 pub fn scan(run_id: &str) -> Peers {
     use iceoryx2::node::NodeView;
     use iceoryx2::prelude::*;
     let learner = learner_node(run_id);
+    let bridge = bridge_node(run_id, true);
     let mut peers = Peers::default();
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         match state {
@@ -388,6 +397,8 @@ pub fn scan(run_id: &str) -> Peers {
                     let name = d.name().as_str();
                     if name == learner {
                         peers.learner = true;
+                    } else if name == bridge {
+                        peers.learner_bridge = true;
                     } else if let Some(w) = worker_of_node(run_id, name) {
                         peers.workers.insert(w);
                     }

@@ -1,0 +1,988 @@
+//! `skein bridge`: relays one run's services between this host's iceoryx2 and a Zenoh
+//! session, so that workers on other hosts join a training (DESIGN.md: "remote host:
+//! workers <-> bridge <-- zenoh over TCP --> bridge <-> learner host").
+//!
+//! On the learner's host (`--listen`), the bridge
+//! - publishes the chunks of remote workers on `rollouts`, header intact, one iceoryx2
+//!   publisher per remote worker (the learner checks them exactly as local chunks);
+//! - stands in for each remote worker with a node of the worker's name
+//!   (`skein-<run>-worker-<id>`) while the worker host's liveliness token for it lives,
+//!   so the learner's node list, its plan and `skein monitor` count remote workers like
+//!   local ones; a cut link drops the tokens (after the Zenoh lease), the nodes go, and
+//!   the learner re-splits the envs among the others;
+//! - sends the learner's weights, plan, config and stats down, and answers queries for
+//!   the newest of each.
+//!
+//! On a worker host (`--connect`), the bridge publishes what comes down on the local
+//! services (weights and plans only forward in version order), stands in for the learner
+//! with a node of its name while the link is up (and for `--patience` after it drops, so
+//! the workers wait for the link instead of leaving), declares a liveliness token per
+//! live local worker, and sends their chunks and stats up.
+//!
+//! Every frame from Zenoh is checked ([`shared::bridge::read_frame`]) before its payload
+//! is read; refusals are counted by cause and logged. A chunk is published only once its
+//! whole payload has been read, so a cut link never delivers half a chunk.
+
+use anyhow::{Context, bail};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use serde::Serialize;
+use shared::bridge::{self as frames, FrameKind, Refused};
+use shared::config::Config;
+use shared::rollout::ChunkLayout;
+use shared::services::{Control, ControlPorts, RunServices, node, rollout_backpressure};
+use shared::stats::{StatsKind, StatsRecord};
+use shared::wire::{self, MAGIC, Plan, RolloutHeader, WeightsHeader};
+use std::collections::{BTreeMap, VecDeque};
+use std::io::Read;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+
+/// Zenoh link lease (ms): a cut link is noticed, and the remote workers leave the plan,
+/// this long after the last message (keep-alives go 4 times per lease).
+pub const LINK_LEASE_MS: u64 = 2000;
+/// How often the bridge reads the node list and refreshes its iceoryx2 connections.
+const TICK: Duration = Duration::from_millis(100);
+/// A worker host asks for the newest config, plan and weights this often until it has them.
+const SYNC_PERIOD: Duration = Duration::from_millis(500);
+/// The bridge lingers this long after a stop plan, so that it reaches every side.
+const STOP_LINGER: Duration = Duration::from_millis(1500);
+/// The learner's side leaves this long after its learner's node is gone.
+const LEARNER_GRACE: Duration = Duration::from_secs(3);
+/// Relayed stats records remembered, so a record never travels back where it came from.
+const ECHO_MEMORY: usize = 4096;
+
+/// `skein bridge` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BridgeArgs {
+    /// The run to relay (printed by `skein train`).
+    #[arg(long)]
+    pub run: String,
+    /// On the learner's host: accept worker hosts on this endpoint (tcp/ADDR:PORT).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "connect", required_unless_present = "connect")]
+    pub listen: Option<String>,
+    /// On a worker host: connect to the learner host's bridge (tcp/HOST:PORT).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
+    /// Seconds to wait for the run (listen) or the learner host (connect) at the start.
+    #[arg(long, default_value_t = 30.0)]
+    pub timeout: f64,
+    /// Worker host: seconds the workers wait for a cut link to return before they leave.
+    #[arg(long, default_value_t = 60.0)]
+    pub patience: f64,
+    /// Print the final counters as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What a bridge relayed and refused.
+#[derive(Debug, Default, Clone, Serialize, PartialEq, Eq)]
+pub struct BridgeCounters {
+    /// Frames sent to Zenoh, and their bytes.
+    pub frames_sent: u64,
+    pub bytes_sent: u64,
+    /// Frames from Zenoh published on this host, and their bytes.
+    pub frames_received: u64,
+    pub bytes_received: u64,
+    /// Rollout chunks relayed (either way).
+    pub chunks: u64,
+    /// Chunks of local workers dropped because the link was down.
+    pub chunks_dropped: u64,
+    /// Frames from Zenoh refused, in all and by cause.
+    pub refused: u64,
+    pub refused_by: BTreeMap<String, u64>,
+    /// Remote workers that joined and left (learner side), or link losses (worker side).
+    pub joins: u64,
+    pub leaves: u64,
+}
+
+/// Which host a bridge serves.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Side {
+    /// The learner's host: listens on the endpoint.
+    Learner { listen: String },
+    /// A worker host: connects to the learner host's endpoint.
+    Workers { connect: String },
+}
+
+enum Event {
+    /// A frame on the key `skein/<run>/<dir>/<kind>` (kind: the last chunk).
+    Frame { kind: String, bytes: zenoh::bytes::ZBytes },
+    /// A liveliness token came (true) or went: its key's last chunk.
+    Alive { what: String, put: bool },
+    /// Something happened on this host's `control` service.
+    Local,
+}
+
+/// The newest config, plan and weights frames (learner side), for queries.
+#[derive(Default)]
+struct Latest {
+    frames: BTreeMap<&'static str, Arc<Vec<u8>>>,
+}
+
+/// Checks an endpoint: `tcp/HOST:PORT`.
+pub fn check_endpoint(e: &str) -> anyhow::Result<()> {
+    let rest = e.strip_prefix("tcp/").with_context(|| format!("endpoint {e:?}: expected tcp/HOST:PORT"))?;
+    let (host, port) = rest.rsplit_once(':').with_context(|| format!("endpoint {e:?}: expected tcp/HOST:PORT"))?;
+    if host.is_empty() || port.parse::<u16>().is_err() {
+        bail!("endpoint {e:?}: expected tcp/HOST:PORT with a port from 0 to 65535");
+    }
+    Ok(())
+}
+
+fn zenoh_config(side: &Side) -> anyhow::Result<zenoh::Config> {
+    let mut c = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| {
+        c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut c, "mode", "\"peer\"".into())?;
+    set(&mut c, "scouting/multicast/enabled", "false".into())?;
+    set(&mut c, "transport/link/tx/lease", LINK_LEASE_MS.to_string())?;
+    set(&mut c, "transport/link/tx/keep_alive", "4".into())?;
+    // Chunks are megabytes: a bigger receive buffer and a large defragmentation limit.
+    set(&mut c, "transport/link/rx/buffer_size", (1 << 20).to_string())?;
+    match side {
+        Side::Learner { listen } => {
+            set(&mut c, "listen/endpoints", format!("[\"{listen}\"]"))?;
+        }
+        Side::Workers { connect } => {
+            set(&mut c, "connect/endpoints", format!("[\"{connect}\"]"))?;
+            // Connect in the background and reconnect after a cut, every second at most.
+            set(&mut c, "connect/timeout_ms", "-1".into())?;
+            set(&mut c, "connect/exit_on_failure", "false".into())?;
+            set(
+                &mut c,
+                "connect/retry",
+                r#"{"period_init_ms":250,"period_max_ms":1000,"period_increase_factor":2}"#.into(),
+            )?;
+        }
+    }
+    Ok(c)
+}
+
+/// A running bridge: its iceoryx2 ports, its Zenoh session and its state.
+pub struct Bridge {
+    run: String,
+    run_hash: u64,
+    _node: Node<ipc::Service>,
+    services: RunServices,
+    control: ControlPorts,
+    session: zenoh::Session,
+    rx: Receiver<Event>,
+    _keep: Vec<Box<dyn std::any::Any>>,
+    wake_stop: Arc<std::sync::atomic::AtomicBool>,
+    wake_thread: Option<std::thread::JoinHandle<()>>,
+    stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
+    stats_pub: Publisher<ipc::Service, StatsRecord, ()>,
+    echo: VecDeque<u64>,
+    /// Learner side.
+    learner: Option<LearnerSide>,
+    /// Worker side.
+    workers: Option<WorkerSide>,
+    last_tick: Instant,
+    stopping: Option<Instant>,
+    /// What was relayed.
+    pub counters: BridgeCounters,
+}
+
+struct LearnerSide {
+    weights_sub: Subscriber<ipc::Service, [f32], WeightsHeader>,
+    plan_sub: Subscriber<ipc::Service, Plan, ()>,
+    config_sub: Subscriber<ipc::Service, [u8], ()>,
+    /// One rollouts publisher and one stand-in node per remote worker.
+    remote: BTreeMap<u32, (Node<ipc::Service>, Publisher<ipc::Service, [f32], RolloutHeader>)>,
+    max_chunk: usize,
+    latest: Arc<Mutex<Latest>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    learner_seen: Option<Instant>,
+}
+
+struct WorkerSide {
+    rollouts_sub: Subscriber<ipc::Service, [f32], RolloutHeader>,
+    weights_pub: Option<(usize, Publisher<ipc::Service, [f32], WeightsHeader>)>,
+    plan_pub: Publisher<ipc::Service, Plan, ()>,
+    config_pub: Publisher<ipc::Service, [u8], ()>,
+    /// The stand-in for the learner's node, while the learner is reachable.
+    learner_node: Option<Node<ipc::Service>>,
+    learner_up: bool,
+    lost_since: Option<Instant>,
+    patience: Duration,
+    tokens: BTreeMap<u32, zenoh::liveliness::LivelinessToken>,
+    version: Option<u64>,
+    epoch: Option<u64>,
+    config: Option<String>,
+    last_sync: Instant,
+}
+
+impl Bridge {
+    /// Joins the run's services on this host and opens the Zenoh session.
+    pub fn start(run: &str, side: Side, timeout: Duration, patience: Duration) -> anyhow::Result<Self> {
+        frames::check_run_id(run)?;
+        let endpoint = match &side {
+            Side::Learner { listen } => listen.clone(),
+            Side::Workers { connect } => connect.clone(),
+        };
+        check_endpoint(&endpoint)?;
+        let learner_side = matches!(side, Side::Learner { .. });
+        let node_name = wire::bridge_node(run, learner_side);
+        let own = node(&node_name)?;
+        let services = RunServices::open_or_create(&own, run)?;
+        let control = ControlPorts::new(&services)?;
+        let stats_sub =
+            services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
+        let stats_pub =
+            services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+        let run_hash = wire::run_hash(run);
+
+        // The learner's side needs the run's config first (chunk sizes).
+        let learner = if learner_side {
+            let config_sub = services
+                .config
+                .subscriber_builder()
+                .create()
+                .map_err(|e| anyhow::anyhow!("config subscriber: {e:?}"))?;
+            let t0 = Instant::now();
+            let text = loop {
+                if let Some(s) = config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+                    break std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?.to_string();
+                }
+                if t0.elapsed() > timeout {
+                    bail!(
+                        "no training with run id {run} is running here (nothing on {})",
+                        wire::service(run, "config")
+                    );
+                }
+                if shared::services::stop_requested() {
+                    bail!("interrupted");
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            };
+            let cfg = Config::from_toml_str(&text, &wire::service(run, "config"))?;
+            let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+            let latest = Latest {
+                frames: BTreeMap::from([("config", Arc::new(frames::encode_config(run_hash, text.as_bytes())))]),
+            };
+            Some(LearnerSide {
+                weights_sub: services
+                    .weights
+                    .subscriber_builder()
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?,
+                plan_sub: services
+                    .plan
+                    .subscriber_builder()
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("plan subscriber: {e:?}"))?,
+                config_sub,
+                remote: BTreeMap::new(),
+                max_chunk: ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps).len(),
+                latest: Arc::new(Mutex::new(latest)),
+                token: None,
+                learner_seen: None,
+            })
+        } else {
+            None
+        };
+
+        let session = zenoh::open(zenoh_config(&side)?)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot open a Zenoh session on {endpoint}: {e}"))?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
+        let dir = if learner_side { "up" } else { "down" };
+        let frame_tx = tx.clone();
+        let sub = session
+            .declare_subscriber(format!("skein/{run}/{dir}/*"))
+            .callback(move |s: zenoh::sample::Sample| {
+                let kind = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+                let _ = frame_tx.send(Event::Frame { kind, bytes: s.payload().clone() });
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))?;
+        keep.push(Box::new(sub));
+        let alive_key =
+            if learner_side { format!("skein/{run}/alive/worker/*") } else { format!("skein/{run}/alive/learner") };
+        let alive_tx = tx.clone();
+        let alive = session
+            .liveliness()
+            .declare_subscriber(alive_key)
+            .history(true)
+            .callback(move |s: zenoh::sample::Sample| {
+                let what = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+                let put = s.kind() == zenoh::sample::SampleKind::Put;
+                let _ = alive_tx.send(Event::Alive { what, put });
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh liveliness subscriber: {e}"))?;
+        keep.push(Box::new(alive));
+        if let Some(l) = &learner {
+            let latest = l.latest.clone();
+            let prefix = format!("skein/{run}/latest");
+            let q = session
+                .declare_queryable(format!("{prefix}/*"))
+                .callback(move |q: zenoh::query::Query| {
+                    let frames: Vec<(&'static str, Arc<Vec<u8>>)> = match latest.lock() {
+                        Ok(l) => l.frames.iter().map(|(k, v)| (*k, v.clone())).collect(),
+                        Err(_) => Vec::new(),
+                    };
+                    for (k, v) in frames {
+                        let _ = q.reply(format!("{prefix}/{k}"), v.as_slice().to_vec()).wait();
+                    }
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("zenoh queryable: {e}"))?;
+            keep.push(Box::new(q));
+        }
+
+        // Wake-ups of this host's `control` service reach the channel from a thread of
+        // its own (iceoryx2 ports stay on the thread that made them).
+        let wake_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (wake_run, wake_name, stop) = (run.to_string(), format!("{node_name}-wake"), wake_stop.clone());
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+        let wake_thread = std::thread::Builder::new()
+            .name("skein-bridge-wake".into())
+            .spawn(move || {
+                let ports = shared::services::node(&wake_name).and_then(|n| {
+                    let s = RunServices::open_or_create(&n, &wake_run)?;
+                    Ok((ControlPorts::new(&s)?, n))
+                });
+                let (ports, _n) = match ports {
+                    Ok(p) => {
+                        let _ = ready_tx.send(Ok(()));
+                        p
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    if ports.wait(TICK) && tx.send(Event::Local).is_err() {
+                        return;
+                    }
+                }
+            })
+            .context("cannot start the bridge's wake-up thread")?;
+        ready_rx.recv().context("the bridge's wake-up thread ended")??;
+
+        let workers = if learner_side {
+            None
+        } else {
+            Some(WorkerSide {
+                rollouts_sub: services.rollouts.subscriber_builder().buffer_size(2).create().map_err(|e| {
+                    anyhow::anyhow!("rollout subscriber (is another bridge of this run running here?): {e:?}")
+                })?,
+                weights_pub: None,
+                plan_pub: services
+                    .plan
+                    .publisher_builder()
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("plan publisher: {e:?}"))?,
+                config_pub: services
+                    .config
+                    .publisher_builder()
+                    .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("config publisher: {e:?}"))?,
+                learner_node: None,
+                learner_up: false,
+                lost_since: None,
+                patience,
+                tokens: BTreeMap::new(),
+                version: None,
+                epoch: None,
+                config: None,
+                last_sync: Instant::now() - SYNC_PERIOD,
+            })
+        };
+        let mut b = Bridge {
+            run: run.to_string(),
+            run_hash,
+            _node: own,
+            services,
+            control,
+            session,
+            rx,
+            _keep: keep,
+            wake_stop,
+            wake_thread: Some(wake_thread),
+            stats_sub,
+            stats_pub,
+            echo: VecDeque::new(),
+            learner,
+            workers,
+            last_tick: Instant::now() - TICK,
+            stopping: None,
+            counters: BridgeCounters::default(),
+        };
+        if !learner_side {
+            // Wait for the learner host: its token and then the run's config.
+            let t0 = Instant::now();
+            while b.workers.as_ref().is_some_and(|w| w.config.is_none()) {
+                if t0.elapsed() > timeout {
+                    bail!(
+                        "no learner of run {run} answered at {endpoint} within {:.0} s (is `skein bridge --run {run} --listen ...` running there?)",
+                        timeout.as_secs_f64()
+                    );
+                }
+                if shared::services::stop_requested() {
+                    bail!("interrupted");
+                }
+                b.step(Duration::from_millis(50))?;
+            }
+        }
+        Ok(b)
+    }
+
+    /// The worker-side bridge's config text, once it arrived.
+    pub fn config_text(&self) -> Option<&str> {
+        self.workers.as_ref().and_then(|w| w.config.as_deref())
+    }
+
+    /// Whether the bridge is done: the learner stopped the run (and the stop had time to
+    /// travel), the learner is gone, or a worker host waited past its patience.
+    pub fn finished(&self) -> Option<String> {
+        if self.stopping.is_some_and(|t| t.elapsed() > STOP_LINGER) {
+            return Some("the learner stopped the run".into());
+        }
+        if let Some(l) = &self.learner
+            && l.learner_seen.is_some_and(|t| t.elapsed() > LEARNER_GRACE)
+        {
+            return Some("the learner is gone".into());
+        }
+        if let Some(w) = &self.workers
+            && w.learner_node.is_none()
+            && w.lost_since.is_some()
+        {
+            return Some(format!("the learner host was unreachable for {:.0} s", w.patience.as_secs_f64()));
+        }
+        None
+    }
+
+    /// Handles what arrives within `timeout` (returns earlier when something did).
+    pub fn step(&mut self, timeout: Duration) -> anyhow::Result<()> {
+        let wait = timeout.min(TICK.saturating_sub(self.last_tick.elapsed()));
+        let first = match self.rx.recv_timeout(wait) {
+            Ok(e) => Some(e),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => bail!("the bridge's event sources ended"),
+        };
+        let mut events: Vec<Event> = first.into_iter().collect();
+        events.extend(self.rx.try_iter().take(256));
+        let mut local = false;
+        for e in events {
+            match e {
+                Event::Frame { kind, bytes } => {
+                    if let Err(r) = self.on_frame(&kind, &bytes) {
+                        self.refuse(&kind, r);
+                    }
+                }
+                Event::Alive { what, put } => self.on_alive(&what, put)?,
+                Event::Local => local = true,
+            }
+        }
+        if local || self.last_tick.elapsed() >= TICK {
+            self.relay_local()?;
+        }
+        if self.last_tick.elapsed() >= TICK {
+            self.last_tick = Instant::now();
+            self.tick()?;
+        }
+        Ok(())
+    }
+
+    fn refuse(&mut self, key: &str, r: Refused) {
+        self.counters.refused += 1;
+        *self.counters.refused_by.entry(r.reason().to_string()).or_insert(0) += 1;
+        // Log the first of each cause, then every 100th.
+        let n = self.counters.refused_by[r.reason()];
+        if n == 1 || n.is_multiple_of(100) {
+            eprintln!("skein bridge: refused a frame on {key:?} ({n} so far of this cause): {r}");
+        }
+    }
+
+    fn remember(&mut self, r: &StatsRecord) {
+        self.echo.push_back(wire::fnv1a(bytemuck::bytes_of(r)));
+        if self.echo.len() > ECHO_MEMORY {
+            self.echo.pop_front();
+        }
+    }
+
+    /// A frame from Zenoh: checked, then published on this host.
+    fn on_frame(&mut self, key: &str, bytes: &zenoh::bytes::ZBytes) -> Result<(), Refused> {
+        let kind = FrameKind::ALL.into_iter().find(|k| k.name() == key).ok_or_else(|| Refused::Kind {
+            got: 0,
+            expected: "a known key (rollouts, weights, plan, config, stats)",
+        })?;
+        let allowed: &[FrameKind] = if self.learner.is_some() {
+            &[FrameKind::Rollout, FrameKind::Stats]
+        } else {
+            &[FrameKind::Weights, FrameKind::Plan, FrameKind::Config, FrameKind::Stats]
+        };
+        if !allowed.contains(&kind) {
+            return Err(Refused::Kind { got: kind as u32, expected: "this direction" });
+        }
+        let total = bytes.len();
+        let mut r = bytes.reader();
+        let max = match kind {
+            FrameKind::Rollout => 4 * self.learner.as_ref().map_or(0, |l| l.max_chunk) as u64,
+            FrameKind::Config => shared::services::MAX_CONFIG_BYTES as u64,
+            _ => frames::MAX_FRAME_PAYLOAD,
+        };
+        let head = frames::read_frame(&mut r, total, self.run_hash, kind, max)?;
+        let n = head.frame.payload_len as usize;
+        match kind {
+            FrameKind::Rollout => {
+                let h: RolloutHeader = head.header_as();
+                let l = self.learner.as_mut().expect("learner side");
+                if h.worker != head.frame.source || h.payload_len * 4 != n as u64 || h.magic != MAGIC {
+                    return Err(Refused::Content(format!(
+                        "a chunk whose header (worker {}, {} values) does not match its frame (worker {}, {n} bytes)",
+                        h.worker, h.payload_len, head.frame.source
+                    )));
+                }
+                let Some((_, publisher)) = l.remote.get(&h.worker) else {
+                    return Err(Refused::Content(format!(
+                        "a chunk of worker {}, which is not a live remote worker",
+                        h.worker
+                    )));
+                };
+                let mut s = publisher
+                    .loan_slice(n / 4)
+                    .map_err(|e| Refused::Content(format!("cannot loan a {n}-byte sample: {e:?}")))?;
+                // The whole payload first; a short read drops the sample unsent.
+                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut())).map_err(|e| Refused::Size {
+                    kind: "rollouts",
+                    total: total as u64,
+                    header_len: head.frame.header_len,
+                    want_header: kind.header_len(),
+                    payload_len: e.kind() as u64,
+                })?;
+                *s.user_header_mut() = h;
+                if let Err(e) = s.send() {
+                    eprintln!(
+                        "skein bridge: chunk {} of worker {} not delivered to the learner ({e:?})",
+                        h.seq, h.worker
+                    );
+                }
+                self.control.notify(Control::Rollout);
+                self.counters.chunks += 1;
+            }
+            FrameKind::Stats => {
+                let rec: StatsRecord = head.header_as();
+                if rec.magic != MAGIC || rec.run != self.run_hash {
+                    return Err(Refused::Content("a stats record of another run".into()));
+                }
+                self.remember(&rec);
+                let _ = self.stats_pub.send_copy(rec);
+            }
+            FrameKind::Plan => {
+                let p: Plan = head.header_as();
+                if p.magic != MAGIC || p.run != self.run_hash || p.n_workers as usize > wire::MAX_WORKERS {
+                    return Err(Refused::Content("a plan of another run or with too many workers".into()));
+                }
+                let w = self.workers.as_mut().expect("worker side");
+                if w.epoch.is_some_and(|e| p.epoch <= e) {
+                    return Ok(());
+                }
+                w.epoch = Some(p.epoch);
+                let s = w.plan_pub.loan_uninit().map_err(|e| Refused::Content(format!("{e:?}")))?;
+                let _ = s.write_payload(p).send();
+                self.control.notify(Control::Plan);
+                if p.stop != 0 && self.stopping.is_none() {
+                    self.stopping = Some(Instant::now());
+                }
+            }
+            FrameKind::Config => {
+                let mut text = vec![0u8; n];
+                r.read_exact(&mut text).map_err(|e| Refused::Content(format!("truncated config: {e}")))?;
+                let text =
+                    String::from_utf8(text).map_err(|_| Refused::Content("a config that is not UTF-8".into()))?;
+                Config::from_toml_str(&text, "the learner's config")
+                    .map_err(|e| Refused::Content(format!("a config that does not parse: {e:#}")))?;
+                let w = self.workers.as_mut().expect("worker side");
+                if w.config.is_none() {
+                    let s =
+                        w.config_pub.loan_slice_uninit(text.len()).map_err(|e| Refused::Content(format!("{e:?}")))?;
+                    let _ = s.write_from_fn(|i| text.as_bytes()[i]).send();
+                    let _ = w.config_pub.update_connections();
+                    w.config = Some(text);
+                }
+            }
+            FrameKind::Weights => {
+                let h: WeightsHeader = head.header_as();
+                if h.magic != MAGIC || h.run != self.run_hash || h.n_params * 4 != n as u64 {
+                    return Err(Refused::Content("weights whose header does not match the frame".into()));
+                }
+                let w = self.workers.as_mut().expect("worker side");
+                if w.version.is_some_and(|v| h.version <= v) {
+                    return Ok(());
+                }
+                let len = n / 4;
+                if w.weights_pub.as_ref().is_none_or(|(cap, _)| *cap < len) {
+                    let p = self
+                        .services
+                        .weights
+                        .publisher_builder()
+                        .initial_max_slice_len(len)
+                        .create()
+                        .map_err(|e| Refused::Content(format!("weights publisher: {e:?}")))?;
+                    w.weights_pub = Some((len, p));
+                }
+                let (_, p) = w.weights_pub.as_ref().expect("just made");
+                let mut s = p.loan_slice(len).map_err(|e| Refused::Content(format!("{e:?}")))?;
+                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
+                    .map_err(|e| Refused::Content(format!("truncated weights: {e}")))?;
+                if wire::checksum(s.payload()) != h.checksum {
+                    return Err(Refused::Content("weights whose checksum does not match".into()));
+                }
+                *s.user_header_mut() = h;
+                let _ = s.send();
+                let _ = p.update_connections();
+                w.version = Some(h.version);
+                self.control.notify(Control::Weights);
+            }
+        }
+        self.counters.frames_received += 1;
+        self.counters.bytes_received += total as u64;
+        Ok(())
+    }
+
+    fn on_alive(&mut self, what: &str, put: bool) -> anyhow::Result<()> {
+        if let Some(l) = &mut self.learner {
+            let Ok(id) = what.parse::<u32>() else {
+                eprintln!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
+                return Ok(());
+            };
+            if put && !l.remote.contains_key(&id) {
+                if wire::scan(&self.run).workers.contains(&id) {
+                    eprintln!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
+                    return Ok(());
+                }
+                let n = node(&wire::worker_node(&self.run, id))?;
+                let p = self
+                    .services
+                    .rollouts
+                    .publisher_builder()
+                    .initial_max_slice_len(l.max_chunk)
+                    .max_loaned_samples(1)
+                    .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                    .set_backpressure_handler(rollout_backpressure)
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("rollout publisher for remote worker {id}: {e:?}"))?;
+                l.remote.insert(id, (n, p));
+                self.counters.joins += 1;
+                eprintln!("skein bridge: remote worker {id} joined");
+            } else if !put && l.remote.remove(&id).is_some() {
+                self.counters.leaves += 1;
+                eprintln!("skein bridge: remote worker {id} left");
+            }
+        } else if let Some(w) = &mut self.workers {
+            if what != "learner" {
+                return Ok(());
+            }
+            w.learner_up = put;
+            if put {
+                w.lost_since = None;
+                if w.learner_node.is_none() {
+                    w.learner_node = Some(node(&wire::learner_node(&self.run))?);
+                }
+                w.last_sync = Instant::now() - SYNC_PERIOD;
+                eprintln!("skein bridge: connected to the learner of run {}", self.run);
+            } else {
+                w.lost_since = Some(Instant::now());
+                self.counters.leaves += 1;
+                eprintln!(
+                    "skein bridge: lost the learner host; its workers wait up to {:.0} s",
+                    w.patience.as_secs_f64()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    fn put(&mut self, kind: FrameKind, bytes: Vec<u8>, block: bool) {
+        let dir = if self.learner.is_some() { "down" } else { "up" };
+        let n = bytes.len() as u64;
+        let cc = if block { CongestionControl::Block } else { CongestionControl::Drop };
+        match self.session.put(frames::key(&self.run, dir, kind), bytes).congestion_control(cc).wait() {
+            Ok(()) => {
+                self.counters.frames_sent += 1;
+                self.counters.bytes_sent += n;
+            }
+            Err(e) => eprintln!("skein bridge: cannot send a {} frame: {e}", kind.name()),
+        }
+    }
+
+    /// Sends what this host's services carry that the other side needs.
+    fn relay_local(&mut self) -> anyhow::Result<()> {
+        let run = self.run_hash;
+        let mut out: Vec<(FrameKind, Vec<u8>, bool)> = Vec::new();
+        if let Some(l) = &mut self.learner {
+            while let Some(s) = l.weights_sub.receive().map_err(|e| anyhow::anyhow!("weights: {e:?}"))? {
+                let f = frames::encode(
+                    FrameKind::Weights,
+                    run,
+                    u32::MAX,
+                    s.user_header(),
+                    bytemuck::cast_slice(s.payload()),
+                );
+                out.push((FrameKind::Weights, f, true));
+            }
+            while let Some(s) = l.plan_sub.receive().map_err(|e| anyhow::anyhow!("plan: {e:?}"))? {
+                let p = *s.payload();
+                if p.stop != 0 && self.stopping.is_none() {
+                    self.stopping = Some(Instant::now());
+                }
+                out.push((FrameKind::Plan, frames::encode(FrameKind::Plan, run, u32::MAX, &p, &[]), true));
+            }
+            while let Some(s) = l.config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+                out.push((FrameKind::Config, frames::encode_config(run, s.payload()), true));
+            }
+            if let Ok(mut latest) = l.latest.lock() {
+                for (k, f, _) in &out {
+                    latest.frames.insert(k.name(), Arc::new(f.clone()));
+                }
+            }
+        }
+        if let Some(w) = &mut self.workers {
+            while let Some(s) = w.rollouts_sub.receive().map_err(|e| anyhow::anyhow!("rollouts: {e:?}"))? {
+                let h = *s.user_header();
+                if !w.learner_up {
+                    self.counters.chunks_dropped += 1;
+                    continue;
+                }
+                out.push((
+                    FrameKind::Rollout,
+                    frames::encode(FrameKind::Rollout, run, h.worker, &h, bytemuck::cast_slice(s.payload())),
+                    true,
+                ));
+                self.counters.chunks += 1;
+            }
+        }
+        // Stats: everything local but what a bridge brought here and the per-step
+        // live env (a monitor's view, too chatty for the link).
+        while let Some(s) = self.stats_sub.receive().map_err(|e| anyhow::anyhow!("stats: {e:?}"))? {
+            let r = *s.payload();
+            if r.kind == StatsKind::LiveEnv as u32 || self.echo.contains(&wire::fnv1a(bytemuck::bytes_of(&r))) {
+                continue;
+            }
+            out.push((FrameKind::Stats, frames::encode(FrameKind::Stats, run, r.source, &r, &[]), false));
+        }
+        for (k, f, block) in out {
+            self.put(k, f, block);
+        }
+        Ok(())
+    }
+
+    /// Every [`TICK`]: liveliness both ways, catching up, iceoryx2 connections.
+    fn tick(&mut self) -> anyhow::Result<()> {
+        let peers = wire::scan(&self.run);
+        let _ = self.stats_pub.update_connections();
+        if let Some(l) = &mut self.learner {
+            if peers.learner {
+                l.learner_seen = Some(Instant::now());
+                if l.token.is_none() {
+                    let t = self
+                        .session
+                        .liveliness()
+                        .declare_token(format!("skein/{}/alive/learner", self.run))
+                        .wait()
+                        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+                    l.token = Some(t);
+                }
+            } else if l.learner_seen.is_none() {
+                l.learner_seen = Some(Instant::now());
+            }
+            if !peers.learner {
+                l.token = None;
+            }
+        }
+        if let Some(w) = &mut self.workers {
+            let _ = w.plan_pub.update_connections();
+            let _ = w.config_pub.update_connections();
+            if let Some((_, p)) = &w.weights_pub {
+                let _ = p.update_connections();
+            }
+            // One token per live local worker (the stand-in learner node is ours).
+            w.tokens.retain(|id, _| peers.workers.contains(id));
+            for id in &peers.workers {
+                if !w.tokens.contains_key(id) {
+                    let t = self
+                        .session
+                        .liveliness()
+                        .declare_token(format!("skein/{}/alive/worker/{id}", self.run))
+                        .wait()
+                        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+                    w.tokens.insert(*id, t);
+                }
+            }
+            if w.lost_since.is_some_and(|t| t.elapsed() > w.patience) && w.learner_node.is_some() {
+                eprintln!("skein bridge: the learner host stayed unreachable; the workers here leave");
+                w.learner_node = None;
+            }
+            let behind = w.config.is_none() || w.version.is_none() || w.epoch.is_none();
+            if w.learner_up && behind && w.last_sync.elapsed() >= SYNC_PERIOD {
+                w.last_sync = Instant::now();
+                self.sync()?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Asks the learner host for its newest config, plan and weights (worker side).
+    fn sync(&mut self) -> anyhow::Result<()> {
+        let replies = self
+            .session
+            .get(format!("skein/{}/latest/*", self.run))
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh query: {e}"))?;
+        // Config first, then plan, then weights: the order a worker needs them.
+        let mut got: Vec<(String, zenoh::bytes::ZBytes)> = Vec::new();
+        while let Ok(reply) = replies.recv_timeout(Duration::from_secs(2)) {
+            let Some(reply) = reply else { break };
+            if let Ok(s) = reply.result() {
+                let kind = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+                got.push((kind, s.payload().clone()));
+            }
+        }
+        let rank = |k: &str| ["config", "plan", "weights"].iter().position(|x| *x == k).unwrap_or(3);
+        got.sort_by_key(|(k, _)| rank(k));
+        for (kind, bytes) in got {
+            if let Err(r) = self.on_frame(&kind, &bytes) {
+                self.refuse(&kind, r);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Bridge {
+    fn drop(&mut self) {
+        self.wake_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.wake_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// `skein bridge`: relays until the run ends, the learner goes, or Ctrl-C.
+pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
+    let side = match (&args.listen, &args.connect) {
+        (Some(l), None) => Side::Learner { listen: l.clone() },
+        (None, Some(c)) => Side::Workers { connect: c.clone() },
+        _ => bail!("give exactly one of --listen (learner's host) and --connect (a worker host)"),
+    };
+    let secs = |s: f64, what: &str| {
+        if s.is_finite() && s > 0.0 {
+            Ok(Duration::from_secs_f64(s))
+        } else {
+            bail!("--{what} {s}: must be > 0 seconds")
+        }
+    };
+    let mut b =
+        Bridge::start(&args.run, side.clone(), secs(args.timeout, "timeout")?, secs(args.patience, "patience")?)?;
+    match &side {
+        Side::Learner { listen } => eprintln!("skein bridge: relaying run {} on {listen}", args.run),
+        Side::Workers { connect } => eprintln!("skein bridge: relaying run {} to {connect}", args.run),
+    }
+    let reason = loop {
+        if shared::services::stop_requested() {
+            break "interrupted".to_string();
+        }
+        if let Some(r) = b.finished() {
+            break r;
+        }
+        b.step(TICK)?;
+    };
+    let c = b.counters.clone();
+    eprintln!(
+        "skein bridge: {reason}; sent {} frames ({:.1} MB), received {} ({:.1} MB), {} chunks, refused {}",
+        c.frames_sent,
+        c.bytes_sent as f64 / 1e6,
+        c.frames_received,
+        c.bytes_received as f64 / 1e6,
+        c.chunks,
+        c.refused
+    );
+    if args.json {
+        println!("{}", serde_json::to_string(&c)?);
+    }
+    Ok(c)
+}
+
+/// The first worker id of this host's remote workers: far above the learner host's own
+/// (0, 1, ...), and different per host and bridge process (a hash of both).
+fn remote_id_base() -> u32 {
+    let h = wire::fnv1a(format!("{}|{}", shared::stats::host_name(), std::process::id()).as_bytes());
+    (1 << 24) + ((h % (1 << 22)) as u32) * wire::MAX_WORKERS as u32
+}
+
+/// `skein worker --remote`: a bridge to the learner host's bridge at `endpoint`, and `n`
+/// worker processes on this host; a worker that exits while the run goes on is started
+/// again. Returns when the run stops, the learner host stays unreachable past the
+/// patience, or on Ctrl-C.
+pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<BridgeCounters> {
+    if n == 0 || n > wire::MAX_WORKERS {
+        bail!("--workers {n}: a host runs 1 to {} workers", wire::MAX_WORKERS);
+    }
+    let mut b = Bridge::start(
+        run,
+        Side::Workers { connect: endpoint.to_string() },
+        Duration::from_secs(30),
+        Duration::from_secs(60),
+    )?;
+    let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
+    let base = remote_id_base();
+    let spawn = |id: u32| {
+        std::process::Command::new(&exe)
+            .args(["worker", "--run", run, "--worker-id", &id.to_string()])
+            .spawn()
+            .with_context(|| format!("cannot start worker {id}"))
+    };
+    let mut children = BTreeMap::new();
+    for k in 0..n as u32 {
+        children.insert(base + k, spawn(base + k)?);
+    }
+    eprintln!("skein worker: {n} workers (ids {base}..{}) for run {run} via {endpoint}", base + n as u32 - 1);
+    let reason = loop {
+        if shared::services::stop_requested() {
+            break "interrupted".to_string();
+        }
+        if let Some(r) = b.finished() {
+            break r;
+        }
+        b.step(TICK)?;
+        for (id, child) in children.iter_mut() {
+            if let Ok(Some(status)) = child.try_wait()
+                && b.stopping.is_none()
+            {
+                eprintln!("skein worker: worker {id} exited ({status}); starting it again");
+                *child = spawn(*id)?;
+            }
+        }
+    };
+    // Let the workers read the stop (or see their learner go), then make sure they did.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(5) {
+        children.retain(|_, c| !matches!(c.try_wait(), Ok(Some(_))));
+        if children.is_empty() {
+            break;
+        }
+        let _ = b.step(Duration::from_millis(20));
+    }
+    for (id, c) in children.iter_mut() {
+        eprintln!("skein worker: worker {id} did not stop in time; killing it");
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    let c = b.counters.clone();
+    eprintln!("skein worker: {reason}; relayed {} chunks, refused {} frames", c.chunks, c.refused);
+    Ok(c)
+}
