@@ -52,6 +52,8 @@ const TICK: Duration = Duration::from_millis(100);
 const SYNC_PERIOD: Duration = Duration::from_millis(500);
 /// The bridge lingers this long after a stop plan, so that it reaches every side.
 const STOP_LINGER: Duration = Duration::from_millis(1500);
+/// After Ctrl-C, the learner's side relays at most this long for the learner's stop.
+const INTERRUPT_LINGER: Duration = Duration::from_secs(60);
 /// The learner's side leaves this long after its learner's node is gone.
 const LEARNER_GRACE: Duration = Duration::from_secs(3);
 /// Relayed stats records remembered, so a record never travels back where it came from.
@@ -892,8 +894,16 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
         Side::Learner { listen } => eprintln!("skein bridge: relaying run {} on {listen}", args.run),
         Side::Workers { connect } => eprintln!("skein bridge: relaying run {} to {connect}", args.run),
     }
+    // Ctrl-C reaches a learner and its bridge together: the learner's side keeps
+    // relaying until the learner's stop plan went out (or the learner is gone), so that
+    // the worker hosts learn the run stopped instead of waiting out their patience.
+    let mut interrupted: Option<Instant> = None;
     let reason = loop {
-        if shared::services::stop_requested() {
+        if shared::services::stop_requested() && interrupted.is_none() {
+            interrupted = Some(Instant::now());
+        }
+        let learner_side = matches!(side, Side::Learner { .. });
+        if interrupted.is_some_and(|t| !learner_side || t.elapsed() > INTERRUPT_LINGER) {
             break "interrupted".to_string();
         }
         if let Some(r) = b.finished() {

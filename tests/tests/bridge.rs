@@ -1,0 +1,275 @@
+//! Training across hosts: `skein bridge` relays a run over Zenoh. The two-host test puts
+//! the learner and a worker host in two network namespaces joined by a veth pair, each
+//! with its own iceoryx2 root (a project-local `config/iceoryx2.toml` in its working
+//! directory), so that only the network can carry data between them. It needs root and
+//! iproute2 (as in CI) and says so when it skips.
+
+mod common;
+use common::*;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// The tiny team config: iterations of a fraction of a second.
+fn tiny_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/tiny_team.toml")
+}
+
+/// Remote workers' ids start here (`skein worker --remote`); the learner host's are 0, 1, ...
+const REMOTE_IDS: u32 = 1 << 24;
+
+/// Two network namespaces joined by a veth pair; removed on drop.
+struct TwoHosts {
+    a: String,
+    b: String,
+    veth_a: String,
+    ip_a: String,
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip").args(args).output().map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
+    }
+}
+
+impl TwoHosts {
+    fn create(tag: &str) -> Result<Self, String> {
+        let id = std::process::id() % 100_000;
+        let h = TwoHosts {
+            a: format!("sk{tag}a{id}"),
+            b: format!("sk{tag}b{id}"),
+            veth_a: format!("v{tag}a{id}"),
+            ip_a: format!("10.{}.{}.1", 100 + id % 100, id / 100 % 250),
+        };
+        let veth_b = format!("v{tag}b{id}");
+        let ip_b = format!("10.{}.{}.2", 100 + id % 100, id / 100 % 250);
+        ip(&["netns", "add", &h.a])?;
+        ip(&["netns", "add", &h.b])?;
+        ip(&["link", "add", &h.veth_a, "type", "veth", "peer", "name", &veth_b])?;
+        ip(&["link", "set", &h.veth_a, "netns", &h.a])?;
+        ip(&["link", "set", &veth_b, "netns", &h.b])?;
+        ip(&["-n", &h.a, "addr", "add", &format!("{}/24", h.ip_a), "dev", &h.veth_a])?;
+        ip(&["-n", &h.b, "addr", "add", &format!("{ip_b}/24"), "dev", &veth_b])?;
+        for (ns, dev) in [(&h.a, &h.veth_a), (&h.b, &veth_b)] {
+            ip(&["-n", ns, "link", "set", dev, "up"])?;
+            ip(&["-n", ns, "link", "set", "lo", "up"])?;
+        }
+        Ok(h)
+    }
+
+    /// `skein ARGS` inside namespace `ns`, in `cwd`, stderr to `log`.
+    fn skein(&self, ns: &str, cwd: &Path, args: &[&str], log: &Path) -> Child {
+        Command::new("ip")
+            .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_skein-e2e")])
+            .args(args)
+            .current_dir(cwd)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(log).expect("log file"))
+            .spawn()
+            .expect("ip netns exec starts")
+    }
+
+    fn link(&self, up: bool) {
+        ip(&["-n", &self.a, "link", "set", &self.veth_a, if up { "up" } else { "down" }]).expect("veth up/down");
+    }
+}
+
+impl Drop for TwoHosts {
+    fn drop(&mut self) {
+        let _ = ip(&["netns", "del", &self.a]);
+        let _ = ip(&["netns", "del", &self.b]);
+    }
+}
+
+/// A host directory whose processes use their own iceoryx2 root and file prefix.
+fn host_dir(dir: &Path, name: &str) -> PathBuf {
+    let d = dir.join(name);
+    std::fs::create_dir_all(d.join("config")).expect("host dir");
+    let tag = format!("{name}{}", std::process::id());
+    let toml = format!("[global]\nroot-path = \"/tmp/skein-iox-{tag}/\"\nprefix = \"sk{tag}_\"\n");
+    std::fs::write(d.join("config/iceoryx2.toml"), toml).expect("iceoryx2 config");
+    d
+}
+
+fn remote_frames(row: &serde_json::Value) -> u64 {
+    frames_by_worker(row).iter().filter(|(w, _)| *w >= REMOTE_IDS).map(|(_, f)| f).sum()
+}
+
+fn sigterm(child: &Child) {
+    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+}
+
+fn wait_exit(mut child: Child, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let t = Instant::now();
+    while t.elapsed() < timeout {
+        if let Ok(Some(s)) = child.try_wait() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+#[test]
+fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
+    let hosts = match TwoHosts::create("c") {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
+            return;
+        }
+    };
+    let dir = scratch("bridge-two-hosts");
+    let (side_a, side_b) = (host_dir(&dir, "learner-host"), host_dir(&dir, "worker-host"));
+    let run_dir = side_a.join("run");
+    let endpoint = format!("tcp/{}:7447", hosts.ip_a);
+    let cfg = tiny_config();
+    let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
+    let train = hosts.skein(
+        &hosts.a,
+        &side_a,
+        &["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint]
+            .into_iter()
+            .chain(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+        &log_a,
+    );
+    let logs = || {
+        format!(
+            "--- learner host:\n{}\n--- worker host:\n{}",
+            std::fs::read_to_string(&log_a).unwrap_or_default(),
+            std::fs::read_to_string(&log_b).unwrap_or_default()
+        )
+    };
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::train::run_id_of(&run_dir);
+    let worker =
+        hosts.skein(&hosts.b, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
+
+    // Three iterations with the remote worker's frames in the batch.
+    let with_remote = |rows: &[serde_json::Value]| rows.iter().filter(|r| remote_frames(r) > 0).count();
+    assert!(
+        wait_for(Duration::from_secs(90), || with_remote(&metrics(&run_dir)) >= 3),
+        "no 3 iterations with remote frames\n{}",
+        logs()
+    );
+    let rows = metrics(&run_dir);
+    let r = rows.iter().rev().find(|r| remote_frames(r) > 0).unwrap();
+    assert_eq!(frames_by_worker(r).len(), 2, "{r}");
+    assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 320, "{r}");
+
+    // Cut the link for a few seconds: the batch fills from the local worker.
+    hosts.link(false);
+    let at_cut = metrics(&run_dir).len();
+    std::thread::sleep(Duration::from_secs(5));
+    let during = metrics(&run_dir);
+    hosts.link(true);
+    assert!(
+        during[at_cut..].iter().any(|r| remote_frames(r) == 0 && frames_by_worker(r).len() == 1),
+        "training did not go on without the remote worker during the cut ({} rows before, {} after)\n{}",
+        at_cut,
+        during.len(),
+        logs()
+    );
+    // The link is back: the remote worker rejoins by itself.
+    let at_up = metrics(&run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&run_dir)[at_up..].iter().any(|r| remote_frames(r) > 0)),
+        "the remote worker did not rejoin after the link came back\n{}",
+        logs()
+    );
+
+    // A stop reaches the worker host: everything exits by itself.
+    sigterm(&train);
+    let a = wait_exit(train, Duration::from_secs(60));
+    let b = wait_exit(worker, Duration::from_secs(30));
+    let all = logs();
+    assert!(a.is_some_and(|s| s.success()), "learner: {a:?}\n{all}");
+    assert!(b.is_some_and(|s| s.success()), "worker host: {b:?}\n{all}");
+    // Joined, left at the cut, joined again.
+    assert!(all.matches("skein bridge: remote worker").count() >= 3, "{all}");
+    assert!(all.contains("left") && all.contains("lost the learner host"), "{all}");
+    assert!(!all.contains("refused a chunk"), "the learner refused relayed chunks\n{all}");
+}
+
+fn zenoh_peer(endpoint: &str) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
+    zenoh::open(c).wait().expect("zenoh session")
+}
+
+#[test]
+fn malformed_and_foreign_frames_are_refused_and_counted() {
+    use shared::bridge::{FrameKind, encode};
+    use shared::wire::{MAGIC, RolloutHeader, run_hash};
+    let dir = scratch("bridge-refuse");
+    let port = 20_000 + std::process::id() % 20_000;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let log = dir.join("train.log");
+    let cfg = tiny_config();
+    let run_dir = dir.join("run");
+    let train = skein()
+        .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
+        .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let text = || std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
+    let run = learner::train::run_id_of(&run_dir);
+    let session = zenoh_peer(&endpoint);
+    std::thread::sleep(Duration::from_millis(500));
+    let put = |key: &str, bytes: Vec<u8>| session.put(format!("skein/{run}/{key}"), bytes).wait().unwrap();
+    let h = RolloutHeader { magic: MAGIC, worker: 5, payload_len: 4, ..Default::default() };
+    let ok_run = run_hash(&run);
+    // Not a frame at all; another run's frame; a truncated frame; an unknown key; a
+    // well-formed chunk of a worker that is not alive; a stats frame with a payload.
+    put("up/rollouts", b"GET / HTTP/1.1\r\nHost: x\r\n\r\n".to_vec());
+    put("up/rollouts", encode(FrameKind::Rollout, run_hash("another-run"), 5, &h, &[0u8; 16]));
+    let mut short = encode(FrameKind::Rollout, ok_run, 5, &h, &[0u8; 16]);
+    short.truncate(short.len() - 3);
+    put("up/rollouts", short);
+    put("up/bogus", encode(FrameKind::Rollout, ok_run, 5, &h, &[0u8; 16]));
+    put("up/rollouts", encode(FrameKind::Rollout, ok_run, 5, &h, &[0u8; 16]));
+    put(
+        "up/stats",
+        encode(
+            FrameKind::Stats,
+            ok_run,
+            5,
+            &<shared::stats::StatsRecord as bytemuck::Zeroable>::zeroed(),
+            &[1, 2, 3, 4],
+        ),
+    );
+    assert!(
+        wait_for(Duration::from_secs(10), || text().matches("skein bridge: refused a frame").count() >= 5),
+        "{}",
+        text()
+    );
+    let rows_then = metrics(&run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(30), || metrics(&run_dir).len() > rows_then + 2),
+        "training stopped\n{}",
+        text()
+    );
+    drop(session);
+    let _ = Command::new("kill").args(["-TERM", &train.id().to_string()]).status();
+    let status = wait_exit(train, Duration::from_secs(60));
+    let t = text();
+    assert!(status.is_some_and(|s| s.success()), "{status:?}\n{t}");
+    // One refusal per bad frame, by cause, in the bridge's final line.
+    assert!(t.contains("refused 6"), "{t}");
+    for cause in ["not a skein bridge frame", "another run", "declares", "on the key for", "not a live remote worker"] {
+        assert!(t.contains(cause), "no refusal for {cause:?}\n{t}");
+    }
+    assert!(!t.contains("refused a chunk"), "a bad frame reached the learner\n{t}");
+}
