@@ -137,7 +137,9 @@ pub fn check_endpoint(e: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn zenoh_config(side: &Side) -> anyhow::Result<zenoh::Config> {
+/// The Zenoh settings of a bridge of `side`: peer mode, no multicast scouting, a short
+/// lease, big receive buffers; a worker host connects in the background and reconnects.
+pub fn zenoh_config(side: &Side) -> anyhow::Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))

@@ -90,6 +90,9 @@ pub enum BenchCommand {
     Transport(crate::bench_dist::BenchTransportArgs),
     /// Whole training iterations with worker processes.
     Train(crate::bench_dist::BenchTrainArgs),
+    /// Rollout chunks between hosts through bridge frames over Zenoh, and training with a
+    /// remote worker against a local one.
+    Bridge(crate::bench_bridge::BenchBridgeArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -148,6 +151,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Bench { what: BenchCommand::Train(args) } => {
             crate::bench_dist::train(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::Bridge(args) } => {
+            crate::bench_bridge::run(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
         Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),

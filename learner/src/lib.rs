@@ -4,6 +4,7 @@
 
 pub mod ablate;
 pub mod adam;
+pub mod bench_bridge;
 pub mod bench_dist;
 pub mod bench_learner;
 pub mod bench_sim;
@@ -17,6 +18,7 @@ pub mod figures;
 pub mod gae;
 pub mod mappo;
 pub mod monitor;
+pub mod netns;
 pub mod render;
 pub mod report;
 pub mod train;

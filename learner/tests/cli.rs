@@ -127,3 +127,28 @@ fn train_refuses_a_malformed_set_and_a_bad_value() {
     let out = skein(&["train", "--set", "mappo.epochs=0", "--iterations", "1"]);
     assert!(text(&out.stderr).contains("mappo.epochs = 0: must be >= 1"), "{}", text(&out.stderr));
 }
+
+#[test]
+fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there() {
+    let out = skein(&["bridge", "--run", "r", "--listen", "localhost:7447"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("expected tcp/HOST:PORT"), "{}", text(&out.stderr));
+    let out = skein(&["worker", "--run", "r", "--remote", "tcp/host:99999"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("port from 0 to 65535"), "{}", text(&out.stderr));
+    let out = skein(&["bridge", "--run", "a/b", "--connect", "tcp/127.0.0.1:7447"]);
+    assert!(text(&out.stderr).contains("cannot be part of a Zenoh key"), "{}", text(&out.stderr));
+    // Neither side given: clap's usage error.
+    let out = skein(&["bridge", "--run", "r"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("--listen"), "{}", text(&out.stderr));
+    // No training of that id on this host.
+    let run = format!("no-such-run-{}", std::process::id());
+    let out = skein(&["bridge", "--run", &run, "--listen", "tcp/127.0.0.1:0", "--timeout", "0.5"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        text(&out.stderr).contains(&format!("no training with run id {run} is running here")),
+        "{}",
+        text(&out.stderr)
+    );
+}

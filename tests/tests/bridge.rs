@@ -6,6 +6,7 @@
 
 mod common;
 use common::*;
+use learner::netns::{VethPair, iceoryx2_host_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -19,79 +20,22 @@ fn tiny_config() -> PathBuf {
 /// Remote workers' ids start here (`skein worker --remote`); the learner host's are 0, 1, ...
 const REMOTE_IDS: u32 = 1 << 24;
 
-/// Two network namespaces joined by a veth pair; removed on drop.
-struct TwoHosts {
-    a: String,
-    b: String,
-    veth_a: String,
-    ip_a: String,
-}
-
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip").args(args).output().map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
-    }
-}
-
-impl TwoHosts {
-    fn create(tag: &str) -> Result<Self, String> {
-        let id = std::process::id() % 100_000;
-        let h = TwoHosts {
-            a: format!("sk{tag}a{id}"),
-            b: format!("sk{tag}b{id}"),
-            veth_a: format!("v{tag}a{id}"),
-            ip_a: format!("10.{}.{}.1", 100 + id % 100, id / 100 % 250),
-        };
-        let veth_b = format!("v{tag}b{id}");
-        let ip_b = format!("10.{}.{}.2", 100 + id % 100, id / 100 % 250);
-        ip(&["netns", "add", &h.a])?;
-        ip(&["netns", "add", &h.b])?;
-        ip(&["link", "add", &h.veth_a, "type", "veth", "peer", "name", &veth_b])?;
-        ip(&["link", "set", &h.veth_a, "netns", &h.a])?;
-        ip(&["link", "set", &veth_b, "netns", &h.b])?;
-        ip(&["-n", &h.a, "addr", "add", &format!("{}/24", h.ip_a), "dev", &h.veth_a])?;
-        ip(&["-n", &h.b, "addr", "add", &format!("{ip_b}/24"), "dev", &veth_b])?;
-        for (ns, dev) in [(&h.a, &h.veth_a), (&h.b, &veth_b)] {
-            ip(&["-n", ns, "link", "set", dev, "up"])?;
-            ip(&["-n", ns, "link", "set", "lo", "up"])?;
-        }
-        Ok(h)
-    }
-
-    /// `skein ARGS` inside namespace `ns`, in `cwd`, stderr to `log`.
-    fn skein(&self, ns: &str, cwd: &Path, args: &[&str], log: &Path) -> Child {
-        Command::new("ip")
-            .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_skein-e2e")])
-            .args(args)
-            .current_dir(cwd)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(log).expect("log file"))
-            .spawn()
-            .expect("ip netns exec starts")
-    }
-
-    fn link(&self, up: bool) {
-        ip(&["-n", &self.a, "link", "set", &self.veth_a, if up { "up" } else { "down" }]).expect("veth up/down");
-    }
-}
-
-impl Drop for TwoHosts {
-    fn drop(&mut self) {
-        let _ = ip(&["netns", "del", &self.a]);
-        let _ = ip(&["netns", "del", &self.b]);
-    }
+/// `skein ARGS` on side A or B of `hosts`, in `cwd`, stderr to `log`.
+fn skein_on(hosts: &VethPair, on_a: bool, cwd: &Path, args: &[&str], log: &Path) -> Child {
+    hosts
+        .command(on_a, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
+        .args(args)
+        .current_dir(cwd)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).expect("log file"))
+        .spawn()
+        .expect("skein starts")
 }
 
 /// A host directory whose processes use their own iceoryx2 root and file prefix.
 fn host_dir(dir: &Path, name: &str) -> PathBuf {
     let d = dir.join(name);
-    std::fs::create_dir_all(d.join("config")).expect("host dir");
-    let tag = format!("{name}{}", std::process::id());
-    let toml = format!("[global]\nroot-path = \"/tmp/skein-iox-{tag}/\"\nprefix = \"sk{tag}_\"\n");
-    std::fs::write(d.join("config/iceoryx2.toml"), toml).expect("iceoryx2 config");
+    iceoryx2_host_dir(&d, name).expect("host dir");
     d
 }
 
@@ -118,7 +62,7 @@ fn wait_exit(mut child: Child, timeout: Duration) -> Option<std::process::ExitSt
 
 #[test]
 fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
-    let hosts = match TwoHosts::create("c") {
+    let hosts = match VethPair::create("c", true) {
         Ok(h) => h,
         Err(e) => {
             eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
@@ -131,8 +75,9 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     let endpoint = format!("tcp/{}:7447", hosts.ip_a);
     let cfg = tiny_config();
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let train = hosts.skein(
-        &hosts.a,
+    let train = skein_on(
+        &hosts,
+        true,
         &side_a,
         &["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint]
             .into_iter()
@@ -150,7 +95,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::train::run_id_of(&run_dir);
     let worker =
-        hosts.skein(&hosts.b, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
+        skein_on(&hosts, false, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
 
     // Three iterations with the remote worker's frames in the batch.
     let with_remote = |rows: &[serde_json::Value]| rows.iter().filter(|r| remote_frames(r) > 0).count();
@@ -165,11 +110,11 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 320, "{r}");
 
     // Cut the link for a few seconds: the batch fills from the local worker.
-    hosts.link(false);
+    hosts.set_link(false).expect("link down");
     let at_cut = metrics(&run_dir).len();
     std::thread::sleep(Duration::from_secs(5));
     let during = metrics(&run_dir);
-    hosts.link(true);
+    hosts.set_link(true).expect("link up");
     assert!(
         during[at_cut..].iter().any(|r| remote_frames(r) == 0 && frames_by_worker(r).len() == 1),
         "training did not go on without the remote worker during the cut ({} rows before, {} after)\n{}",
