@@ -194,12 +194,15 @@ pub struct Bridge {
     pub counters: BridgeCounters,
 }
 
+type RolloutPublisher = Publisher<ipc::Service, [f32], RolloutHeader>;
+type WeightsPublisher = Publisher<ipc::Service, [f32], WeightsHeader>;
+
 struct LearnerSide {
     weights_sub: Subscriber<ipc::Service, [f32], WeightsHeader>,
     plan_sub: Subscriber<ipc::Service, Plan, ()>,
     config_sub: Subscriber<ipc::Service, [u8], ()>,
     /// One rollouts publisher and one stand-in node per remote worker.
-    remote: BTreeMap<u32, (Node<ipc::Service>, Publisher<ipc::Service, [f32], RolloutHeader>)>,
+    remote: BTreeMap<u32, (Node<ipc::Service>, RolloutPublisher)>,
     max_chunk: usize,
     latest: Arc<Mutex<Latest>>,
     token: Option<zenoh::liveliness::LivelinessToken>,
@@ -208,7 +211,8 @@ struct LearnerSide {
 
 struct WorkerSide {
     rollouts_sub: Subscriber<ipc::Service, [f32], RolloutHeader>,
-    weights_pub: Option<(usize, Publisher<ipc::Service, [f32], WeightsHeader>)>,
+    /// The weights publisher and the values it was sized for.
+    weights_pub: Option<(usize, WeightsPublisher)>,
     plan_pub: Publisher<ipc::Service, Plan, ()>,
     config_pub: Publisher<ipc::Service, [u8], ()>,
     /// The stand-in for the learner's node, while the learner is reachable.
@@ -519,10 +523,10 @@ impl Bridge {
 
     /// A frame from Zenoh: checked, then published on this host.
     fn on_frame(&mut self, key: &str, bytes: &zenoh::bytes::ZBytes) -> Result<(), Refused> {
-        let kind = FrameKind::ALL.into_iter().find(|k| k.name() == key).ok_or_else(|| Refused::Kind {
-            got: 0,
-            expected: "a known key (rollouts, weights, plan, config, stats)",
-        })?;
+        let kind = FrameKind::ALL
+            .into_iter()
+            .find(|k| k.name() == key)
+            .ok_or(Refused::Kind { got: 0, expected: "a known key (rollouts, weights, plan, config, stats)" })?;
         let allowed: &[FrameKind] = if self.learner.is_some() {
             &[FrameKind::Rollout, FrameKind::Stats]
         } else {
