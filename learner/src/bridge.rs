@@ -564,13 +564,8 @@ impl Bridge {
                     .loan_slice(n / 4)
                     .map_err(|e| Refused::Content(format!("cannot loan a {n}-byte sample: {e:?}")))?;
                 // The whole payload first; a short read drops the sample unsent.
-                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut())).map_err(|e| Refused::Size {
-                    kind: "rollouts",
-                    total: total as u64,
-                    header_len: head.frame.header_len,
-                    want_header: kind.header_len(),
-                    payload_len: e.kind() as u64,
-                })?;
+                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
+                    .map_err(|e| Refused::Content(format!("a chunk whose payload ended early: {e}")))?;
                 *s.user_header_mut() = h;
                 if let Err(e) = s.send() {
                     eprintln!(
@@ -937,7 +932,7 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
 /// (0, 1, ...), and different per host and bridge process (a hash of both).
 fn remote_id_base() -> u32 {
     let h = wire::fnv1a(format!("{}|{}", shared::stats::host_name(), std::process::id()).as_bytes());
-    (1 << 24) + ((h % (1 << 22)) as u32) * wire::MAX_WORKERS as u32
+    wire::REMOTE_WORKER_IDS + ((h % (1 << 22)) as u32) * wire::MAX_WORKERS as u32
 }
 
 /// `skein worker --remote`: a bridge to the learner host's bridge at `endpoint`, and `n`

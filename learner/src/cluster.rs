@@ -330,7 +330,8 @@ impl Cluster {
             self.counters.leaves += 1;
         }
         if self.opts.respawn {
-            let died = gone.iter().filter(|w| !self.children.contains_key(w)).count();
+            // Workers of other hosts come back by themselves when their link returns.
+            let died = gone.iter().filter(|&&w| w < wire::REMOTE_WORKER_IDS && !self.children.contains_key(&w)).count();
             for _ in 0..died {
                 let id = self.spawn()?;
                 eprintln!("skein train: started worker {id} in place of one that left");

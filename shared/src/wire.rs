@@ -20,6 +20,9 @@ use iceoryx2::prelude::ZeroCopySend;
 pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv01");
 /// Most workers one plan can name.
 pub const MAX_WORKERS: usize = 64;
+/// Worker ids from here up belong to workers on other hosts (`skein worker --remote`);
+/// a learner starts its own from 0.
+pub const REMOTE_WORKER_IDS: u32 = 1 << 24;
 /// Values of an `EpisodeStats` carried in a rollout header.
 pub const EPISODE_FIELDS: usize = 16;
 

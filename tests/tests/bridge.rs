@@ -18,7 +18,7 @@ fn tiny_config() -> PathBuf {
 }
 
 /// Remote workers' ids start here (`skein worker --remote`); the learner host's are 0, 1, ...
-const REMOTE_IDS: u32 = 1 << 24;
+const REMOTE_IDS: u32 = shared::wire::REMOTE_WORKER_IDS;
 
 /// `skein ARGS` on side A or B of `hosts`, in `cwd`, stderr to `log`.
 fn skein_on(hosts: &VethPair, on_a: bool, cwd: &Path, args: &[&str], log: &Path) -> Child {
@@ -108,6 +108,22 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     let r = rows.iter().rev().find(|r| remote_frames(r) > 0).unwrap();
     assert_eq!(frames_by_worker(r).len(), 2, "{r}");
     assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 320, "{r}");
+
+    // `skein status` on the learner's host lists the remote worker, alive, with its host.
+    let out = hosts
+        .command(true, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
+        .args(["status", "--run", &run, "--json"])
+        .current_dir(&side_a)
+        .output()
+        .expect("skein status runs");
+    let status: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    let remote =
+        status["workers"].as_array().into_iter().flatten().find(|w| w["id"].as_u64() >= Some(REMOTE_IDS as u64));
+    let remote = remote.unwrap_or_else(|| panic!("no remote worker in `skein status`: {status}\n{}", logs()));
+    assert_eq!(remote["alive"], true, "{remote}");
+    assert!(remote["chunks"].as_u64() > Some(0) && !remote["host"].as_str().unwrap_or("").is_empty(), "{remote}");
+    let id = remote["id"].as_u64().unwrap().to_string();
+    assert_eq!(pids_with(&["worker", "--worker-id", &id]), [remote["pid"].as_u64().unwrap() as u32], "{remote}");
 
     // Cut the link for a few seconds: the batch fills from the local worker.
     hosts.set_link(false).expect("link down");
