@@ -104,25 +104,56 @@ pub struct EvalReport {
 }
 
 /// Runs `skein eval`; returns the results directory and the report.
-pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
-    let located = args.target.as_deref().map(locate).transpose()?;
-    if args.policy == PolicyChoice::Trained && located.is_none() {
-        bail!("--policy trained needs a run directory or a checkpoint: `skein eval RUN_DIR`");
+/// What `skein eval` and `skein render` act with: the run's checkpoint (if one was
+/// named), its config with `--set` applied (else `--config` or the paper's), its meta,
+/// and the trained networks when the policy is `trained`.
+pub struct Loaded {
+    /// The run and checkpoint named.
+    pub located: Option<Located>,
+    /// The resolved config.
+    pub cfg: Config,
+    /// The checkpoint's meta.json.
+    pub meta: Option<checkpoint::CheckpointMeta>,
+    /// The trained networks (policy `trained`).
+    pub mappo: Option<Mappo>,
+}
+
+impl Loaded {
+    /// Who acts.
+    pub fn policy(&self, choice: PolicyChoice) -> EvalPolicy<'_> {
+        match (&self.mappo, choice) {
+            (Some(m), _) => EvalPolicy::Trained(m.policy()),
+            (None, PolicyChoice::Random) => EvalPolicy::Random,
+            (None, _) => EvalPolicy::Greedy,
+        }
     }
-    if located.is_some() && args.config.is_some() {
+}
+
+/// Finds the checkpoint of `target`, resolves the config and loads the networks for
+/// `choice`; `command` names the subcommand in the errors.
+pub fn load_policy(
+    target: Option<&Path>,
+    config: Option<&Path>,
+    sets: &[String],
+    choice: PolicyChoice,
+    command: &str,
+) -> anyhow::Result<Loaded> {
+    let located = target.map(locate).transpose()?;
+    if choice == PolicyChoice::Trained && located.is_none() {
+        bail!("--policy trained needs a run directory or a checkpoint: `skein {command} RUN_DIR`");
+    }
+    if located.is_some() && config.is_some() {
         bail!("give either a run (its own config is used) or --config, not both");
     }
     let (cfg, meta) = match &located {
         Some(l) => {
             let meta = checkpoint::read_meta(&l.checkpoint)?;
             let origin = format!("{} (meta.json)", l.checkpoint.display());
-            (Config::from_toml_str_with(&meta.config_toml, &origin, &args.sets)?, Some(meta))
+            (Config::from_toml_str_with(&meta.config_toml, &origin, sets)?, Some(meta))
         }
-        None => (Config::resolve(args.config.as_deref(), &args.sets)?, None),
+        None => (Config::resolve(config, sets)?, None),
     };
-    let spec =
-        EvalSpec { episodes: args.episodes, steps: args.steps, seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed) };
-    let mappo = match (&located, args.policy) {
+    let mappo = match (&located, choice) {
         (Some(l), PolicyChoice::Trained) => {
             let mut m = Mappo::new(&cfg)?;
             checkpoint::load(&l.checkpoint, &mut m, None)?;
@@ -130,11 +161,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
         }
         _ => None,
     };
-    let policy = match (&mappo, args.policy) {
-        (Some(m), _) => EvalPolicy::Trained(m.policy()),
-        (None, PolicyChoice::Random) => EvalPolicy::Random,
-        (None, _) => EvalPolicy::Greedy,
-    };
+    Ok(Loaded { located, cfg, meta, mappo })
+}
+
+pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
+    let loaded = load_policy(args.target.as_deref(), args.config.as_deref(), &args.sets, args.policy, "eval")?;
+    let Loaded { located, cfg, meta, mappo } = &loaded;
+    let spec =
+        EvalSpec { episodes: args.episodes, steps: args.steps, seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed) };
+    let policy = loaded.policy(args.policy);
     let evaluation = evaluate(&cfg, policy, spec)?;
     let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), spec.seed, &args.sets));
     let root = match (&located, &args.out) {

@@ -4,10 +4,8 @@
 //! and a clock with the targets count. `.gif` animates it; `.svg` and `.png` draw the
 //! whole episode at once (trajectories, and the last frame's state).
 
-use crate::checkpoint;
-use crate::eval_cmd::{PolicyChoice, locate};
+use crate::eval_cmd::{PolicyChoice, load_policy};
 use crate::figures::{DIFF_DRIVE_COLOR, HOLONOMIC_COLORS};
-use crate::mappo::Mappo;
 use actor::eval::{EvalPolicy, EvalSpec, evaluate_with};
 use anyhow::{Context, bail};
 use plotters::coord::Shift;
@@ -308,34 +306,9 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     if !(64..=4096).contains(&args.size) {
         bail!("--size {}: expected 64 to 4096 pixels", args.size);
     }
-    let located = args.target.as_deref().map(locate).transpose()?;
-    if args.policy == PolicyChoice::Trained && located.is_none() {
-        bail!("--policy trained needs a run directory or a checkpoint: `skein render RUN_DIR --out episode.gif`");
-    }
-    let cfg = match &located {
-        Some(l) => {
-            let meta = checkpoint::read_meta(&l.checkpoint)?;
-            Config::from_toml_str_with(
-                &meta.config_toml,
-                &format!("{} (meta.json)", l.checkpoint.display()),
-                &args.sets,
-            )?
-        }
-        None => Config::resolve(args.config.as_deref(), &args.sets)?,
-    };
-    let mappo = match (&located, args.policy) {
-        (Some(l), PolicyChoice::Trained) => {
-            let mut m = Mappo::new(&cfg)?;
-            checkpoint::load(&l.checkpoint, &mut m, None)?;
-            Some(m)
-        }
-        _ => None,
-    };
-    let policy = match (&mappo, args.policy) {
-        (Some(m), _) => EvalPolicy::Trained(m.policy()),
-        (None, PolicyChoice::Random) => EvalPolicy::Random,
-        (None, _) => EvalPolicy::Greedy,
-    };
+    let loaded = load_policy(args.target.as_deref(), args.config.as_deref(), &args.sets, args.policy, "render")?;
+    let cfg = &loaded.cfg;
+    let policy = loaded.policy(args.policy);
     let seed = args.seed.unwrap_or(1_000_003 + cfg.train.seed);
     let steps = args.steps.unwrap_or(cfg.env.max_steps as usize);
     let (scene, frames) = record(&cfg, policy, seed, steps)?;
