@@ -224,6 +224,8 @@ struct WorkerSide {
     version: Option<u64>,
     epoch: Option<u64>,
     config: Option<String>,
+    /// Values of the run's actor (from its config).
+    n_params: usize,
     last_sync: Instant,
 }
 
@@ -405,6 +407,7 @@ impl Bridge {
                 version: None,
                 epoch: None,
                 config: None,
+                n_params: 0,
                 last_sync: Instant::now() - SYNC_PERIOD,
             })
         };
@@ -606,10 +609,14 @@ impl Bridge {
                 r.read_exact(&mut text).map_err(|e| Refused::Content(format!("truncated config: {e}")))?;
                 let text =
                     String::from_utf8(text).map_err(|_| Refused::Content("a config that is not UTF-8".into()))?;
-                Config::from_toml_str(&text, "the learner's config")
+                let cfg = Config::from_toml_str(&text, "the learner's config")
                     .map_err(|e| Refused::Content(format!("a config that does not parse: {e:#}")))?;
                 let w = self.workers.as_mut().expect("worker side");
                 if w.config.is_none() {
+                    // The actor's size, which every weights frame must have.
+                    let (params, _) = shared::model::dense::build_policy(&cfg)
+                        .map_err(|e| Refused::Content(format!("a config whose policy cannot be built: {e:#}")))?;
+                    w.n_params = params.len();
                     let s =
                         w.config_pub.loan_slice_uninit(text.len()).map_err(|e| Refused::Content(format!("{e:?}")))?;
                     let _ = s.write_from_fn(|i| text.as_bytes()[i]).send();
@@ -623,8 +630,16 @@ impl Bridge {
                     return Err(Refused::Content("weights whose header does not match the frame".into()));
                 }
                 let w = self.workers.as_mut().expect("worker side");
-                if w.version.is_some_and(|v| h.version <= v) {
+                if w.config.is_none() || w.version.is_some_and(|v| h.version <= v) {
+                    // Before the config (the catch-up query brings both in order), or
+                    // not newer than what the workers have.
                     return Ok(());
+                }
+                if h.n_params as usize != w.n_params {
+                    return Err(Refused::Content(format!(
+                        "weights of {} values, the run's policy has {}",
+                        h.n_params, w.n_params
+                    )));
                 }
                 let len = n / 4;
                 if w.weights_pub.as_ref().is_none_or(|(cap, _)| *cap < len) {
