@@ -170,7 +170,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
     let spec =
         EvalSpec { episodes: args.episodes, steps: args.steps, seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed) };
     let policy = loaded.policy(args.policy);
-    let evaluation = evaluate(&cfg, policy, spec)?;
+    let evaluation = evaluate(cfg, policy, spec)?;
     let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), spec.seed, &args.sets));
     let root = match (&located, &args.out) {
         (_, Some(o)) => o.clone(),

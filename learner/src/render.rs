@@ -311,7 +311,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let policy = loaded.policy(args.policy);
     let seed = args.seed.unwrap_or(1_000_003 + cfg.train.seed);
     let steps = args.steps.unwrap_or(cfg.env.max_steps as usize);
-    let (scene, frames) = record(&cfg, policy, seed, steps)?;
+    let (scene, frames) = record(cfg, policy, seed, steps)?;
     write(&args.out, &scene, &frames, args.size, args.frame_ms)?;
     eprintln!(
         "skein render: {} frames of policy {} to {} in {:.2} s",
