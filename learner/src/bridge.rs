@@ -239,6 +239,12 @@ impl Bridge {
         };
         check_endpoint(&endpoint)?;
         let learner_side = matches!(side, Side::Learner { .. });
+        let peers = wire::scan(run);
+        if !learner_side && peers.learner {
+            bail!(
+                "the learner of run {run} runs on this host: start workers here with `skein worker --run {run}` (--remote and --connect are for other hosts)"
+            );
+        }
         let node_name = wire::bridge_node(run, learner_side);
         let own = node(&node_name)?;
         let services = RunServices::open_or_create(&own, run)?;
@@ -385,7 +391,7 @@ impl Bridge {
         } else {
             Some(WorkerSide {
                 rollouts_sub: services.rollouts.subscriber_builder().buffer_size(2).create().map_err(|e| {
-                    anyhow::anyhow!("rollout subscriber (is another bridge of this run running here?): {e:?}")
+                    anyhow::anyhow!("rollout subscriber (another bridge of run {run} runs on this host): {e:?}")
                 })?,
                 weights_pub: None,
                 plan_pub: services

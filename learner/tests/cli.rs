@@ -142,7 +142,7 @@ fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there()
     let out = skein(&["bridge", "--run", "r"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(text(&out.stderr).contains("--listen"), "{}", text(&out.stderr));
-    // No training of that id on this host.
+    // No training of that id on this host (nor, for a worker host, a learner here).
     let run = format!("no-such-run-{}", std::process::id());
     let out = skein(&["bridge", "--run", &run, "--listen", "tcp/127.0.0.1:0", "--timeout", "0.5"]);
     assert_eq!(out.status.code(), Some(2));

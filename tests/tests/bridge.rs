@@ -223,6 +223,10 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
         text()
     );
     drop(session);
+    // `--remote` on the learner's own host is a mistake with a clear message.
+    let same = skein().args(["worker", "--run", &run, "--remote", &endpoint]).output().unwrap();
+    assert_eq!(same.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&same.stderr).contains("runs on this host"), "{same:?}");
     let _ = Command::new("kill").args(["-TERM", &train.id().to_string()]).status();
     let status = wait_exit(train, Duration::from_secs(60));
     let t = text();
