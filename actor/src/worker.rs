@@ -4,7 +4,6 @@
 //! write straight into it (no copy on this side).
 
 use crate::Collector;
-use anyhow::{Context, bail};
 use iceoryx2::prelude::*;
 use shared::config::Config;
 use shared::model::dense::{PolicyRef, build_policy};
@@ -57,17 +56,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     let run_hash = wire::run_hash(run);
 
     // The config, from the learner's history.
-    let t0 = Instant::now();
-    let cfg = loop {
-        if let Some(s) = config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
-            let text = std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?;
-            break Config::from_toml_str(text, &wire::service(run, "config"))?;
-        }
-        if t0.elapsed() > JOIN_TIMEOUT {
-            bail!("no training with run id {run} is running here (nothing on {})", wire::service(run, "config"));
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let (_, cfg) = shared::services::receive_config(&config_sub, run, JOIN_TIMEOUT)?;
     let (mut params, policy) = build_policy(&cfg)?;
     let schema = policy_schema(&params);
     let max_chunk = ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps_per_chunk(&cfg)).len();

@@ -8,6 +8,7 @@
 //! - whole training iterations with one remote worker (`--workers 0 --listen` here,
 //!   `skein worker --remote` there) against one local worker.
 
+use crate::bench_dist::{column, metrics_rows};
 use crate::bench_sim::median;
 use crate::bridge::{Side, zenoh_config};
 use crate::netns::{VethPair, iceoryx2_host_dir};
@@ -230,12 +231,8 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
 
 /// Median seconds per iteration and collection seconds of a run's metrics.
 fn timings(run_dir: &std::path::Path) -> anyhow::Result<(f64, f64)> {
-    let rows: Vec<serde_json::Value> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))?
-        .lines()
-        .map(serde_json::from_str)
-        .collect::<Result<_, _>>()?;
-    let col = |k: &str| rows.iter().map(|r| r[k].as_f64().unwrap_or(f64::NAN)).collect::<Vec<_>>();
-    let (c, l) = (col("collect_s"), col("learn_s"));
+    let rows = metrics_rows(run_dir)?;
+    let (c, l) = (column(&rows, "collect_s"), column(&rows, "learn_s"));
     Ok((median(c.iter().zip(&l).map(|(a, b)| a + b).collect()), median(c)))
 }
 

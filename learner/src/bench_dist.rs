@@ -139,6 +139,17 @@ struct TrainResult {
     workers_frames_per_s: f64,
 }
 
+/// The rows of a run's metrics.jsonl.
+pub fn metrics_rows(run_dir: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl"))?;
+    Ok(text.lines().map(serde_json::from_str).collect::<Result<_, _>>()?)
+}
+
+/// One numeric column of metrics rows (NaN where missing).
+pub fn column(rows: &[serde_json::Value], key: &str) -> Vec<f64> {
+    rows.iter().map(|r| r[key].as_f64().unwrap_or(f64::NAN)).collect()
+}
+
 /// Trains `iterations` iterations into a temporary run directory and reports medians.
 pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.iterations >= 1, "--iterations must be >= 1");
@@ -155,12 +166,8 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         ..TrainArgs::default()
     };
     train_run(&targs)?;
-    let rows: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))?
-        .lines()
-        .map(serde_json::from_str)
-        .collect::<Result<_, _>>()?;
-    let col = |k: &str| rows.iter().map(|r| r[k].as_f64().unwrap_or(f64::NAN)).collect::<Vec<_>>();
-    let (c, l) = (col("collect_s"), col("learn_s"));
+    let rows = metrics_rows(&dir)?;
+    let (c, l) = (column(&rows, "collect_s"), column(&rows, "learn_s"));
     let frames = rows.first().and_then(|r| r["frames"].as_f64()).unwrap_or(0.0);
     let res = TrainResult {
         bench: "train",

@@ -262,23 +262,7 @@ impl Bridge {
                 .subscriber_builder()
                 .create()
                 .map_err(|e| anyhow::anyhow!("config subscriber: {e:?}"))?;
-            let t0 = Instant::now();
-            let text = loop {
-                if let Some(s) = config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
-                    break std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?.to_string();
-                }
-                if t0.elapsed() > timeout {
-                    bail!(
-                        "no training with run id {run} is running here (nothing on {})",
-                        wire::service(run, "config")
-                    );
-                }
-                if shared::services::stop_requested() {
-                    bail!("interrupted");
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            };
-            let cfg = Config::from_toml_str(&text, &wire::service(run, "config"))?;
+            let (text, cfg) = shared::services::receive_config(&config_sub, run, timeout)?;
             let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
             let latest = Latest {
                 frames: BTreeMap::from([("config", Arc::new(frames::encode_config(run_hash, text.as_bytes())))]),
@@ -812,18 +796,10 @@ impl Bridge {
             if peers.learner {
                 l.learner_seen = Some(Instant::now());
                 if l.token.is_none() {
-                    let t = self
-                        .session
-                        .liveliness()
-                        .declare_token(format!("skein/{}/alive/learner", self.run))
-                        .wait()
-                        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-                    l.token = Some(t);
+                    l.token = Some(declare_token(&self.session, format!("skein/{}/alive/learner", self.run))?);
                 }
-            } else if l.learner_seen.is_none() {
-                l.learner_seen = Some(Instant::now());
-            }
-            if !peers.learner {
+            } else {
+                l.learner_seen.get_or_insert_with(Instant::now);
                 l.token = None;
             }
         }
@@ -837,13 +813,8 @@ impl Bridge {
             w.tokens.retain(|id, _| peers.workers.contains(id));
             for id in &peers.workers {
                 if !w.tokens.contains_key(id) {
-                    let t = self
-                        .session
-                        .liveliness()
-                        .declare_token(format!("skein/{}/alive/worker/{id}", self.run))
-                        .wait()
-                        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-                    w.tokens.insert(*id, t);
+                    w.tokens
+                        .insert(*id, declare_token(&self.session, format!("skein/{}/alive/worker/{id}", self.run))?);
                 }
             }
             if w.lost_since.is_some_and(|t| t.elapsed() > w.patience) && w.learner_node.is_some() {
@@ -885,6 +856,11 @@ impl Bridge {
         }
         Ok(())
     }
+}
+
+/// A liveliness token on `key` (undeclared when dropped, or when the link goes).
+fn declare_token(session: &zenoh::Session, key: String) -> anyhow::Result<zenoh::liveliness::LivelinessToken> {
+    session.liveliness().declare_token(key).wait().map_err(|e| anyhow::anyhow!("liveliness token: {e}"))
 }
 
 impl Drop for Bridge {

@@ -79,6 +79,31 @@ pub fn stop_requested() -> bool {
     STOP.load(std::sync::atomic::Ordering::SeqCst)
 }
 
+/// Waits up to `timeout` for run `run`'s config on `sub` (the learner publishes it with
+/// history 1): its TOML text and the parsed config. Gives up early on Ctrl-C.
+pub fn receive_config(
+    sub: &iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+    run: &str,
+    timeout: Duration,
+) -> anyhow::Result<(String, crate::config::Config)> {
+    let origin = wire::service(run, "config");
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+            let text = std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?.to_string();
+            let cfg = crate::config::Config::from_toml_str(&text, &origin)?;
+            return Ok((text, cfg));
+        }
+        if t0.elapsed() > timeout {
+            anyhow::bail!("no training with run id {run} is running here (nothing on {origin})");
+        }
+        if stop_requested() {
+            anyhow::bail!("interrupted while waiting for the config of run {run}");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 /// Silences iceoryx2's "no config file" notice unless IOX2_LOG_LEVEL asks for more.
 pub fn quiet_logs() {
     set_log_level_from_env_or(LogLevel::Error);
