@@ -107,7 +107,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             if p.magic == MAGIC && p.run == run_hash {
                 plan = Some(p);
             } else {
-                eprintln!("skein worker {id}: refused a plan of another run or version");
+                say(format!("skein worker {id}: refused a plan of another run or version"));
             }
         }
         while let Some(s) = weights_sub.receive().map_err(|e| anyhow::anyhow!("weights: {e:?}"))? {
@@ -123,7 +123,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
                 params.data.copy_from_slice(w);
                 version = Some(h.version);
             } else {
-                eprintln!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len());
+                say(format!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len()));
             }
         }
         let Some(p) = plan else {
@@ -186,7 +186,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         };
         let collect_s = t_collect.elapsed().as_secs_f64();
         if let Err(e) = sample.send() {
-            eprintln!("skein worker {id}: chunk {seq} not delivered ({e:?})");
+            say(format!("skein worker {id}: chunk {seq} not delivered ({e:?})"));
         }
         control.notify(Control::Rollout);
         seq += 1;
@@ -241,4 +241,12 @@ pub fn policy_schema(p: &shared::model::dense::FlatParams) -> u64 {
 /// Steps per env per chunk: frames_per_batch / n_envs.
 pub fn steps_per_chunk(cfg: &Config) -> usize {
     cfg.train.frames_per_batch / cfg.train.n_envs
+}
+
+/// One line on stderr. A worker's stderr is a pipe to the learner that started it (which
+/// copies it to the run's train.log); when the learner is gone the write fails, and a
+/// worker on its way out must not panic over that.
+fn say(line: String) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
 }

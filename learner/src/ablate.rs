@@ -38,9 +38,9 @@ pub struct AblateArgs {
     /// Evaluation envs per scheme.
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
-    /// Evaluation steps per episode.
-    #[arg(long, default_value_t = 100)]
-    pub steps: usize,
+    /// Evaluation steps per episode (default: 100, or env.max_steps where shorter).
+    #[arg(long)]
+    pub steps: Option<usize>,
 }
 
 /// One scheme's (or baseline's) results.
@@ -88,11 +88,11 @@ pub fn plan_run(run_dir: &Path, scheme: &str, iterations: u64) -> anyhow::Result
 /// Runs the ablation.
 pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     if args.schemes.is_empty() {
-        bail!("--schemes: name at least one of R1, R2, R3, R4");
+        crate::usage_bail!("--schemes: name at least one of R1, R2, R3, R4");
     }
     for s in &args.schemes {
         if !["R1", "R2", "R3", "R4"].contains(&s.as_str()) {
-            bail!("--schemes: unknown scheme {s:?} (expected R1, R2, R3 or R4)");
+            crate::usage_bail!("--schemes: unknown scheme {s:?} (expected R1, R2, R3 or R4)");
         }
     }
     let base = Config::resolve(args.config.as_deref(), &args.sets)?;

@@ -79,8 +79,8 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     if let Some(endpoint) = &args.peer {
         return peer(endpoint);
     }
-    anyhow::ensure!(args.repeats >= 1, "--repeats must be >= 1");
-    anyhow::ensure!(args.workers >= 1, "--workers must be >= 1");
+    crate::usage_ensure!(args.repeats >= 1, "--repeats must be >= 1");
+    crate::usage_ensure!(args.workers >= 1, "--workers must be >= 1");
     let cfg = match &args.config {
         Some(p) => Config::load(p)?,
         None => Config::paper(),

@@ -43,7 +43,7 @@ struct TransportResult {
 /// Publish-to-receive of one chunk: loan, header, send; receive, read the header and
 /// the last value in place, release.
 pub fn transport(args: &BenchTransportArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.repeats >= 1 && args.workers >= 1, "--repeats and --workers must be >= 1");
+    crate::usage_ensure!(args.repeats >= 1 && args.workers >= 1, "--repeats and --workers must be >= 1");
     let cfg = Config::resolve(args.config.as_deref(), &[])?;
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let layout = ChunkLayout::for_config(&cfg, cfg.train.n_envs.div_ceil(args.workers), steps);
@@ -152,7 +152,7 @@ pub fn column(rows: &[serde_json::Value], key: &str) -> Vec<f64> {
 
 /// Trains `iterations` iterations into a temporary run directory and reports medians.
 pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.iterations >= 1, "--iterations must be >= 1");
+    crate::usage_ensure!(args.iterations >= 1, "--iterations must be >= 1");
     let dir = std::env::temp_dir().join(format!("skein-bench-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let targs = TrainArgs {

@@ -31,7 +31,7 @@ pub struct BenchLearnerArgs {
 }
 
 fn pool(threads: usize) -> anyhow::Result<rayon::ThreadPool> {
-    anyhow::ensure!(threads >= 1, "--threads must be >= 1");
+    crate::usage_ensure!(threads >= 1, "--threads must be >= 1");
     Ok(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)
 }
 
@@ -49,10 +49,10 @@ struct LearnerStepResult {
 /// One minibatch step of `mappo.minibatch_size` frames: forward, backward and Adam for
 /// actor and critic.
 pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
+    crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
     let mut cfg = Config::resolve(args.config.as_deref(), &[])?;
     if let Some(t) = args.threads {
-        anyhow::ensure!(t >= 1, "--threads must be >= 1");
+        crate::usage_ensure!(t >= 1, "--threads must be >= 1");
         cfg.train.learner_threads = t;
     }
     let mb = cfg.mappo.minibatch_size;
@@ -111,7 +111,7 @@ struct InferenceResult {
 /// The policy forward for `train.n_envs` envs (features included), in the fixed-shape
 /// blocks the collector uses.
 pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
+    crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
     let cfg = Config::resolve(args.config.as_deref(), &[])?;
     let n_envs = cfg.train.n_envs;
     let envs = sim::VecEnv::new(&cfg.env, n_envs, cfg.train.seed)?;
@@ -197,10 +197,10 @@ struct CollectResult {
 /// What one worker does per chunk, on one thread: sim, safety filter, features, policy
 /// forward, sampling and log-probs, written into a chunk buffer.
 pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.chunks >= 1, "--chunks must be >= 1");
+    crate::usage_ensure!(args.chunks >= 1, "--chunks must be >= 1");
     let cfg = Config::resolve(args.config.as_deref(), &[])?;
     let n_envs = args.envs.unwrap_or((cfg.train.n_envs / 2).max(1));
-    anyhow::ensure!(n_envs >= 1, "--envs must be >= 1");
+    crate::usage_ensure!(n_envs >= 1, "--envs must be >= 1");
     let n_steps = actor::worker::steps_per_chunk(&cfg);
     let mappo = Mappo::new(&cfg)?;
     let mut col = Collector::new(&cfg, 0..n_envs as u64, n_steps)?;
@@ -236,7 +236,7 @@ pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
         one(&mut col, &mut chunk)?;
         times.push(t.elapsed().as_secs_f64());
     }
-    anyhow::ensure!(!args.live || streamed > 0, "--live streamed nothing");
+    crate::usage_ensure!(!args.live || streamed > 0, "--live streamed nothing");
     let live_s_per_chunk = live_s / (args.chunks + 1) as f64;
     let s = median(times);
     let frames = (n_envs * n_steps) as f64;

@@ -97,15 +97,15 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs the benchmark and prints its result.
 pub fn run(args: &BenchSimArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.envs >= 1, "--envs must be >= 1");
-    anyhow::ensure!(args.steps >= 1, "--steps must be >= 1");
-    anyhow::ensure!(args.repeats >= 1, "--repeats must be >= 1");
+    crate::usage_ensure!(args.envs >= 1, "--envs must be >= 1");
+    crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
+    crate::usage_ensure!(args.repeats >= 1, "--repeats must be >= 1");
     let cfg = match &args.config {
         Some(p) => Config::load(p)?,
         None => Config::paper(),
     };
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    anyhow::ensure!(threads >= 1, "--threads must be >= 1");
+    crate::usage_ensure!(threads >= 1, "--threads must be >= 1");
     let pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).build().context("cannot start threads");
     let (many, one) = (pool(threads)?, pool(1)?);
     let frames = (args.envs * args.steps) as f64;

@@ -129,10 +129,11 @@ struct Latest {
 
 /// Checks an endpoint: `tcp/HOST:PORT`.
 pub fn check_endpoint(e: &str) -> anyhow::Result<()> {
-    let rest = e.strip_prefix("tcp/").with_context(|| format!("endpoint {e:?}: expected tcp/HOST:PORT"))?;
-    let (host, port) = rest.rsplit_once(':').with_context(|| format!("endpoint {e:?}: expected tcp/HOST:PORT"))?;
+    let Some((host, port)) = e.strip_prefix("tcp/").and_then(|rest| rest.rsplit_once(':')) else {
+        crate::usage_bail!("endpoint {e:?}: expected tcp/HOST:PORT");
+    };
     if host.is_empty() || port.parse::<u16>().is_err() {
-        bail!("endpoint {e:?}: expected tcp/HOST:PORT with a port from 0 to 65535");
+        crate::usage_bail!("endpoint {e:?}: expected tcp/HOST:PORT with a port from 0 to 65535");
     }
     Ok(())
 }
@@ -241,7 +242,7 @@ impl Bridge {
         let learner_side = matches!(side, Side::Learner { .. });
         let peers = wire::scan(run);
         if !learner_side && peers.learner {
-            bail!(
+            crate::usage_bail!(
                 "the learner of run {run} runs on this host: start workers here with `skein worker --run {run}` (--remote and --connect are for other hosts)"
             );
         }
@@ -877,13 +878,13 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
     let side = match (&args.listen, &args.connect) {
         (Some(l), None) => Side::Learner { listen: l.clone() },
         (None, Some(c)) => Side::Workers { connect: c.clone() },
-        _ => bail!("give exactly one of --listen (learner's host) and --connect (a worker host)"),
+        _ => crate::usage_bail!("give exactly one of --listen (learner's host) and --connect (a worker host)"),
     };
     let secs = |s: f64, what: &str| {
         if s.is_finite() && s > 0.0 {
             Ok(Duration::from_secs_f64(s))
         } else {
-            bail!("--{what} {s}: must be > 0 seconds")
+            crate::usage_bail!("--{what} {s}: must be > 0 seconds")
         }
     };
     let mut b =
@@ -938,7 +939,7 @@ fn remote_id_base() -> u32 {
 /// patience, or on Ctrl-C.
 pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<BridgeCounters> {
     if n == 0 || n > wire::MAX_WORKERS {
-        bail!("--workers {n}: a host runs 1 to {} workers", wire::MAX_WORKERS);
+        crate::usage_bail!("--workers {n}: a host runs 1 to {} workers", wire::MAX_WORKERS);
     }
     let mut b = Bridge::start(
         run,

@@ -85,15 +85,37 @@ pub fn save(
 
 /// The newest complete checkpoint under `dir`, if any.
 pub fn latest(dir: &Path) -> anyhow::Result<Option<PathBuf>> {
-    let mut best: Option<(u64, PathBuf)> = None;
+    Ok(list(dir)?.pop().map(|(_, p)| p))
+}
+
+/// The checkpoints under `dir` (a run's `checkpoints/`), by iteration, oldest first.
+pub fn list(dir: &Path) -> anyhow::Result<Vec<(u64, PathBuf)>> {
+    let mut all = Vec::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
         let path = entry?.path();
-        let Some(it) = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.parse::<u64>().ok()) else { continue };
-        if best.as_ref().is_none_or(|(b, _)| it > *b) {
-            best = Some((it, path));
+        if let Some(it) = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.parse::<u64>().ok()) {
+            all.push((it, path));
         }
     }
-    Ok(best.map(|(_, p)| p))
+    all.sort();
+    Ok(all)
+}
+
+/// Deletes all but the newest `keep` checkpoints under `dir` (`keep` = 0 keeps all);
+/// returns the iterations deleted.
+pub fn rotate(dir: &Path, keep: usize) -> anyhow::Result<Vec<u64>> {
+    if keep == 0 {
+        return Ok(Vec::new());
+    }
+    let all = list(dir)?;
+    let old = all.len().saturating_sub(keep);
+    let mut removed = Vec::new();
+    for (it, path) in &all[..old] {
+        std::fs::remove_dir_all(path)
+            .with_context(|| format!("cannot remove the old checkpoint {}", path.display()))?;
+        removed.push(*it);
+    }
+    Ok(removed)
 }
 
 /// Reads only the sidecar of a checkpoint.

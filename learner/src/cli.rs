@@ -1,12 +1,65 @@
 //! The `skein` command line (clap).
 
 use clap::{Parser, Subcommand};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// Exit statuses, as `--help` states them.
+const EXIT_STATUS_HELP: &str = "Exit status:
+  0  success
+  1  a failure while running (a worker or file that failed, no such run alive, ...)
+  2  a usage error: a bad flag or flag combination, a bad --set, a bad config";
+
+/// A mistake in how skein was called (a flag, a combination of flags, a `--set`, a
+/// config): `skein` exits with status 2 for it, and 1 for failures while running.
+#[derive(Debug)]
+pub struct UsageError(pub String);
+
+impl std::fmt::Display for UsageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for UsageError {}
+
+/// Returns early with a [`UsageError`] (exit status 2), formatted like `anyhow::bail!`.
+#[macro_export]
+macro_rules! usage_bail {
+    ($($arg:tt)*) => {
+        return Err(anyhow::Error::new($crate::cli::UsageError(format!($($arg)*))))
+    };
+}
+
+/// Like `anyhow::ensure!`, with a [`UsageError`] (exit status 2).
+#[macro_export]
+macro_rules! usage_ensure {
+    ($cond:expr, $($arg:tt)*) => {
+        if !$cond {
+            $crate::usage_bail!($($arg)*);
+        }
+    };
+}
+
+/// The exit status for an error: 2 when its chain holds a usage error or a config that
+/// could not be used (file, TOML, field, `--set`, rule), else 1.
+pub fn exit_status(e: &anyhow::Error) -> u8 {
+    let usage = e.chain().any(|c| {
+        c.is::<UsageError>()
+            || c.is::<shared::config::ConfigLoadError>()
+            || c.is::<sim::config::ConfigErrors>()
+            || matches!(
+                c.downcast_ref::<actor::eval::EvalError>(),
+                Some(actor::eval::EvalError::Empty { .. } | actor::eval::EvalError::TooLong { .. })
+            )
+    });
+    if usage { 2 } else { 1 }
+}
+
 /// skein: safe heterogeneous multi-robot teams trained with MAPPO.
 #[derive(Debug, Parser)]
-#[command(name = "skein", version, about)]
+#[command(name = "skein", version, about, after_help = EXIT_STATUS_HELP)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -121,7 +174,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Worker { run, worker_id, remote: None, .. } => {
             let id = worker_id.unwrap_or_else(std::process::id);
             let report = actor::worker::run(&run, id)?;
-            eprintln!("skein worker {id}: {} chunks; {}", report.chunks, report.reason);
+            // Ignoring a failed write: the learner that reads this pipe may be gone.
+            let _ = writeln!(std::io::stderr(), "skein worker {id}: {} chunks; {}", report.chunks, report.reason);
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
@@ -160,18 +214,19 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
 }
 
-/// The whole `skein` program: parse the command line, run it, print an error and exit 2
-/// on failure. The `skein` binary is this function (and so is the test crate's copy).
+/// The whole `skein` program: parse the command line, run it, print an error and exit
+/// with [`exit_status`] on failure (clap exits 2 for flags it refuses itself). The `skein` binary is this function (and so is the test crate's copy).
 pub fn main() -> ExitCode {
     shared::services::quiet_logs();
     if let Err(e) = shared::services::install_stop_handler() {
-        eprintln!("warning: {e:#}");
+        let _ = writeln!(std::io::stderr(), "warning: {e:#}");
     }
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(2)
+            // A worker's stderr may be a pipe whose reader (the learner) is gone.
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
+            ExitCode::from(exit_status(&e))
         }
     }
 }

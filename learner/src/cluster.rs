@@ -98,6 +98,9 @@ pub struct Cluster {
     /// The newest throughput record of each worker, and when it arrived.
     worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
     children: BTreeMap<u32, Child>,
+    /// Threads copying the workers' stderr into the run's log (joined at the stop, so
+    /// a worker's last line is in train.log).
+    log_threads: Vec<std::thread::JoinHandle<()>>,
     /// The `skein bridge --listen` process, with `listen`.
     bridge: Option<Child>,
     next_id: u32,
@@ -123,7 +126,7 @@ impl Cluster {
         opts: ClusterOptions,
     ) -> anyhow::Result<Self> {
         if opts.workers > wire::MAX_WORKERS {
-            bail!("--workers {}: at most {} workers per run", opts.workers, wire::MAX_WORKERS);
+            crate::usage_bail!("--workers {}: at most {} workers per run", opts.workers, wire::MAX_WORKERS);
         }
         if config_toml.len() > shared::services::MAX_CONFIG_BYTES {
             bail!(
@@ -162,7 +165,7 @@ impl Cluster {
             .name("skein-stats".into())
             .spawn(move || {
                 if let Err(e) = stats_relay(&relay_run, relay_rx) {
-                    eprintln!("skein train: the stats relay stopped: {e:#}");
+                    crate::say!("skein train: the stats relay stopped: {e:#}");
                 }
             })
             .context("cannot start the stats relay thread")?;
@@ -187,6 +190,7 @@ impl Cluster {
             control,
             worker_stats: BTreeMap::new(),
             children: BTreeMap::new(),
+            log_threads: Vec::new(),
             bridge: None,
             next_id: 0,
             live: BTreeSet::new(),
@@ -204,6 +208,8 @@ impl Cluster {
         if let Some(endpoint) = c.opts.listen.clone() {
             crate::bridge::check_endpoint(&endpoint)?;
             let exe = std::env::current_exe().context("cannot find the skein binary to start the bridge")?;
+            // The bridge keeps this terminal: it may outlive the learner (to relay the
+            // stop), and a pipe would close under it.
             let child = Command::new(exe)
                 .args(["bridge", "--run", run, "--listen", &endpoint])
                 .spawn()
@@ -235,10 +241,15 @@ impl Cluster {
         let id = self.next_id;
         self.next_id += 1;
         let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
-        let child = Command::new(exe)
+        let mut child = Command::new(exe)
             .args(["worker", "--run", &self.run, "--worker-id", &id.to_string()])
+            .stderr(std::process::Stdio::piped())
             .spawn()
             .context("cannot start a worker process")?;
+        // Its lines go to the terminal and the run's train.log, as the learner's do.
+        if let Some(err) = child.stderr.take() {
+            self.log_threads.push(crate::run_log::forward(err, &format!("worker-{id}"))?);
+        }
         self.children.insert(id, child);
         Ok(id)
     }
@@ -316,17 +327,17 @@ impl Cluster {
         for (id, status) in &exited {
             self.children.remove(id);
             if !peers.workers.contains(id) {
-                eprintln!("skein train: worker {id} exited ({status})");
+                crate::say!("skein train: worker {id} exited ({status})");
             }
         }
         let now = peers.workers.clone();
         for w in now.difference(&self.live) {
-            eprintln!("skein train: worker {w} joined");
+            crate::say!("skein train: worker {w} joined");
             self.counters.joins += 1;
         }
         let gone: Vec<u32> = self.live.difference(&now).copied().collect();
         for w in &gone {
-            eprintln!("skein train: worker {w} left");
+            crate::say!("skein train: worker {w} left");
             self.counters.leaves += 1;
         }
         if self.opts.respawn {
@@ -334,7 +345,7 @@ impl Cluster {
             let died = gone.iter().filter(|&&w| w < wire::REMOTE_WORKER_IDS && !self.children.contains_key(&w)).count();
             for _ in 0..died {
                 let id = self.spawn()?;
-                eprintln!("skein train: started worker {id} in place of one that left");
+                crate::say!("skein train: started worker {id} in place of one that left");
             }
         }
         let changed = now != self.live;
@@ -370,7 +381,7 @@ impl Cluster {
                     Ok(l) => l,
                     Err(e) => {
                         self.counters.rejected += 1;
-                        eprintln!("skein train: refused a chunk from worker {}: {e}", h.worker);
+                        crate::say!("skein train: refused a chunk from worker {}: {e}", h.worker);
                         continue;
                     }
                 };
@@ -402,14 +413,14 @@ impl Cluster {
                 if self.live.is_empty() && self.children.is_empty() {
                     bail!("`skein bridge` exited ({status}) and no worker is alive here");
                 }
-                eprintln!("skein train: `skein bridge` exited ({status}); workers of other hosts cannot join");
+                crate::say!("skein train: `skein bridge` exited ({status}); workers of other hosts cannot join");
             }
             let remote = self.bridge.is_some();
             if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn && !remote {
                 bail!("no worker is alive to collect rollouts (start one with `skein worker --run {}`)", self.run);
             }
             if waiting_since.elapsed() > Duration::from_secs(30) {
-                eprintln!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
+                crate::say!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
                 waiting_since = Instant::now();
             }
             // Asleep until a worker announces a chunk (or the next membership look).
@@ -428,7 +439,7 @@ impl Cluster {
     pub fn stop(&mut self) {
         let c = &self.counters;
         if c.rejected + c.stale > 0 {
-            eprintln!("skein train: {} chunks with a bad header, {} stale chunks dropped", c.rejected, c.stale);
+            crate::say!("skein train: {} chunks with a bad header, {} stale chunks dropped", c.rejected, c.stale);
         }
         self.plan.stop = 1;
         self.plan.epoch += 1;
@@ -439,11 +450,15 @@ impl Cluster {
             std::thread::sleep(Duration::from_millis(10));
         }
         for (id, c) in self.children.iter_mut() {
-            eprintln!("skein train: worker {id} did not stop in time; killing it");
+            crate::say!("skein train: worker {id} did not stop in time; killing it");
             let _ = c.kill();
             let _ = c.wait();
         }
         self.children.clear();
+        // Every worker has exited: their pipes reach end of file.
+        for t in self.log_threads.drain(..) {
+            let _ = t.join();
+        }
         // The bridge relays the stop to the other hosts and then exits by itself.
         if let Some(mut b) = self.bridge.take() {
             let t = Instant::now();
@@ -451,7 +466,7 @@ impl Cluster {
                 std::thread::sleep(Duration::from_millis(10));
             }
             if matches!(b.try_wait(), Ok(None)) {
-                eprintln!("skein train: the bridge did not stop in time; killing it");
+                crate::say!("skein train: the bridge did not stop in time; killing it");
                 let _ = b.kill();
             }
             let _ = b.wait();

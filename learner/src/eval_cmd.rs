@@ -32,9 +32,10 @@ pub struct EvalArgs {
     /// Fresh envs, one episode each.
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
-    /// Steps per episode at most.
-    #[arg(long, default_value_t = 100)]
-    pub steps: usize,
+    /// Steps per episode at most (default: the paper's 100, or the run's env.max_steps
+    /// where that is shorter; an explicit value above env.max_steps is refused).
+    #[arg(long)]
+    pub steps: Option<usize>,
     /// Seed of the evaluation envs (default: 1000003 + train.seed, scenes training never saw).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -140,10 +141,10 @@ pub fn load_policy(
 ) -> anyhow::Result<Loaded> {
     let located = target.map(locate).transpose()?;
     if choice == PolicyChoice::Trained && located.is_none() {
-        bail!("--policy trained needs a run directory or a checkpoint: `skein {command} RUN_DIR`");
+        crate::usage_bail!("--policy trained needs a run directory or a checkpoint: `skein {command} RUN_DIR`");
     }
     if located.is_some() && config.is_some() {
-        bail!("give either a run (its own config is used) or --config, not both");
+        crate::usage_bail!("give either a run (its own config is used) or --config, not both");
     }
     let (cfg, meta) = match &located {
         Some(l) => {
@@ -167,8 +168,11 @@ pub fn load_policy(
 pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
     let loaded = load_policy(args.target.as_deref(), args.config.as_deref(), &args.sets, args.policy, "eval")?;
     let Loaded { located, cfg, meta, mappo } = &loaded;
-    let spec =
-        EvalSpec { episodes: args.episodes, steps: args.steps, seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed) };
+    let spec = EvalSpec {
+        episodes: args.episodes,
+        steps: default_steps(args.steps, cfg),
+        seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed),
+    };
     let policy = loaded.policy(args.policy);
     let evaluation = evaluate(cfg, policy, spec)?;
     let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), spec.seed, &args.sets));
@@ -195,6 +199,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
         eprintln!("skein eval: results in {}, figures in {}", dir.display(), root.join("figures").display());
     }
     Ok((dir, report))
+}
+
+/// The paper's evaluation horizon, steps.
+pub const PAPER_EVAL_STEPS: usize = 100;
+
+/// Steps per evaluation episode: `flag` when given (checked against env.max_steps by the
+/// evaluation), else the paper's 100 capped at the config's env.max_steps.
+pub fn default_steps(flag: Option<usize>, cfg: &Config) -> usize {
+    flag.unwrap_or_else(|| PAPER_EVAL_STEPS.min(cfg.env.max_steps as usize))
 }
 
 /// `trained-seed1000003`, with the overrides appended (`-env.safety.filter=off`).

@@ -212,7 +212,7 @@ impl MonitorState {
 }
 
 fn eta(i: &IterationStats) -> Option<f64> {
-    (i.iteration > 0.0).then(|| i.elapsed_s / i.iteration * (i.iterations - i.iteration).max(0.0))
+    i.eta_s.is_finite().then_some(i.eta_s.max(0.0))
 }
 
 fn hms(s: f64) -> String {

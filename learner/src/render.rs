@@ -7,7 +7,7 @@
 use crate::eval_cmd::{PolicyChoice, load_policy};
 use crate::figures::{DIFF_DRIVE_COLOR, HOLONOMIC_COLORS};
 use actor::eval::{EvalPolicy, EvalSpec, evaluate_with};
-use anyhow::{Context, bail};
+use anyhow::Context;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use shared::config::Config;
@@ -295,7 +295,7 @@ pub fn write(out: &Path, scene: &Scene, frames: &[Frame], size: u32, frame_ms: u
                 root.present().map_err(|e| failed(e.to_string()))?;
             }
         }
-        _ => bail!("--out {}: expected a .gif, .svg or .png file", out.display()),
+        _ => crate::usage_bail!("--out {}: expected a .gif, .svg or .png file", out.display()),
     }
     Ok(())
 }
@@ -304,7 +304,7 @@ pub fn write(out: &Path, scene: &Scene, frames: &[Frame], size: u32, frame_ms: u
 pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     if !(64..=4096).contains(&args.size) {
-        bail!("--size {}: expected 64 to 4096 pixels", args.size);
+        crate::usage_bail!("--size {}: expected 64 to 4096 pixels", args.size);
     }
     let loaded = load_policy(args.target.as_deref(), args.config.as_deref(), &args.sets, args.policy, "render")?;
     let cfg = &loaded.cfg;

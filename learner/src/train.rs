@@ -4,6 +4,9 @@
 use crate::checkpoint;
 use crate::cluster::{Cluster, ClusterOptions};
 use crate::mappo::{Mappo, StepStats, explained_variance};
+use crate::progress::{self, EpisodeWindow, IterationClock, IterationLine};
+use crate::run_dir::{self, Outcome, RunInfo};
+use crate::{run_log, say};
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
 use serde::Serialize;
@@ -23,14 +26,18 @@ pub struct TrainArgs {
     /// Override a config field, e.g. `--set env.safety.filter=braking` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Run directory (default: runs/<unix time>).
+    /// Run directory, new or empty (default: runs/run-<UTC date>-<time>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Iterations to run in all (default: train.iterations of the config).
+    /// Delete what a previous run left in --run-dir first (only a skein run directory).
+    #[arg(long, requires = "run_dir")]
+    pub force: bool,
+    /// Iterations to run in all (default: train.iterations of the config; for --resume,
+    /// the iterations the run was started for).
     #[arg(long)]
     pub iterations: Option<u64>,
     /// Continue the run in this directory from its last checkpoint (its own config).
-    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir"])]
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir", "force"])]
     pub resume: Option<PathBuf>,
     /// Worker processes on this machine (default: `workers` of
     /// configs/machines/<hostname>.toml, else the number of cores). 0 collects in the
@@ -65,13 +72,9 @@ struct MachineFile {
     envs_per_worker: Option<usize>,
 }
 
-fn hostname() -> Option<String> {
-    std::fs::read_to_string("/proc/sys/kernel/hostname").ok().map(|s| s.trim().to_string()).filter(|s| !s.is_empty())
-}
-
 /// This machine's `configs/machines/<hostname>.toml`, if it has one.
 fn machine_file() -> anyhow::Result<Option<MachineFile>> {
-    let Some(h) = hostname() else { return Ok(None) };
+    let h = run_dir::hostname();
     let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
     if !path.exists() {
         return Ok(None);
@@ -181,7 +184,14 @@ impl MetricsRow {
 
 impl MetricsRow {
     /// The record the learner publishes on `stats` for monitors.
-    fn iteration_stats(&self, iterations: u64, version: u64, live: usize, elapsed: Duration) -> IterationStats {
+    fn iteration_stats(
+        &self,
+        iterations: u64,
+        version: u64,
+        live: usize,
+        elapsed: Duration,
+        eta_s: f64,
+    ) -> IterationStats {
         IterationStats {
             iteration: self.iteration as f64,
             iterations: iterations as f64,
@@ -211,6 +221,7 @@ impl MetricsRow {
             policy_lag: self.policy_lag as f64,
             live_workers: live as f64,
             elapsed_s: elapsed.as_secs_f64(),
+            eta_s,
         }
     }
 }
@@ -283,7 +294,8 @@ impl MetricsWriter {
         Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written })
     }
 
-    fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
+    /// Appends `row`; returns it as JSON (for the TensorBoard file).
+    fn write(&mut self, row: &MetricsRow) -> anyhow::Result<serde_json::Value> {
         let v = serde_json::to_value(row)?;
         let obj = v.as_object().expect("a struct serialises to an object");
         if !self.header_written {
@@ -295,76 +307,265 @@ impl MetricsWriter {
         writeln!(self.jsonl, "{}", serde_json::to_string(row)?)?;
         self.csv.flush()?;
         self.jsonl.flush()?;
+        Ok(v)
+    }
+}
+
+/// What `skein train` will do, resolved from its flags and files before anything is
+/// written: the effective config (flags applied, validated), the workers, the iterations.
+struct Resolved {
+    cfg: Config,
+    /// The run directory of a `--resume`.
+    resume: Option<PathBuf>,
+    /// The run's `run.json` (a resume of a run that has one).
+    info: Option<RunInfo>,
+    workers: usize,
+    iterations: u64,
+}
+
+/// Applies every flag to the config and validates the result, creating nothing.
+fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
+    let (mut cfg, info) = match &args.resume {
+        Some(dir) => {
+            let cfg =
+                Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
+            (cfg, RunInfo::read(dir)?)
+        }
+        None => (Config::resolve(args.config.as_deref(), &args.sets)?, None),
+    };
+    let (workers, envs_per_worker) = machine_plan(args)?;
+    crate::usage_ensure!(
+        workers <= shared::wire::MAX_WORKERS,
+        "--workers {workers}: at most {} workers per run",
+        shared::wire::MAX_WORKERS
+    );
+    if let (Some(e), true, None) = (envs_per_worker, workers > 0, &args.resume) {
+        crate::usage_ensure!(e >= 1, "--envs-per-worker must be >= 1");
+        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+        let Some((n_envs, frames)) = workers.checked_mul(e).and_then(|n| Some((n, n.checked_mul(steps)?))) else {
+            crate::usage_bail!("--workers {workers} x --envs-per-worker {e} x {steps} steps: too many frames to count");
+        };
+        cfg.train.n_envs = n_envs;
+        cfg.train.frames_per_batch = frames;
+        cfg.validate().map_err(|errors| shared::config::ConfigLoadError::Invalid {
+            origin: format!("--workers {workers} --envs-per-worker {e} (train.n_envs = {n_envs})"),
+            errors,
+        })?;
+    }
+    // A resume continues to the iterations the run was started for, unless told.
+    let iterations = args.iterations.or(info.as_ref().map(|i| i.iterations)).unwrap_or(cfg.train.iterations);
+    crate::usage_ensure!(iterations >= 1, "--iterations must be >= 1");
+    let in_process = workers == 0 && args.listen.is_none();
+    crate::usage_ensure!(
+        !(args.monitor && in_process),
+        "--monitor shows the workers' stats: it needs worker processes (--workers >= 1)"
+    );
+    Ok(Resolved { cfg, resume: args.resume.clone(), info, workers, iterations })
+}
+
+/// Runs `skein train`: resolves and validates everything, takes the run directory, then
+/// trains, logging to its `train.log`.
+pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    let resolved = resolve(args)?;
+    let run_dir = match &resolved.resume {
+        Some(dir) => dir.clone(),
+        None => run_dir::claim_new(args.run_dir.as_deref(), args.force)?,
+    };
+    run_log::open(&run_dir.join("train.log"))?;
+    let result = train(args, resolved, &run_dir);
+    if let Err(e) = &result {
+        run_log::file_only(&format!("error: {e:#}"));
+    }
+    run_log::close();
+    result
+}
+
+/// Where a run's iterations start: 1 and 0 frames, or after its newest checkpoint.
+struct Start {
+    iteration: u64,
+    frames: u64,
+    metrics: MetricsWriter,
+}
+
+/// Loads the newest checkpoint of a resumed run (and its envs, in process) and cuts its
+/// metrics back to it; writes a new run's config files.
+fn start_run(
+    run_dir: &Path,
+    resumed: bool,
+    cfg: &Config,
+    config_toml: &str,
+    mappo: &mut Mappo,
+    collector: Option<&mut Collector>,
+) -> anyhow::Result<Start> {
+    let ckpt_dir = run_dir.join("checkpoints");
+    if !resumed {
+        std::fs::write(run_dir.join("config.toml"), config_toml).context("cannot write the resolved config")?;
+        std::fs::write(run_dir.join("config-diff.toml"), run_dir::config_diff(cfg)?)
+            .context("cannot write config-diff.toml")?;
+        return Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::create(run_dir)? });
+    }
+    let ckpt = checkpoint::latest(&ckpt_dir)?
+        .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
+    let meta = checkpoint::load(&ckpt, mappo, collector)?;
+    if meta.config_toml != config_toml {
+        bail!(
+            "{}: the checkpoint was written with another config than {}",
+            ckpt.display(),
+            run_dir.join("config.toml").display()
+        );
+    }
+    Ok(Start {
+        iteration: meta.iteration + 1,
+        frames: meta.frames,
+        metrics: MetricsWriter::resume(run_dir, meta.iteration)?,
+    })
+}
+
+/// One iteration's collection and update.
+struct IterationOutput {
+    frames: usize,
+    stats: StepStats,
+    explained_variance: f64,
+    episodes: EpisodeStats,
+    frames_by_worker: String,
+    lag: u64,
+    /// (bytes the collectors copied, chunk bytes).
+    copies: (u64, u64),
+    collect_s: f64,
+    learn_s: f64,
+}
+
+/// Collects iteration `it` (in process, or gathered from the workers) and updates the
+/// networks; `None` when the workers are gone or a stop was asked for while waiting.
+fn collect_and_learn(
+    it: u64,
+    collector: &mut Option<Collector>,
+    chunk: &mut [f32],
+    cluster: &mut Option<Cluster>,
+    mappo: &mut Mappo,
+    pool: &rayon::ThreadPool,
+) -> anyhow::Result<Option<IterationOutput>> {
+    let t0 = Instant::now();
+    let learn = |mappo: &mut Mappo, chunks: &[Chunk<'_>]| {
+        pool.install(|| -> candle_core::Result<_> {
+            let batch = mappo.prepare(chunks)?;
+            let (stats, _) = mappo.update(&batch)?;
+            Ok((batch.frames, stats, explained_variance(&batch.values, &batch.returns)))
+        })
+    };
+    if let Some(col) = collector {
+        let before = col.bytes_copied();
+        let episodes = col.collect(mappo.policy(), chunk)?;
+        let copies = (col.bytes_copied() - before, 4 * chunk.len() as u64);
+        let collect_s = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (frames, stats, ev) = learn(mappo, &[Chunk { layout: col.chunk_layout(), data: chunk }])?;
+        let learn_s = t1.elapsed().as_secs_f64();
+        return Ok(Some(IterationOutput {
+            frames,
+            stats,
+            explained_variance: ev,
+            episodes,
+            frames_by_worker: String::new(),
+            lag: 0,
+            copies,
+            collect_s,
+            learn_s,
+        }));
+    }
+    let cl = cluster.as_mut().context("neither an in-process collector nor workers")?;
+    let Some(gathered) = cl.gather(it - 1)? else { return Ok(None) };
+    let collect_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let mut episodes = EpisodeStats::default();
+    for (h, _, _) in &gathered.chunks {
+        episodes.merge(&EpisodeStats::from_array(&h.episodes));
+    }
+    let (frames, stats, ev) = learn(mappo, &gathered.views())?;
+    let frames_by_worker =
+        gathered.frames_by_worker.iter().map(|(w, f)| format!("{w}:{f}")).collect::<Vec<_>>().join(";");
+    let (lag, copies) = (gathered.max_lag, gathered.copy_counts());
+    drop(gathered);
+    cl.publish_weights(it, &mappo.actor.data)?;
+    let learn_s = t1.elapsed().as_secs_f64();
+    Ok(Some(IterationOutput {
+        frames,
+        stats,
+        explained_variance: ev,
+        episodes,
+        frames_by_worker,
+        lag,
+        copies,
+        collect_s,
+        learn_s,
+    }))
+}
+
+/// Writes checkpoints and keeps `train.keep_checkpoints` of them.
+struct Checkpoints<'a> {
+    dir: PathBuf,
+    keep: usize,
+    config_toml: &'a str,
+    /// The newest iteration saved.
+    last_saved: u64,
+}
+
+impl Checkpoints<'_> {
+    /// A periodic checkpoint: written, then all but the newest `keep` removed.
+    fn periodic(&mut self, mappo: &Mappo, collector: Option<&Collector>, it: u64, frames: u64) -> anyhow::Result<()> {
+        checkpoint::save(&self.dir, mappo, collector, it, frames, self.config_toml)?;
+        self.last_saved = it;
+        let removed = checkpoint::rotate(&self.dir, self.keep)?;
+        run_log::file_only(&format!("skein train: checkpoint {it:08} written; removed {removed:?}"));
+        Ok(())
+    }
+
+    /// The final checkpoint of this session: the older ones are rotated first, so it is
+    /// kept in addition to the newest `keep`.
+    fn last(&mut self, mappo: &Mappo, collector: Option<&Collector>, it: u64, frames: u64) -> anyhow::Result<()> {
+        checkpoint::rotate(&self.dir, self.keep)?;
+        checkpoint::save(&self.dir, mappo, collector, it, frames, self.config_toml)?;
+        self.last_saved = it;
+        run_log::file_only(&format!("skein train: final checkpoint {it:08} written"));
         Ok(())
     }
 }
 
-/// Runs `skein train`.
-pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    let (mut cfg, run_dir) = match &args.resume {
-        Some(dir) => {
-            let cfg =
-                Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
-            (cfg, dir.clone())
-        }
-        None => {
-            let cfg = Config::resolve(args.config.as_deref(), &args.sets)?;
-            let dir = match &args.run_dir {
-                Some(d) => d.clone(),
-                None => {
-                    let secs =
-                        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-                    PathBuf::from("runs").join(format!("run-{secs}"))
-                }
-            };
-            (cfg, dir)
-        }
-    };
-    let (workers, envs_per_worker) = machine_plan(args)?;
-    if let (Some(e), true, None) = (envs_per_worker, workers > 0, &args.resume) {
-        if e == 0 {
-            bail!("--envs-per-worker must be >= 1");
-        }
-        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-        cfg.train.n_envs = workers * e;
-        cfg.train.frames_per_batch = cfg.train.n_envs * steps;
-    }
-    let iterations = args.iterations.unwrap_or(cfg.train.iterations);
-    if iterations == 0 {
-        bail!("--iterations must be >= 1");
-    }
+/// The training itself, in a run directory that is ours.
+fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path) -> anyhow::Result<()> {
+    let Resolved { cfg, resume, info, workers, iterations } = resolved;
     let ckpt_dir = run_dir.join("checkpoints");
-    std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
+    std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("cannot create {}", ckpt_dir.display()))?;
     let config_toml = cfg.to_toml()?;
-
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     // `--workers 0` collects in this process, unless workers come from other hosts.
     let in_process = workers == 0 && args.listen.is_none();
     let mut collector = if in_process { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
     let mut mappo = Mappo::new(&cfg)?;
-    let (mut start, mut frames) = (1u64, 0u64);
-    let mut metrics = if args.resume.is_some() {
-        let ckpt = checkpoint::latest(&ckpt_dir)?
-            .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
-        let meta = checkpoint::load(&ckpt, &mut mappo, collector.as_mut())?;
-        if meta.config_toml != config_toml {
-            bail!(
-                "{}: the checkpoint was written with another config than {}",
-                ckpt.display(),
-                run_dir.join("config.toml").display()
-            );
-        }
-        eprintln!("skein train: resuming {} from iteration {}", run_dir.display(), meta.iteration);
-        start = meta.iteration + 1;
-        frames = meta.frames;
-        MetricsWriter::resume(&run_dir, meta.iteration)?
-    } else {
-        std::fs::write(run_dir.join("config.toml"), &config_toml).context("cannot write the resolved config")?;
-        MetricsWriter::create(&run_dir)?
-    };
+    let Start { iteration: start, mut frames, mut metrics } =
+        start_run(run_dir, resume.is_some(), &cfg, &config_toml, &mut mappo, collector.as_mut())?;
+    if start > iterations {
+        crate::usage_bail!(
+            "{}: nothing to do, the run has {} of {iterations} iterations; give --iterations N above {} to train on",
+            run_dir.display(),
+            start - 1,
+            start - 1
+        );
+    }
+    let run_id = run_id_of(run_dir);
+    let threads = crate::mappo::learner_threads(&cfg);
+    let mut info =
+        info.unwrap_or(RunInfo { run_id: run_id.clone(), seed: cfg.train.seed, iterations, sessions: vec![] });
+    info.iterations = iterations;
+    info.sessions.push(RunInfo::session(start, threads, if in_process { 0 } else { workers }));
+    info.write(run_dir)?;
+    run_dir::append_command(run_dir, info.sessions.last().context("the session just added")?)?;
+    if start > 1 {
+        say!("skein train: resuming {} from iteration {}", run_dir.display(), start - 1);
+    }
     let (pa, pc) = mappo.parameter_counts();
-    eprintln!(
-        "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; {}; run directory {}",
+    say!(
+        "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; {}; seed {}; skein {} ({}); run directory {}",
         cfg.train.n_envs,
         steps,
         cfg.train.frames_per_batch,
@@ -377,14 +578,82 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             (false, None) => format!("{workers} worker processes"),
             (false, Some(l)) => format!("{workers} worker processes here, more from other hosts via {l}"),
         },
+        cfg.train.seed,
+        run_dir::VERSION,
+        run_dir::GIT_REVISION,
         run_dir.display()
     );
+    let result = iterate(
+        args,
+        &cfg,
+        run_dir,
+        &config_toml,
+        Loop { start, iterations, workers, in_process },
+        &mut mappo,
+        &mut collector,
+        &mut frames,
+        &mut metrics,
+        &run_id,
+    );
+    let (completed, outcome) = match &result {
+        Ok(r) => (
+            Some(r.completed).filter(|c| *c >= start),
+            if r.interrupted { Outcome::Interrupted } else { Outcome::Done },
+        ),
+        Err(_) => (None, Outcome::Failed),
+    };
+    info.end_session(completed, outcome);
+    info.write(run_dir)?;
+    let r = result?;
+    if r.interrupted {
+        say!(
+            "skein train: interrupted after iteration {}; `skein train --resume {}` continues",
+            r.completed,
+            run_dir.display()
+        );
+    } else {
+        say!("skein train: done, {frames} frames; metrics in {}", run_dir.join("metrics.csv").display());
+    }
+    Ok(())
+}
+
+/// The iterations one session runs.
+#[derive(Debug, Clone, Copy)]
+struct Loop {
+    start: u64,
+    iterations: u64,
+    workers: usize,
+    in_process: bool,
+}
+
+/// How the iterations ended.
+struct LoopEnd {
+    /// The last iteration completed (start - 1 if none).
+    completed: u64,
+    /// Stopped before the last iteration (Ctrl-C, the dashboard, the workers gone).
+    interrupted: bool,
+}
+
+/// The workers, the dashboard or progress bar, and the iterations from `lp.start`.
+#[allow(clippy::too_many_arguments)]
+fn iterate(
+    args: &TrainArgs,
+    cfg: &Config,
+    run_dir: &Path,
+    config_toml: &str,
+    lp: Loop,
+    mappo: &mut Mappo,
+    collector: &mut Option<Collector>,
+    frames: &mut u64,
+    metrics: &mut MetricsWriter,
+    run_id: &str,
+) -> anyhow::Result<LoopEnd> {
+    let Loop { start, iterations, workers, in_process } = lp;
     let learner_pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(crate::mappo::learner_threads(&cfg))
+        .num_threads(crate::mappo::learner_threads(cfg))
         .build()
         .context("cannot start the learner's threads")?;
     let mut cluster = if !in_process {
-        let run_id = run_id_of(&run_dir);
         let opts = ClusterOptions {
             workers,
             respawn: args.respawn,
@@ -393,21 +662,20 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             listen: args.listen.clone(),
         };
         let schema = actor::worker::policy_schema(&mappo.actor);
-        let c = Cluster::start(&cfg, &config_toml, &run_id, schema, mappo.actor.len(), opts)?;
-        eprintln!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
+        let c = Cluster::start(cfg, config_toml, run_id, schema, mappo.actor.len(), opts)?;
+        say!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
         c.publish_weights(start - 1, &mappo.actor.data)?;
         Some(c)
     } else {
         None
     };
     let mut chunk = collector.as_ref().map(|c| vec![0f32; c.chunk_layout().len()]).unwrap_or_default();
-    if args.monitor && cluster.is_none() {
-        bail!("--monitor shows the workers' stats: it needs worker processes (--workers >= 1)");
-    }
     let dashboard_done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let dashboard = match (&cluster, args.monitor) {
         (Some(_), true) => {
-            let (run_id, done) = (run_id_of(&run_dir), dashboard_done.clone());
+            let (run_id, done) = (run_id.to_string(), dashboard_done.clone());
+            // The dashboard owns the terminal: lines go to train.log only.
+            run_log::set_terminal(false);
             Some(std::thread::Builder::new().name("skein-monitor".into()).spawn(move || {
                 let r = crate::monitor::monitor_until(Some(&run_id), &done);
                 if !done.load(std::sync::atomic::Ordering::SeqCst) {
@@ -422,121 +690,124 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let bar =
         if dashboard.is_some() { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(iterations) };
     bar.set_position(start - 1);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  ETA {eta}").expect("a valid template"),
-    );
-    let mut last_saved = start - 1;
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}").expect("a valid template"));
+    bar.set_message(format!("starting; ETA - ({} iterations left)", iterations - start + 1));
+    run_log::set_bar(Some(bar.clone()));
+    let mut tb = crate::tensorboard::EventWriter::create(run_dir, start)?;
+    let mut ckpts = Checkpoints {
+        dir: run_dir.join("checkpoints"),
+        keep: cfg.train.keep_checkpoints,
+        config_toml,
+        last_saved: start - 1,
+    };
+    let mut window = EpisodeWindow::new(progress::EPISODE_WINDOW);
+    let mut clock = IterationClock::new(progress::TIME_WINDOW);
     let mut completed = start - 1;
     let started = Instant::now();
-    for it in start..=iterations {
-        if shared::services::stop_requested() {
-            break;
-        }
-        let t0 = Instant::now();
-        let (batch, stats, episodes, by_worker, lag, copies, collect_s, learn_s) = match (&mut collector, &mut cluster)
-        {
-            (Some(col), _) => {
-                let before = col.bytes_copied();
-                let episodes = col.collect(mappo.policy(), &mut chunk)?;
-                let copies = (col.bytes_copied() - before, 4 * chunk.len() as u64);
-                let collect_s = t0.elapsed().as_secs_f64();
-                let t1 = Instant::now();
-                let layout = col.chunk_layout();
-                let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
-                    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
-                    let stats = mappo.update(&batch)?;
-                    Ok((batch, stats))
-                })?;
-                (batch, stats, episodes, String::new(), 0, copies, collect_s, t1.elapsed().as_secs_f64())
+    let result = (|| -> anyhow::Result<()> {
+        for it in start..=iterations {
+            if shared::services::stop_requested() {
+                break;
             }
-            (None, Some(cl)) => {
-                let Some(gathered) = cl.gather(it - 1)? else { break };
-                let collect_s = t0.elapsed().as_secs_f64();
-                let t1 = Instant::now();
-                let mut episodes = EpisodeStats::default();
-                for (h, _, _) in &gathered.chunks {
-                    episodes.merge(&EpisodeStats::from_array(&h.episodes));
-                }
-                let views = gathered.views();
-                let (batch, (stats, _)) = learner_pool.install(|| -> candle_core::Result<_> {
-                    let batch = mappo.prepare(&views)?;
-                    let stats = mappo.update(&batch)?;
-                    Ok((batch, stats))
-                })?;
-                let by_worker =
-                    gathered.frames_by_worker.iter().map(|(w, f)| format!("{w}:{f}")).collect::<Vec<_>>().join(";");
-                let lag = gathered.max_lag;
-                let copies = gathered.copy_counts();
-                drop(views);
-                drop(gathered);
-                cl.publish_weights(it, &mappo.actor.data)?;
-                (batch, stats, episodes, by_worker, lag, copies, collect_s, t1.elapsed().as_secs_f64())
+            let t0 = Instant::now();
+            let Some(out) = collect_and_learn(it, collector, &mut chunk, &mut cluster, mappo, &learner_pool)? else {
+                break;
+            };
+            *frames += out.frames as u64;
+            let time = IterationTime { frames: out.frames, collect_s: out.collect_s, learn_s: out.learn_s };
+            let mut row = MetricsRow::new(it, *frames, &out.episodes, &out.stats, out.explained_variance, time);
+            row.policy_lag = out.lag;
+            row.frames_by_worker = out.frames_by_worker;
+            let throughput = cluster.as_mut().map(|c| c.worker_throughput()).unwrap_or_default();
+            row.worker_frames_per_s =
+                throughput.iter().map(|(w, s)| format!("{w}:{:.0}", s.frames_per_s)).collect::<Vec<_>>().join(";");
+            (row.collector_bytes_copied, row.chunk_bytes) = out.copies;
+            let json = metrics.write(&row)?;
+            tb.write_row(it, &json)?;
+            completed = it;
+            clock.push(t0.elapsed().as_secs_f64());
+            window.push(out.episodes.episodes, out.episodes.return_sum, out.episodes.targets);
+            let eta = clock.eta(iterations - it);
+            let workers_msg = cluster.as_ref().map_or(String::new(), |c| {
+                let each = throughput
+                    .iter()
+                    .map(|(w, s)| format!("w{w} {:.1}k/s", s.frames_per_s / 1e3))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                format!("  workers {} [{each}]  lag {}", c.live_workers().len(), row.policy_lag)
+            });
+            if let Some(c) = &cluster {
+                let eta_s = eta.map_or(f64::NAN, |d| d.as_secs_f64());
+                c.publish_iteration(&row.iteration_stats(
+                    iterations,
+                    it,
+                    c.live_workers().len(),
+                    started.elapsed(),
+                    eta_s,
+                ));
             }
-            (None, None) => unreachable!("either collector or cluster"),
-        };
-        frames += batch.frames as u64;
-        let ev = explained_variance(&batch.values, &batch.returns);
-        let time = IterationTime { frames: batch.frames, collect_s, learn_s };
-        let mut row = MetricsRow::new(it, frames, &episodes, &stats, ev, time);
-        row.policy_lag = lag;
-        row.frames_by_worker = by_worker;
-        let throughput = cluster.as_mut().map(|c| c.worker_throughput()).unwrap_or_default();
-        row.worker_frames_per_s =
-            throughput.iter().map(|(w, s)| format!("{w}:{:.0}", s.frames_per_s)).collect::<Vec<_>>().join(";");
-        (row.collector_bytes_copied, row.chunk_bytes) = copies;
-        metrics.write(&row)?;
-        completed = it;
-        if it % cfg.train.checkpoint_every == 0 || it == iterations {
-            checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), it, frames, &config_toml)?;
-            last_saved = it;
+            let line = IterationLine {
+                iteration: it,
+                iterations,
+                frames_per_s: row.frames_per_s,
+                collect_s: row.collect_s,
+                learn_s: row.learn_s,
+                episodes: row.episodes,
+                return_mean: row.return_mean,
+                targets: row.targets_acquired,
+                entropy: [row.entropy_holonomic, row.entropy_diff_drive],
+                window: window.mean(),
+                eta,
+            };
+            bar.set_message(line.bar_message(&workers_msg));
+            bar.inc(1);
+            // The bar shows the iteration on a terminal; elsewhere (nohup, a pipe) the
+            // summary line does.
+            if run_log::bar_visible() {
+                run_log::file_only(&line.summary(&workers_msg));
+            } else {
+                run_log::line(&line.summary(&workers_msg));
+            }
+            if it == iterations {
+                ckpts.last(mappo, collector.as_ref(), it, *frames)?;
+            } else if it % cfg.train.checkpoint_every == 0 {
+                ckpts.periodic(mappo, collector.as_ref(), it, *frames)?;
+            }
         }
-        let workers_msg = cluster.as_ref().map_or(String::new(), |c| {
-            let each = throughput
-                .iter()
-                .map(|(w, s)| format!("w{w} {:.1}k/s", s.frames_per_s / 1e3))
-                .collect::<Vec<_>>()
-                .join(", ");
-            format!("  workers {} [{each}]  lag {}", c.live_workers().len(), row.policy_lag)
-        });
-        if let Some(c) = &cluster {
-            c.publish_iteration(&row.iteration_stats(iterations, it, c.live_workers().len(), started.elapsed()));
-        }
-        bar.set_message(format!(
-            "{:.0} frames/s  return {:.2}  targets {:.2}{workers_msg}",
-            row.frames_per_s, row.return_mean, row.targets_acquired
-        ));
-        bar.inc(1);
+        Ok(())
+    })();
+    let interrupted = completed < iterations;
+    // An interrupted run keeps its real position on the bar.
+    if interrupted {
+        bar.abandon()
+    } else {
+        bar.finish()
     }
-    bar.finish();
+    run_log::set_bar(None);
+    run_log::file_only(&format!("{completed}/{iterations} it  {}", bar.message()));
     if let Some(mut c) = cluster {
         c.stop();
     }
     if let Some(d) = dashboard {
         dashboard_done.store(true, std::sync::atomic::Ordering::SeqCst);
         match d.join() {
-            Ok(Err(e)) => eprintln!("skein train: the dashboard failed: {e:#}"),
-            Err(_) => eprintln!("skein train: the dashboard thread panicked"),
+            Ok(Err(e)) => say!("skein train: the dashboard failed: {e:#}"),
+            Err(_) => say!("skein train: the dashboard thread panicked"),
             Ok(Ok(())) => {}
         }
+        run_log::set_terminal(true);
     }
+    result?;
     // The training figures (`skein report` redraws them at any time).
     if completed >= start
-        && let Err(e) = crate::report::training_figures(&run_dir)
+        && let Err(e) = crate::report::training_figures(run_dir)
     {
-        eprintln!("skein train: could not draw the training figures: {e:#}");
+        say!("skein train: could not draw the training figures: {e:#}");
     }
-    if shared::services::stop_requested() {
-        if completed > last_saved {
-            checkpoint::save(&ckpt_dir, &mappo, collector.as_ref(), completed, frames, &config_toml)?;
-        }
-        eprintln!(
-            "skein train: interrupted after iteration {completed}; `skein train --resume {}` continues",
-            run_dir.display()
-        );
-        return Ok(());
+    if interrupted && completed > ckpts.last_saved {
+        ckpts.last(mappo, collector.as_ref(), completed, *frames)?;
     }
-    eprintln!("skein train: done, {frames} frames; metrics in {}", run_dir.join("metrics.csv").display());
-    Ok(())
+    Ok(LoopEnd { completed, interrupted })
 }
 
 /// The run id of a run directory: "<parent>-<name>" of its canonical path, reduced to

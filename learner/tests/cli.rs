@@ -145,7 +145,8 @@ fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there()
     // No training of that id on this host (nor, for a worker host, a learner here).
     let run = format!("no-such-run-{}", std::process::id());
     let out = skein(&["bridge", "--run", &run, "--listen", "tcp/127.0.0.1:0", "--timeout", "0.5"]);
-    assert_eq!(out.status.code(), Some(2));
+    // A failure while running (no such run alive), not a usage error.
+    assert_eq!(out.status.code(), Some(1));
     assert!(
         text(&out.stderr).contains(&format!("no training with run id {run} is running here")),
         "{}",

@@ -37,6 +37,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Write a checkpoint every this many iterations (and at the end). Default 50.
     pub checkpoint_every: u64,
+    /// Periodic checkpoints kept: each one removes all but the newest this many (0 keeps
+    /// all). The final checkpoint (end of the run, or Ctrl-C) is written in addition to
+    /// them and never removed by its own session. Default 5.
+    pub keep_checkpoints: usize,
     /// Threads of the MAPPO update (0: all cores). Each computes the gradients of an equal
     /// share of every minibatch, so the result depends on this number (the gradient sum
     /// runs in another order) but not on the machine. Default 2: `skein bench
@@ -75,6 +79,7 @@ impl Default for TrainConfig {
             iterations: 834,
             seed: 0,
             checkpoint_every: 50,
+            keep_checkpoints: 5,
             learner_threads: 2,
             inference_block: 150,
             mode: TrainMode::Sync,
@@ -150,6 +155,7 @@ impl TrainConfig {
         }
         c.count("iterations", self.iterations, 1, u64::MAX);
         c.count("checkpoint_every", self.checkpoint_every, 1, u64::MAX);
+        c.count("keep_checkpoints", self.keep_checkpoints, 0, 1_000_000);
         c.count("learner_threads", self.learner_threads, 0, 1024);
         c.count("inference_block", self.inference_block, 1, 1 << 20);
         c.into_errors()

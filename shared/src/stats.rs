@@ -222,6 +222,9 @@ stats_view!(
         policy_lag,
         live_workers,
         elapsed_s,
+        /// Seconds left: the mean of the recent iteration times x the iterations left
+        /// (NaN before the first iteration of this learner process).
+        eta_s,
     }
 );
 
