@@ -185,13 +185,15 @@ fn tensorboards_event_accumulator_reads_the_files_where_it_is_installed() {
         from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
         a = EventAccumulator(sys.argv[1]); a.Reload()\n\
         tags = a.Tags()['scalars']\n\
-        print(len(tags), [e.step for e in a.Scalars('losses/value_loss')], 'charts/return_mean' in tags)\n";
+        print(len(tags), [e.step for e in a.Scalars('losses/value_loss')], 'perf/frames_per_s' in tags)\n";
     let py = Command::new("python3").args(["-c", script, dir.to_str().unwrap()]).output().unwrap();
     assert!(py.status.success(), "{}", text(&py.stderr));
     let said = text(&py.stdout);
     let n: usize = said.split_whitespace().next().unwrap().parse().unwrap();
-    assert!(n >= 20, "{said}");
-    assert!(said.contains("[1, 2]"), "{said}");
+    // No episode finishes in 2 iterations of 20 steps: the charts/ and safety/ means are
+    // NaN and left out; the losses/ and perf/ scalars are there.
+    assert!(n >= 15, "{said}");
+    assert!(said.contains("[1, 2] True"), "{said}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -280,4 +282,39 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
     assert!(help.contains("Exit status") && help.contains("2  a usage error"), "{help}");
     let _ = std::fs::remove_dir_all(&taken);
     let _ = std::fs::remove_file(&bad_toml);
+}
+
+#[test]
+fn an_interrupted_run_keeps_its_real_position_and_says_how_it_ended() {
+    let dir = temp("interrupted");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["train", "--config", &config("tiny_team.toml"), "--workers", "0", "--iterations", "100000"])
+        .args(["--run-dir", dir.to_str().unwrap(), "--set", "train.keep_checkpoints=2"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let rows = || std::fs::read_to_string(dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
+    let t = std::time::Instant::now();
+    while rows() < 3 && t.elapsed() < std::time::Duration::from_secs(120) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    assert!(child.wait().unwrap().success());
+    let done = rows() as u64;
+    assert!(done >= 3, "{done} rows");
+    let info: serde_json::Value = serde_json::from_str(&read(&dir.join("run.json"))).unwrap();
+    assert_eq!(info["iterations"], 100000);
+    assert_eq!(info["sessions"][0]["outcome"], "interrupted");
+    assert_eq!(info["sessions"][0]["last_iteration"], done);
+    let log = read(&dir.join("train.log"));
+    // The bar's final state is the iteration reached, not the end of the run.
+    assert!(log.contains(&format!("\n{done}/100000 it ")), "{log}");
+    assert!(!log.contains("100000/100000"), "{log}");
+    assert!(log.contains(&format!("interrupted after iteration {done}")), "{log}");
+    // Rotation kept 2 periodic checkpoints, and the last completed iteration is one.
+    let ckpts = checkpoints(&dir);
+    assert_eq!(*ckpts.last().unwrap(), done, "{ckpts:?}");
+    assert!(ckpts.len() <= 3, "{ckpts:?}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
