@@ -25,6 +25,8 @@ pub struct EpisodeStats {
     pub infeasible: f64,
     /// Σ episode lengths.
     pub length: f64,
+    /// Σ invalid (non-finite) actions, agent-steps.
+    pub invalid_actions: f64,
 }
 
 impl EpisodeStats {
@@ -55,6 +57,7 @@ impl EpisodeStats {
         self.interventions += ep.interventions.iter().sum::<u32>() as f64;
         self.infeasible += ep.infeasible.iter().sum::<u32>() as f64;
         self.length += ep.length as f64;
+        self.invalid_actions += ep.invalid_actions.iter().sum::<u32>() as f64;
     }
 
     /// Adds another accumulator.
@@ -73,6 +76,7 @@ impl EpisodeStats {
         self.interventions += o.interventions;
         self.infeasible += o.infeasible;
         self.length += o.length;
+        self.invalid_actions += o.invalid_actions;
     }
 
     /// The sums as the numbers a rollout header carries (`shared::wire::EPISODE_FIELDS`).
@@ -94,7 +98,7 @@ impl EpisodeStats {
             self.interventions,
             self.infeasible,
             self.length,
-            0.0,
+            self.invalid_actions,
         ]
     }
 
@@ -111,6 +115,7 @@ impl EpisodeStats {
             interventions: a[12],
             infeasible: a[13],
             length: a[14],
+            invalid_actions: a[15],
         }
     }
 

@@ -201,6 +201,8 @@ pub struct AgentSummary {
     pub interventions: f64,
     /// Mean steps no scale was feasible (fallback).
     pub infeasible: f64,
+    /// Mean steps its action was not finite (replaced by zero).
+    pub invalid_actions: f64,
 }
 
 /// The aggregate of an [`Evaluation`]: what `metrics.json` holds.
@@ -282,6 +284,7 @@ impl Evaluation {
                 collisions: per(&|m| m.collisions_per_agent[i] as f64),
                 interventions: per(&|m| m.interventions[i] as f64),
                 infeasible: per(&|m| m.infeasible[i] as f64),
+                invalid_actions: per(&|m| m.invalid_actions[i] as f64),
             })
             .collect::<Vec<_>>();
         let finite = |x: f64| x.is_finite().then_some(x);

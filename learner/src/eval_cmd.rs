@@ -250,13 +250,13 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow
     }
     write_atomic(&dir.join("discovery.csv"), &d)?;
     let mut a = String::from(
-        "agent,kind,return,return_dist,return_goal,return_coll,return_comm,targets,collisions,filter_interventions,infeasible\n",
+        "agent,kind,return,return_dist,return_goal,return_coll,return_comm,targets,collisions,filter_interventions,infeasible,invalid_actions\n",
     );
     for g in &s.agents {
         let r = g.return_terms;
         let _ = writeln!(
             a,
-            "{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
             g.agent,
             g.kind,
             g.return_mean,
@@ -267,7 +267,8 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow
             g.targets,
             g.collisions,
             g.interventions,
-            g.infeasible
+            g.infeasible,
+            g.invalid_actions
         );
     }
     write_atomic(&dir.join("agents.csv"), &a)?;
@@ -327,6 +328,13 @@ pub fn table(r: &EvalReport) -> String {
         100.0 * s.collision_episode_fraction,
         s.min_pair_distance.map_or("-".into(), |d| format!("{d:.2} m"))
     );
+    let invalid: f64 = s.agents.iter().map(|g| g.invalid_actions).sum();
+    if invalid > 0.0 {
+        let _ = writeln!(
+            t,
+            "invalid actions per episode  {invalid:.2}   (non-finite policy outputs, replaced by zero; per agent in agents.csv)"
+        );
+    }
     let _ = writeln!(
         t,
         "{:<6} {:<11} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>11} {:>10}",

@@ -13,6 +13,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod cluster;
 pub mod config_cmd;
+pub mod divergence;
 pub mod eval_cmd;
 pub mod figures;
 pub mod gae;

@@ -179,6 +179,11 @@ impl Mappo {
         (self.actor.len(), self.critic.len())
     }
 
+    /// Agents per env, and how many of them (the first ones) are holonomic.
+    pub fn agent_counts(&self) -> (usize, usize) {
+        (self.features.n_agents, self.n_holonomic)
+    }
+
     fn graph_of(&self, frames: usize, obs: &[f32], pos: &[f32], vel: &[f32], adj: &[u8]) -> GraphArrays {
         let n = self.features.n_agents;
         let types: Vec<u8> = (0..frames * n).map(|k| ((k % n) >= self.n_holonomic) as u8).collect();

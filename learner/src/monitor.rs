@@ -299,6 +299,7 @@ fn draw_curves(f: &mut Frame, s: &MonitorState, area: Rect) {
             vec![
                 curve(s, "collisions", Color::Red, |i| i.collisions),
                 curve(s, "interventions", Color::Blue, |i| i.filter_interventions),
+                curve(s, "invalid actions", Color::Magenta, |i| i.invalid_actions),
             ],
         ),
         (

@@ -1,11 +1,11 @@
 //! `skein train`: collect with the in-process collector, update with MAPPO, log one row
 //! per iteration to `metrics.csv` and `metrics.jsonl` in the run directory.
 
-use crate::checkpoint;
 use crate::cluster::{Cluster, ClusterOptions};
 use crate::mappo::{Mappo, StepStats, explained_variance};
 use crate::progress::{self, EpisodeWindow, IterationClock, IterationLine};
 use crate::run_dir::{self, Outcome, RunInfo};
+use crate::{checkpoint, divergence};
 use crate::{run_log, say};
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
@@ -117,6 +117,8 @@ pub struct MetricsRow {
     pub collisions: f64,
     pub filter_interventions: f64,
     pub infeasible: f64,
+    /// Non-finite actions per episode (agent-steps, replaced by zero).
+    pub invalid_actions: f64,
     pub episode_length: f64,
     pub entropy_holonomic: f64,
     pub entropy_diff_drive: f64,
@@ -160,6 +162,7 @@ impl MetricsRow {
             collisions: ep.mean(ep.collisions),
             filter_interventions: ep.mean(ep.interventions),
             infeasible: ep.mean(ep.infeasible),
+            invalid_actions: ep.mean(ep.invalid_actions),
             episode_length: ep.mean(ep.length),
             entropy_holonomic: s.entropy[0],
             entropy_diff_drive: s.entropy[1],
@@ -208,6 +211,7 @@ impl MetricsRow {
             collisions: self.collisions,
             filter_interventions: self.filter_interventions,
             infeasible: self.infeasible,
+            invalid_actions: self.invalid_actions,
             entropy_holonomic: self.entropy_holonomic,
             entropy_diff_drive: self.entropy_diff_drive,
             policy_loss: self.policy_loss,
@@ -446,10 +450,15 @@ fn collect_and_learn(
     pool: &rayon::ThreadPool,
 ) -> anyhow::Result<Option<IterationOutput>> {
     let t0 = Instant::now();
+    // A policy that turned non-finite stops the run (crate::divergence).
     let learn = |mappo: &mut Mappo, chunks: &[Chunk<'_>]| {
-        pool.install(|| -> candle_core::Result<_> {
+        pool.install(|| -> anyhow::Result<_> {
             let batch = mappo.prepare(chunks)?;
+            let (n_agents, n_holonomic) = mappo.agent_counts();
+            divergence::check_batch(it, &batch, n_agents, n_holonomic)?;
             let (stats, _) = mappo.update(&batch)?;
+            divergence::check_parameters(it, "policy", &mappo.actor)?;
+            divergence::check_parameters(it, "critic", &mappo.critic)?;
             Ok((batch.frames, stats, explained_variance(&batch.values, &batch.returns)))
         })
     };

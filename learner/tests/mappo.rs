@@ -102,3 +102,31 @@ fn training_on_a_small_problem_clearly_beats_the_random_policy() {
     assert!(ret > random_ret + 0.8, "trained return {ret:.3} vs random {random_ret:.3}");
     assert!(targets > 2.0 * random_targets.max(0.02), "targets {targets:.3} vs random {random_targets:.3}");
 }
+
+/// A policy whose diff-drive head turned NaN: the env replaces its actions by zero and
+/// counts them, and the learner refuses the batch naming the iteration and agent type.
+#[test]
+fn a_nan_policy_is_counted_by_the_env_and_stops_the_learner_with_its_agent_type() {
+    let cfg = small_paper(&["env.max_steps=20"]);
+    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let k = mappo.actor.names().iter().position(|n| n.starts_with("head_diff_drive")).unwrap();
+    let range = mappo.actor.range_of(k);
+    mappo.actor.data[range].fill(f32::NAN);
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    let episodes = collector.collect(mappo.policy(), &mut chunk).unwrap();
+    // max_steps = 20: every env finished one episode, each with 20 invalid actions of
+    // its one diff-drive agent.
+    assert_eq!(episodes.episodes, 8);
+    assert_eq!(episodes.invalid_actions, 8.0 * 20.0);
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+    let (n, n_h) = mappo.agent_counts();
+    let e = learner::divergence::check_batch(7, &batch, n, n_h).unwrap_err().to_string();
+    assert!(e.contains("iteration 7") && e.contains("diff-drive agents") && e.contains("non-finite"), "{e}");
+    // Parameters that went NaN are named, with the agent type.
+    let e = learner::divergence::check_parameters(7, "policy", &mappo.actor).unwrap_err().to_string();
+    assert!(e.contains("head_diff_drive") && e.contains("agent type: diff-drive"), "{e}");
+    let fresh = Mappo::new(&cfg).unwrap();
+    assert!(learner::divergence::check_parameters(1, "policy", &fresh.actor).is_ok());
+}

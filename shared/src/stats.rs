@@ -209,6 +209,7 @@ stats_view!(
         collisions,
         filter_interventions,
         infeasible,
+        invalid_actions,
         entropy_holonomic,
         entropy_diff_drive,
         policy_loss,

@@ -474,6 +474,10 @@ impl EnvConfig {
             return Err(ConfigErrors(c.errors));
         }
 
+        if f.filter == FilterKind::Braking {
+            self.check_braking(&mut c);
+        }
+
         // Geometry: every body must fit in the arena, and the gaps must be satisfiable.
         let half = self.arena_size / 2.0;
         for (field, radius, present) in [
@@ -496,5 +500,62 @@ impl EnvConfig {
     /// Number of agents, `n_h + n_d`.
     pub fn n_agents(&self) -> usize {
         (self.agents.n_holonomic + self.agents.n_diff_drive) as usize
+    }
+
+    /// The largest r_i + r_j over the pairs of agents this config has, m (`None` with
+    /// fewer than two agents).
+    pub fn max_pair_radius(&self) -> Option<f64> {
+        let a = &self.agents;
+        let (h, d) = (a.n_holonomic, a.n_diff_drive);
+        [
+            (h >= 2, 2.0 * a.radius_holonomic),
+            (h >= 1 && d >= 1, a.radius_holonomic + a.radius_diff_drive),
+            (d >= 2, 2.0 * a.radius_diff_drive),
+        ]
+        .into_iter()
+        .filter(|(present, _)| *present)
+        .map(|(_, r)| r)
+        .reduce(f64::max)
+    }
+
+    /// What the braking filter's guarantee needs of the geometry (ENVIRONMENT.md,
+    /// "braking"): room within r_c to stop, a diff-drive step within half of it, and
+    /// spawn gaps that start every pair with a non-negative braking margin.
+    fn check_braking(&self, c: &mut FieldChecker) {
+        let Some(pair) = self.max_pair_radius() else { return };
+        let f = &self.safety;
+        let room = self.comm.comm_radius - pair - f.d_safe;
+        if room <= 0.0 {
+            c.fail(
+                "comm.comm_radius",
+                self.comm.comm_radius,
+                format!(
+                    "the braking filter needs r_c > (r_i + r_j) + d_safe = {} (room to stop within range)",
+                    pair + f.d_safe
+                ),
+            );
+            return;
+        }
+        let step = self.agents.u_max * self.dt;
+        if self.agents.n_diff_drive > 0 && step > room / 2.0 {
+            c.fail(
+                "agents.u_max",
+                self.agents.u_max,
+                format!(
+                    "the braking filter needs a diff-drive step u_max dt <= (r_c - (r_i + r_j) - d_safe) / 2 = {}",
+                    room / 2.0
+                ),
+            );
+        }
+        if self.spawn.min_agent_gap < pair + f.d_safe {
+            c.fail(
+                "spawn.min_agent_gap",
+                self.spawn.min_agent_gap,
+                format!(
+                    "the braking filter needs agents to spawn at least (r_i + r_j) + d_safe = {} apart",
+                    pair + f.d_safe
+                ),
+            );
+        }
     }
 }

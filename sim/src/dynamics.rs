@@ -22,8 +22,11 @@ impl HolonomicModel {
     /// One step under force `u` (N): returns (p', v').
     /// "paper": p' = p + v Δt; v' = v + (u/m - c_d v) Δt.
     /// "vmas": v <- v (1 - c_d); v <- v + u/m Δt; p <- p + v Δt.
+    /// A non-finite force (NaN, infinity) is taken as zero, as the env takes a non-finite
+    /// action (and counts it); a finite `u` is used as given (the env clips it to u_max).
     #[inline]
     pub fn step(&self, p: Vec2, v: Vec2, u: Vec2) -> (Vec2, Vec2) {
+        let u = if u.x.is_finite() && u.y.is_finite() { u } else { Vec2::zeros() };
         match self.integrator {
             HolonomicIntegrator::Paper => (p + v * self.dt, v + (u / self.mass - v * self.drag) * self.dt),
             HolonomicIntegrator::Vmas => {

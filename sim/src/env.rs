@@ -7,7 +7,7 @@ use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
 use crate::layout::{Layout, N_TERMS, StepBuffers};
 use crate::lidar::RayFan;
 use crate::metrics::EpisodeMetrics;
-use crate::safety_filter::{FilterOutcome, FilterParams, bits, filter_action};
+use crate::safety_filter::{FilterOutcome, FilterParams, bits, braking_speed_bound, filter_action};
 use crate::spawn::{SpawnError, Target, agent_roster, spawn};
 use rand_pcg::Pcg64;
 
@@ -49,6 +49,20 @@ impl Params {
                     integrator: cfg.holonomic_integrator,
                 },
                 substeps: cfg.agents.rk4_substeps,
+                wall_half: cfg.arena_size / 2.0,
+                speed_bound: match cfg.safety.filter {
+                    crate::config::FilterKind::Braking => cfg.max_pair_radius().map_or(f64::INFINITY, |r| {
+                        braking_speed_bound(
+                            cfg.comm.comm_radius,
+                            r,
+                            cfg.safety.d_safe,
+                            cfg.agents.u_max,
+                            cfg.agents.mass,
+                            cfg.dt,
+                        )
+                    }),
+                    _ => f64::INFINITY,
+                },
             },
             fan: RayFan::new(cfg.sensing.n_rays as usize),
             term_weights: std::array::from_fn(|k| if mask[k] { w[k] } else { 0.0 }),
@@ -71,6 +85,8 @@ struct Scratch {
     open_at_start: Vec<bool>,
     /// Raw reward terms per agent before weights.
     raw: Vec<[f64; N_TERMS]>,
+    /// Whether each agent's action of this step is finite.
+    valid: Vec<bool>,
 }
 
 /// Everything that evolves in an env (for checkpoints): restoring it continues the run
@@ -130,6 +146,7 @@ impl Env {
                 d_prev: vec![0.0; n],
                 open_at_start: vec![false; n_t],
                 raw: vec![[0.0; N_TERMS]; n],
+                valid: vec![true; n],
             },
         };
         env.reset(params)?;
@@ -170,22 +187,30 @@ impl Env {
             .map(f64::sqrt)
     }
 
-    /// One step under `actions` (`[agent][2 + d_c]`, each entry in [-1, 1]; movement is
-    /// scaled by u_max, NaN counts as 0), writing into `out` (one env's buffers).
+    /// One step under `actions` (`[agent][2 + d_c]`, each entry in [-1, 1], larger ones
+    /// clipped; movement is scaled by u_max), writing into `out` (one env's buffers). An
+    /// agent's action with a non-finite entry (NaN, infinity) is replaced by zero, movement
+    /// and message, and counted in its episode's `invalid_actions`.
     pub fn step(&mut self, params: &Params, actions: &[f32], out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
         let cfg = &params.cfg;
         let lay = &params.layout;
         let n = self.agents.len();
         let dc = lay.comm_dim;
         let u_max = cfg.agents.u_max;
-        let sanitize = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+        // Every entry of a valid action is finite; an invalid one acts as zero.
+        for i in 0..n {
+            let valid = actions[i * lay.act_dim..(i + 1) * lay.act_dim].iter().all(|x| x.is_finite());
+            self.scratch.valid[i] = valid;
+            self.episode.invalid_actions[i] += u32::from(!valid);
+        }
+        let valid = &self.scratch.valid;
+        let entry = |i: usize, k: usize| if valid[i] { actions[i * lay.act_dim + k].clamp(-1.0, 1.0) } else { 0.0 };
 
         // Safety filter on the pre-step state of every agent (all decide at once).
         let mut neighbours = std::mem::take(&mut self.scratch.neighbours);
         self.neighbour_masks(cfg.comm.comm_radius, &mut neighbours);
         for i in 0..n {
-            let a = &actions[i * lay.act_dim..i * lay.act_dim + 2];
-            let u = Vec2::new(sanitize(a[0]) as f64, sanitize(a[1]) as f64) * u_max;
+            let u = Vec2::new(entry(i, 0) as f64, entry(i, 1) as f64) * u_max;
             self.scratch.outcome[i] =
                 filter_action(&params.filter, &self.agents, i, neighbours[i], u, &mut self.scratch.path);
         }
@@ -225,9 +250,8 @@ impl Env {
 
         // Messages c^t pass through the filter untouched.
         for i in 0..n {
-            let src = &actions[i * lay.act_dim + 2..(i + 1) * lay.act_dim];
-            for (m, &c) in self.messages[i * dc..(i + 1) * dc].iter_mut().zip(src) {
-                *m = sanitize(c);
+            for (k, m) in self.messages[i * dc..(i + 1) * dc].iter_mut().enumerate() {
+                *m = entry(i, 2 + k);
             }
         }
 
@@ -445,8 +469,12 @@ impl Env {
         self.messages = s.messages;
         self.t = s.t;
         self.rng = s.rng;
-        self.episode = s.episode;
-        self.last_episode = s.last_episode;
+        let (mut episode, mut last) = (s.episode, s.last_episode);
+        // Snapshots of skein before `invalid_actions` carry none: zero per agent.
+        episode.invalid_actions.resize(self.agents.len(), 0);
+        last.invalid_actions.resize(self.agents.len(), 0);
+        self.episode = episode;
+        self.last_episode = last;
         self.episodes_done = s.episodes_done;
         Ok(())
     }

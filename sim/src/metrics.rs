@@ -34,6 +34,10 @@ pub struct EpisodeMetrics {
     pub interventions: Vec<u32>,
     /// Per agent: steps no candidate alpha was feasible and the fallback was applied.
     pub infeasible: Vec<u32>,
+    /// Per agent: steps its action held a non-finite entry (NaN, infinity) and was
+    /// replaced by zero.
+    #[serde(default)]
+    pub invalid_actions: Vec<u32>,
     /// Smallest centre-to-centre distance between two agents at the end of any step, m
     /// (infinite with one agent, or before the first step; written as null).
     #[serde(with = "infinite_as_null")]
@@ -57,6 +61,7 @@ impl EpisodeMetrics {
             collisions_per_agent: vec![0; n_agents],
             interventions: vec![0; n_agents],
             infeasible: vec![0; n_agents],
+            invalid_actions: vec![0; n_agents],
             min_pair_distance: f64::INFINITY,
         }
     }
@@ -76,6 +81,7 @@ impl EpisodeMetrics {
         self.collisions_per_agent.fill(0);
         self.interventions.fill(0);
         self.infeasible.fill(0);
+        self.invalid_actions.fill(0);
         self.min_pair_distance = f64::INFINITY;
     }
 
@@ -95,6 +101,7 @@ impl EpisodeMetrics {
         self.collisions_per_agent.clone_from(&src.collisions_per_agent);
         self.interventions.clone_from(&src.interventions);
         self.infeasible.clone_from(&src.infeasible);
+        self.invalid_actions.clone_from(&src.invalid_actions);
         self.min_pair_distance = src.min_pair_distance;
     }
 

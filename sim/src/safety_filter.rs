@@ -5,14 +5,20 @@
 //! - `"paper"` (Section 2.3): the ego's predicted trajectory over [0, Δt] must stay out
 //!   of each neighbour's worst-case reachable set, inflated by r_i + r_j + d_safe.
 //! - `"braking"` (skein's): after the step, ego and neighbour must both still be able to
-//!   brake to a stop without touching, whatever the neighbour does in this step.
+//!   brake to a stop without touching, whatever the neighbour does in this step; and
+//!   every holonomic agent keeps its speed within [`braking_speed_bound`], so that two
+//!   agents that enter each other's range r_c can still both stop (the filter sees no
+//!   agent beyond r_c).
+//!
+//! Predictions clamp positions to the walls exactly as the step does. A non-finite
+//! nominal movement is treated as zero (the env counts it as an invalid action).
 //!
 //! Both share the escape rule (a trajectory that starts in violation is feasible iff it
 //! does not deepen it) and the fallback when no alpha is feasible.
 
 use crate::agent::{AgentKind, AgentState, Vec2};
 use crate::config::{FilterKind, InfeasibleFallback};
-use crate::dynamics::{HolonomicModel, unicycle_rk4};
+use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
 
 /// Everything a filter needs to know besides the agents.
 #[derive(Debug, Clone)]
@@ -33,6 +39,12 @@ pub struct FilterParams {
     pub holo: HolonomicModel,
     /// RK4 substeps of the differential-drive pose.
     pub substeps: u32,
+    /// Half the arena side d/2, m: predictions clamp centres to [-d/2 + r, d/2 - r] as
+    /// the step does.
+    pub wall_half: f64,
+    /// The braking filter's holonomic speed bound v*, m/s ([`braking_speed_bound`];
+    /// infinite for the other filters).
+    pub speed_bound: f64,
 }
 
 /// What the filter decided for one agent in one step.
@@ -137,9 +149,32 @@ pub fn stopping_distance(p: &FilterParams, s: f64) -> f64 {
     s * p.holo.dt + s * s / (2.0 * a_b)
 }
 
+/// The braking filter's holonomic speed bound v*, m/s: the largest speed s with
+/// `2 (S(s) + s Δt) <= D`, D = r_c - (r_i + r_j)_max - d_safe, i.e.
+/// s* = a_b (sqrt(4 Δt^2 + D / a_b) - 2 Δt) with a_b = u_max / m.
+///
+/// Why (ENVIRONMENT.md, "braking"): the filter sees neighbours within r_c only. Two
+/// agents out of range are more than r_c apart at the start of a step; each travels at
+/// most s* Δt in it (|v| Δt under "paper", |v'| Δt under "vmas", both bounded by s*), so
+/// when they enter range the braking margin d - (r_i + r_j) - d_safe - S(|v_i|) - S(|v_j|)
+/// is at least D - 2 (s* Δt + S(s*)) = 0, and from a state with a non-negative margin the
+/// filter keeps it non-negative. A differential-drive agent stops at once and travels at
+/// most u_max Δt <= D / 2 (checked by the config). Drag only shortens stopping distances,
+/// so it is left out; where u_max / (m c_d) is below s*, the bound never binds.
+/// Returns 0 when D <= 0 (the config refuses that).
+pub fn braking_speed_bound(comm_radius: f64, max_pair_radius: f64, d_safe: f64, u_max: f64, mass: f64, dt: f64) -> f64 {
+    let d = comm_radius - max_pair_radius - d_safe;
+    if d <= 0.0 {
+        return 0.0;
+    }
+    let a_b = u_max / mass;
+    a_b * ((4.0 * dt * dt + d / a_b).sqrt() - 2.0 * dt)
+}
+
 /// The braking filter's condition on a state, for the pair (i, j), left side minus right
 /// side (>= 0: satisfied): |p_i - p_j| - (r_i + r_j) - S(|v_i|) - S(|v_j|) - d_safe,
 /// where a differential-drive agent contributes no stopping distance (it stops at once).
+/// This is the invariant the braking filter keeps for every pair (in range or not).
 pub fn braking_state_margin(p: &FilterParams, a: &AgentState, b: &AgentState) -> f64 {
     let stop = |x: &AgentState| match x.kind {
         AgentKind::Holonomic => stopping_distance(p, x.vel.norm()),
@@ -167,22 +202,48 @@ fn forecast(p: &FilterParams, nb: &AgentState) -> NeighbourForecast {
             // ENVIRONMENT.md writes p_j' = p_j + v_j Δt. That is exact under "paper" (the
             // step's position does not depend on its action); under "vmas" the position
             // also carries the drag of this step, so the prediction uses the integrator
-            // with zero force, and e_j covers the force's effect.
-            let (pos, _) = p.holo.step(nb.pos, nb.vel, Vec2::zeros());
+            // with zero force, and e_j covers the force's effect. The wall clamp is a
+            // projection, so the clamped truth stays within e_j of the clamped forecast.
+            let (pos, _) = predict_holonomic(p, nb, Vec2::zeros());
             let a_max = std::f64::consts::SQRT_2 * p.u_max / p.holo.mass;
             let spread = match p.holo.integrator {
                 crate::config::HolonomicIntegrator::Paper => 0.0,
                 crate::config::HolonomicIntegrator::Vmas => a_max * dt * dt,
             };
-            let s_j = nb.vel.norm() + a_max * dt;
+            // Every agent runs this filter: its next speed is at most the bound (or its
+            // current speed, where that is higher and falling).
+            let s_j = (nb.vel.norm() + a_max * dt).min(p.speed_bound.max(nb.vel.norm()));
             NeighbourForecast { pos, spread, stop: stopping_distance(p, s_j) }
         }
         AgentKind::DiffDrive => NeighbourForecast { pos: nb.pos, spread: p.u_max * dt, stop: 0.0 },
     }
 }
 
-/// Filters agent `ego`'s nominal movement `u` (already scaled to [-u_max, u_max]) with
-/// respect to the agents whose bits are set in `neighbours`. `scratch` must hold at least
+/// The position and velocity of holonomic agent `me` after one step under force `u`,
+/// as the step computes them: the configured integrator, then the wall clamp.
+pub fn predict_holonomic(p: &FilterParams, me: &AgentState, u: Vec2) -> (Vec2, Vec2) {
+    let (pos, vel) = p.holo.step(me.pos, me.vel, u);
+    clamp_prediction(p, pos, vel, me.radius)
+}
+
+/// A predicted centre and velocity after the wall clamp of the step
+/// (`dynamics::clamp_to_walls`).
+#[inline]
+fn clamp_prediction(p: &FilterParams, mut pos: Vec2, mut vel: Vec2, radius: f64) -> (Vec2, Vec2) {
+    clamp_to_walls(&mut pos, &mut vel, p.wall_half, radius);
+    (pos, vel)
+}
+
+/// Whether a holonomic agent's next speed `next` respects the braking filter's bound:
+/// at most v*, or (from a state above it, which no run reaches) no higher than now.
+#[inline]
+fn within_speed_bound(p: &FilterParams, now: f64, next: f64) -> bool {
+    next <= p.speed_bound || next <= now
+}
+
+/// Filters agent `ego`'s nominal movement `u` (already scaled to [-u_max, u_max]; a
+/// non-finite `u` is taken as zero) with respect to the agents whose bits are set in
+/// `neighbours`. `scratch` must hold at least
 /// `substeps` entries (the differential-drive substep positions).
 pub fn filter_action(
     p: &FilterParams,
@@ -192,7 +253,15 @@ pub fn filter_action(
     u: Vec2,
     scratch: &mut [Vec2],
 ) -> FilterOutcome {
-    if p.kind == FilterKind::Off || neighbours == 0 {
+    // The movement of a broken policy (NaN, infinity) is no movement.
+    let u = if u.iter().all(|x| x.is_finite()) { u } else { Vec2::zeros() };
+    // The braking filter also bounds the speed of an agent with no neighbour in range.
+    let unconstrained = match p.kind {
+        FilterKind::Off => true,
+        FilterKind::Paper => neighbours == 0,
+        FilterKind::Braking => neighbours == 0 && agents[ego].kind == AgentKind::DiffDrive,
+    };
+    if unconstrained {
         return FilterOutcome { u, alpha: 1.0, infeasible: false };
     }
     for &alpha in &p.alphas {
@@ -264,16 +333,16 @@ pub fn is_feasible(
             })
         }
         (FilterKind::Braking, AgentKind::Holonomic) => {
-            let (p1, v1) = p.holo.step(me.pos, me.vel, u_a);
+            let (p1, v1) = predict_holonomic(p, me, u_a);
+            if !within_speed_bound(p, me.vel.norm(), v1.norm()) {
+                return false;
+            }
             let own_stop = stopping_distance(p, v1.norm());
             bits(neighbours).all(|j| {
                 let nb = &agents[j];
                 let f = forecast(p, nb);
                 let after = (p1 - f.pos).norm() - (me.radius + nb.radius) - f.spread - own_stop - f.stop - p.d_safe;
-                after >= 0.0 || {
-                    let before = braking_state_margin(p, me, nb);
-                    before < 0.0 && after >= before
-                }
+                after >= 0.0 || escapes(p, me, nb, after)
             })
         }
         (FilterKind::Braking, AgentKind::DiffDrive) => {
@@ -284,18 +353,37 @@ pub fn is_feasible(
                 let f = forecast(p, nb);
                 let closest = path.iter().map(|q| (q - f.pos).norm()).fold(f64::INFINITY, f64::min);
                 let after = closest - (me.radius + nb.radius) - f.spread - f.stop - p.d_safe;
-                after >= 0.0 || {
-                    let before = braking_state_margin(p, me, nb);
-                    before < 0.0 && after >= before
-                }
+                after >= 0.0 || escapes(p, me, nb, after)
             })
         }
     }
 }
 
+/// The braking filter's escape rule: where the pair already breaks the invariant
+/// ([`braking_state_margin`] < 0: after a spawn closer than the filter keeps, or a
+/// scene set by hand), a candidate whose condition `after` fails is still feasible iff
+/// `after` is no smaller than that margin.
+///
+/// ENVIRONMENT.md compares with the condition itself evaluated before the step (with
+/// e_j, S(s_j) and the diff-drive neighbour's u_max Δt). That margin is below the state
+/// margin, so the rule would fire in states that keep the invariant, and accept a
+/// candidate whose true margin after the step is negative: it would let the invariant
+/// break. Comparing with the state margin never does (`after` bounds the true margin
+/// after the step from below).
+#[inline]
+fn escapes(p: &FilterParams, me: &AgentState, nb: &AgentState, after: f64) -> bool {
+    let before = braking_state_margin(p, me, nb);
+    before < 0.0 && after >= before
+}
+
 /// Writes the RK4 substep positions of a differential-drive agent under (v, ω) = `u`
 /// into `out`; returns how many (the configured substeps).
+/// Under "braking" each position is clamped to the walls as the step clamps the end
+/// pose (the paper's filter predicts as the paper does).
 pub fn predict_unicycle(p: &FilterParams, me: &AgentState, u: Vec2, out: &mut [Vec2]) -> usize {
-    unicycle_rk4(me.pos, me.heading, u.x, u.y, p.holo.dt, p.substeps, |k, q| out[k as usize - 1] = q);
+    let clamp = p.kind == FilterKind::Braking;
+    unicycle_rk4(me.pos, me.heading, u.x, u.y, p.holo.dt, p.substeps, |k, q| {
+        out[k as usize - 1] = if clamp { clamp_prediction(p, q, Vec2::zeros(), me.radius).0 } else { q };
+    });
     p.substeps as usize
 }

@@ -86,3 +86,49 @@ fn collisions_and_min_distance_are_counted() {
     assert_eq!(ep.collisions_per_agent, vec![2, 2, 0]);
     assert!((ep.min_pair_distance - 0.9).abs() < 1e-12);
 }
+
+/// NaN and infinite actions are replaced by zero (movement and message) and counted per
+/// agent; finite ones outside [-1, 1] are clipped, not counted.
+#[test]
+fn non_finite_actions_are_counted_and_act_as_zero() {
+    let cfg = open_cfg(2, 1, 1);
+    let mut one = One::new(&cfg);
+    one.scene(&[holo(0.0, 0.0), holo(10.0, 0.0), diff(-10.0, 0.0, 0.0)], &[target(30.0, 30.0)]);
+    let lay = one.params.layout;
+    let mut a = vec![0.0f32; lay.actions_len()];
+    a[0] = f32::NAN; // agent 0's movement
+    a[1] = 1.0;
+    a[lay.act_dim + 2] = f32::INFINITY; // agent 1's message
+    a[lay.act_dim] = 1.0;
+    a[2 * lay.act_dim] = 1e30; // agent 2: finite, clipped to full speed
+    one.step(&a);
+    assert_eq!(one.env.episode().invalid_actions, vec![1, 1, 0]);
+    let agents = one.env.agents();
+    assert_eq!(agents[0].vel, sim::Vec2::zeros(), "an invalid action moves nothing");
+    assert_eq!(agents[1].vel, sim::Vec2::zeros(), "the whole action is replaced, movement too");
+    assert_eq!(agents[2].speed, cfg.agents.u_max);
+    assert!(one.env.messages()[lay.comm_dim..2 * lay.comm_dim].iter().all(|m| *m == 0.0));
+    one.step(&a);
+    assert_eq!(one.env.episode().invalid_actions, vec![2, 2, 0]);
+}
+
+/// The public single-agent pieces follow the same rule: a non-finite force is no force.
+#[test]
+fn the_dynamics_and_the_filter_take_a_non_finite_movement_as_zero() {
+    let cfg = open_cfg(2, 0, 1);
+    let params = sim::env::Params::new(&cfg);
+    let (p, v) = params.filter.holo.step(sim::Vec2::zeros(), sim::Vec2::new(1.0, 0.0), sim::Vec2::new(f64::NAN, 0.0));
+    assert!(p.iter().chain(v.iter()).all(|x| x.is_finite()));
+    assert_eq!(v, params.filter.holo.step(sim::Vec2::zeros(), sim::Vec2::new(1.0, 0.0), sim::Vec2::zeros()).1);
+    let agents = [holo(0.0, 0.0), holo(5.0, 0.0)];
+    let mut scratch = vec![sim::Vec2::zeros(); 5];
+    let o = sim::safety_filter::filter_action(
+        &params.filter,
+        &agents,
+        0,
+        0b10,
+        sim::Vec2::new(f64::INFINITY, f64::NAN),
+        &mut scratch,
+    );
+    assert_eq!(o.u, sim::Vec2::zeros(), "filter off passes no NaN through");
+}
