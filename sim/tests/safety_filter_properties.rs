@@ -87,34 +87,53 @@ fn braking_state_margin(a: &AgentState, b: &AgentState) -> f64 {
     (a.pos - b.pos).norm() - a.radius - b.radius - state_stop(a) - state_stop(b) - D_SAFE
 }
 
+/// The braking filter's speed bound of these tests' geometry (r_c = 4.5, radii 0.5,
+/// d_safe 0.05, u_max = m = 1): 2 (S(s) + s dt) = 3.45 m.
+fn speed_bound() -> f64 {
+    (4.0 * DT * DT + 3.45f64).sqrt() - 2.0 * DT
+}
+
 /// Slack of the braking condition (>= 0 feasible) of `ego` under movement `u`
-/// (paper integrator, m = 1, c_d = 0.25, u_max = 1).
+/// (paper integrator, m = 1, c_d = 0.25, u_max = 1, no walls in reach): the speed bound
+/// (a holonomic ego with company ends at most at v*, or slower than it started), then
+/// every neighbour.
 fn braking_slack(agents: &[AgentState], ego: usize, nbrs: &[usize], u: Vec2) -> f64 {
     let me = &agents[ego];
-    nbrs.iter()
-        .map(|&j| {
-            let nb = &agents[j];
-            let r = me.radius + nb.radius;
-            let (pj, spread, s_stop) = match nb.kind {
-                AgentKind::Holonomic => (nb.pos + nb.vel * DT, 0.0, stop(nb.vel.norm() + 2f64.sqrt() * DT)),
-                AgentKind::DiffDrive => (nb.pos, DT, 0.0),
-            };
-            let after = match me.kind {
-                AgentKind::Holonomic => {
-                    let p1 = me.pos + me.vel * DT;
-                    let v1 = me.vel + (u - me.vel * 0.25) * DT;
-                    (p1 - pj).norm() - r - spread - stop(v1.norm()) - s_stop - D_SAFE
-                }
-                AgentKind::DiffDrive => {
-                    let closest =
-                        arc_positions(me, u.x, u.y).iter().map(|q| (q - pj).norm()).fold(f64::INFINITY, f64::min);
-                    closest - r - spread - s_stop - D_SAFE
-                }
-            };
-            let before = braking_state_margin(me, nb);
-            if before < 0.0 { after - before } else { after }
-        })
-        .fold(f64::INFINITY, f64::min)
+    // A lone agent has no one to stop for: no bound.
+    let speed = match me.kind {
+        AgentKind::Holonomic if agents.len() >= 2 => {
+            let v1 = (me.vel + (u - me.vel * 0.25) * DT).norm();
+            (speed_bound() - v1).max(me.vel.norm() - v1)
+        }
+        _ => f64::INFINITY,
+    };
+    let worst_next = |nb: &AgentState| (nb.vel.norm() + 2f64.sqrt() * DT).min(speed_bound().max(nb.vel.norm()));
+    speed.min(
+        nbrs.iter()
+            .map(|&j| {
+                let nb = &agents[j];
+                let r = me.radius + nb.radius;
+                let (pj, spread, s_stop) = match nb.kind {
+                    AgentKind::Holonomic => (nb.pos + nb.vel * DT, 0.0, stop(worst_next(nb))),
+                    AgentKind::DiffDrive => (nb.pos, DT, 0.0),
+                };
+                let after = match me.kind {
+                    AgentKind::Holonomic => {
+                        let p1 = me.pos + me.vel * DT;
+                        let v1 = me.vel + (u - me.vel * 0.25) * DT;
+                        (p1 - pj).norm() - r - spread - stop(v1.norm()) - s_stop - D_SAFE
+                    }
+                    AgentKind::DiffDrive => {
+                        let closest =
+                            arc_positions(me, u.x, u.y).iter().map(|q| (q - pj).norm()).fold(f64::INFINITY, f64::min);
+                        closest - r - spread - s_stop - D_SAFE
+                    }
+                };
+                let before = braking_state_margin(me, nb);
+                if before < 0.0 { after - before } else { after }
+            })
+            .fold(f64::INFINITY, f64::min),
+    )
 }
 
 fn cfg_for(n_h: u32, n_d: u32, filter: FilterKind) -> EnvConfig {
