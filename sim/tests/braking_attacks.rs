@@ -86,9 +86,19 @@ fn scripted(attack: Attack, envs: &VecEnv, t: u32, actions: &mut [f32]) {
     }
 }
 
-/// Episodes with a collision (of `EPISODES`), the smallest disc gap seen (m), and the
-/// largest holonomic speed seen (m/s).
-fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> (usize, f64, f64) {
+/// What one filter did against one attacker.
+struct Outcome {
+    /// Episodes with a collision (of `EPISODES`).
+    collided: usize,
+    /// The smallest disc gap seen, m.
+    gap: f64,
+    /// The largest holonomic speed seen, m/s.
+    top: f64,
+    /// Agent-steps on the fallback (no candidate feasible), per agent-step.
+    fallback: f64,
+}
+
+fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> Outcome {
     let mut envs = VecEnv::new(cfg, EPISODES, seed).unwrap();
     let mut out = StepOutput::new(envs.layout());
     envs.observe(out.buffers()).unwrap();
@@ -97,6 +107,7 @@ fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> (usize, f64, f64) {
     let mut collided = vec![false; EPISODES];
     let mut finished = vec![false; EPISODES];
     let (mut gap, mut top) = (f64::INFINITY, 0.0f64);
+    let (mut fallbacks, mut agent_steps) = (0u64, 0u64);
     for t in 0..cfg.max_steps {
         match attack {
             Attack::Adversarial => adversarial_actions(&envs, &mut actions),
@@ -104,10 +115,13 @@ fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> (usize, f64, f64) {
             _ => scripted(attack, &envs, t, &mut actions),
         }
         envs.step(&actions, out.buffers()).unwrap();
+        let n = envs.layout().n_agents;
         for e in 0..EPISODES {
             if finished[e] {
                 continue;
             }
+            fallbacks += out.infeasible[e * n..(e + 1) * n].iter().map(|&x| x as u64).sum::<u64>();
+            agent_steps += n as u64;
             let ep = if out.done[e] == 1 { envs.last_episode(e) } else { envs.episode(e) };
             collided[e] |= ep.collided();
             if ep.min_pair_distance.is_finite() {
@@ -122,7 +136,12 @@ fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> (usize, f64, f64) {
             }
         }
     }
-    (collided.iter().filter(|c| **c).count(), gap, top)
+    Outcome {
+        collided: collided.iter().filter(|c| **c).count(),
+        gap,
+        top,
+        fallback: fallbacks as f64 / agent_steps.max(1) as f64,
+    }
 }
 
 /// The paper config with `filter`, changed by `f`.
@@ -140,13 +159,16 @@ fn check(name: &str, f: impl Fn(&mut EnvConfig) + Copy, seed: u64) {
     for attack in [Attack::Adversarial, Attack::Random, Attack::Converge, Attack::HeadOn, Attack::Intercept] {
         let mut line = format!("{name:<22} {attack:<12?}");
         for filter in [FilterKind::Off, FilterKind::Paper, FilterKind::Braking] {
-            let (n, gap, top) = run(&case(filter, f), attack, seed);
+            let o = run(&case(filter, f), attack, seed);
             line += &format!(
-                "  {filter:?}: {:>5.2}% collide, gap {gap:>6.3}, top {top:.2} m/s",
-                100.0 * n as f64 / EPISODES as f64
+                "  {filter:?}: {:>5.2}% collide, gap {:>6.3}, top {:.2} m/s, fallback {:.2}%",
+                100.0 * o.collided as f64 / EPISODES as f64,
+                o.gap,
+                o.top,
+                100.0 * o.fallback
             );
-            if filter == FilterKind::Braking && (n > 0 || gap < 0.05 - 1e-9) {
-                failures.push(format!("{attack:?}: {n} episodes collide, smallest gap {gap}"));
+            if filter == FilterKind::Braking && (o.collided > 0 || o.gap < 0.05 - 1e-9) {
+                failures.push(format!("{attack:?}: {} episodes collide, smallest gap {}", o.collided, o.gap));
             }
         }
         report += &line;
