@@ -95,3 +95,29 @@ fn help_pause_and_records_of_another_run_are_handled() {
     assert!(!s.workers.contains_key(&9));
     assert_eq!(s.status().iteration, Some(12));
 }
+
+/// After a resume from iteration 113 of 834, the learner's own clock says ~14.3 s per
+/// iteration over the 2 iterations it has run (elapsed 28.6 s): the ETA is the 721
+/// iterations left at that rate, not elapsed / iteration x left, and `-` before the
+/// learner has timed an iteration.
+#[test]
+fn the_status_eta_after_a_resume_counts_the_iterations_left_at_the_recent_rate() {
+    let run = "resumed-run";
+    let hash = shared::wire::run_hash(run);
+    let mut s = MonitorState::new(run);
+    let i = IterationStats {
+        iteration: 113.0,
+        iterations: 834.0,
+        elapsed_s: 28.6,
+        eta_s: 721.0 * 14.3,
+        ..Default::default()
+    };
+    s.ingest(&i.to_record(hash, u32::MAX), Instant::now());
+    let eta = s.status().eta_s.unwrap();
+    assert!((eta - 721.0 * 14.3).abs() < 1e-9, "{eta}");
+    assert!(screen(&s, 160, 48).contains("ETA 2:51:50"), "{}", screen(&s, 160, 48));
+    let mut fresh = MonitorState::new(run);
+    let unknown = IterationStats { eta_s: f64::NAN, ..i };
+    fresh.ingest(&unknown.to_record(hash, u32::MAX), Instant::now());
+    assert_eq!(fresh.status().eta_s, None);
+}
