@@ -1,7 +1,13 @@
 //! Checkpoints: `checkpoints/<iteration>/weights.safetensors` (actor and critic
-//! parameters and both Adam moments) and `meta.json` (iteration, frames, the config, Adam
-//! step counts, every random stream and the envs' state), written into a temporary
-//! directory and renamed into place, so a crash never leaves half a checkpoint.
+//! parameters and both Adam moments), `meta.json` (iteration, frames, the config, Adam
+//! step counts, every random stream and the envs' state) and `checksums.json` (the
+//! CRC-32C of each of the two files), written into a temporary directory, each file
+//! synced, renamed into place and the directory synced, so a crash never leaves half a
+//! checkpoint. Every load verifies the checksums first: silent bit damage is refused with
+//! the damaged file named and the newest intact checkpoint pointed out. (CRC-32C, from
+//! the crc32c crate the TensorBoard writer uses, catches every burst of up to 32 flipped
+//! bits and all but 2^-32 of other damage; the checksums guard against accidents, not
+//! against someone forging a checkpoint.)
 
 use crate::mappo::Mappo;
 use actor::Collector;
@@ -64,8 +70,7 @@ pub fn save(
     let dst = dir.join(&name);
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    candle_core::safetensors::save(&tensors(mappo)?, tmp.join("weights.safetensors"))
-        .context("cannot write weights")?;
+    candle_core::safetensors::save(&tensors(mappo)?, tmp.join(WEIGHTS)).context("cannot write weights")?;
     let meta = CheckpointMeta {
         format: FORMAT,
         iteration,
@@ -75,12 +80,101 @@ pub fn save(
         learner_rng: mappo.rng.clone(),
         collector: collector.map(Collector::snapshot),
     };
-    std::fs::write(tmp.join("meta.json"), serde_json::to_vec(&meta)?).context("cannot write meta.json")?;
+    write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
+    let weights = std::fs::read(tmp.join(WEIGHTS)).context("cannot read back the weights just written")?;
+    sync_file(&tmp.join(WEIGHTS))?;
+    let sums =
+        Checksums { weights_safetensors: crc_text(&weights), meta_json: crc_text(&std::fs::read(tmp.join(META))?) };
+    write_synced(&tmp.join(CHECKSUMS), &serde_json::to_vec_pretty(&sums)?)?;
+    sync_dir(&tmp)?;
     if dst.exists() {
         std::fs::remove_dir_all(&dst).with_context(|| format!("cannot replace {}", dst.display()))?;
     }
     std::fs::rename(&tmp, &dst).with_context(|| format!("cannot move the checkpoint into {}", dst.display()))?;
+    sync_dir(dir)?;
     Ok(dst)
+}
+
+/// The files of a checkpoint.
+const WEIGHTS: &str = "weights.safetensors";
+const META: &str = "meta.json";
+const CHECKSUMS: &str = "checksums.json";
+
+/// `checksums.json`: the CRC-32C of each file, as `crc32c:xxxxxxxx`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Checksums {
+    #[serde(rename = "weights.safetensors")]
+    weights_safetensors: String,
+    #[serde(rename = "meta.json")]
+    meta_json: String,
+}
+
+fn crc_text(bytes: &[u8]) -> String {
+    format!("crc32c:{:08x}", crc32c::crc32c(bytes))
+}
+
+/// Writes `bytes` to `path` and syncs it to the disk.
+fn write_synced(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
+    sync_file(path)
+}
+
+fn sync_file(path: &Path) -> anyhow::Result<()> {
+    std::fs::File::open(path).and_then(|f| f.sync_all()).with_context(|| format!("cannot sync {}", path.display()))
+}
+
+/// Syncs a directory's entries (a rename in it survives a crash).
+fn sync_dir(dir: &Path) -> anyhow::Result<()> {
+    std::fs::File::open(dir).and_then(|f| f.sync_all()).with_context(|| format!("cannot sync {}", dir.display()))
+}
+
+/// Checks a checkpoint's files against its `checksums.json`. A checkpoint of skein
+/// before checksums (no such file) passes unchecked.
+pub fn verify(ckpt: &Path) -> anyhow::Result<()> {
+    let sums_path = ckpt.join(CHECKSUMS);
+    if !sums_path.exists() {
+        if ckpt.join(META).exists() && ckpt.join(WEIGHTS).exists() {
+            return Ok(());
+        }
+        bail!("{}: incomplete checkpoint (no {META} or {WEIGHTS})", ckpt.display());
+    }
+    let text = std::fs::read(&sums_path).with_context(|| format!("cannot read {}", sums_path.display()))?;
+    let sums: Checksums = serde_json::from_slice(&text)
+        .with_context(|| format!("{} is damaged: not the checksums skein writes", sums_path.display()))?;
+    for (file, want) in [(WEIGHTS, &sums.weights_safetensors), (META, &sums.meta_json)] {
+        let path = ckpt.join(file);
+        let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let got = crc_text(&bytes);
+        if &got != want {
+            bail!("{} is damaged: its checksum is {got}, {CHECKSUMS} recorded {want}", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// The newest checkpoint beside `ckpt` (same `checkpoints/`) older than it that passes
+/// [`verify`].
+pub fn newest_intact_before(ckpt: &Path) -> Option<PathBuf> {
+    let it: u64 = ckpt.file_name()?.to_str()?.parse().ok()?;
+    let all = list(ckpt.parent()?).ok()?;
+    all.into_iter().rev().filter(|(i, _)| *i < it).map(|(_, p)| p).find(|p| verify(p).is_ok())
+}
+
+/// [`verify`], with the newest intact older checkpoint named in the error.
+fn verify_or_point_elsewhere(ckpt: &Path) -> anyhow::Result<()> {
+    verify(ckpt).map_err(|e| {
+        let hint = match newest_intact_before(ckpt) {
+            Some(p) => format!(
+                "the newest intact checkpoint is {}: use it (skein eval {}), or delete {} to resume from it",
+                p.display(),
+                p.display(),
+                ckpt.display()
+            ),
+            None => "no older intact checkpoint is there".to_string(),
+        };
+        e.context(format!("checkpoint {} is refused; {hint}", ckpt.display()))
+    })
 }
 
 /// The newest complete checkpoint under `dir`, if any.
@@ -119,8 +213,10 @@ pub fn rotate(dir: &Path, keep: usize) -> anyhow::Result<Vec<u64>> {
 }
 
 /// Reads only the sidecar of a checkpoint.
+/// Verifies the checkpoint's checksums first.
 pub fn read_meta(ckpt: &Path) -> anyhow::Result<CheckpointMeta> {
-    let path = ckpt.join("meta.json");
+    verify_or_point_elsewhere(ckpt)?;
+    let path = ckpt.join(META);
     let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let meta: CheckpointMeta = serde_json::from_slice(&bytes)
         .with_context(|| format!("{} is truncated or not a skein checkpoint sidecar", path.display()))?;
@@ -133,7 +229,7 @@ pub fn read_meta(ckpt: &Path) -> anyhow::Result<CheckpointMeta> {
 /// Loads a checkpoint into networks, optimisers and collector built from its config.
 pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: Option<&mut Collector>) -> anyhow::Result<CheckpointMeta> {
     let meta = read_meta(ckpt)?;
-    let wpath = ckpt.join("weights.safetensors");
+    let wpath = ckpt.join(WEIGHTS);
     let stored = candle_core::safetensors::load(&wpath, &Device::Cpu)
         .with_context(|| format!("{} is truncated or not a safetensors file", wpath.display()))?;
     let expected = tensors(mappo)?;

@@ -11,7 +11,9 @@
 //! - `train.log`: everything the run printed ([`crate::run_log`]).
 //!
 //! A new run goes only into a directory that does not exist or is empty; default
-//! directories are `runs/run-<UTC date>-<time>`, with a suffix when taken.
+//! directories are `runs/run-<UTC date>-<time>`, with a suffix when taken. A training
+//! holds `.lock` (an advisory lock, with its pid) for as long as it runs: a second
+//! `skein train` on the directory is refused before it writes a byte.
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -46,43 +48,55 @@ fn looks_like_a_run(dir: &Path) -> bool {
     RUN_FILES.iter().any(|f| dir.join(f).exists())
 }
 
-/// Takes the directory of a new run: `dir`, which must not exist or be empty (with
-/// `force`, a run directory's contents are deleted first), or a fresh
-/// `runs/run-<date>-<time>[-k]`. The directory exists when this returns.
-pub fn claim_new(dir: Option<&Path>, force: bool) -> anyhow::Result<PathBuf> {
-    let Some(dir) = dir else { return claim_default(Path::new("runs"), SystemTime::now()) };
-    if dir.exists() {
-        if !dir.is_dir() {
-            crate::usage_bail!("--run-dir {}: exists and is not a directory", dir.display());
+/// Takes the directory of a new run, and its lock: `dir`, which must not exist or be
+/// empty (a stale `.lock` aside; with `force`, a run directory's contents are deleted
+/// first, unless a training runs in it), or a fresh `runs/run-<date>-<time>[-k]`.
+pub fn claim_new(dir: Option<&Path>, force: bool) -> anyhow::Result<(PathBuf, RunLock)> {
+    let Some(dir) = dir else {
+        let dir = claim_default(Path::new("runs"), SystemTime::now())?;
+        let lock = RunLock::take(&dir)?;
+        return Ok((dir, lock));
+    };
+    if dir.exists() && !dir.is_dir() {
+        crate::usage_bail!("--run-dir {}: exists and is not a directory", dir.display());
+    }
+    // Nothing is written before every check has passed.
+    RunLock::refuse_if_held(dir)?;
+    let occupied = dir.is_dir()
+        && std::fs::read_dir(dir)
+            .with_context(|| format!("cannot read {}", dir.display()))?
+            .any(|e| e.is_ok_and(|e| e.file_name() != ".lock"));
+    if occupied {
+        if !force {
+            crate::usage_bail!(
+                "--run-dir {d}: not empty{what}. Continue that run with `skein train --resume {d}`, \
+                 start over with --force (deletes what is there), or pick another --run-dir",
+                d = dir.display(),
+                what = if looks_like_a_run(dir) { " (it holds a run)" } else { "" },
+            );
         }
-        let mut entries = std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
-        if entries.next().is_some() {
-            if !force {
-                crate::usage_bail!(
-                    "--run-dir {d}: not empty{what}. Continue that run with `skein train --resume {d}`, \
-                     start over with --force (deletes what is there), or pick another --run-dir",
-                    d = dir.display(),
-                    what = if looks_like_a_run(dir) { " (it holds a run)" } else { "" },
-                );
-            }
-            if !looks_like_a_run(dir) {
-                crate::usage_bail!(
-                    "--run-dir {}: not empty and not a skein run directory (no config.toml, metrics or \
-                     checkpoints); --force only empties run directories",
-                    dir.display()
-                );
-            }
-            empty_dir(dir)?;
+        if !looks_like_a_run(dir) {
+            crate::usage_bail!(
+                "--run-dir {}: not empty and not a skein run directory (no config.toml, metrics or \
+                 checkpoints); --force only empties run directories",
+                dir.display()
+            );
         }
+        let lock = RunLock::take(dir)?;
+        empty_dir(dir)?;
+        return Ok((dir.to_path_buf(), lock));
     }
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
-    Ok(dir.to_path_buf())
+    Ok((dir.to_path_buf(), RunLock::take(dir)?))
 }
 
-/// Deletes everything inside `dir`.
+/// Deletes everything inside `dir` but its `.lock` (which this process holds).
 fn empty_dir(dir: &Path) -> anyhow::Result<()> {
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
         let path = entry?.path();
+        if path.file_name().is_some_and(|n| n == ".lock") {
+            continue;
+        }
         let r = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
         r.with_context(|| format!("--force: cannot delete {}", path.display()))?;
     }
@@ -270,6 +284,65 @@ impl RunInfo {
     }
 }
 
+/// An exclusive advisory lock on a run directory (`RUN_DIR/.lock`, holding the pid),
+/// held while a learner trains in it. The OS releases it when the process ends, however
+/// it ends, so a killed run never leaves its directory locked.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    /// Refuses, naming its pid, if a training holds the lock of `run_dir`; creates
+    /// nothing (a directory without `.lock` passes).
+    pub fn refuse_if_held(run_dir: &Path) -> anyhow::Result<()> {
+        let path = run_dir.join(".lock");
+        let Ok(file) = std::fs::File::open(&path) else { return Ok(()) };
+        match file.try_lock_shared() {
+            Err(std::fs::TryLockError::WouldBlock) => Err(Self::in_use(run_dir, &file)),
+            _ => Ok(()),
+        }
+    }
+
+    fn in_use(run_dir: &Path, mut file: &std::fs::File) -> anyhow::Error {
+        use std::io::Read;
+        let mut pid = String::new();
+        let _ = file.read_to_string(&mut pid);
+        let pid = if pid.trim().is_empty() { "unknown".to_string() } else { pid.trim().to_string() };
+        anyhow::anyhow!(
+            "{} is in use: a training (pid {pid}) runs in it. Watch it with `skein monitor`, stop it with Ctrl-C \
+             (kill -INT {pid}), or pick another --run-dir",
+            run_dir.display()
+        )
+    }
+
+    /// Takes the lock of `run_dir` (which exists), or refuses naming the pid that holds
+    /// it. Writes nothing unless the lock is ours.
+    pub fn take(run_dir: &Path) -> anyhow::Result<RunLock> {
+        use std::io::{Seek, Write};
+        let path = run_dir.join(".lock");
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => return Err(Self::in_use(run_dir, &file)),
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("cannot lock {}", path.display()));
+            }
+        }
+        file.set_len(0)
+            .and_then(|()| file.rewind())
+            .and_then(|()| writeln!(file, "{}", std::process::id()))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(RunLock { _file: file })
+    }
+}
+
 /// Appends this session's command line to `run_dir/command.txt`.
 pub fn append_command(run_dir: &Path, session: &Session) -> anyhow::Result<()> {
     use std::io::Write;
@@ -308,14 +381,21 @@ mod tests {
     #[test]
     fn a_new_run_takes_only_an_empty_directory_and_force_empties_only_runs() {
         let d = temp("claim");
-        assert_eq!(claim_new(Some(&d), false).unwrap(), d);
-        assert_eq!(claim_new(Some(&d), false).unwrap(), d, "an empty directory is fine");
+        assert_eq!(claim_new(Some(&d), false).unwrap().0, d);
+        assert_eq!(claim_new(Some(&d), false).unwrap().0, d, "an empty directory (a stale .lock) is fine");
         std::fs::write(d.join("config.toml"), "x").unwrap();
         let e = claim_new(Some(&d), false).unwrap_err();
         assert!(format!("{e:#}").contains("--resume"), "{e:#}");
         assert!(e.is::<crate::cli::UsageError>());
-        claim_new(Some(&d), true).unwrap();
-        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 0);
+        {
+            let _held = RunLock::take(&d).unwrap();
+            let e = claim_new(Some(&d), true).unwrap_err();
+            assert!(format!("{e:#}").contains(&format!("pid {}", std::process::id())), "{e:#}");
+            assert!(d.join("config.toml").exists(), "--force left a running run alone");
+        }
+        let (_, lock) = claim_new(Some(&d), true).unwrap();
+        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1, "only the lock is left");
+        drop(lock);
         std::fs::write(d.join("notes.txt"), "mine").unwrap();
         let e = claim_new(Some(&d), true).unwrap_err();
         assert!(format!("{e:#}").contains("not a skein run directory"), "{e:#}");

@@ -48,6 +48,11 @@ pub struct TrainArgs {
     /// keeping the steps per env).
     #[arg(long)]
     pub envs_per_worker: Option<usize>,
+    /// The run's id: the name of its shared-memory services, for `skein worker --run` and
+    /// `skein monitor --run` (default: the run directory's parent and name; a resume
+    /// keeps the id the run had). Letters, digits, '-' and '_', at most 40.
+    #[arg(long, value_name = "ID")]
+    pub run_id: Option<String>,
     /// Start a new worker in place of one that dies.
     #[arg(long)]
     pub respawn: bool,
@@ -258,37 +263,22 @@ impl MetricsWriter {
     }
 
     /// Reopens a run's files keeping only the rows up to `iteration` (the checkpoint a
-    /// resumed run continues from); rows written after it are dropped, then redone.
+    /// resumed run continues from); rows written after it (before a crash) are cut back,
+    /// atomically, then redone. Both files must then hold iterations 1..=iteration, each
+    /// once and in order: metrics that do not belong to the checkpoint are refused.
     fn resume(dir: &Path, iteration: u64) -> anyhow::Result<Self> {
-        let keep = |name: &str,
-                    is_header: &dyn Fn(&str) -> bool,
-                    iter_of: &dyn Fn(&str) -> Option<u64>|
-         -> anyhow::Result<bool> {
-            let path = dir.join(name);
-            let text = std::fs::read_to_string(&path).unwrap_or_default();
-            let mut header = false;
-            let kept: Vec<&str> = text
-                .lines()
-                .filter(|l| {
-                    if is_header(l) {
-                        header = true;
-                        return true;
-                    }
-                    iter_of(l).is_some_and(|i| i <= iteration)
-                })
-                .collect();
-            let mut body = kept.join("\n");
-            if !body.is_empty() {
-                body.push('\n');
-            }
-            std::fs::write(&path, body).with_context(|| format!("cannot rewrite {}", path.display()))?;
-            Ok(header)
-        };
-        let header_written =
-            keep("metrics.csv", &|l| l.starts_with("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
-        keep("metrics.jsonl", &|_| false, &|l| {
+        let (csv, jsonl) = (dir.join("metrics.csv"), dir.join("metrics.jsonl"));
+        // Both files are checked before either is changed.
+        let (header_written, csv_body) =
+            cut_back(&csv, iteration, Some("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
+        let (_, jsonl_body) = cut_back(&jsonl, iteration, None, &|l| {
             serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64()
         })?;
+        for (path, body) in [(&csv, csv_body), (&jsonl, jsonl_body)] {
+            if let Some(body) = body {
+                replace_atomically(path, &body)?;
+            }
+        }
         let open = |name: &str| {
             std::fs::OpenOptions::new()
                 .append(true)
@@ -367,16 +357,107 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
     Ok(Resolved { cfg, resume: args.resume.clone(), info, workers, iterations })
 }
 
+/// A metrics file cut back to the rows of iterations 1..=`iteration`: whether it has its
+/// header line (`header`: the prefix of one, for the CSV), and its new text where that
+/// differs. Refuses a file whose rows up to the checkpoint are not exactly
+/// 1..=iteration, or that holds a line that is no row. Changes nothing.
+fn cut_back(
+    path: &Path,
+    iteration: u64,
+    header: Option<&str>,
+    iter_of: &dyn Fn(&str) -> Option<u64>,
+) -> anyhow::Result<(bool, Option<String>)> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && iteration == 0 => String::new(),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {} to resume", path.display())),
+    };
+    let mut kept: Vec<&str> = Vec::new();
+    let mut iterations = Vec::new();
+    let mut has_header = false;
+    for (n, line) in text.lines().enumerate() {
+        if n == 0 && header.is_some_and(|h| line.starts_with(h)) {
+            has_header = true;
+            kept.push(line);
+            continue;
+        }
+        let Some(i) = iter_of(line) else {
+            bail!("{} line {}: not a metrics row: the file is damaged; resume refused", path.display(), n + 1);
+        };
+        if i <= iteration {
+            kept.push(line);
+            iterations.push(i);
+        }
+    }
+    if iterations.iter().copied().ne(1..=iteration) {
+        bail!(
+            "{}: holds iterations {} up to the checkpoint's iteration {iteration}, not 1..={iteration} once each: \
+             these metrics do not belong to that checkpoint; resume refused (nothing was changed)",
+            path.display(),
+            ranges(&iterations)
+        );
+    }
+    let mut body = kept.join("\n");
+    if !body.is_empty() {
+        body.push('\n');
+    }
+    Ok((has_header, (body != text).then_some(body)))
+}
+
+/// Replaces `path` by `body`: a temporary file, synced, renamed over it.
+fn replace_atomically(path: &Path, body: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, body).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).with_context(|| format!("cannot sync {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))
+}
+
+/// `1-3, 6-8` for [1, 2, 3, 6, 7, 8]; `none` for [].
+fn ranges(its: &[u64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut k = 0;
+    while k < its.len() {
+        let start = its[k];
+        while k + 1 < its.len() && its[k + 1] == its[k] + 1 {
+            k += 1;
+        }
+        out.push(if its[k] == start { start.to_string() } else { format!("{start}-{}", its[k]) });
+        k += 1;
+    }
+    if out.is_empty() { "none".into() } else { out.join(", ") }
+}
+
 /// Runs `skein train`: resolves and validates everything, takes the run directory, then
 /// trains, logging to its `train.log`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let resolved = resolve(args)?;
-    let run_dir = match &resolved.resume {
-        Some(dir) => dir.clone(),
+    // A running training's directory is refused before anything is written: a new run
+    // by claim_new (not empty), a resume by the lock.
+    if let Some(id) = &args.run_id {
+        check_run_id(id)?;
+    }
+    let (run_dir, _lock) = match &resolved.resume {
+        Some(dir) => (dir.clone(), run_dir::RunLock::take(dir)?),
         None => run_dir::claim_new(args.run_dir.as_deref(), args.force)?,
     };
+    let run_id = match (&args.run_id, &resolved.info) {
+        (Some(id), _) => id.clone(),
+        (None, Some(info)) => info.run_id.clone(),
+        (None, None) => run_id_of(&run_dir),
+    };
+    let in_process = resolved.workers == 0 && args.listen.is_none();
+    if !in_process && shared::wire::scan(&run_id).learner {
+        // Nothing of ours is in the directory yet but the lock of a new one.
+        if resolved.resume.is_none() && std::fs::read_dir(&run_dir).is_ok_and(|d| d.count() == 1) {
+            let _ = std::fs::remove_dir_all(&run_dir);
+        }
+        crate::usage_bail!(
+            "run id {run_id} is taken: a live training on this host uses it (another run directory ending in the \
+             same parent and name). Pick another with --run-id ID, or another directory name"
+        );
+    }
     run_log::open(&run_dir.join("train.log"))?;
-    let result = train(args, resolved, &run_dir);
+    let result = train(args, resolved, &run_dir, &run_id);
     if let Err(e) = &result {
         run_log::file_only(&format!("error: {e:#}"));
     }
@@ -541,7 +622,7 @@ impl Checkpoints<'_> {
 }
 
 /// The training itself, in a run directory that is ours.
-fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path) -> anyhow::Result<()> {
+fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> anyhow::Result<()> {
     let Resolved { cfg, resume, info, workers, iterations } = resolved;
     let ckpt_dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("cannot create {}", ckpt_dir.display()))?;
@@ -561,11 +642,11 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path) -> anyhow::Result
             start - 1
         );
     }
-    let run_id = run_id_of(run_dir);
     let threads = crate::mappo::learner_threads(&cfg);
     let mut info =
-        info.unwrap_or(RunInfo { run_id: run_id.clone(), seed: cfg.train.seed, iterations, sessions: vec![] });
+        info.unwrap_or(RunInfo { run_id: run_id.to_string(), seed: cfg.train.seed, iterations, sessions: vec![] });
     info.iterations = iterations;
+    info.run_id = run_id.to_string();
     info.sessions.push(RunInfo::session(start, threads, if in_process { 0 } else { workers }));
     info.write(run_dir)?;
     run_dir::append_command(run_dir, info.sessions.last().context("the session just added")?)?;
@@ -602,7 +683,7 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path) -> anyhow::Result
         &mut collector,
         &mut frames,
         &mut metrics,
-        &run_id,
+        run_id,
     );
     let (completed, outcome) = match &result {
         Ok(r) => (
@@ -817,6 +898,15 @@ fn iterate(
         ckpts.last(mappo, collector.as_ref(), completed, *frames)?;
     }
     Ok(LoopEnd { completed, interrupted })
+}
+
+/// Checks a `--run-id`: 1 to 40 of [A-Za-z0-9_-] (it names shared-memory services).
+fn check_run_id(id: &str) -> anyhow::Result<()> {
+    crate::usage_ensure!(
+        !id.is_empty() && id.len() <= 40 && id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+        "--run-id {id:?}: expected 1 to 40 letters, digits, '-' or '_'"
+    );
+    Ok(())
 }
 
 /// The run id of a run directory: "<parent>-<name>" of its canonical path, reduced to

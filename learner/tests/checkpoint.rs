@@ -75,6 +75,10 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
     let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
+    assert!(e.contains("weights.safetensors is damaged"), "{e}");
+    // Without checksums (a checkpoint of older skein) the parsers still say what is wrong.
+    std::fs::remove_file(path.join("checksums.json")).unwrap();
+    let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
     assert!(e.contains("weights.safetensors is truncated or not a safetensors file"), "{e}");
 
     let meta = path.join("meta.json");
@@ -82,6 +86,56 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
     std::fs::write(&meta, &bytes[..bytes.len() / 2]).unwrap();
     let e = format!("{:#}", checkpoint::load(&path, &mut m, Some(&mut col)).unwrap_err());
     assert!(e.contains("meta.json is truncated or not a skein checkpoint sidecar"), "{e}");
+}
+
+/// 64 bytes XOR-flipped in the middle of the weights (parameters and Adam moments), of
+/// the sidecar (random streams, envs) or of the checksums: eval and resume refuse,
+/// naming the damaged file and the newest intact checkpoint, and write nothing.
+#[test]
+fn bit_damage_in_any_file_of_a_checkpoint_is_refused_and_the_intact_one_named() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    for file in ["weights.safetensors", "meta.json", "checksums.json"] {
+        let dir = tmp(&format!("damaged-{file}"));
+        let out = skein(&[
+            "train",
+            "--workers",
+            "0",
+            "--config",
+            config,
+            "--set",
+            "mappo.epochs=1",
+            "--set",
+            "train.checkpoint_every=1",
+            "--iterations",
+            "2",
+            "--run-dir",
+            dir.to_str().unwrap(),
+            "--force",
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let damaged = dir.join("checkpoints/00000002").join(file);
+        let mut bytes = std::fs::read(&damaged).unwrap();
+        let mid = bytes.len() / 2 - 32;
+        for b in &mut bytes[mid..mid + 64] {
+            *b ^= 0x5a;
+        }
+        std::fs::write(&damaged, &bytes).unwrap();
+        let rows = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        for args in [
+            vec!["eval", dir.to_str().unwrap(), "--episodes", "2"],
+            vec!["train", "--resume", dir.to_str().unwrap(), "--workers", "0", "--iterations", "3"],
+        ] {
+            let out = skein(&args);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(1), "{file}, {args:?}: {err}");
+            assert!(err.contains(&format!("{file} is damaged")), "{file}, {args:?}: {err}");
+            assert!(err.contains("newest intact checkpoint is") && err.contains("00000001"), "{file}: {err}");
+        }
+        assert!(!dir.join("checkpoints/00000003").exists(), "{file}: a resume went on from a damaged checkpoint");
+        assert_eq!(std::fs::read_to_string(dir.join("metrics.csv")).unwrap(), rows, "{file}: metrics changed");
+        assert!(checkpoint::verify(&dir.join("checkpoints/00000001")).is_ok());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
 
 fn skein(args: &[&str]) -> std::process::Output {
@@ -127,4 +181,55 @@ fn resuming_a_run_without_checkpoints_says_so() {
     let out = skein(&["train", "--resume", d.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("holds no checkpoint to resume from"));
+}
+
+/// Rows written after the newest checkpoint (a crash between the two) are cut back and
+/// redone, so every iteration is in the metrics exactly once; metrics that do not reach
+/// the checkpoint (rows missing) are refused and left as they were.
+#[test]
+fn resume_cuts_rows_past_the_checkpoint_and_refuses_metrics_that_do_not_fit_it() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    let dir = tmp("cut-back");
+    let d = dir.to_str().unwrap();
+    let out = skein(&[
+        "train",
+        "--workers",
+        "0",
+        "--config",
+        config,
+        "--set",
+        "mappo.epochs=1",
+        "--set",
+        "train.checkpoint_every=1",
+        "--iterations",
+        "3",
+        "--run-dir",
+        d,
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // As if the process died after writing row 3 but before its checkpoint.
+    std::fs::remove_dir_all(dir.join("checkpoints/00000003")).unwrap();
+    let out = skein(&["train", "--workers", "0", "--resume", d, "--iterations", "4"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for file in ["metrics.csv", "metrics.jsonl"] {
+        let text = std::fs::read_to_string(dir.join(file)).unwrap();
+        let rows = text.lines().filter(|l| !l.starts_with("iteration,")).count();
+        assert_eq!(rows, 4, "{file}: {text}");
+    }
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let firsts: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(firsts, ["1", "2", "3", "4"]);
+
+    // Rows 2-3 lost (as when another run's files were mixed in): refused, unchanged.
+    let lines: Vec<&str> = csv.lines().collect();
+    let broken = [lines[0], lines[1], lines[4]].join("\n") + "\n";
+    std::fs::write(dir.join("metrics.csv"), &broken).unwrap();
+    let jsonl = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let out = skein(&["train", "--workers", "0", "--resume", d, "--iterations", "5"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("metrics.csv: holds iterations 1, 4") && err.contains("resume refused"), "{err}");
+    assert_eq!(std::fs::read_to_string(dir.join("metrics.csv")).unwrap(), broken);
+    assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap(), jsonl);
+    assert!(!dir.join("checkpoints/00000005").exists());
 }

@@ -153,3 +153,21 @@ fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there()
         text(&out.stderr)
     );
 }
+
+#[test]
+fn a_set_is_blamed_for_its_own_mistakes_and_a_config_file_has_a_size_limit() {
+    let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
+    let out = skein(&["train", "--config", tiny, "--set", "env.foo=1", "--iterations", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("--set env.foo=1: env.foo: unknown field") && !err.contains("tiny_team.toml: env.foo"),
+        "{err}"
+    );
+    let out = skein(&["train", "--config", tiny, "--set", "mappo.epochs=0", "--iterations", "1"]);
+    assert!(text(&out.stderr).contains("with --set mappo.epochs=0"), "{}", text(&out.stderr));
+    let t = std::time::Instant::now();
+    let out = skein(&["config", "check", "/dev/zero"]);
+    assert!(!out.status.success() && text(&out.stderr).contains("larger than 1048576 bytes"), "{}", text(&out.stderr));
+    assert!(t.elapsed() < std::time::Duration::from_secs(10));
+}

@@ -318,3 +318,131 @@ fn an_interrupted_run_keeps_its_real_position_and_says_how_it_ended() {
     assert!(ckpts.len() <= 3, "{ckpts:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn wait_rows(dir: &Path, n: usize) {
+    let rows = || std::fs::read_to_string(dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
+    let t = std::time::Instant::now();
+    while rows() < n && t.elapsed() < std::time::Duration::from_secs(120) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(rows() >= n, "no {n} metrics rows in {}", dir.display());
+}
+
+fn signal(child: &std::process::Child, sig: &str) {
+    assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
+}
+
+#[test]
+fn a_second_start_on_a_running_runs_directory_is_refused_before_it_writes_a_byte() {
+    let dir = temp("locked");
+    let mut running = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["train", "--config", &config("tiny_team.toml"), "--workers", "0", "--iterations", "100000"])
+        .args(["--run-dir", dir.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_rows(&dir, 1);
+    // Frozen, so that its own writes do not change the files while we compare them.
+    signal(&running, "-STOP");
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    let before = snapshot(&dir);
+    let d = dir.to_str().unwrap();
+    for args in [
+        vec!["train", "--resume", d, "--workers", "0"],
+        vec!["train", "--run-dir", d, "--workers", "0", "--config", &config("tiny_team.toml")],
+        vec!["train", "--run-dir", d, "--workers", "0", "--force", "--config", &config("tiny_team.toml")],
+    ] {
+        let out = skein(&args);
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert_eq!(snapshot(&dir), before, "{args:?} changed the running run's files");
+    }
+    let out = skein(&["train", "--resume", d, "--workers", "0"]);
+    assert!(text(&out.stderr).contains(&format!("pid {}", running.id())), "{}", text(&out.stderr));
+    signal(&running, "-CONT");
+    signal(&running, "-INT");
+    assert!(running.wait().unwrap().success());
+    // Once it has stopped, the lock is free: the run resumes.
+    let out = skein(&["train", "--resume", d, "--workers", "0", "--iterations", &(rows_of(&dir) + 1).to_string()]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn rows_of(dir: &Path) -> usize {
+    read(&dir.join("metrics.csv")).lines().count() - 1
+}
+
+#[test]
+fn default_run_directories_of_runs_started_together_differ_and_both_finish() {
+    let cwd = temp("default-dirs");
+    std::fs::create_dir_all(&cwd).unwrap();
+    let start = || {
+        Command::new(env!("CARGO_BIN_EXE_skein"))
+            .args(["train", "--config", &config("tiny_team.toml"), "--workers", "0", "--iterations", "1"])
+            .current_dir(&cwd)
+            .output()
+    };
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(start);
+        let b = s.spawn(start);
+        (a.join().unwrap().unwrap(), b.join().unwrap().unwrap())
+    });
+    assert!(a.status.success() && b.status.success(), "{}\n{}", text(&a.stderr), text(&b.stderr));
+    let runs: Vec<PathBuf> = std::fs::read_dir(cwd.join("runs")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    for r in &runs {
+        assert_eq!(rows_of(r), 1, "{}", r.display());
+    }
+    let _ = std::fs::remove_dir_all(&cwd);
+}
+
+#[test]
+fn a_run_id_that_a_live_run_uses_is_refused_with_how_to_pick_another() {
+    let (a, b) = (temp("clash-a").join("exp").join("run1"), temp("clash-b").join("exp").join("run1"));
+    let mut first = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["train", "--config", &config("tiny_team.toml"), "--workers", "1", "--iterations", "100000"])
+        .args(["--run-dir", a.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_rows(&a, 1);
+    let second = skein(&[
+        "train",
+        "--config",
+        &config("tiny_team.toml"),
+        "--workers",
+        "1",
+        "--iterations",
+        "1",
+        "--run-dir",
+        b.to_str().unwrap(),
+    ]);
+    let err = text(&second.stderr);
+    assert_eq!(second.status.code(), Some(2), "{err}");
+    assert!(err.contains("run id exp-run1 is taken") && err.contains("--run-id"), "{err}");
+    assert!(!b.exists(), "the refused run left {}", b.display());
+    // With an id of its own it trains beside the first.
+    let own = skein(&[
+        "train",
+        "--config",
+        &config("tiny_team.toml"),
+        "--workers",
+        "1",
+        "--iterations",
+        "1",
+        "--run-dir",
+        b.to_str().unwrap(),
+        "--run-id",
+        &format!("clash-b-{}", std::process::id()),
+    ]);
+    assert!(own.status.success(), "{}", text(&own.stderr));
+    let info: serde_json::Value = serde_json::from_str(&read(&b.join("run.json"))).unwrap();
+    assert_eq!(info["run_id"], format!("clash-b-{}", std::process::id()));
+    signal(&first, "-INT");
+    assert!(first.wait().unwrap().success());
+    let bad = skein(&["train", "--run-id", "a/b", "--iterations", "1"]);
+    assert_eq!(bad.status.code(), Some(2), "{}", text(&bad.stderr));
+    let _ = std::fs::remove_dir_all(temp("clash-a"));
+    let _ = std::fs::remove_dir_all(temp("clash-b"));
+}

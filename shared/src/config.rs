@@ -279,6 +279,9 @@ pub enum ConfigLoadError {
     /// Values that break a rule.
     #[error("{origin}: invalid config:\n{errors}")]
     Invalid { origin: String, errors: ConfigErrors },
+    /// Larger than any config.
+    #[error("{path}: larger than {limit} bytes: not a config file")]
+    TooLarge { path: String, limit: u64 },
     /// The resolved config could not be written as TOML.
     #[error("cannot write config as TOML: {0}")]
     Serialize(String),
@@ -306,12 +309,24 @@ impl Config {
         for set in sets {
             apply_override(&mut value, set)?;
         }
-        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| ConfigLoadError::Field {
-            origin: origin.to_string(),
-            path: e.path().to_string(),
-            message: strip_location(&e.inner().to_string()),
+        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            let path = e.path().to_string();
+            // A field a `--set` wrote is that flag's fault, not the file's.
+            let by_set = sets.iter().find(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == path));
+            ConfigLoadError::Field {
+                origin: by_set.map_or_else(|| origin.to_string(), |s| format!("--set {s}")),
+                path,
+                message: strip_location(&e.inner().to_string()),
+            }
         })?;
-        cfg.validate().map_err(|errors| ConfigLoadError::Invalid { origin: origin.to_string(), errors })?;
+        cfg.validate().map_err(|errors| ConfigLoadError::Invalid {
+            origin: if sets.is_empty() {
+                origin.to_string()
+            } else {
+                format!("{origin} with --set {}", sets.join(" --set "))
+            },
+            errors,
+        })?;
         Ok(cfg)
     }
 
@@ -324,8 +339,7 @@ impl Config {
     pub fn resolve(path: Option<&Path>, sets: &[String]) -> Result<Self, ConfigLoadError> {
         match path {
             Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .map_err(|source| ConfigLoadError::Io { path: path.display().to_string(), source })?;
+                let text = read_limited(path)?;
                 Self::from_toml_str_with(&text, &path.display().to_string(), sets)
             }
             None => Self::from_toml_str_with(PAPER_TOML, "configs/paper.toml (embedded)", sets),
@@ -348,6 +362,23 @@ impl Config {
     pub fn to_toml(&self) -> Result<String, ConfigLoadError> {
         toml::to_string(self).map_err(|e| ConfigLoadError::Serialize(e.to_string()))
     }
+}
+
+/// The largest config file read, bytes (the paper config is ~5 KB): a bigger file, or a
+/// device like /dev/zero, is refused instead of read until memory runs out.
+pub const MAX_CONFIG_FILE_BYTES: u64 = 1 << 20;
+
+/// Reads a config file of at most [`MAX_CONFIG_FILE_BYTES`].
+fn read_limited(path: &Path) -> Result<String, ConfigLoadError> {
+    use std::io::Read;
+    let io = |source| ConfigLoadError::Io { path: path.display().to_string(), source };
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).map_err(io)?.take(MAX_CONFIG_FILE_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > MAX_CONFIG_FILE_BYTES {
+        return Err(ConfigLoadError::TooLarge { path: path.display().to_string(), limit: MAX_CONFIG_FILE_BYTES });
+    }
+    String::from_utf8(bytes)
+        .map_err(|_| ConfigLoadError::Syntax { origin: path.display().to_string(), message: "not UTF-8 text".into() })
 }
 
 /// toml's value deserializer appends "\nin `path`"; the path is already in our message.
