@@ -84,6 +84,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     loop {
         if last_stats.elapsed() >= HEARTBEAT {
             stats.busy = 0.0;
+            stats.sent_unix_s = shared::stats::unix_now_s();
             let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
             last_stats = Instant::now();
         }
@@ -203,6 +204,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             policy_version: v as f64,
             episodes: episodes.episodes as f64,
             busy: 1.0,
+            sent_unix_s: shared::stats::unix_now_s(),
         };
         let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
         last_stats = Instant::now();

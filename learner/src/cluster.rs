@@ -42,7 +42,12 @@ pub struct ClusterOptions {
     pub max_policy_lag: u64,
     /// Start `skein bridge --listen` on this endpoint, for workers on other hosts.
     pub listen: Option<String>,
+    /// A live worker silent this long is hung (`None`: derived from the chunk times).
+    pub worker_timeout: Option<Duration>,
 }
+
+/// The hang timeout before any worker has reported a chunk time (start-up included).
+const FIRST_CHUNK_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// Counters of what the learner received.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -55,6 +60,8 @@ pub struct ClusterCounters {
     pub joins: u64,
     /// Workers that left or died.
     pub leaves: u64,
+    /// Workers declared hung (alive, but silent past the timeout).
+    pub hangs: u64,
 }
 
 /// One iteration's chunks, sorted by first env.
@@ -105,6 +112,12 @@ pub struct Cluster {
     bridge: Option<Child>,
     next_id: u32,
     live: BTreeSet<u32>,
+    /// When each worker was last heard of (a chunk or a stats record).
+    heard: BTreeMap<u32, Instant>,
+    /// Workers in the node list declared hung, out of the plan until heard of again.
+    hung: BTreeSet<u32>,
+    /// The slowest chunk a worker reported, s.
+    slowest_chunk_s: f64,
     plan: Plan,
     opts: ClusterOptions,
     n_envs: usize,
@@ -193,6 +206,9 @@ impl Cluster {
             log_threads: Vec::new(),
             bridge: None,
             next_id: 0,
+            heard: BTreeMap::new(),
+            hung: BTreeSet::new(),
+            slowest_chunk_s: 0.0,
             live: BTreeSet::new(),
             plan: Plan { run: wire::run_hash(run), n_steps: steps as u32, mode: opts.mode, ..Plan::default() },
             n_envs: cfg.train.n_envs,
@@ -294,6 +310,10 @@ impl Cluster {
             }
             if let Ok(w) = WorkerStats::from_record(&r, self.run_hash) {
                 self.worker_stats.insert(r.source, (w, Instant::now()));
+                self.heard.insert(r.source, Instant::now());
+                if w.collect_s.is_finite() {
+                    self.slowest_chunk_s = self.slowest_chunk_s.max(w.collect_s);
+                }
             }
         }
     }
@@ -330,15 +350,23 @@ impl Cluster {
                 crate::say!("skein train: worker {id} exited ({status})");
             }
         }
-        let now = peers.workers.clone();
+        let now = self.responsive(&peers.workers);
         for w in now.difference(&self.live) {
             crate::say!("skein train: worker {w} joined");
             self.counters.joins += 1;
         }
         let gone: Vec<u32> = self.live.difference(&now).copied().collect();
         for w in &gone {
-            crate::say!("skein train: worker {w} left");
-            self.counters.leaves += 1;
+            if !self.hung.contains(w) {
+                crate::say!("skein train: worker {w} left");
+                self.counters.leaves += 1;
+            } else if self.opts.respawn
+                && let Some(mut child) = self.children.remove(w)
+            {
+                // A hung worker of ours is replaced like a dead one.
+                let _ = child.kill();
+                let _ = child.wait();
+            }
         }
         if self.opts.respawn {
             // Workers of other hosts come back by themselves when their link returns.
@@ -363,6 +391,48 @@ impl Cluster {
         Ok(false)
     }
 
+    /// How long a live worker may stay silent before it counts as hung.
+    fn hang_timeout(&self) -> Duration {
+        self.opts.worker_timeout.unwrap_or_else(|| {
+            if self.slowest_chunk_s > 0.0 {
+                Duration::from_secs_f64(5.0 + 3.0 * self.slowest_chunk_s)
+            } else {
+                FIRST_CHUNK_TIMEOUT
+            }
+        })
+    }
+
+    /// The workers of the node list `alive` that are not hung: heard of within the
+    /// timeout (a worker is heard of when it joins, sends a chunk or a stats record).
+    /// Logs each worker that hangs and each that is heard of again.
+    fn responsive(&mut self, alive: &BTreeSet<u32>) -> BTreeSet<u32> {
+        self.read_stats();
+        let timeout = self.hang_timeout();
+        self.heard.retain(|w, _| alive.contains(w));
+        self.hung.retain(|w| alive.contains(w));
+        let mut out = BTreeSet::new();
+        for &w in alive {
+            let heard = *self.heard.entry(w).or_insert_with(Instant::now);
+            let silent = heard.elapsed();
+            if silent > timeout {
+                if self.hung.insert(w) {
+                    crate::say!(
+                        "skein train: worker {w} is hung: nothing from it for {:.1} s (timeout {:.1} s); its envs go to the others",
+                        silent.as_secs_f64(),
+                        timeout.as_secs_f64()
+                    );
+                    self.counters.hangs += 1;
+                }
+                continue;
+            }
+            if self.hung.remove(&w) {
+                crate::say!("skein train: worker {w} is heard of again; it rejoins with a new plan");
+            }
+            out.insert(w);
+        }
+        out
+    }
+
     /// Waits for the chunks of policy `version` that cover every env once (sync), or
     /// for any chunks within the lag limit that cover every env (async). `None` when
     /// Ctrl-C or SIGTERM arrived meanwhile.
@@ -377,6 +447,9 @@ impl Cluster {
             }
             while let Some(sample) = self.rollouts.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? {
                 let h = *sample.user_header();
+                if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
+                    self.heard.insert(h.worker, Instant::now());
+                }
                 let layout = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
                     Ok(l) => l,
                     Err(e) => {

@@ -23,6 +23,14 @@ const LIVE_FRAMES: usize = 64;
 /// How often the view is redrawn and the node list read.
 const TICK: Duration = Duration::from_millis(100);
 
+/// A worker still in the node list that sent nothing for this long shows as hung (a
+/// worker reports after every chunk and every second while it waits).
+pub const HUNG_AFTER: Duration = Duration::from_secs(10);
+/// A worker in the node list that a reader has not heard from at all after listening this
+/// long is hung (every worker sends a heartbeat each second while it waits, and a record
+/// after every chunk).
+pub const SILENT_AFTER: Duration = Duration::from_secs(3);
+
 /// One row of the worker table.
 #[derive(Debug, Clone, Serialize)]
 pub struct WorkerRow {
@@ -41,8 +49,27 @@ pub struct WorkerRow {
     /// Seconds since its last record.
     #[serde(skip)]
     pub last_seen: Option<Instant>,
+    /// When its last record was sent, s since the Unix epoch (0: unknown).
+    #[serde(skip)]
+    pub sent_unix_s: f64,
     /// In the node list.
     pub alive: bool,
+    /// `alive`, `hung` (in the node list, silent for [`HUNG_AFTER`]) or `dead`, as of
+    /// the last [`MonitorState::status`].
+    pub state: &'static str,
+}
+
+impl WorkerRow {
+    /// Its state at `now` (and `now_unix_s`, the same instant on the Unix clock): hung
+    /// when its last record was sent, or arrived, more than [`HUNG_AFTER`] ago.
+    pub fn state_at(&self, now: Instant, now_unix_s: f64) -> &'static str {
+        let sent_long_ago = self.sent_unix_s > 0.0 && now_unix_s - self.sent_unix_s > HUNG_AFTER.as_secs_f64();
+        match (self.alive, self.last_seen) {
+            (false, _) => "dead",
+            (true, Some(t)) if sent_long_ago || now.duration_since(t) > HUNG_AFTER => "hung",
+            (true, _) => "alive",
+        }
+    }
 }
 
 /// Everything the dashboard shows, fed by records.
@@ -67,12 +94,21 @@ pub struct MonitorState {
     pub help: bool,
     /// Records refused (another run, kind or build).
     pub refused: u64,
+    /// When this reader attached: a worker in the node list it has not heard from in
+    /// [`SILENT_AFTER`] since is hung (a stopped process cannot even hand a late reader
+    /// its last record).
+    pub attached: Option<Instant>,
 }
 
 impl MonitorState {
     /// An empty state for `run`.
     pub fn new(run: &str) -> Self {
-        MonitorState { run: run.to_string(), run_hash: shared::wire::run_hash(run), ..Default::default() }
+        MonitorState {
+            run: run.to_string(),
+            run_hash: shared::wire::run_hash(run),
+            attached: Some(Instant::now()),
+            ..Default::default()
+        }
     }
 
     /// Takes one record of the run's `stats` service.
@@ -97,7 +133,9 @@ impl MonitorState {
                     frames_per_s: 0.0,
                     chunks: 0,
                     last_seen: None,
+                    sent_unix_s: 0.0,
                     alive: true,
+                    state: "alive",
                 });
                 row.pid = r.pid;
                 row.host = r.host();
@@ -107,6 +145,7 @@ impl MonitorState {
                     row.frames_per_s = w.frames_per_s;
                 }
                 row.last_seen = Some(now);
+                row.sent_unix_s = w.sent_unix_s;
             })
         } else {
             LiveEnv::from_record(r, self.run_hash).map(|l| {
@@ -125,11 +164,36 @@ impl MonitorState {
         }
     }
 
-    /// Marks workers alive or dead from the node list.
+    /// Marks workers alive or dead from the node list; a worker in it that sent nothing
+    /// yet gets a row (pid 0) whose state says whether it stays silent.
     pub fn set_alive(&mut self, alive: &BTreeSet<u32>) {
+        for &id in alive {
+            self.workers.entry(id).or_insert_with(|| WorkerRow {
+                id,
+                pid: 0,
+                host: "?".into(),
+                envs: 0,
+                frames_per_s: 0.0,
+                chunks: 0,
+                last_seen: None,
+                sent_unix_s: 0.0,
+                alive: true,
+                state: "alive",
+            });
+        }
         for (id, w) in self.workers.iter_mut() {
             w.alive = alive.contains(id);
         }
+    }
+
+    /// The state of worker row `w` now: see [`WorkerRow::state_at`]; a worker never heard
+    /// from is hung once this reader has listened for [`SILENT_AFTER`].
+    pub fn worker_state(&self, w: &WorkerRow) -> &'static str {
+        let listened = self.attached.map_or(Duration::ZERO, |t| t.elapsed());
+        if w.alive && w.last_seen.is_none() && listened >= SILENT_AFTER {
+            return "hung";
+        }
+        w.state_at(Instant::now(), shared::stats::unix_now_s())
     }
 
     /// Shows the next worker's env.
@@ -206,7 +270,7 @@ impl MonitorState {
             policy_lag: it.map(|i| i.policy_lag as u64),
             elapsed_s: it.map(|i| i.elapsed_s),
             eta_s: it.and_then(eta),
-            workers: self.workers.values().cloned().collect(),
+            workers: self.workers.values().map(|w| WorkerRow { state: self.worker_state(w), ..w.clone() }).collect(),
         }
     }
 }
@@ -424,8 +488,10 @@ fn worker_table(s: &MonitorState) -> Table<'static> {
         .values()
         .map(|w| {
             let seen = w.last_seen.map_or("-".into(), |t| format!("{:.1} s ago", now.duration_since(t).as_secs_f64()));
-            let state =
-                if w.alive { Cell::from("alive") } else { Cell::from("dead").style(Style::default().fg(Color::Red)) };
+            let state = match s.worker_state(w) {
+                "alive" => Cell::from("alive"),
+                other => Cell::from(other).style(Style::default().fg(Color::Red)),
+            };
             Row::new(vec![
                 Cell::from(w.id.to_string()),
                 Cell::from(w.pid.to_string()),
@@ -518,7 +584,14 @@ pub fn status(run: Option<&str>, json: bool, wait: Duration) -> anyhow::Result<(
     let t = Instant::now();
     // History brings the learner's last iteration record and each worker's last
     // heartbeat within one relay tick; wait a little longer for stragglers.
-    while t.elapsed() < wait && (state.latest().is_none() || t.elapsed() < Duration::from_millis(1200)) {
+    // A worker in the node list not heard from yet gets until SILENT_AFTER to speak
+    // before it is called hung.
+    let unheard = |s: &MonitorState| s.workers.values().any(|w| w.alive && w.last_seen.is_none());
+    while t.elapsed() < wait
+        && (state.latest().is_none()
+            || t.elapsed() < Duration::from_millis(1200)
+            || (unheard(&state) && t.elapsed() < SILENT_AFTER + Duration::from_millis(200)))
+    {
         reader.poll(&mut state)?;
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -542,13 +615,7 @@ pub fn status(run: Option<&str>, json: bool, wait: Duration) -> anyhow::Result<(
         for w in &st.workers {
             println!(
                 "  worker {} pid {} on {}: {} envs, {:.0} frames/s, {} chunks, {}",
-                w.id,
-                w.pid,
-                w.host,
-                w.envs,
-                w.frames_per_s,
-                w.chunks,
-                if w.alive { "alive" } else { "dead" }
+                w.id, w.pid, w.host, w.envs, w.frames_per_s, w.chunks, w.state
             );
         }
     }

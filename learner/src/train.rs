@@ -750,6 +750,8 @@ fn iterate(
             mode: u32::from(cfg.train.mode == TrainMode::Async),
             max_policy_lag: cfg.train.max_policy_lag,
             listen: args.listen.clone(),
+            worker_timeout: (cfg.train.worker_timeout_s > 0.0)
+                .then(|| Duration::from_secs_f64(cfg.train.worker_timeout_s)),
         };
         let schema = actor::worker::policy_schema(&mappo.actor);
         let c = Cluster::start(cfg, config_toml, run_id, schema, mappo.actor.len(), opts)?;

@@ -121,3 +121,24 @@ fn the_status_eta_after_a_resume_counts_the_iterations_left_at_the_recent_rate()
     fresh.ingest(&unknown.to_record(hash, u32::MAX), Instant::now());
     assert_eq!(fresh.status().eta_s, None);
 }
+
+/// A worker whose last record was sent long ago (stopped, deadlocked) shows as hung, in
+/// the table and in `skein status`; one that reported just now as alive.
+#[test]
+fn a_worker_silent_for_long_shows_as_hung() {
+    let run = "hung-run";
+    let hash = shared::wire::run_hash(run);
+    let mut s = MonitorState::new(run);
+    let now = shared::stats::unix_now_s();
+    for (w, sent) in [(0u32, now), (1, now - 30.0)] {
+        let ws = WorkerStats { n_envs: 32.0, sent_unix_s: sent, ..Default::default() };
+        s.ingest(&ws.to_record(hash, w), Instant::now());
+    }
+    s.set_alive(&BTreeSet::from([0, 1]));
+    let states: Vec<&str> = s.status().workers.iter().map(|w| w.state).collect();
+    assert_eq!(states, ["alive", "hung"]);
+    let text = screen(&s, 160, 48);
+    assert!(text.contains("hung"), "{text}");
+    s.set_alive(&BTreeSet::from([0]));
+    assert_eq!(s.status().workers[1].state, "dead");
+}

@@ -59,6 +59,12 @@ pub struct TrainConfig {
     pub mode: TrainMode,
     /// Most policy versions a chunk may lag behind in `async` mode. Default 1.
     pub max_policy_lag: u64,
+    /// Seconds without a chunk or heartbeat after which a live worker (its process still
+    /// in the node list: stopped, deadlocked, swapped out) is declared hung and its envs
+    /// go to the others. 0 (default): derived from the chunk times the workers report,
+    /// 5 s + 3 x the slowest seen (60 s before the first), so a slow chunk under load is
+    /// not taken for a hang.
+    pub worker_timeout_s: f64,
 }
 
 /// How collection and learning take turns.
@@ -84,6 +90,7 @@ impl Default for TrainConfig {
             inference_block: 150,
             mode: TrainMode::Sync,
             max_policy_lag: 1,
+            worker_timeout_s: 0.0,
         }
     }
 }
@@ -158,6 +165,7 @@ impl TrainConfig {
         c.count("keep_checkpoints", self.keep_checkpoints, 0, 1_000_000);
         c.count("learner_threads", self.learner_threads, 0, 1024);
         c.count("inference_block", self.inference_block, 1, 1 << 20);
+        c.non_negative("worker_timeout_s", self.worker_timeout_s);
         c.into_errors()
     }
 }

@@ -188,6 +188,10 @@ stats_view!(
         episodes,
         /// 1 while collecting, 0 while waiting.
         busy,
+        /// When it was sent, s since the Unix epoch (the sender's clock): how long a
+        /// worker has been silent, for a reader that attaches late (`stats` history
+        /// hands it the last record at once).
+        sent_unix_s,
     }
 );
 
@@ -228,6 +232,11 @@ stats_view!(
         eta_s,
     }
 );
+
+/// Now, s since the Unix epoch (0 if the clock is before it).
+pub fn unix_now_s() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
 
 /// One agent in a [`LiveEnv`] record.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

@@ -273,3 +273,55 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
     assert!(iterations.len() >= 3 && iterations.windows(2).all(|p| p[1] > p[0]), "iterations seen: {iterations:?}");
     assert!(live > 0, "no live env was streamed to an attached reader");
 }
+
+/// A worker that is alive but silent (SIGSTOP: as a deadlock or a swapped-out process
+/// would leave it) is declared hung after `train.worker_timeout_s`: its envs go to the
+/// other worker, iterations go on, `skein status` says hung; woken (SIGCONT) it is heard
+/// of again and rejoins with a new plan, and the run completes.
+#[test]
+fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
+    let dir = scratch("hung-worker");
+    let child = start_train(&dir, &["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2"]);
+    let run = learner::train::run_id_of(&dir);
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let victim = pids_with(&["worker", "--run", &run, "--worker-id", "1"]);
+    assert_eq!(victim.len(), 1, "{victim:?}");
+    let signal = |sig: &str| {
+        assert!(std::process::Command::new("kill").args([sig, &victim[0].to_string()]).status().unwrap().success())
+    };
+    signal("-STOP");
+    let stopped_at = metrics(&dir).len();
+    // Within the timeout and an iteration or two, worker 0 collects every env alone.
+    let alone = |r: &serde_json::Value| frames_by_worker(r) == vec![(0, 2560)];
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&dir).iter().skip(stopped_at).filter(|r| alone(r)).count() >= 3),
+        "iterations did not go on without the hung worker"
+    );
+    // The monitor's view: in the node list, silent, so hung.
+    let status = || {
+        let out = skein().args(["status", "--run", &run, "--json"]).output().unwrap();
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    assert!(
+        wait_for(Duration::from_secs(40), || status().contains("\"state\": \"hung\"")),
+        "skein status never said hung: {}",
+        status()
+    );
+    signal("-CONT");
+    let woken_at = metrics(&dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&dir)
+            .iter()
+            .skip(woken_at)
+            .any(|r| frames_by_worker(r).len() == 2)),
+        "the woken worker never contributed again"
+    );
+    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("worker 1 is hung") && err.contains("worker 1 is heard of again"), "{err}");
+    // Every iteration trained on exactly one batch: nothing of the old plan went in.
+    for r in metrics(&dir) {
+        assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
+    }
+}
