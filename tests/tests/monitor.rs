@@ -30,9 +30,14 @@ fn the_dashboard_follows_a_training_marks_a_killed_worker_dead_and_quits_on_q() 
     let started = tmux(&["new-session", "-d", "-s", &session, "-x", "180", "-y", "50", exe, "monitor", "--run", &run]);
     assert!(started.status.success(), "{}", String::from_utf8_lossy(&started.stderr));
     let alive_rows = |s: &str| s.lines().filter(|l| l.contains("alive")).count();
+    // Workers in the node list have rows at once; the header waits for the learner's
+    // first iteration record.
     assert!(
-        wait_for(Duration::from_secs(20), || alive_rows(&pane(&session)) == 2),
-        "no two live workers:\n{}",
+        wait_for(Duration::from_secs(20), || {
+            let p = pane(&session);
+            alive_rows(&p) == 2 && shown_iteration(&p).is_some()
+        }),
+        "no two live workers and an iteration:\n{}",
         pane(&session)
     );
     let first = shown_iteration(&pane(&session));
