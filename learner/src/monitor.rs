@@ -60,6 +60,22 @@ pub struct WorkerRow {
 }
 
 impl WorkerRow {
+    /// A row for worker `id` (process `pid` on `host`) that nothing has been heard of yet.
+    fn new(id: u32, pid: u32, host: String) -> Self {
+        WorkerRow {
+            id,
+            pid,
+            host,
+            envs: 0,
+            frames_per_s: 0.0,
+            chunks: 0,
+            last_seen: None,
+            sent_unix_s: 0.0,
+            alive: true,
+            state: "alive",
+        }
+    }
+
     /// Its state at `now` (and `now_unix_s`, the same instant on the Unix clock): hung
     /// when its last record was sent, or arrived, more than [`HUNG_AFTER`] ago.
     pub fn state_at(&self, now: Instant, now_unix_s: f64) -> &'static str {
@@ -125,18 +141,7 @@ impl MonitorState {
             })
         } else if kind == StatsKind::Worker as u32 {
             WorkerStats::from_record(r, self.run_hash).map(|w| {
-                let row = self.workers.entry(r.source).or_insert_with(|| WorkerRow {
-                    id: r.source,
-                    pid: r.pid,
-                    host: r.host(),
-                    envs: 0,
-                    frames_per_s: 0.0,
-                    chunks: 0,
-                    last_seen: None,
-                    sent_unix_s: 0.0,
-                    alive: true,
-                    state: "alive",
-                });
+                let row = self.workers.entry(r.source).or_insert_with(|| WorkerRow::new(r.source, r.pid, r.host()));
                 row.pid = r.pid;
                 row.host = r.host();
                 row.envs = w.n_envs as u64;
@@ -168,18 +173,7 @@ impl MonitorState {
     /// yet gets a row (pid 0) whose state says whether it stays silent.
     pub fn set_alive(&mut self, alive: &BTreeSet<u32>) {
         for &id in alive {
-            self.workers.entry(id).or_insert_with(|| WorkerRow {
-                id,
-                pid: 0,
-                host: "?".into(),
-                envs: 0,
-                frames_per_s: 0.0,
-                chunks: 0,
-                last_seen: None,
-                sent_unix_s: 0.0,
-                alive: true,
-                state: "alive",
-            });
+            self.workers.entry(id).or_insert_with(|| WorkerRow::new(id, 0, "?".into()));
         }
         for (id, w) in self.workers.iter_mut() {
             w.alive = alive.contains(id);
