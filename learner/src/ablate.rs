@@ -110,18 +110,21 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
                     "skein ablate: {scheme}: resuming {} from iteration {done} to {iterations}",
                     run_dir.display()
                 );
-                train::run(&TrainArgs {
+                let finish = train::run(&TrainArgs {
                     resume: Some(run_dir.clone()),
                     iterations: Some(iterations),
                     workers: args.workers,
                     ..train_args_base()
                 })?;
+                if stopped(finish, scheme) {
+                    return Ok(());
+                }
             }
             Plan::Train => {
                 eprintln!("skein ablate: {scheme}: training {} for {iterations} iterations", run_dir.display());
                 let mut sets = args.sets.clone();
                 sets.push(format!("env.reward.scheme=\"{scheme}\""));
-                train::run(&TrainArgs {
+                let finish = train::run(&TrainArgs {
                     config: args.config.clone(),
                     sets,
                     run_dir: Some(run_dir.clone()),
@@ -129,6 +132,9 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
                     workers: args.workers,
                     ..train_args_base()
                 })?;
+                if stopped(finish, scheme) {
+                    return Ok(());
+                }
             }
         }
         let (_, report) = eval_cmd::run(&EvalArgs {
@@ -160,6 +166,16 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
         args.out.join("summary.md").display()
     );
     Ok(())
+}
+
+/// True (and says so) when a scheme's training was interrupted: the ablation stops
+/// there, with no evaluation of a half-trained scheme and no start of the next one; the
+/// same command continues it.
+fn stopped(finish: train::Finish, scheme: &str) -> bool {
+    if finish == train::Finish::Interrupted {
+        eprintln!("skein ablate: stopped during {scheme}; run the same command again to continue");
+    }
+    finish == train::Finish::Interrupted
 }
 
 fn train_args_base() -> TrainArgs {

@@ -429,7 +429,7 @@ fn ranges(its: &[u64]) -> String {
 
 /// Runs `skein train`: resolves and validates everything, takes the run directory, then
 /// trains, logging to its `train.log`.
-pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+pub fn run(args: &TrainArgs) -> anyhow::Result<Finish> {
     let resolved = resolve(args)?;
     // A running training's directory is refused before anything is written: a new run
     // by claim_new (not empty), a resume by the lock.
@@ -622,7 +622,7 @@ impl Checkpoints<'_> {
 }
 
 /// The training itself, in a run directory that is ours.
-fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> anyhow::Result<()> {
+fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> anyhow::Result<Finish> {
     let Resolved { cfg, resume, info, workers, iterations } = resolved;
     let ckpt_dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("cannot create {}", ckpt_dir.display()))?;
@@ -701,10 +701,20 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> 
             r.completed,
             run_dir.display()
         );
+        Ok(Finish::Interrupted)
     } else {
         say!("skein train: done, {frames} frames; metrics in {}", run_dir.join("metrics.csv").display());
+        Ok(Finish::Done)
     }
-    Ok(())
+}
+
+/// How a `skein train` session ended without an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Finish {
+    /// Every asked-for iteration ran.
+    Done,
+    /// Stopped early by Ctrl-C / SIGINT / SIGTERM, after a final checkpoint.
+    Interrupted,
 }
 
 /// The iterations one session runs.
