@@ -36,6 +36,36 @@ pub struct CollectorSnapshot {
     pub sampler: Vec<rand_pcg::Pcg64>,
 }
 
+impl CollectorSnapshot {
+    /// Envs `start..start + n` of a snapshot of envs `0..` (and their streams), if it
+    /// holds them.
+    pub fn slice(&self, start: usize, n: usize) -> Option<CollectorSnapshot> {
+        let r = start..start.checked_add(n)?;
+        Some(CollectorSnapshot { envs: self.envs.get(r.clone())?.to_vec(), sampler: self.sampler.get(r)?.to_vec() })
+    }
+
+    /// The snapshot of envs `0..n_envs` from parts `(env_start, part)` that cover them
+    /// exactly once each, in any order; otherwise which envs are missing or doubled.
+    pub fn join(mut parts: Vec<(usize, CollectorSnapshot)>, n_envs: usize) -> Result<CollectorSnapshot, String> {
+        parts.sort_by_key(|(start, _)| *start);
+        let mut out = CollectorSnapshot { envs: Vec::with_capacity(n_envs), sampler: Vec::with_capacity(n_envs) };
+        for (start, part) in parts {
+            if start != out.envs.len() || part.envs.len() != part.sampler.len() {
+                return Err(format!(
+                    "envs from {start} do not follow envs 0..{} (a gap or an overlap)",
+                    out.envs.len()
+                ));
+            }
+            out.envs.extend(part.envs);
+            out.sampler.extend(part.sampler);
+        }
+        if out.envs.len() != n_envs {
+            return Err(format!("envs 0..{} of {n_envs}", out.envs.len()));
+        }
+        Ok(out)
+    }
+}
+
 /// A batch of envs and everything needed to act in them.
 pub struct Collector {
     envs: VecEnv,

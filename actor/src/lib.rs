@@ -3,6 +3,7 @@
 //! publish them over iceoryx2), and policy evaluation (`eval`), which is acting too.
 
 pub mod collector;
+pub mod env_transfer;
 pub mod episode_stats;
 pub mod eval;
 pub mod sampler;

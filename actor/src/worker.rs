@@ -64,11 +64,36 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         .rollouts
         .publisher_builder()
         .initial_max_slice_len(max_chunk)
-        .max_loaned_samples(1)
+        .max_loaned_samples(shared::shm::ROLLOUT_LOANS)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .set_backpressure_handler(rollout_backpressure)
         .create()
-        .map_err(|e| anyhow::anyhow!("rollout publisher: {e:?}"))?;
+        .map_err(|e| {
+            let free = shared::shm::available(std::path::Path::new(shared::shm::SHM_DIR))
+                .map_or_else(|e| format!("unknown ({e})"), shared::shm::human_bytes);
+            anyhow::anyhow!(
+                "cannot create the rollout publisher ({e:?}): its shared memory holds {} chunks of {} floats \
+                 (train.n_envs = {} envs x {} steps) and {} has {free} free",
+                shared::services::ROLLOUTS.samples(shared::shm::ROLLOUT_LOANS).unwrap_or(0),
+                max_chunk,
+                cfg.train.n_envs,
+                steps_per_chunk(&cfg),
+                shared::shm::SHM_DIR
+            )
+        })?;
+
+    let snapshot_pub = services
+        .snapshots
+        .publisher_builder()
+        .initial_max_slice_len(SNAPSHOT_INITIAL_BYTES)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| anyhow::anyhow!("snapshots publisher: {e:?}"))?;
+    let restore_sub =
+        services.restore.subscriber_builder().create().map_err(|e| anyhow::anyhow!("restore subscriber: {e:?}"))?;
+    let mut keep = EnvKeeper::default();
+    let started = Instant::now();
 
     let mut plan: Option<Plan> = None;
     let mut version: Option<u64> = None;
@@ -127,6 +152,12 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
                 say(format!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len()));
             }
         }
+        while let Some(s) = restore_sub.receive().map_err(|e| anyhow::anyhow!("restore: {e:?}"))? {
+            match crate::env_transfer::decode(s.user_header(), s.payload(), run_hash) {
+                Ok(snap) => keep.restore = Some((s.user_header().version, snap)),
+                Err(e) => say(format!("skein worker {id}: refused the resumed envs: {e}")),
+            }
+        }
         let Some(p) = plan else {
             control.wait(IDLE_WAIT);
             continue;
@@ -139,6 +170,22 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             control.wait(IDLE_WAIT);
             continue;
         };
+        if p.mode == 0 && p.snapshot != 0 && keep.answered != p.snapshot {
+            keep.answered = p.snapshot;
+            let current = collector.as_ref().filter(|(ca, _, _)| *ca == a).map(|(_, _, c)| c);
+            let next = last_done.map(|(_, lv)| lv + 1);
+            match keep.envs_before(p.snapshot, a, current, next) {
+                Some(snap) => {
+                    if let Err(e) = send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, &snap) {
+                        say(format!("skein worker {id}: could not send its envs for checkpoint {}: {e:#}", p.snapshot));
+                    }
+                }
+                None => say(format!(
+                    "skein worker {id}: its envs before version {} are not at hand (it started later)",
+                    p.snapshot
+                )),
+            }
+        }
         // Sync: one chunk per (plan, weights version). Async: never wait.
         if p.mode == 0 && last_done == Some((p.epoch, v)) {
             // Waiting for the learner to train: asleep until it publishes weights.
@@ -146,10 +193,31 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             continue;
         }
         if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
+            let first = collector.is_none();
+            let resumed = p.restore != 0 && p.restore == v;
+            // A resumed run's first envs come from its checkpoint: wait for them.
+            if first && resumed && keep.restore.is_none() && started.elapsed() < RESTORE_WAIT {
+                control.wait(IDLE_WAIT);
+                continue;
+            }
             let range = a.env_start as u64..(a.env_start + a.n_envs) as u64;
-            collector = Some((a, p.n_steps, Collector::new(&cfg, range, p.n_steps as usize)?));
+            let mut col = Collector::new(&cfg, range, p.n_steps as usize)?;
+            match keep.restore.take() {
+                Some((rv, snap)) if first && rv == v => match snap.slice(a.env_start as usize, a.n_envs as usize) {
+                    Some(part) => col.restore(part)?,
+                    None => say(format!("skein worker {id}: the resumed envs do not hold its range; starting afresh")),
+                },
+                _ if first && resumed => {
+                    say(format!("skein worker {id}: the resumed envs did not arrive; starting afresh"))
+                }
+                _ => {}
+            }
+            collector = Some((a, p.n_steps, col));
         }
         let (_, _, col) = collector.as_mut().expect("just built");
+        if p.mode == 0 {
+            keep.before = Some((v, a, col.snapshot()));
+        }
         let layout = col.chunk_layout();
         let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
         let copied_before = col.bytes_copied();
@@ -210,6 +278,60 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         last_stats = Instant::now();
         last_done = Some((p.epoch, v));
     }
+}
+
+/// The first size of a worker's snapshot sample; it grows (powers of two) to fit.
+const SNAPSHOT_INITIAL_BYTES: usize = 1 << 20;
+/// How long a worker of a resumed run waits for its envs from the checkpoint.
+const RESTORE_WAIT: Duration = Duration::from_secs(10);
+
+/// What a worker keeps to answer the learner's snapshot requests and to take a resumed
+/// run's envs.
+#[derive(Default)]
+struct EnvKeeper {
+    /// Its envs as they stood before its newest chunk: (weights version, assignment, envs).
+    before: Option<(u64, wire::Assignment, crate::collector::CollectorSnapshot)>,
+    /// The newest request answered.
+    answered: u64,
+    /// A resumed run's envs (all of them) and the version they stand before.
+    restore: Option<(u64, crate::collector::CollectorSnapshot)>,
+}
+
+impl EnvKeeper {
+    /// The envs of assignment `a` before the chunk of weights `version`: those kept
+    /// before the newest chunk if that was the one, else the live envs when the next
+    /// chunk (`next`) would be the one.
+    fn envs_before(
+        &self,
+        version: u64,
+        a: wire::Assignment,
+        live: Option<&Collector>,
+        next: Option<u64>,
+    ) -> Option<crate::collector::CollectorSnapshot> {
+        match (&self.before, live) {
+            (Some((bv, ba, snap)), _) if *bv == version && *ba == a => Some(snap.clone()),
+            (_, Some(col)) if next == Some(version) => Some(col.snapshot()),
+            _ => None,
+        }
+    }
+}
+
+/// Publishes envs `a` of this worker as they stand before the chunk of `version`.
+fn send_snapshot(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], wire::EnvsHeader>,
+    run_hash: u64,
+    id: u32,
+    version: u64,
+    a: wire::Assignment,
+    snap: &crate::collector::CollectorSnapshot,
+) -> anyhow::Result<()> {
+    let bytes = crate::env_transfer::encode(snap);
+    let mut s = publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| anyhow::anyhow!("no shared memory for {} bytes of envs: {e:?}", bytes.len()))?;
+    *s.user_header_mut() = crate::env_transfer::header(run_hash, id, version, a.env_start, a.n_envs, &bytes);
+    s.write_from_slice(&bytes).send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok(())
 }
 
 /// Env 0 of `envs` as a monitor's live record.

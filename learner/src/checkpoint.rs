@@ -37,8 +37,10 @@ pub struct CheckpointMeta {
     pub adam_steps: [u64; 2],
     /// The learner's shuffling / entropy stream.
     pub learner_rng: Pcg64,
-    /// Envs and sampling streams of an in-process run (`--workers 0`); worker processes
-    /// keep their envs, and a resumed multi-process run starts them afresh.
+    /// Every env and sampling stream, as they stand before the next iteration's chunk:
+    /// the learner's own (`--workers 0`) or gathered from the workers (sync mode, all
+    /// on this host); absent where they could not be had, and a resume then starts the
+    /// envs afresh.
     #[serde(default)]
     pub collector: Option<CollectorSnapshot>,
 }
@@ -60,7 +62,7 @@ fn tensors(mappo: &Mappo) -> anyhow::Result<HashMap<String, Tensor>> {
 pub fn save(
     dir: &Path,
     mappo: &Mappo,
-    collector: Option<&Collector>,
+    envs: Option<CollectorSnapshot>,
     iteration: u64,
     frames: u64,
     config_toml: &str,
@@ -78,7 +80,7 @@ pub fn save(
         config_toml: config_toml.to_string(),
         adam_steps: [mappo.actor_opt.t, mappo.critic_opt.t],
         learner_rng: mappo.rng.clone(),
-        collector: collector.map(Collector::snapshot),
+        collector: envs,
     };
     write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
     let weights = std::fs::read(tmp.join(WEIGHTS)).context("cannot read back the weights just written")?;

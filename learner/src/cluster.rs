@@ -4,6 +4,8 @@
 //! deaths), re-splits the envs when they change, and gathers the rollout chunks of one
 //! iteration, checked header by header and read in place.
 
+use actor::collector::CollectorSnapshot;
+use actor::env_transfer;
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -14,8 +16,9 @@ use shared::config::Config;
 use shared::rollout::{Chunk, ChunkLayout};
 use shared::services::{Control, ControlPorts, RunServices, node};
 use shared::stats::{IterationStats, StatsRecord, WorkerStats};
-use shared::wire::{self, MAGIC, Plan, RolloutHeader, WeightsHeader};
+use shared::wire::{self, EnvsHeader, MAGIC, Plan, RolloutHeader, WeightsHeader};
 use std::collections::{BTreeMap, BTreeSet};
+use std::os::unix::process::CommandExt;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
@@ -101,6 +104,11 @@ pub struct Cluster {
     stats_relay: Option<std::sync::mpsc::Sender<StatsRecord>>,
     stats_relay_thread: Option<std::thread::JoinHandle<()>>,
     stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
+    /// The workers' answers to snapshot requests.
+    snapshots_sub: Subscriber<ipc::Service, [u8], EnvsHeader>,
+    /// A resumed run's envs for the workers (made when there are some).
+    restore_pub: Option<Publisher<ipc::Service, [u8], EnvsHeader>>,
+    services: RunServices,
     control: ControlPorts,
     /// The newest throughput record of each worker, and when it arrived.
     worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
@@ -184,6 +192,11 @@ impl Cluster {
             .context("cannot start the stats relay thread")?;
         let stats_sub =
             services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
+        let snapshots_sub = services
+            .snapshots
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("snapshots subscriber: {e:?}"))?;
         let control = ControlPorts::new(&services)?;
         let sample = config_pub.loan_slice_uninit(config_toml.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
@@ -200,6 +213,9 @@ impl Cluster {
             stats_relay: Some(relay_tx),
             stats_relay_thread: Some(stats_relay_thread),
             stats_sub,
+            snapshots_sub,
+            restore_pub: None,
+            services,
             control,
             worker_stats: BTreeMap::new(),
             children: BTreeMap::new(),
@@ -257,8 +273,12 @@ impl Cluster {
         let id = self.next_id;
         self.next_id += 1;
         let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
+        // A process group of its own: the terminal's Ctrl-C reaches the learner only,
+        // which stops the workers through the plan once they have answered its last
+        // snapshot request (so that the final checkpoint holds their envs).
         let mut child = Command::new(exe)
             .args(["worker", "--run", &self.run, "--worker-id", &id.to_string()])
+            .process_group(0)
             .stderr(std::process::Stdio::piped())
             .spawn()
             .context("cannot start a worker process")?;
@@ -284,6 +304,94 @@ impl Cluster {
         let s = s.write_from_slice(params);
         s.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
         self.control.notify(Control::Weights);
+        Ok(())
+    }
+
+    /// The envs of every worker as they stand before the chunk of weights `version`
+    /// (for the checkpoint of iteration `version`): asks through the plan (same epoch)
+    /// and waits up to the hang timeout for answers that cover every env. `None`, and
+    /// why, where that cannot be had: async mode (workers never stand still), workers
+    /// of other hosts (their answers do not cross the bridge), or a worker that did not
+    /// answer in time; the checkpoint then holds no envs and a resume starts them
+    /// afresh.
+    pub fn env_snapshot(&mut self, version: u64) -> Option<CollectorSnapshot> {
+        let why = match self.collect_snapshot(version) {
+            Ok(snap) => return Some(snap),
+            Err(why) => why,
+        };
+        crate::say!(
+            "skein train: the checkpoint of iteration {version} holds no envs ({why}); a resume from it starts them afresh"
+        );
+        None
+    }
+
+    fn collect_snapshot(&mut self, version: u64) -> Result<CollectorSnapshot, String> {
+        if self.opts.mode != 0 {
+            return Err("async mode".into());
+        }
+        if self.bridge.is_some() {
+            return Err("workers of other hosts take part".into());
+        }
+        while self.snapshots_sub.receive().ok().flatten().is_some() {}
+        self.plan.snapshot = version;
+        let published = self.publish_plan();
+        self.plan.snapshot = 0;
+        published.map_err(|e| format!("{e:#}"))?;
+        let want: BTreeMap<u32, wire::Assignment> =
+            self.plan.workers[..self.plan.n_workers as usize].iter().map(|a| (a.worker, *a)).collect();
+        if want.is_empty() {
+            return Err("no worker holds envs".into());
+        }
+        let mut parts: BTreeMap<u32, (usize, CollectorSnapshot)> = BTreeMap::new();
+        let deadline = Instant::now() + self.hang_timeout();
+        while parts.len() < want.len() {
+            match self.snapshots_sub.receive() {
+                Ok(Some(sample)) => {
+                    let h = *sample.user_header();
+                    let wanted =
+                        want.get(&h.worker).is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs);
+                    if h.version != version || !wanted {
+                        continue;
+                    }
+                    match env_transfer::decode(&h, sample.payload(), self.run_hash) {
+                        Ok(snap) => {
+                            parts.insert(h.worker, (h.env_start as usize, snap));
+                        }
+                        Err(e) => return Err(format!("worker {}: {e}", h.worker)),
+                    }
+                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(2)),
+                Ok(None) => {
+                    let silent: Vec<u32> = want.keys().filter(|w| !parts.contains_key(w)).copied().collect();
+                    return Err(format!(
+                        "no answer from worker(s) {silent:?} within {:.1} s",
+                        self.hang_timeout().as_secs_f64()
+                    ));
+                }
+                Err(e) => return Err(format!("snapshots: {e:?}")),
+            }
+        }
+        CollectorSnapshot::join(parts.into_values().collect(), self.n_envs)
+    }
+
+    /// Hands a resumed run's envs (all of them, as they stood before the chunk of weights
+    /// `version`) to the workers: each takes its range when it builds its first envs
+    /// for a chunk of that version, whatever the split (history 1 reaches the late).
+    pub fn publish_restore(&mut self, version: u64, snap: &CollectorSnapshot) -> anyhow::Result<()> {
+        let bytes = env_transfer::encode(snap);
+        let publisher =
+            self.services.restore.publisher_builder().initial_max_slice_len(bytes.len()).create().map_err(|e| {
+                anyhow::anyhow!("cannot create the restore publisher for {} bytes of envs: {e:?}", bytes.len())
+            })?;
+        let n_envs = u32::try_from(snap.envs.len()).context("too many envs to restore")?;
+        let mut s = publisher.loan_slice_uninit(bytes.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        *s.user_header_mut() = env_transfer::header(self.run_hash, u32::MAX, version, 0, n_envs, &bytes);
+        s.write_from_slice(&bytes).send().map_err(|e| anyhow::anyhow!("cannot publish the resumed envs: {e:?}"))?;
+        self.restore_pub = Some(publisher);
+        self.plan.restore = version;
+        if self.plan.epoch > 0 {
+            self.publish_plan()?;
+        }
         Ok(())
     }
 
@@ -335,6 +443,9 @@ impl Cluster {
         // publisher updates its connections.
         let _ = self.config_pub.update_connections();
         let _ = self.plan_pub.update_connections();
+        if let Some(p) = &self.restore_pub {
+            let _ = p.update_connections();
+        }
         let _ = self.weights.update_connections();
         let peers = wire::scan(&self.run);
         // Reap children that exited.
@@ -469,6 +580,16 @@ impl Cluster {
                     if self.opts.mode == 0 { h.policy_version == version } else { lag <= self.opts.max_policy_lag };
                 if !(current && fresh) {
                     self.counters.stale += 1;
+                    if h.plan_epoch < self.plan.epoch {
+                        // A worker that missed a re-split (it was hung, or the plan
+                        // changed mid-chunk): its chunk tiles the old split, not this one.
+                        crate::say!(
+                            "skein train: dropped a stale chunk of worker {} made under plan {} (the plan is now {})",
+                            h.worker,
+                            h.plan_epoch,
+                            self.plan.epoch
+                        );
+                    }
                     continue;
                 }
                 chunks.insert(h.env_start, (h, layout, sample));

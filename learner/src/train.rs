@@ -7,11 +7,12 @@ use crate::progress::{self, EpisodeWindow, IterationClock, IterationLine};
 use crate::run_dir::{self, Outcome, RunInfo};
 use crate::{checkpoint, divergence};
 use crate::{run_log, say};
+use actor::collector::CollectorSnapshot;
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
 use serde::Serialize;
 use shared::config::{Config, TrainMode};
-use shared::rollout::Chunk;
+use shared::rollout::{Chunk, ChunkLayout};
 use shared::stats::IterationStats;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -354,7 +355,48 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
         !(args.monitor && in_process),
         "--monitor shows the workers' stats: it needs worker processes (--workers >= 1)"
     );
+    if workers > 0 {
+        shm_preflight(&cfg, workers)?;
+    }
     Ok(Resolved { cfg, resume: args.resume.clone(), info, workers, iterations })
+}
+
+/// Refuses (a usage error) a run whose services need more shared memory than
+/// `/dev/shm` has free, with the numbers and what to change; iceoryx2 itself would only
+/// fail inside a worker with `UnableToCreateDataSegment`. Where `/dev/shm` cannot be
+/// read, iceoryx2's own error stands.
+fn shm_preflight(cfg: &Config, workers: usize) -> anyhow::Result<()> {
+    use shared::shm::{self, human_bytes};
+    let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+    let chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps).checked_len();
+    let n_params = shared::model::dense::build_policy(cfg)?.0.len();
+    let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
+        return Ok(());
+    };
+    let change = "lower train.n_envs or train.frames_per_batch, run fewer --workers, or enlarge /dev/shm \
+                  (mount -o remount,size=SIZE /dev/shm)";
+    let Some(need) = chunk.and_then(|c| shm::run_need(workers, c, n_params)) else {
+        crate::usage_bail!(
+            "train.n_envs = {} x {steps} steps per chunk with --workers {workers}: more shared memory than \
+             can be counted; {change}",
+            cfg.train.n_envs
+        );
+    };
+    crate::usage_ensure!(
+        need.total <= free,
+        "the run needs {} of shared memory and {} has {} free: each of the {workers} worker processes holds a \
+         rollout segment of {} chunks x {} (one chunk of all train.n_envs = {} envs x {steps} steps, since the \
+         plan may give one worker every env) = {}, and the learner {}. To fit: {change}",
+        human_bytes(need.total),
+        shm::SHM_DIR,
+        human_bytes(free),
+        need.rollout_samples,
+        human_bytes(need.chunk_bytes),
+        cfg.train.n_envs,
+        human_bytes(need.rollouts_per_worker),
+        human_bytes(need.learner)
+    );
+    Ok(())
 }
 
 /// A metrics file cut back to the rows of iterations 1..=`iteration`: whether it has its
@@ -470,6 +512,8 @@ struct Start {
     iteration: u64,
     frames: u64,
     metrics: MetricsWriter,
+    /// The checkpoint's envs, for the workers of a resumed multi-process run.
+    envs: Option<CollectorSnapshot>,
 }
 
 /// Loads the newest checkpoint of a resumed run (and its envs, in process) and cuts its
@@ -487,11 +531,19 @@ fn start_run(
         std::fs::write(run_dir.join("config.toml"), config_toml).context("cannot write the resolved config")?;
         std::fs::write(run_dir.join("config-diff.toml"), run_dir::config_diff(cfg)?)
             .context("cannot write config-diff.toml")?;
-        return Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::create(run_dir)? });
+        return Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::create(run_dir)?, envs: None });
     }
     let ckpt = checkpoint::latest(&ckpt_dir)?
         .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
+    let in_process = collector.is_some();
     let meta = checkpoint::load(&ckpt, mappo, collector)?;
+    match (&meta.collector, in_process) {
+        (Some(_), true) => say!("skein train: envs and sampling streams restored from {}", ckpt.display()),
+        (Some(e), false) => {
+            say!("skein train: the workers take their envs from {} ({} envs)", ckpt.display(), e.envs.len())
+        }
+        (None, _) => say!("skein train: {} holds no envs: they start afresh from their seeds", ckpt.display()),
+    }
     if meta.config_toml != config_toml {
         bail!(
             "{}: the checkpoint was written with another config than {}",
@@ -503,6 +555,7 @@ fn start_run(
         iteration: meta.iteration + 1,
         frames: meta.frames,
         metrics: MetricsWriter::resume(run_dir, meta.iteration)?,
+        envs: if in_process { None } else { meta.collector },
     })
 }
 
@@ -602,8 +655,8 @@ struct Checkpoints<'a> {
 
 impl Checkpoints<'_> {
     /// A periodic checkpoint: written, then all but the newest `keep` removed.
-    fn periodic(&mut self, mappo: &Mappo, collector: Option<&Collector>, it: u64, frames: u64) -> anyhow::Result<()> {
-        checkpoint::save(&self.dir, mappo, collector, it, frames, self.config_toml)?;
+    fn periodic(&mut self, mappo: &Mappo, envs: Option<CollectorSnapshot>, it: u64, frames: u64) -> anyhow::Result<()> {
+        checkpoint::save(&self.dir, mappo, envs, it, frames, self.config_toml)?;
         self.last_saved = it;
         let removed = checkpoint::rotate(&self.dir, self.keep)?;
         run_log::file_only(&format!("skein train: checkpoint {it:08} written; removed {removed:?}"));
@@ -612,9 +665,9 @@ impl Checkpoints<'_> {
 
     /// The final checkpoint of this session: the older ones are rotated first, so it is
     /// kept in addition to the newest `keep`.
-    fn last(&mut self, mappo: &Mappo, collector: Option<&Collector>, it: u64, frames: u64) -> anyhow::Result<()> {
+    fn last(&mut self, mappo: &Mappo, envs: Option<CollectorSnapshot>, it: u64, frames: u64) -> anyhow::Result<()> {
         checkpoint::rotate(&self.dir, self.keep)?;
-        checkpoint::save(&self.dir, mappo, collector, it, frames, self.config_toml)?;
+        checkpoint::save(&self.dir, mappo, envs, it, frames, self.config_toml)?;
         self.last_saved = it;
         run_log::file_only(&format!("skein train: final checkpoint {it:08} written"));
         Ok(())
@@ -632,7 +685,7 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> 
     let in_process = workers == 0 && args.listen.is_none();
     let mut collector = if in_process { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
     let mut mappo = Mappo::new(&cfg)?;
-    let Start { iteration: start, mut frames, mut metrics } =
+    let Start { iteration: start, mut frames, mut metrics, envs } =
         start_run(run_dir, resume.is_some(), &cfg, &config_toml, &mut mappo, collector.as_mut())?;
     if start > iterations {
         crate::usage_bail!(
@@ -678,7 +731,7 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> 
         &cfg,
         run_dir,
         &config_toml,
-        Loop { start, iterations, workers, in_process },
+        Loop { start, iterations, workers, in_process, restore_envs: envs },
         &mut mappo,
         &mut collector,
         &mut frames,
@@ -718,12 +771,13 @@ pub enum Finish {
 }
 
 /// The iterations one session runs.
-#[derive(Debug, Clone, Copy)]
 struct Loop {
     start: u64,
     iterations: u64,
     workers: usize,
     in_process: bool,
+    /// A resumed run's envs for its workers.
+    restore_envs: Option<CollectorSnapshot>,
 }
 
 /// How the iterations ended.
@@ -748,7 +802,7 @@ fn iterate(
     metrics: &mut MetricsWriter,
     run_id: &str,
 ) -> anyhow::Result<LoopEnd> {
-    let Loop { start, iterations, workers, in_process } = lp;
+    let Loop { start, iterations, workers, in_process, restore_envs } = lp;
     let learner_pool = rayon::ThreadPoolBuilder::new()
         .num_threads(crate::mappo::learner_threads(cfg))
         .build()
@@ -764,8 +818,12 @@ fn iterate(
                 .then(|| Duration::from_secs_f64(cfg.train.worker_timeout_s)),
         };
         let schema = actor::worker::policy_schema(&mappo.actor);
-        let c = Cluster::start(cfg, config_toml, run_id, schema, mappo.actor.len(), opts)?;
+        let mut c = Cluster::start(cfg, config_toml, run_id, schema, mappo.actor.len(), opts)?;
         say!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
+        // Before the weights: a worker builds its first envs once it has both.
+        if let Some(envs) = &restore_envs {
+            c.publish_restore(start - 1, envs)?;
+        }
         c.publish_weights(start - 1, &mappo.actor.data)?;
         Some(c)
     } else {
@@ -871,9 +929,9 @@ fn iterate(
                 run_log::line(&line.summary(&workers_msg));
             }
             if it == iterations {
-                ckpts.last(mappo, collector.as_ref(), it, *frames)?;
+                ckpts.last(mappo, envs_now(collector.as_ref(), cluster.as_mut(), it), it, *frames)?;
             } else if it % cfg.train.checkpoint_every == 0 {
-                ckpts.periodic(mappo, collector.as_ref(), it, *frames)?;
+                ckpts.periodic(mappo, envs_now(collector.as_ref(), cluster.as_mut(), it), it, *frames)?;
             }
         }
         Ok(())
@@ -887,6 +945,10 @@ fn iterate(
     }
     run_log::set_bar(None);
     run_log::file_only(&format!("{completed}/{iterations} it  {}", bar.message()));
+    // The workers' envs for the final checkpoint of an interrupted run, before they stop.
+    let final_envs = (interrupted && completed > ckpts.last_saved && completed >= start)
+        .then(|| envs_now(collector.as_ref(), cluster.as_mut(), completed))
+        .flatten();
     if let Some(mut c) = cluster {
         c.stop();
     }
@@ -907,9 +969,19 @@ fn iterate(
         say!("skein train: could not draw the training figures: {e:#}");
     }
     if interrupted && completed > ckpts.last_saved {
-        ckpts.last(mappo, collector.as_ref(), completed, *frames)?;
+        ckpts.last(mappo, final_envs, completed, *frames)?;
     }
     Ok(LoopEnd { completed, interrupted })
+}
+
+/// Every env and sampling stream as they stand before the chunk of iteration `it + 1`:
+/// this process's, or the workers' (see [`Cluster::env_snapshot`]).
+fn envs_now(collector: Option<&Collector>, cluster: Option<&mut Cluster>, it: u64) -> Option<CollectorSnapshot> {
+    match (collector, cluster) {
+        (Some(c), _) => Some(c.snapshot()),
+        (None, Some(c)) => c.env_snapshot(it),
+        (None, None) => None,
+    }
 }
 
 /// Checks a `--run-id`: 1 to 40 of [A-Za-z0-9_-] (it names shared-memory services).

@@ -38,7 +38,7 @@ fn checkpoint_round_trip_is_exact() {
     let c = cfg(&[]);
     let (mappo, collector) = trained(&c);
     let dir = tmp("roundtrip");
-    let path = checkpoint::save(&dir, &mappo, Some(&collector), 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let path = checkpoint::save(&dir, &mappo, Some(collector.snapshot()), 1, 2560, &c.to_toml().unwrap()).unwrap();
     let mut fresh = Mappo::new(&c).unwrap();
     let mut fresh_collector = Collector::new(&c, 0..64, 40).unwrap();
     assert_ne!(fresh.actor.data, mappo.actor.data);
@@ -58,7 +58,7 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
     let c = cfg(&[]);
     let (mappo, collector) = trained(&c);
     let dir = tmp("bad");
-    let path = checkpoint::save(&dir, &mappo, Some(&collector), 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let path = checkpoint::save(&dir, &mappo, Some(collector.snapshot()), 1, 2560, &c.to_toml().unwrap()).unwrap();
     let other = cfg(&["model.gat_hidden=64"]);
     let mut m = Mappo::new(&other).unwrap();
     let mut col = Collector::new(&other, 0..64, 40).unwrap();

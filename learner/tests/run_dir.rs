@@ -446,3 +446,25 @@ fn a_run_id_that_a_live_run_uses_is_refused_with_how_to_pick_another() {
     let _ = std::fs::remove_dir_all(temp("clash-a"));
     let _ = std::fs::remove_dir_all(temp("clash-b"));
 }
+
+#[test]
+fn a_run_whose_shared_memory_does_not_fit_is_refused_before_any_process_starts() {
+    let run = temp("shm-too-big");
+    let run_s = run.to_str().unwrap();
+    // 1e6 envs x 1000 steps: a chunk of over a TiB per rollout sample.
+    let huge = ["--set", "train.n_envs=1000000", "--set", "train.frames_per_batch=1000000000"];
+    let out = skein(&[&["train", "--workers", "2", "--run-dir", run_s][..], &huge[..]].concat());
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("of shared memory") && err.contains("/dev/shm"), "{err}");
+    assert!(err.contains("train.n_envs = 1000000 envs x 1000 steps") && err.contains("--workers"), "{err}");
+    assert!(!err.contains("panicked") && !err.contains("UnableToCreateDataSegment"), "{err}");
+    assert!(!run.exists(), "the refused run created its directory");
+    // So large that the bytes overflow: refused the same way, never wrapped.
+    let absurd = ["--set", "train.n_envs=1000000", "--set", "train.frames_per_batch=9000000000000000000"];
+    let out = skein(&[&["train", "--workers", "1", "--run-dir", run_s][..], &absurd[..]].concat());
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("more shared memory than can be counted"), "{err}");
+    assert!(!run.exists());
+}

@@ -14,5 +14,6 @@ pub mod config;
 pub mod model;
 pub mod rollout;
 pub mod services;
+pub mod shm;
 pub mod stats;
 pub mod wire;

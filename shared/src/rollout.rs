@@ -135,6 +135,17 @@ impl ChunkLayout {
         self.range(Section::FinalVel).end
     }
 
+    /// [`len`](Self::len), or `None` where it overflows `usize` (a config of absurd
+    /// sizes, refused rather than wrapped).
+    pub fn checked_len(&self) -> Option<usize> {
+        let one = ChunkLayout { n_envs: 1, n_steps: 0, ..*self };
+        SECTIONS.iter().try_fold(0usize, |acc, &s| {
+            // steps(s) of a 0-step layout: 1 for states (T + 1), 0 otherwise (T).
+            let steps = self.n_steps.checked_add(one.steps(s))?;
+            acc.checked_add(one.per_step(s).checked_mul(steps)?.checked_mul(self.n_envs)?)
+        })
+    }
+
     /// Whether a chunk holds nothing.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
@@ -157,5 +168,20 @@ impl<'a> Chunk<'a> {
     /// All of section `s`.
     pub fn section(&self, s: Section) -> &'a [f32] {
         &self.data[self.layout.range(s)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checked_len_is_len_and_refuses_overflow() {
+        let cfg = crate::config::Config::paper();
+        for (envs, steps) in [(1, 1), (600, 20), (7, 3)] {
+            let l = ChunkLayout::for_config(&cfg, envs, steps);
+            assert_eq!(l.checked_len(), Some(l.len()), "{envs} envs x {steps} steps");
+        }
+        assert_eq!(ChunkLayout::for_config(&cfg, 1_000_000, usize::MAX / 1000).checked_len(), None);
     }
 }

@@ -1,8 +1,9 @@
 //! The run's iceoryx2 services, built with the same settings on every side (iceoryx2
 //! refuses to open a service whose settings differ). See `wire` for what they carry.
 
+use crate::shm::PubSubShape;
 use crate::stats::StatsRecord;
-use crate::wire::{self, Plan, RolloutHeader, WeightsHeader};
+use crate::wire::{self, EnvsHeader, Plan, RolloutHeader, WeightsHeader};
 use anyhow::Context;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
@@ -17,6 +18,34 @@ pub const MAX_CONFIG_BYTES: usize = 256 * 1024;
 /// (a dead or stuck learner must never hold a worker forever).
 pub const ROLLOUT_SEND_TIMEOUT: Duration = Duration::from_millis(1000);
 
+/// The shape of `rollouts`: every worker publishes, only the learner subscribes.
+pub const ROLLOUTS: PubSubShape =
+    PubSubShape { max_publishers: MAX_PEERS, max_subscribers: 1, buffer: 2, borrowed: 2, history: 0 };
+/// The shape of `weights`: the learner publishes, every worker subscribes.
+pub const WEIGHTS: PubSubShape =
+    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 1, history: 1 };
+/// The shape of `plan`.
+pub const PLAN: PubSubShape =
+    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 2, history: 1 };
+/// The shape of `config`.
+pub const CONFIG: PubSubShape =
+    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 2, history: 1 };
+/// The shape of `stats`.
+pub const STATS: PubSubShape = PubSubShape {
+    max_publishers: MAX_PEERS,
+    max_subscribers: MAX_STATS_READERS,
+    buffer: STATS_BUFFER,
+    borrowed: 2,
+    history: 1,
+};
+
+/// The shape of `snapshots`: every worker answers a snapshot request, the learner reads.
+pub const SNAPSHOTS: PubSubShape =
+    PubSubShape { max_publishers: MAX_PEERS, max_subscribers: 1, buffer: 2, borrowed: 1, history: 0 };
+/// The shape of `restore`: the learner publishes a resumed run's envs once (history 1).
+pub const RESTORE: PubSubShape =
+    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 1, history: 1 };
+
 /// The run's services, opened or created by one node.
 pub struct RunServices {
     /// Rollout chunks, workers -> learner.
@@ -29,6 +58,11 @@ pub struct RunServices {
     pub config: PortFactory<ipc::Service, [u8], ()>,
     /// Throughput and iteration records, everyone -> the learner and any monitor.
     pub stats: PortFactory<ipc::Service, StatsRecord, ()>,
+    /// Envs (JSON `CollectorSnapshot`s) answering a plan's snapshot request, workers ->
+    /// the learner.
+    pub snapshots: PortFactory<ipc::Service, [u8], EnvsHeader>,
+    /// A resumed run's envs from its checkpoint, learner -> workers (history 1).
+    pub restore: PortFactory<ipc::Service, [u8], EnvsHeader>,
     /// Wake-ups ([`Control`]): a new chunk, new weights, a new plan.
     pub control: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
 }
@@ -131,11 +165,11 @@ impl RunServices {
             .service_builder(&name(run, "rollouts")?)
             .publish_subscribe::<[f32]>()
             .user_header::<RolloutHeader>()
-            .max_publishers(peers)
-            .max_subscribers(1)
-            .subscriber_max_buffer_size(2)
-            .subscriber_max_borrowed_samples(2)
-            .history_size(0)
+            .max_publishers(ROLLOUTS.max_publishers)
+            .max_subscribers(ROLLOUTS.max_subscribers)
+            .subscriber_max_buffer_size(ROLLOUTS.buffer)
+            .subscriber_max_borrowed_samples(ROLLOUTS.borrowed)
+            .history_size(ROLLOUTS.history)
             .enable_safe_overflow(false)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
@@ -144,11 +178,11 @@ impl RunServices {
             .service_builder(&name(run, "weights")?)
             .publish_subscribe::<[f32]>()
             .user_header::<WeightsHeader>()
-            .max_publishers(2)
-            .max_subscribers(peers)
-            .subscriber_max_buffer_size(1)
-            .subscriber_max_borrowed_samples(1)
-            .history_size(1)
+            .max_publishers(WEIGHTS.max_publishers)
+            .max_subscribers(WEIGHTS.max_subscribers)
+            .subscriber_max_buffer_size(WEIGHTS.buffer)
+            .subscriber_max_borrowed_samples(WEIGHTS.borrowed)
+            .history_size(WEIGHTS.history)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
@@ -156,10 +190,11 @@ impl RunServices {
         let plan = node
             .service_builder(&name(run, "plan")?)
             .publish_subscribe::<Plan>()
-            .max_publishers(2)
-            .max_subscribers(peers)
-            .subscriber_max_buffer_size(1)
-            .history_size(1)
+            .max_publishers(PLAN.max_publishers)
+            .max_subscribers(PLAN.max_subscribers)
+            .subscriber_max_buffer_size(PLAN.buffer)
+            .subscriber_max_borrowed_samples(PLAN.borrowed)
+            .history_size(PLAN.history)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
@@ -167,10 +202,11 @@ impl RunServices {
         let config = node
             .service_builder(&name(run, "config")?)
             .publish_subscribe::<[u8]>()
-            .max_publishers(2)
-            .max_subscribers(peers)
-            .subscriber_max_buffer_size(1)
-            .history_size(1)
+            .max_publishers(CONFIG.max_publishers)
+            .max_subscribers(CONFIG.max_subscribers)
+            .subscriber_max_buffer_size(CONFIG.buffer)
+            .subscriber_max_borrowed_samples(CONFIG.borrowed)
+            .history_size(CONFIG.history)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
@@ -178,14 +214,31 @@ impl RunServices {
         let stats = node
             .service_builder(&name(run, "stats")?)
             .publish_subscribe::<StatsRecord>()
-            .max_publishers(peers)
-            .max_subscribers(MAX_STATS_READERS)
-            .subscriber_max_buffer_size(STATS_BUFFER)
-            .history_size(1)
+            .max_publishers(STATS.max_publishers)
+            .max_subscribers(STATS.max_subscribers)
+            .subscriber_max_buffer_size(STATS.buffer)
+            .subscriber_max_borrowed_samples(STATS.borrowed)
+            .history_size(STATS.history)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "stats")))?;
+        let envs = |what: &str, shape: PubSubShape| {
+            node.service_builder(&name(run, what)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<EnvsHeader>()
+                .max_publishers(shape.max_publishers)
+                .max_subscribers(shape.max_subscribers)
+                .subscriber_max_buffer_size(shape.buffer)
+                .subscriber_max_borrowed_samples(shape.borrowed)
+                .history_size(shape.history)
+                .enable_safe_overflow(true)
+                .open_or_create()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))
+                .with_context(|| format!("cannot open {}", wire::service(run, what)))
+        };
+        let snapshots = envs("snapshots", SNAPSHOTS)?;
+        let restore = envs("restore", RESTORE)?;
         let control = node
             .service_builder(&name(run, "control")?)
             .event()
@@ -196,7 +249,7 @@ impl RunServices {
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "control")))?;
-        Ok(RunServices { rollouts, weights, plan, config, stats, control })
+        Ok(RunServices { rollouts, weights, plan, config, stats, snapshots, restore, control })
     }
 }
 

@@ -16,8 +16,8 @@
 use crate::rollout::ChunkLayout;
 use iceoryx2::prelude::ZeroCopySend;
 
-/// First 8 bytes of every header: "SKEINv01".
-pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv01");
+/// First 8 bytes of every header: "SKEINv02" (v02: plans carry snapshot requests).
+pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv02");
 /// Most workers one plan can name.
 pub const MAX_WORKERS: usize = 64;
 /// Worker ids from here up belong to workers on other hosts (`skein worker --remote`);
@@ -143,6 +143,37 @@ pub struct WeightsHeader {
     pub checksum: u64,
 }
 
+/// The header of a message of envs (a JSON `CollectorSnapshot`): a worker's answer to a
+/// plan's snapshot request on `snapshots`, or the learner's envs of a resumed run on
+/// `restore`.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+pub struct EnvsHeader {
+    /// [`MAGIC`].
+    pub magic: u64,
+    /// [`run_hash`] of the run.
+    pub run: u64,
+    /// The envs stand before the chunk collected with this weights version.
+    pub version: u64,
+    /// The sending worker (`u32::MAX`: the learner).
+    pub worker: u32,
+    /// First global env index.
+    pub env_start: u32,
+    /// Envs.
+    pub n_envs: u32,
+    /// Always 0.
+    pub reserved: u32,
+    /// Bytes of the payload.
+    pub len: u64,
+    /// [`checksum_bytes`] of the payload.
+    pub checksum: u64,
+}
+
+/// FNV-1a of bytes (a transfer check, not a defence).
+pub fn checksum_bytes(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 /// One worker's share of the envs.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
@@ -175,6 +206,14 @@ pub struct Plan {
     pub mode: u32,
     /// Valid entries of `workers`.
     pub n_workers: u32,
+    /// A request for the workers' envs as they stand before the chunk they collect with
+    /// weights version `snapshot` (a checkpoint of iteration `snapshot`), answered on
+    /// `snapshots`; 0: none. A new request keeps the epoch.
+    pub snapshot: u64,
+    /// The weights version of a resumed run's first chunks, whose envs the learner
+    /// published on `restore`: a worker building its first envs for that version waits
+    /// for them; 0: none.
+    pub restore: u64,
     /// The assignments; the first `n_workers` are valid.
     pub workers: [Assignment; MAX_WORKERS],
 }
@@ -189,6 +228,8 @@ impl Default for Plan {
             stop: 0,
             mode: 0,
             n_workers: 0,
+            snapshot: 0,
+            restore: 0,
             workers: [Assignment::default(); MAX_WORKERS],
         }
     }

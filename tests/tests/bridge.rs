@@ -82,6 +82,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
         &["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint]
             .into_iter()
             .chain(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+            .chain(["--set", "train.worker_timeout_s=3"])
             .collect::<Vec<_>>(),
         &log_a,
     );
@@ -143,6 +144,33 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert!(
         wait_for(Duration::from_secs(60), || metrics(&run_dir)[at_up..].iter().any(|r| remote_frames(r) > 0)),
         "the remote worker did not rejoin after the link came back\n{}",
+        logs()
+    );
+
+    // A remote worker that hangs (SIGSTOP: its host and link stay up, its bridge keeps
+    // its token) is declared hung by the learner, which fills the batch locally; woken,
+    // it is heard of again and contributes.
+    let remote_pid = pids_with(&["worker", "--worker-id", &id]);
+    assert_eq!(remote_pid.len(), 1, "{remote_pid:?}");
+    let signal = |sig: &str| Command::new("kill").args([sig, &remote_pid[0].to_string()]).status().unwrap().success();
+    assert!(signal("-STOP"));
+    let hung = format!("worker {id} is hung");
+    assert!(
+        wait_for(Duration::from_secs(30), || std::fs::read_to_string(&log_a).unwrap_or_default().contains(&hung)),
+        "the stopped remote worker was never declared hung\n{}",
+        logs()
+    );
+    let at_hung = metrics(&run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(30), || metrics(&run_dir)[at_hung..].iter().any(|r| remote_frames(r) == 0)),
+        "training did not go on without the hung remote worker\n{}",
+        logs()
+    );
+    assert!(signal("-CONT"));
+    let at_wake = metrics(&run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&run_dir)[at_wake..].iter().any(|r| remote_frames(r) > 0)),
+        "the woken remote worker never contributed again\n{}",
         logs()
     );
 

@@ -325,3 +325,88 @@ fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
         assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
     }
 }
+
+#[test]
+fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_was_not() {
+    let flags = ["--iterations", "8", "--set", "train.checkpoint_every=3"];
+    let whole = scratch("resume-whole");
+    let (ok, err) = finish(start_train(&whole, &[&["--workers", "2"][..], &flags[..]].concat()));
+    assert!(ok, "{err}");
+    let weights = |d: &std::path::Path| std::fs::read(d.join("checkpoints/00000008/weights.safetensors")).unwrap();
+    let resume = |d: &std::path::Path, workers: &str| {
+        let out = skein().args(["train", "--resume", d.to_str().unwrap(), "--workers", workers]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{err}");
+        assert!(err.contains("the workers take their envs from"), "{err}");
+        assert!(!err.contains("holds no envs") && !err.contains("starting afresh"), "{err}");
+        err
+    };
+    // Ctrl-C mid-run: the final checkpoint holds the workers' envs as they stood before
+    // the chunk of the next iteration; resumed with another worker count.
+    let cut = scratch("resume-cut");
+    let child = start_train(&cut, &[&["--workers", "2"][..], &flags[..]].concat());
+    assert!(wait_for(Duration::from_secs(60), || metrics(&cut).len() >= 2), "training never got going");
+    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("interrupted after iteration"), "SIGINT came too late to interrupt: {err}");
+    resume(&cut, "3");
+    assert!(weights(&cut) == weights(&whole), "interrupted + resumed (3 workers) trained other weights");
+    // A run that ended at an iteration and was taken further with one worker.
+    let ended = scratch("resume-ended");
+    let (ok, err) =
+        finish(start_train(&ended, &["--workers", "2", "--iterations", "4", "--set", "train.checkpoint_every=3"]));
+    assert!(ok, "{err}");
+    let err = skein()
+        .args(["train", "--resume", ended.to_str().unwrap(), "--iterations", "8", "--workers", "1"])
+        .output()
+        .unwrap();
+    assert!(err.status.success() && String::from_utf8_lossy(&err.stderr).contains("the workers take their envs"));
+    assert!(weights(&ended) == weights(&whole), "stopped at 4 + resumed (1 worker) trained other weights");
+    for (a, b) in metrics(&whole).iter().zip(metrics(&ended).iter()) {
+        assert_eq!(a["policy_loss"], b["policy_loss"], "iteration {}", a["iteration"]);
+    }
+}
+
+/// The hung-worker drill in async mode, where workers never wait for the learner: the
+/// worker stopped mid-chunk finishes that chunk when woken, and the learner refuses it
+/// as stale (made under the plan before the re-split) and counts it.
+#[test]
+fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
+    let dir = scratch("hung-async");
+    let args =
+        ["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2", "--set", "train.mode=\"async\""];
+    let child = start_train(&dir, &args);
+    let run = learner::train::run_id_of(&dir);
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let victim = pids_with(&["worker", "--run", &run, "--worker-id", "1"]);
+    assert_eq!(victim.len(), 1, "{victim:?}");
+    let signal = |sig: &str| {
+        assert!(std::process::Command::new("kill").args([sig, &victim[0].to_string()]).status().unwrap().success())
+    };
+    signal("-STOP");
+    let stopped_at = metrics(&dir).len();
+    let alone = |r: &serde_json::Value| frames_by_worker(r) == vec![(0, 2560)];
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&dir).iter().skip(stopped_at).filter(|r| alone(r)).count() >= 2),
+        "iterations did not go on without the hung worker"
+    );
+    signal("-CONT");
+    let woken_at = metrics(&dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&dir)
+            .iter()
+            .skip(woken_at)
+            .any(|r| frames_by_worker(r).len() == 2)),
+        "the woken worker never contributed again"
+    );
+    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(err.contains("worker 1 is hung"), "{err}");
+    assert!(err.contains("dropped a stale chunk of worker 1 made under plan"), "{err}");
+    assert!(err.contains("stale chunks dropped"), "{err}");
+    for r in metrics(&dir) {
+        assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
+    }
+}
