@@ -281,7 +281,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
 }
 
 /// The first size of a worker's snapshot sample; it grows (powers of two) to fit.
-const SNAPSHOT_INITIAL_BYTES: usize = 1 << 20;
+pub const SNAPSHOT_INITIAL_BYTES: usize = 1 << 20;
 /// How long a worker of a resumed run waits for its envs from the checkpoint.
 const RESTORE_WAIT: Duration = Duration::from_secs(10);
 

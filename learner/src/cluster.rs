@@ -458,7 +458,7 @@ impl Cluster {
         for (id, status) in &exited {
             self.children.remove(id);
             if !peers.workers.contains(id) {
-                crate::say!("skein train: worker {id} exited ({status})");
+                crate::say!("skein train: worker {id} exited ({status}){}", sigbus_hint(status));
             }
         }
         let now = self.responsive(&peers.workers);
@@ -713,3 +713,17 @@ fn tiles(chunks: &BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)>, n: u
     }
     next == n
 }
+
+/// What a worker's death by SIGBUS most likely means: its shared memory ran out.
+fn sigbus_hint(status: &std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    if status.signal() != Some(SIGBUS) {
+        return String::new();
+    }
+    let free = shared::shm::available(std::path::Path::new(shared::shm::SHM_DIR))
+        .map_or_else(|e| format!("unknown: {e}"), shared::shm::human_bytes);
+    format!(": SIGBUS is what a full {} gives a process writing to it ({free} free now)", shared::shm::SHM_DIR)
+}
+
+/// SIGBUS's number on Linux (x86-64 and aarch64).
+const SIGBUS: i32 = 7;

@@ -361,42 +361,60 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
     Ok(Resolved { cfg, resume: args.resume.clone(), info, workers, iterations })
 }
 
-/// Refuses (a usage error) a run whose services need more shared memory than
-/// `/dev/shm` has free, with the numbers and what to change; iceoryx2 itself would only
-/// fail inside a worker with `UnableToCreateDataSegment`. Where `/dev/shm` cannot be
-/// read, iceoryx2's own error stands.
+/// Refuses (a usage error) a run whose workers would write more into shared memory
+/// than `/dev/shm` has free (see `shared::shm::ShmNeed`: past it a worker dies of
+/// SIGBUS mid-run), with the numbers and what to change. Where `/dev/shm` cannot be
+/// read, nothing is checked.
 fn shm_preflight(cfg: &Config, workers: usize) -> anyhow::Result<()> {
     use shared::shm::{self, human_bytes};
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-    let chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps).checked_len();
+    let share = cfg.train.n_envs.div_ceil(workers);
+    let chunk = ChunkLayout::for_config(cfg, share, steps).checked_len();
+    let asynchronous = cfg.train.mode == TrainMode::Async;
     let n_params = shared::model::dense::build_policy(cfg)?.0.len();
+    let snapshot = snapshot_bytes(cfg, share, steps)?;
     let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
         return Ok(());
     };
-    let change = "lower train.n_envs or train.frames_per_batch, run fewer --workers, or enlarge /dev/shm \
-                  (mount -o remount,size=SIZE /dev/shm)";
-    let Some(need) = chunk.and_then(|c| shm::run_need(workers, c, n_params)) else {
+    let change =
+        "lower train.n_envs or train.frames_per_batch, or enlarge /dev/shm (mount -o remount,size=SIZE /dev/shm)";
+    let Some(need) = chunk.and_then(|c| shm::run_need(workers, c, asynchronous, n_params, snapshot?)) else {
         crate::usage_bail!(
-            "train.n_envs = {} x {steps} steps per chunk with --workers {workers}: more shared memory than \
-             can be counted; {change}",
+            "train.n_envs = {} x {steps} steps per chunk with --workers {workers}: more shared memory than can be \
+             counted; {change}",
             cfg.train.n_envs
         );
     };
     crate::usage_ensure!(
         need.total <= free,
-        "the run needs {} of shared memory and {} has {} free: each of the {workers} worker processes holds a \
-         rollout segment of {} chunks x {} (one chunk of all train.n_envs = {} envs x {steps} steps, since the \
-         plan may give one worker every env) = {}, and the learner {}. To fit: {change}",
+        "the run writes {} into shared memory and {} has {} free: each of the {workers} worker processes writes \
+         {} chunk(s) of {} at a time ({share} of train.n_envs = {} envs x {steps} steps{}), the learner {}. \
+         To fit: {change}",
         human_bytes(need.total),
         shm::SHM_DIR,
         human_bytes(free),
-        need.rollout_samples,
+        need.in_flight,
         human_bytes(need.chunk_bytes),
         cfg.train.n_envs,
-        human_bytes(need.rollouts_per_worker),
+        match (asynchronous, snapshot) {
+            (true, _) => ", async mode".to_string(),
+            (false, Some(b)) => format!("; and its envs for checkpoints, {}", human_bytes(b)),
+            (false, None) => String::new(),
+        },
         human_bytes(need.learner)
     );
     Ok(())
+}
+
+/// The bytes a worker of `envs` envs writes when a checkpoint asks for its envs: the
+/// JSON of one fresh env twice over (numbers grow longer than a fresh env's as episodes
+/// run: 2.5 kB per env measured mid-run for the paper team) per env, and the first
+/// sample of its snapshots publisher. `None` on overflow.
+fn snapshot_bytes(cfg: &Config, envs: usize, steps: usize) -> anyhow::Result<Option<u64>> {
+    let one = actor::env_transfer::encode(&Collector::new(cfg, 0..1, steps)?.snapshot()).len() as u64;
+    Ok(one
+        .checked_mul(2)
+        .and_then(|b| b.checked_mul(envs as u64)?.checked_add(actor::worker::SNAPSHOT_INITIAL_BYTES as u64)))
 }
 
 /// A metrics file cut back to the rows of iterations 1..=`iteration`: whether it has its

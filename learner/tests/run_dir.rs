@@ -456,8 +456,8 @@ fn a_run_whose_shared_memory_does_not_fit_is_refused_before_any_process_starts()
     let out = skein(&[&["train", "--workers", "2", "--run-dir", run_s][..], &huge[..]].concat());
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("of shared memory") && err.contains("/dev/shm"), "{err}");
-    assert!(err.contains("train.n_envs = 1000000 envs x 1000 steps") && err.contains("--workers"), "{err}");
+    assert!(err.contains("into shared memory") && err.contains("/dev/shm"), "{err}");
+    assert!(err.contains("500000 of train.n_envs = 1000000 envs x 1000 steps"), "{err}");
     assert!(!err.contains("panicked") && !err.contains("UnableToCreateDataSegment"), "{err}");
     assert!(!run.exists(), "the refused run created its directory");
     // So large that the bytes overflow: refused the same way, never wrapped.

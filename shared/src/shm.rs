@@ -1,10 +1,11 @@
-//! The shared memory a run's services take from `/dev/shm`, computed from the same
-//! service shapes that `services` builds them with, so that a run too large for the
-//! machine is refused with numbers before any process starts (iceoryx2 itself only says
-//! `UnableToCreateDataSegment`, from inside the worker that failed).
+//! The shared memory a run writes into `/dev/shm`, so that a run too large for the
+//! machine is refused with numbers before any process starts: past what the tmpfs has,
+//! the worker that writes the next page dies of SIGBUS mid-run (and a segment iceoryx2
+//! cannot map at all fails inside the worker with `UnableToCreateDataSegment`). Also
+//! the shapes of the publish-subscribe services, which `services` builds them from.
 
 use crate::stats::StatsRecord;
-use crate::wire::{Plan, RolloutHeader, WeightsHeader};
+use crate::wire::{RolloutHeader, WeightsHeader};
 use std::path::Path;
 
 /// What iceoryx2 0.10 sizes each publisher's data segment of a publish-subscribe
@@ -35,74 +36,60 @@ impl PubSubShape {
     }
 }
 
-/// Samples a publisher loans at once unless its builder says otherwise (iceoryx2 0.10's
-/// `publisher_max_loaned_samples`).
-pub const DEFAULT_LOANS: usize = 2;
 /// Samples a worker's rollout publisher loans at once.
 pub const ROLLOUT_LOANS: usize = 1;
 
 /// The default place of POSIX shared memory on Linux, where iceoryx2 puts its segments.
 pub const SHM_DIR: &str = "/dev/shm";
 
-/// The shared memory of one run, in bytes, by what takes it.
+/// The shared memory a run writes, in bytes, by who writes it. A segment's nominal size
+/// (samples x the largest chunk) is not what must fit: /dev/shm is a tmpfs, which gives
+/// a page when it is first written, and a writer that finds none dies of SIGBUS. What a
+/// run writes is each worker's own chunk, in as many samples as can be in flight: one
+/// in sync mode (the learner returns a chunk before the worker loans the next; measured
+/// on iceoryx2 0.10: 2 workers x 49.4 MiB ran in a 120 MiB /dev/shm and died in 64
+/// MiB), every sample of the segment in async mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ShmNeed {
     /// Worker processes on this host.
     pub workers: usize,
-    /// One worker's rollout publisher: its samples x one chunk of every env of the run
-    /// (the plan may give one worker all envs).
-    pub rollouts_per_worker: u64,
-    /// Samples of one rollout publisher.
-    pub rollout_samples: usize,
-    /// One chunk of every env, bytes.
+    /// Samples of a worker's rollouts in flight at once.
+    pub in_flight: usize,
+    /// One chunk of one worker's share of the envs, bytes.
     pub chunk_bytes: u64,
-    /// One worker's stats publisher.
-    pub stats_per_worker: u64,
-    /// The learner's weights, config, plan and stats publishers.
+    /// What one worker writes (in sync mode with its envs for a checkpoint).
+    pub per_worker: u64,
+    /// What the learner writes: the weights (history, a loan, one in flight) and the
+    /// config.
     pub learner: u64,
     /// Everything.
     pub total: u64,
 }
 
-/// Bytes of one sample holding `header` and `floats` values of `elem` bytes (a lower
-/// bound: iceoryx2 adds a few bytes of its own per sample).
-fn sample_bytes(header: usize, elem: usize, floats: usize) -> Option<u64> {
-    (floats as u64).checked_mul(elem as u64)?.checked_add(header as u64)
-}
-
-fn segment(shape: PubSubShape, loans: usize, sample: Option<u64>) -> Option<u64> {
-    (shape.samples(loans)? as u64).checked_mul(sample?)
-}
-
-/// The shared memory of a run with `workers` worker processes on this host, whose
-/// chunk of all envs holds `chunk_floats` values and whose actor has `n_params`
-/// parameters; `None` when it overflows u64 (it then fits nowhere).
-pub fn run_need(workers: usize, chunk_floats: usize, n_params: usize) -> Option<ShmNeed> {
-    use crate::services::{CONFIG, MAX_CONFIG_BYTES, PLAN, ROLLOUTS, STATS, WEIGHTS};
-    let f32_bytes = std::mem::size_of::<f32>();
-    let chunk_bytes = (chunk_floats as u64).checked_mul(f32_bytes as u64)?;
-    let rollouts_per_worker =
-        segment(ROLLOUTS, ROLLOUT_LOANS, sample_bytes(size_of::<RolloutHeader>(), f32_bytes, chunk_floats))?;
-    let stats_per_worker = segment(STATS, DEFAULT_LOANS, sample_bytes(size_of::<StatsRecord>(), 1, 0))?;
-    let learner = [
-        segment(WEIGHTS, DEFAULT_LOANS, sample_bytes(size_of::<WeightsHeader>(), f32_bytes, n_params))?,
-        segment(CONFIG, DEFAULT_LOANS, sample_bytes(0, 1, MAX_CONFIG_BYTES))?,
-        segment(PLAN, DEFAULT_LOANS, sample_bytes(size_of::<Plan>(), 1, 0))?,
-        stats_per_worker,
-    ]
-    .iter()
-    .try_fold(0u64, |a, b| a.checked_add(*b))?;
-    let per_worker = rollouts_per_worker.checked_add(stats_per_worker)?;
+/// What a run with `workers` worker processes on this host writes into shared memory,
+/// each worker's chunk holding `chunk_floats` values and its envs `snapshot_bytes` when
+/// a checkpoint asks for them (sync mode), its actor `n_params` parameters; `None` when
+/// it overflows u64 (it then fits nowhere).
+pub fn run_need(
+    workers: usize,
+    chunk_floats: usize,
+    asynchronous: bool,
+    n_params: usize,
+    snapshot_bytes: u64,
+) -> Option<ShmNeed> {
+    use crate::services::{MAX_CONFIG_BYTES, ROLLOUTS};
+    let f32_bytes = size_of::<f32>() as u64;
+    let chunk_bytes = (chunk_floats as u64).checked_mul(f32_bytes)?;
+    let in_flight = if asynchronous { ROLLOUTS.samples(ROLLOUT_LOANS)? } else { 1 };
+    let sample = chunk_bytes.checked_add(size_of::<RolloutHeader>() as u64)?;
+    let per_worker = sample
+        .checked_mul(in_flight as u64)?
+        .checked_add(size_of::<StatsRecord>() as u64)?
+        .checked_add(if asynchronous { 0 } else { snapshot_bytes })?;
+    let weights = (n_params as u64).checked_mul(f32_bytes)?.checked_add(size_of::<WeightsHeader>() as u64)?;
+    let learner = weights.checked_mul(3)?.checked_add(MAX_CONFIG_BYTES as u64)?;
     let total = (workers as u64).checked_mul(per_worker)?.checked_add(learner)?;
-    Some(ShmNeed {
-        workers,
-        rollouts_per_worker,
-        rollout_samples: ROLLOUTS.samples(ROLLOUT_LOANS)?,
-        chunk_bytes,
-        stats_per_worker,
-        learner,
-        total,
-    })
+    Some(ShmNeed { workers, in_flight, chunk_bytes, per_worker, learner, total })
 }
 
 /// Bytes an unprivileged process may still allocate in the file system at `dir`.
@@ -135,14 +122,20 @@ mod tests {
     }
 
     #[test]
-    fn the_rollout_segments_grow_with_workers_and_chunk() {
-        let a = run_need(1, 1000, 10).unwrap();
-        let b = run_need(2, 1000, 10).unwrap();
-        let c = run_need(1, 2000, 10).unwrap();
-        assert_eq!(b.total - a.total, a.rollouts_per_worker + a.stats_per_worker);
-        assert_eq!(c.rollouts_per_worker - a.rollouts_per_worker, a.rollout_samples as u64 * 4000);
+    fn what_a_run_writes_grows_with_workers_chunks_and_async() {
+        let a = run_need(1, 1000, false, 10, 0).unwrap();
+        let b = run_need(2, 1000, false, 10, 0).unwrap();
+        let c = run_need(1, 2000, false, 10, 0).unwrap();
+        let d = run_need(1, 1000, true, 10, 0).unwrap();
+        assert_eq!(b.total - a.total, a.per_worker);
+        assert_eq!(c.per_worker - a.per_worker, 4000);
         assert_eq!(a.chunk_bytes, 4000);
-        assert!(run_need(usize::MAX, usize::MAX / 2, 10).is_none());
+        assert_eq!((a.in_flight, d.in_flight), (1, 5));
+        assert!(d.per_worker > 4 * a.per_worker);
+        let e = run_need(1, 1000, false, 10, 500).unwrap();
+        assert_eq!(e.per_worker - a.per_worker, 500, "sync workers hand over their envs");
+        assert_eq!(run_need(1, 1000, true, 10, 500).unwrap(), d, "async workers do not");
+        assert!(run_need(usize::MAX, usize::MAX / 2, false, 10, 0).is_none());
     }
 
     #[test]
