@@ -172,18 +172,25 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         };
         if p.mode == 0 && p.snapshot != 0 && keep.answered != p.snapshot {
             keep.answered = p.snapshot;
-            let current = collector.as_ref().filter(|(ca, _, _)| *ca == a).map(|(_, _, c)| c);
+            let current =
+                collector.as_ref().filter(|(ca, steps, _)| *ca == a && *steps == p.n_steps).map(|(_, _, c)| c);
             let next = last_done.map(|(_, lv)| lv + 1);
-            match keep.envs_before(p.snapshot, a, current, next) {
-                Some(snap) => {
-                    if let Err(e) = send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, &snap) {
-                        say(format!("skein worker {id}: could not send its envs for checkpoint {}: {e:#}", p.snapshot));
-                    }
+            let snap = match (keep.envs_before(p.snapshot, a, current, next), current) {
+                (Some(snap), _) => Some(snap),
+                // No envs of this assignment yet: the next chunk starts from the envs it
+                // is about to build.
+                (None, None) => Some(keep.build(&cfg, a, p.n_steps, p.snapshot, id)?.snapshot()),
+                (None, Some(_)) => None,
+            };
+            let sent = match &snap {
+                Some(snap) => send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, Some(snap)),
+                None => {
+                    say(format!("skein worker {id}: its envs before version {} are not at hand", p.snapshot));
+                    send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, None)
                 }
-                None => say(format!(
-                    "skein worker {id}: its envs before version {} are not at hand (it started later)",
-                    p.snapshot
-                )),
+            };
+            if let Err(e) = sent {
+                say(format!("skein worker {id}: could not answer the snapshot request {}: {e:#}", p.snapshot));
             }
         }
         // Sync: one chunk per (plan, weights version). Async: never wait.
@@ -193,26 +200,16 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             continue;
         }
         if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
-            let first = collector.is_none();
-            let resumed = p.restore != 0 && p.restore == v;
             // A resumed run's first envs come from its checkpoint: wait for them.
-            if first && resumed && keep.restore.is_none() && started.elapsed() < RESTORE_WAIT {
+            let resumed = p.restore != 0 && p.restore == v;
+            if collector.is_none() && resumed && keep.restore.is_none() && started.elapsed() < RESTORE_WAIT {
                 control.wait(IDLE_WAIT);
                 continue;
             }
-            let range = a.env_start as u64..(a.env_start + a.n_envs) as u64;
-            let mut col = Collector::new(&cfg, range, p.n_steps as usize)?;
-            match keep.restore.take() {
-                Some((rv, snap)) if first && rv == v => match snap.slice(a.env_start as usize, a.n_envs as usize) {
-                    Some(part) => col.restore(part)?,
-                    None => say(format!("skein worker {id}: the resumed envs do not hold its range; starting afresh")),
-                },
-                _ if first && resumed => {
-                    say(format!("skein worker {id}: the resumed envs did not arrive; starting afresh"))
-                }
-                _ => {}
+            if resumed && keep.restore.is_none() {
+                say(format!("skein worker {id}: the resumed envs did not arrive; starting afresh"));
             }
-            collector = Some((a, p.n_steps, col));
+            collector = Some((a, p.n_steps, keep.build(&cfg, a, p.n_steps, v, id)?));
         }
         let (_, _, col) = collector.as_mut().expect("just built");
         if p.mode == 0 {
@@ -314,22 +311,59 @@ impl EnvKeeper {
             _ => None,
         }
     }
+
+    /// New envs of assignment `a` for chunks of `n_steps` steps, collected from weights
+    /// `version`: a resumed run's from its checkpoint for the chunks of the version it
+    /// resumed at (also after a re-split then: the old split's chunks are dropped),
+    /// fresh from their seeds otherwise, or where the checkpoint's do not fit (said).
+    fn build(
+        &mut self,
+        cfg: &Config,
+        a: wire::Assignment,
+        n_steps: u32,
+        version: u64,
+        id: u32,
+    ) -> anyhow::Result<Collector> {
+        let range = a.env_start as u64..(a.env_start + a.n_envs) as u64;
+        let mut col = Collector::new(cfg, range, n_steps as usize)?;
+        if self.restore.as_ref().is_some_and(|(rv, _)| *rv < version) {
+            self.restore = None;
+        }
+        if let Some((_, snap)) = self.restore.as_ref().filter(|(rv, _)| *rv == version) {
+            let restored = match snap.slice(a.env_start as usize, a.n_envs as usize) {
+                Some(part) => col.restore(part).map_err(|e| e.to_string()),
+                None => Err(format!(
+                    "they hold {} envs, not envs {}..{}",
+                    snap.envs.len(),
+                    a.env_start,
+                    a.env_start + a.n_envs
+                )),
+            };
+            if let Err(e) = restored {
+                say(format!("skein worker {id}: the resumed envs do not fit ({e}); starting afresh"));
+                col = Collector::new(cfg, a.env_start as u64..(a.env_start + a.n_envs) as u64, n_steps as usize)?;
+            }
+        }
+        Ok(col)
+    }
 }
 
-/// Publishes envs `a` of this worker as they stand before the chunk of `version`.
+/// Publishes envs `a` of this worker as they stand before the chunk of `version`, or
+/// (`None`) that it cannot, so that the learner stops waiting at once.
 fn send_snapshot(
     publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], wire::EnvsHeader>,
     run_hash: u64,
     id: u32,
     version: u64,
     a: wire::Assignment,
-    snap: &crate::collector::CollectorSnapshot,
+    snap: Option<&crate::collector::CollectorSnapshot>,
 ) -> anyhow::Result<()> {
-    let bytes = crate::env_transfer::encode(snap);
+    let bytes = snap.map(crate::env_transfer::encode).unwrap_or_default();
+    let n_envs = if snap.is_some() { a.n_envs } else { 0 };
     let mut s = publisher
         .loan_slice_uninit(bytes.len())
         .map_err(|e| anyhow::anyhow!("no shared memory for {} bytes of envs: {e:?}", bytes.len()))?;
-    *s.user_header_mut() = crate::env_transfer::header(run_hash, id, version, a.env_start, a.n_envs, &bytes);
+    *s.user_header_mut() = crate::env_transfer::header(run_hash, id, version, a.env_start, n_envs, &bytes);
     s.write_from_slice(&bytes).send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     Ok(())
 }

@@ -344,13 +344,25 @@ impl Cluster {
         }
         let mut parts: BTreeMap<u32, (usize, CollectorSnapshot)> = BTreeMap::new();
         let deadline = Instant::now() + self.hang_timeout();
+        let mut last_look = Instant::now();
         while parts.len() < want.len() {
+            if last_look.elapsed() >= MEMBERSHIP_PERIOD {
+                last_look = Instant::now();
+                let alive = wire::scan(&self.run).workers;
+                if let Some(gone) = want.keys().find(|w| !alive.contains(w)) {
+                    return Err(format!("worker {gone} is gone"));
+                }
+            }
             match self.snapshots_sub.receive() {
                 Ok(Some(sample)) => {
                     let h = *sample.user_header();
-                    let wanted =
-                        want.get(&h.worker).is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs);
-                    if h.version != version || !wanted {
+                    if h.version != version || !want.contains_key(&h.worker) {
+                        continue;
+                    }
+                    if h.n_envs == 0 {
+                        return Err(format!("worker {} does not hold them", h.worker));
+                    }
+                    if want.get(&h.worker).is_none_or(|a| a.env_start != h.env_start || a.n_envs != h.n_envs) {
                         continue;
                     }
                     match env_transfer::decode(&h, sample.payload(), self.run_hash) {

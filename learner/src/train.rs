@@ -356,7 +356,7 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
         "--monitor shows the workers' stats: it needs worker processes (--workers >= 1)"
     );
     if workers > 0 {
-        shm_preflight(&cfg, workers)?;
+        shm_preflight(&cfg, workers, args.resume.is_some())?;
     }
     Ok(Resolved { cfg, resume: args.resume.clone(), info, workers, iterations })
 }
@@ -365,7 +365,7 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<Resolved> {
 /// than `/dev/shm` has free (see `shared::shm::ShmNeed`: past it a worker dies of
 /// SIGBUS mid-run), with the numbers and what to change. Where `/dev/shm` cannot be
 /// read, nothing is checked.
-fn shm_preflight(cfg: &Config, workers: usize) -> anyhow::Result<()> {
+fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result<()> {
     use shared::shm::{self, human_bytes};
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let share = cfg.train.n_envs.div_ceil(workers);
@@ -373,12 +373,20 @@ fn shm_preflight(cfg: &Config, workers: usize) -> anyhow::Result<()> {
     let asynchronous = cfg.train.mode == TrainMode::Async;
     let n_params = shared::model::dense::build_policy(cfg)?.0.len();
     let snapshot = snapshot_bytes(cfg, share, steps)?;
+    // A resumed run's learner publishes every env once (`restore`).
+    let restore = if resuming { snapshot_bytes(cfg, cfg.train.n_envs, steps)? } else { Some(0) };
     let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
         return Ok(());
     };
     let change =
         "lower train.n_envs or train.frames_per_batch, or enlarge /dev/shm (mount -o remount,size=SIZE /dev/shm)";
-    let Some(need) = chunk.and_then(|c| shm::run_need(workers, c, asynchronous, n_params, snapshot?)) else {
+    let need = chunk.and_then(|c| {
+        let mut need = shm::run_need(workers, c, asynchronous, n_params, snapshot?)?;
+        need.learner = need.learner.checked_add(restore?)?;
+        need.total = need.total.checked_add(restore?)?;
+        Some(need)
+    });
+    let Some(need) = need else {
         crate::usage_bail!(
             "train.n_envs = {} x {steps} steps per chunk with --workers {workers}: more shared memory than can be \
              counted; {change}",
@@ -838,9 +846,12 @@ fn iterate(
         let schema = actor::worker::policy_schema(&mappo.actor);
         let mut c = Cluster::start(cfg, config_toml, run_id, schema, mappo.actor.len(), opts)?;
         say!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
-        // Before the weights: a worker builds its first envs once it has both.
-        if let Some(envs) = &restore_envs {
-            c.publish_restore(start - 1, envs)?;
+        // Before the weights: a worker builds its first envs once it has both. Workers
+        // of other hosts would never see them (the bridge does not carry them).
+        match (&restore_envs, &args.listen) {
+            (Some(envs), None) => c.publish_restore(start - 1, envs)?,
+            (Some(_), Some(_)) => say!("skein train: workers of other hosts take part: the envs start afresh"),
+            (None, _) => {}
         }
         c.publish_weights(start - 1, &mappo.actor.data)?;
         Some(c)
@@ -964,7 +975,7 @@ fn iterate(
     run_log::set_bar(None);
     run_log::file_only(&format!("{completed}/{iterations} it  {}", bar.message()));
     // The workers' envs for the final checkpoint of an interrupted run, before they stop.
-    let final_envs = (interrupted && completed > ckpts.last_saved && completed >= start)
+    let final_envs = (result.is_ok() && interrupted && completed > ckpts.last_saved && completed >= start)
         .then(|| envs_now(collector.as_ref(), cluster.as_mut(), completed))
         .flatten();
     if let Some(mut c) = cluster {

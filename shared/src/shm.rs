@@ -42,13 +42,19 @@ pub const ROLLOUT_LOANS: usize = 1;
 /// The default place of POSIX shared memory on Linux, where iceoryx2 puts its segments.
 pub const SHM_DIR: &str = "/dev/shm";
 
+/// Rollout samples a sync-mode worker writes over a run: one in steady state (the
+/// learner returns a chunk before the worker loans the next; measured on iceoryx2 0.10:
+/// 2 workers x 49.4 MiB ran in a 120 MiB /dev/shm and died in 64 MiB), and a second
+/// after a re-split, when it loans its next chunk while the learner still holds the
+/// old plan's. A tmpfs keeps a page once written, so both count.
+pub const SYNC_IN_FLIGHT: usize = 2;
+
 /// The shared memory a run writes, in bytes, by who writes it. A segment's nominal size
 /// (samples x the largest chunk) is not what must fit: /dev/shm is a tmpfs, which gives
 /// a page when it is first written, and a writer that finds none dies of SIGBUS. What a
-/// run writes is each worker's own chunk, in as many samples as can be in flight: one
-/// in sync mode (the learner returns a chunk before the worker loans the next; measured
-/// on iceoryx2 0.10: 2 workers x 49.4 MiB ran in a 120 MiB /dev/shm and died in 64
-/// MiB), every sample of the segment in async mode.
+/// run writes is each worker's own chunk, in as many samples as can be in flight
+/// ([`SYNC_IN_FLIGHT`], every sample of the segment in async mode). Not counted: the
+/// larger shares of the workers that remain when others die.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ShmNeed {
     /// Worker processes on this host.
@@ -80,7 +86,7 @@ pub fn run_need(
     use crate::services::{MAX_CONFIG_BYTES, ROLLOUTS};
     let f32_bytes = size_of::<f32>() as u64;
     let chunk_bytes = (chunk_floats as u64).checked_mul(f32_bytes)?;
-    let in_flight = if asynchronous { ROLLOUTS.samples(ROLLOUT_LOANS)? } else { 1 };
+    let in_flight = if asynchronous { ROLLOUTS.samples(ROLLOUT_LOANS)? } else { SYNC_IN_FLIGHT };
     let sample = chunk_bytes.checked_add(size_of::<RolloutHeader>() as u64)?;
     let per_worker = sample
         .checked_mul(in_flight as u64)?
@@ -128,10 +134,10 @@ mod tests {
         let c = run_need(1, 2000, false, 10, 0).unwrap();
         let d = run_need(1, 1000, true, 10, 0).unwrap();
         assert_eq!(b.total - a.total, a.per_worker);
-        assert_eq!(c.per_worker - a.per_worker, 4000);
+        assert_eq!(c.per_worker - a.per_worker, 4000 * SYNC_IN_FLIGHT as u64);
         assert_eq!(a.chunk_bytes, 4000);
-        assert_eq!((a.in_flight, d.in_flight), (1, 5));
-        assert!(d.per_worker > 4 * a.per_worker);
+        assert_eq!((a.in_flight, d.in_flight), (SYNC_IN_FLIGHT, 5));
+        assert!(d.per_worker > 2 * a.per_worker);
         let e = run_need(1, 1000, false, 10, 500).unwrap();
         assert_eq!(e.per_worker - a.per_worker, 500, "sync workers hand over their envs");
         assert_eq!(run_need(1, 1000, true, 10, 500).unwrap(), d, "async workers do not");
