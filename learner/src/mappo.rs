@@ -11,7 +11,7 @@
 use crate::adam::{Adam, clip_factor, grad_norm};
 use crate::gae::{GaeInputs, GaeShape, gae};
 use candle_core::Result;
-use rand::Rng;
+use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;
 use rayon::prelude::*;
 use shared::config::{Config, MappoConfig};
@@ -377,11 +377,9 @@ impl Mappo {
         let mut first = None;
         let mut steps = 0.0;
         for _ in 0..m.epochs {
-            // Fisher-Yates with the learner's own stream.
-            for k in (1..order.len()).rev() {
-                let j = (self.rng.next_u64() % (k as u64 + 1)) as usize;
-                order.swap(k, j);
-            }
+            // A uniform permutation (rand's Fisher-Yates, no modulo bias) from the
+            // learner's own stream.
+            order.shuffle(&mut self.rng);
             for b in 0..per_epoch {
                 let s = self.minibatch_step(batch, &order[b * mb..(b + 1) * mb])?;
                 first.get_or_insert(s);
