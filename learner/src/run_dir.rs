@@ -34,15 +34,6 @@ pub fn timestamp(t: SystemTime) -> String {
     humantime::format_rfc3339_seconds(t).to_string()
 }
 
-/// This host's name ("unknown" where the kernel does not say).
-pub fn hostname() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .ok()
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .unwrap_or_else(|| "unknown".into())
-}
-
 /// Whether `dir` holds any of a run's files.
 fn looks_like_a_run(dir: &Path) -> bool {
     RUN_FILES.iter().any(|f| dir.join(f).exists())
@@ -262,7 +253,7 @@ impl RunInfo {
             cwd: std::env::current_dir().map_or_else(|_| "unknown".into(), |d| d.display().to_string()),
             version: VERSION.into(),
             git_revision: GIT_REVISION.into(),
-            host: hostname(),
+            host: shared::stats::host_name(),
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             learner_threads,
             worker_processes,

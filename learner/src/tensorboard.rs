@@ -127,7 +127,7 @@ impl EventWriter {
     /// resume) starts it with a SessionLog START there.
     pub fn create(dir: &Path, first_step: u64) -> anyhow::Result<Self> {
         let now = now_s();
-        let name = format!("events.out.tfevents.{}.{}.{}", now as u64, crate::run_dir::hostname(), std::process::id());
+        let name = format!("events.out.tfevents.{}.{}.{}", now as u64, shared::stats::host_name(), std::process::id());
         let path = dir.join(name);
         let file = std::fs::OpenOptions::new()
             .write(true)

@@ -80,7 +80,7 @@ struct MachineFile {
 
 /// This machine's `configs/machines/<hostname>.toml`, if it has one.
 fn machine_file() -> anyhow::Result<Option<MachineFile>> {
-    let h = run_dir::hostname();
+    let h = shared::stats::host_name();
     let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
     if !path.exists() {
         return Ok(None);

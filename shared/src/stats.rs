@@ -67,16 +67,14 @@ pub enum StatsError {
     Schema { got: u32, schema: u64, expected: usize },
 }
 
-/// This machine's host name (`HOSTNAME`, else /etc/hostname, else "localhost"), read once.
+/// This machine's host name, as `hostname` prints it (the kernel's, else /etc/hostname,
+/// else "localhost"), read once: the one rule for the machine file, run.json, stats
+/// records and TensorBoard file names.
 pub fn host_name() -> String {
     static HOST: std::sync::OnceLock<String> = std::sync::OnceLock::new();
     HOST.get_or_init(|| {
-        std::env::var("HOSTNAME")
-            .ok()
-            .filter(|h| !h.is_empty())
-            .or_else(|| std::fs::read_to_string("/etc/hostname").ok().map(|s| s.trim().to_string()))
-            .filter(|h| !h.is_empty())
-            .unwrap_or_else(|| "localhost".into())
+        let read = |p: &str| std::fs::read_to_string(p).ok().map(|s| s.trim().to_string()).filter(|h| !h.is_empty());
+        read("/proc/sys/kernel/hostname").or_else(|| read("/etc/hostname")).unwrap_or_else(|| "localhost".into())
     })
     .clone()
 }
