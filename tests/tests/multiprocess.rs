@@ -274,14 +274,16 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
     assert!(live > 0, "no live env was streamed to an attached reader");
 }
 
-/// A worker that is alive but silent (SIGSTOP: as a deadlock or a swapped-out process
-/// would leave it) is declared hung after `train.worker_timeout_s`: its envs go to the
-/// other worker, iterations go on, `skein status` says hung; woken (SIGCONT) it is heard
-/// of again and rejoins with a new plan, and the run completes.
-#[test]
-fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
-    let dir = scratch("hung-worker");
-    let child = start_train(&dir, &["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2"]);
+/// The hung-worker drill: a 2-worker run with `extra` flags and a 2 s worker timeout;
+/// worker 1 is stopped (SIGSTOP: as a deadlock or a swapped-out process would leave
+/// it) once the run trains, `while_hung(run id)` runs once worker 0 has collected every
+/// env alone for 3 iterations, then worker 1 is woken (SIGCONT) and must contribute
+/// again; the run is interrupted. Returns the learner's stderr, after checking that
+/// every iteration trained on exactly one batch (nothing of an old plan went in).
+fn hung_worker_drill(name: &str, extra: &[&str], while_hung: impl Fn(&str)) -> String {
+    let dir = scratch(name);
+    let flags = [&["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2"][..], extra].concat();
+    let child = start_train(&dir, &flags);
     let run = learner::train::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let victim = pids_with(&["worker", "--run", &run, "--worker-id", "1"]);
@@ -297,16 +299,7 @@ fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
         wait_for(Duration::from_secs(60), || metrics(&dir).iter().skip(stopped_at).filter(|r| alone(r)).count() >= 3),
         "iterations did not go on without the hung worker"
     );
-    // The monitor's view: in the node list, silent, so hung.
-    let status = || {
-        let out = skein().args(["status", "--run", &run, "--json"]).output().unwrap();
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    };
-    assert!(
-        wait_for(Duration::from_secs(40), || status().contains("\"state\": \"hung\"")),
-        "skein status never said hung: {}",
-        status()
-    );
+    while_hung(&run);
     signal("-CONT");
     let woken_at = metrics(&dir).len();
     assert!(
@@ -320,10 +313,28 @@ fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
     let (ok, err) = finish(child);
     assert!(ok, "{err}");
     assert!(err.contains("worker 1 is hung") && err.contains("worker 1 is heard of again"), "{err}");
-    // Every iteration trained on exactly one batch: nothing of the old plan went in.
     for r in metrics(&dir) {
         assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
     }
+    err
+}
+
+/// A hung worker's envs go to the other worker, iterations go on, `skein status` says
+/// hung; woken it is heard of again and rejoins with a new plan.
+#[test]
+fn a_hung_worker_is_dropped_from_the_plan_and_rejoins_when_it_wakes() {
+    hung_worker_drill("hung-worker", &[], |run| {
+        // The monitor's view: in the node list, silent, so hung.
+        let status = || {
+            let out = skein().args(["status", "--run", run, "--json"]).output().unwrap();
+            String::from_utf8_lossy(&out.stdout).into_owned()
+        };
+        assert!(
+            wait_for(Duration::from_secs(40), || status().contains("\"state\": \"hung\"")),
+            "skein status never said hung: {}",
+            status()
+        );
+    });
 }
 
 #[test]
@@ -368,45 +379,12 @@ fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_wa
     }
 }
 
-/// The hung-worker drill in async mode, where workers never wait for the learner: the
-/// worker stopped mid-chunk finishes that chunk when woken, and the learner refuses it
-/// as stale (made under the plan before the re-split) and counts it.
+/// The drill in async mode, where workers never wait for the learner: the worker
+/// stopped mid-chunk finishes that chunk when woken, and the learner refuses it as stale
+/// (made under the plan before the re-split) and counts it.
 #[test]
 fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
-    let dir = scratch("hung-async");
-    let args =
-        ["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2", "--set", "train.mode=\"async\""];
-    let child = start_train(&dir, &args);
-    let run = learner::train::run_id_of(&dir);
-    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
-    let victim = pids_with(&["worker", "--run", &run, "--worker-id", "1"]);
-    assert_eq!(victim.len(), 1, "{victim:?}");
-    let signal = |sig: &str| {
-        assert!(std::process::Command::new("kill").args([sig, &victim[0].to_string()]).status().unwrap().success())
-    };
-    signal("-STOP");
-    let stopped_at = metrics(&dir).len();
-    let alone = |r: &serde_json::Value| frames_by_worker(r) == vec![(0, 2560)];
-    assert!(
-        wait_for(Duration::from_secs(60), || metrics(&dir).iter().skip(stopped_at).filter(|r| alone(r)).count() >= 2),
-        "iterations did not go on without the hung worker"
-    );
-    signal("-CONT");
-    let woken_at = metrics(&dir).len();
-    assert!(
-        wait_for(Duration::from_secs(60), || metrics(&dir)
-            .iter()
-            .skip(woken_at)
-            .any(|r| frames_by_worker(r).len() == 2)),
-        "the woken worker never contributed again"
-    );
-    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
-    let (ok, err) = finish(child);
-    assert!(ok, "{err}");
-    assert!(err.contains("worker 1 is hung"), "{err}");
+    let err = hung_worker_drill("hung-async", &["--set", "train.mode=\"async\""], |_| {});
     assert!(err.contains("dropped a stale chunk of worker 1 made under plan"), "{err}");
     assert!(err.contains("stale chunks dropped"), "{err}");
-    for r in metrics(&dir) {
-        assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
-    }
 }
