@@ -172,7 +172,6 @@ impl RunServices {
             .history_size(ROLLOUTS.history)
             .enable_safe_overflow(false)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "rollouts")))?;
         let weights = node
             .service_builder(&name(run, "weights")?)
@@ -185,7 +184,6 @@ impl RunServices {
             .history_size(WEIGHTS.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "weights")))?;
         let plan = node
             .service_builder(&name(run, "plan")?)
@@ -197,7 +195,6 @@ impl RunServices {
             .history_size(PLAN.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "plan")))?;
         let config = node
             .service_builder(&name(run, "config")?)
@@ -209,7 +206,6 @@ impl RunServices {
             .history_size(CONFIG.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "config")))?;
         let stats = node
             .service_builder(&name(run, "stats")?)
@@ -221,7 +217,6 @@ impl RunServices {
             .history_size(STATS.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "stats")))?;
         let envs = |what: &str, shape: PubSubShape| {
             node.service_builder(&name(run, what)?)
@@ -234,7 +229,6 @@ impl RunServices {
                 .history_size(shape.history)
                 .enable_safe_overflow(true)
                 .open_or_create()
-                .map_err(|e| anyhow::anyhow!("{e:?}"))
                 .with_context(|| format!("cannot open {}", wire::service(run, what)))
         };
         let snapshots = envs("snapshots", SNAPSHOTS)?;
@@ -247,7 +241,6 @@ impl RunServices {
             .event_id_max_value(Control::PeerDied as usize)
             .notifier_dead_event(Control::PeerDied.id())
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot open {}", wire::service(run, "control")))?;
         Ok(RunServices { rollouts, weights, plan, config, stats, snapshots, restore, control })
     }
