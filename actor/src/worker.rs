@@ -4,6 +4,7 @@
 //! write straight into it (no copy on this side).
 
 use crate::Collector;
+use anyhow::Context;
 use iceoryx2::prelude::*;
 use shared::config::Config;
 use shared::model::dense::{PolicyRef, build_policy};
@@ -44,14 +45,10 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
     let node = node(&wire::worker_node(run, id))?;
     let services = RunServices::open_or_create(&node, run)?;
-    let config_sub =
-        services.config.subscriber_builder().create().map_err(|e| anyhow::anyhow!("config subscriber: {e:?}"))?;
-    let plan_sub =
-        services.plan.subscriber_builder().create().map_err(|e| anyhow::anyhow!("plan subscriber: {e:?}"))?;
-    let weights_sub =
-        services.weights.subscriber_builder().create().map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?;
-    let stats_pub =
-        services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let config_sub = services.config.subscriber_builder().create().context("config subscriber")?;
+    let plan_sub = services.plan.subscriber_builder().create().context("plan subscriber")?;
+    let weights_sub = services.weights.subscriber_builder().create().context("weights subscriber")?;
+    let stats_pub = services.stats.publisher_builder().create().context("stats publisher")?;
     let control = ControlPorts::new(&services)?;
     let run_hash = wire::run_hash(run);
 
@@ -89,9 +86,8 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .max_loaned_samples(1)
         .create()
-        .map_err(|e| anyhow::anyhow!("snapshots publisher: {e:?}"))?;
-    let restore_sub =
-        services.restore.subscriber_builder().create().map_err(|e| anyhow::anyhow!("restore subscriber: {e:?}"))?;
+        .context("snapshots publisher")?;
+    let restore_sub = services.restore.subscriber_builder().create().context("restore subscriber")?;
     let mut keep = EnvKeeper::default();
     let started = Instant::now();
 
@@ -128,7 +124,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
                 return Ok(report);
             }
         }
-        while let Some(s) = plan_sub.receive().map_err(|e| anyhow::anyhow!("plan: {e:?}"))? {
+        while let Some(s) = plan_sub.receive().context("plan")? {
             let p = *s.payload();
             if p.magic == MAGIC && p.run == run_hash {
                 plan = Some(p);
@@ -136,7 +132,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
                 say(format!("skein worker {id}: refused a plan of another run or version"));
             }
         }
-        while let Some(s) = weights_sub.receive().map_err(|e| anyhow::anyhow!("weights: {e:?}"))? {
+        while let Some(s) = weights_sub.receive().context("weights")? {
             let h = *s.user_header();
             let w = s.payload();
             let ok = h.magic == MAGIC
@@ -152,7 +148,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
                 say(format!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len()));
             }
         }
-        while let Some(s) = restore_sub.receive().map_err(|e| anyhow::anyhow!("restore: {e:?}"))? {
+        while let Some(s) = restore_sub.receive().context("restore")? {
             match crate::env_transfer::decode(s.user_header(), s.payload(), run_hash) {
                 Ok(snap) => keep.restore = Some((s.user_header().version, snap)),
                 Err(e) => say(format!("skein worker {id}: refused the resumed envs: {e}")),
@@ -216,7 +212,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             keep.before = Some((v, a, col.snapshot()));
         }
         let layout = col.chunk_layout();
-        let mut sample = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        let mut sample = publisher.loan_slice(layout.len()).context("loan")?;
         let copied_before = col.bytes_copied();
         let t_collect = Instant::now();
         // A monitor besides the learner (or a worker host's bridge, which stands in for

@@ -165,21 +165,15 @@ impl Cluster {
             .publisher_builder()
             .initial_max_slice_len(n_params)
             .create()
-            .map_err(|e| anyhow::anyhow!("weights publisher: {e:?}"))?;
-        let plan_pub =
-            services.plan.publisher_builder().create().map_err(|e| anyhow::anyhow!("plan publisher: {e:?}"))?;
+            .context("weights publisher")?;
+        let plan_pub = services.plan.publisher_builder().create().context("plan publisher")?;
         let config_pub = services
             .config
             .publisher_builder()
             .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
             .create()
-            .map_err(|e| anyhow::anyhow!("config publisher: {e:?}"))?;
-        let rollouts = services
-            .rollouts
-            .subscriber_builder()
-            .buffer_size(2)
-            .create()
-            .map_err(|e| anyhow::anyhow!("rollout subscriber: {e:?}"))?;
+            .context("config publisher")?;
+        let rollouts = services.rollouts.subscriber_builder().buffer_size(2).create().context("rollout subscriber")?;
         let (relay_tx, relay_rx) = std::sync::mpsc::channel();
         let relay_run = run.to_string();
         let stats_relay_thread = std::thread::Builder::new()
@@ -190,17 +184,12 @@ impl Cluster {
                 }
             })
             .context("cannot start the stats relay thread")?;
-        let stats_sub =
-            services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
-        let snapshots_sub = services
-            .snapshots
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("snapshots subscriber: {e:?}"))?;
+        let stats_sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
+        let snapshots_sub = services.snapshots.subscriber_builder().create().context("snapshots subscriber")?;
         let control = ControlPorts::new(&services)?;
         let sample = config_pub.loan_slice_uninit(config_toml.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
-        sample.send().map_err(|e| anyhow::anyhow!("cannot publish the config: {e:?}"))?;
+        sample.send().context("cannot publish the config")?;
         let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
         let mut c = Cluster {
             run: run.to_string(),
@@ -302,7 +291,7 @@ impl Cluster {
             checksum: wire::checksum(params),
         };
         let s = s.write_from_slice(params);
-        s.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
+        s.send().context("cannot publish weights")?;
         self.control.notify(Control::Weights);
         Ok(())
     }
@@ -398,7 +387,7 @@ impl Cluster {
         let n_envs = u32::try_from(snap.envs.len()).context("too many envs to restore")?;
         let mut s = publisher.loan_slice_uninit(bytes.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         *s.user_header_mut() = env_transfer::header(self.run_hash, u32::MAX, version, 0, n_envs, &bytes);
-        s.write_from_slice(&bytes).send().map_err(|e| anyhow::anyhow!("cannot publish the resumed envs: {e:?}"))?;
+        s.write_from_slice(&bytes).send().context("cannot publish the resumed envs")?;
         self.restore_pub = Some(publisher);
         self.plan.restore = version;
         if self.plan.epoch > 0 {
@@ -409,7 +398,7 @@ impl Cluster {
 
     fn publish_plan(&self) -> anyhow::Result<()> {
         let s = self.plan_pub.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        s.write_payload(self.plan).send().map_err(|e| anyhow::anyhow!("cannot publish the plan: {e:?}"))?;
+        s.write_payload(self.plan).send().context("cannot publish the plan")?;
         self.control.notify(Control::Plan);
         Ok(())
     }
@@ -568,7 +557,7 @@ impl Cluster {
                 self.counters.stale += chunks.len() as u64;
                 chunks.clear();
             }
-            while let Some(sample) = self.rollouts.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? {
+            while let Some(sample) = self.rollouts.receive().context("receive")? {
                 let h = *sample.user_header();
                 if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
                     self.heard.insert(h.worker, Instant::now());
@@ -700,8 +689,7 @@ impl Drop for Cluster {
 fn stats_relay(run: &str, rx: std::sync::mpsc::Receiver<StatsRecord>) -> anyhow::Result<()> {
     let node = node(&format!("{}-stats", wire::learner_node(run)))?;
     let services = RunServices::open_or_create(&node, run)?;
-    let publisher =
-        services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let publisher = services.stats.publisher_builder().create().context("stats publisher")?;
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(r) => {
