@@ -3,11 +3,11 @@
 //! evaluates each and the random and greedy baselines with the same seeds, and draws
 //! Figs. 2-4 with the paper's colours plus `summary.md`.
 
-use crate::checkpoint;
-use crate::eval_cmd::{self, EvalArgs, EvalReport, PolicyChoice};
-use crate::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
-use crate::report::{column, read_rows};
-use crate::train::{self, TrainArgs};
+use crate::eval::{self, EvalArgs, EvalReport, PolicyChoice};
+use crate::plots::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
+use crate::plots::report::{column, read_rows};
+use crate::run::checkpoint;
+use crate::run::train::{self, TrainArgs};
 use actor::eval::ci95;
 use anyhow::{Context, bail};
 use shared::config::Config;
@@ -137,17 +137,14 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
                 }
             }
         }
-        let (_, report) = eval_cmd::run(&EvalArgs {
-            target: Some(run_dir.clone()),
-            name: Some("ablation".into()),
-            ..eval_base(args)
-        })?;
+        let (_, report) =
+            eval::run(&EvalArgs { target: Some(run_dir.clone()), name: Some("ablation".into()), ..eval_base(args) })?;
         entries.push(Entry { label: scheme.clone(), iterations: report.iteration, run_dir: Some(run_dir), report });
     }
     // Baselines on the same scenes, with the first scheme's envs and reward.
     let first = args.out.join(&args.schemes[0]);
     for (label, policy) in [("random", PolicyChoice::Random), ("greedy", PolicyChoice::Greedy)] {
-        let (_, report) = eval_cmd::run(&EvalArgs {
+        let (_, report) = eval::run(&EvalArgs {
             target: Some(first.clone()),
             policy,
             name: Some(format!("ablation-{label}")),
@@ -157,7 +154,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     }
     let figs = draw_figures(&args.out.join("figures"), &entries)?;
     let summary = summary_md(&entries, iterations);
-    eval_cmd::write_atomic(&args.out.join("summary.md"), &summary)?;
+    eval::write_atomic(&args.out.join("summary.md"), &summary)?;
     print!("{summary}");
     eprintln!(
         "skein ablate: {} figure files in {}, summary in {}",

@@ -1,29 +1,23 @@
-//! skein's learner process and the `skein` command line: MAPPO, the cluster of worker
-//! processes, checkpoints, metrics, evaluation, figures, the ablation, rendering,
-//! benchmarks and the config commands.
+//! skein's learner process and the `skein` command line. The folders are its parts:
+//!
+//! - [`commands`]: the command line (clap), one adapter per subcommand, exit statuses;
+//! - [`algo`]: MAPPO, GAE, Adam, the divergence checks;
+//! - [`run`]: one training: its options, the iteration loop, the run directory, metrics,
+//!   checkpoints, the log and the progress line, TensorBoard;
+//! - [`cluster`]: the worker processes of one host (supervision, the plan, gathering);
+//! - [`bridge`]: workers of other hosts over Zenoh;
+//! - [`monitor`]: `skein monitor` / `skein status`;
+//! - [`eval`], [`ablate`]: the paper's evaluation protocol and the R1-R4 ablation;
+//! - [`plots`]: figures, the training figures, rendered episodes;
+//! - [`bench`]: `skein bench ...`.
 
 pub mod ablate;
-pub mod adam;
-pub mod bench_bridge;
-pub mod bench_dist;
-pub mod bench_learner;
-pub mod bench_sim;
+pub mod algo;
+pub mod bench;
 pub mod bridge;
-pub mod checkpoint;
-pub mod cli;
 pub mod cluster;
-pub mod config_cmd;
-pub mod divergence;
-pub mod eval_cmd;
-pub mod figures;
-pub mod gae;
-pub mod mappo;
+pub mod commands;
+pub mod eval;
 pub mod monitor;
-pub mod netns;
-pub mod progress;
-pub mod render;
-pub mod report;
-pub mod run_dir;
-pub mod run_log;
-pub mod tensorboard;
-pub mod train;
+pub mod plots;
+pub mod run;

@@ -2,8 +2,8 @@
 //! do not fit.
 
 use actor::Collector;
-use learner::checkpoint;
-use learner::mappo::Mappo;
+use learner::algo::mappo::Mappo;
+use learner::run::checkpoint;
 use shared::config::Config;
 use std::path::{Path, PathBuf};
 use std::process::Command;

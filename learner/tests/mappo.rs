@@ -2,7 +2,7 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use learner::mappo::Mappo;
+use learner::algo::mappo::Mappo;
 use shared::config::Config;
 use shared::rollout::Chunk;
 use sim::scripted::RandomPolicy;
@@ -122,11 +122,11 @@ fn a_nan_policy_is_counted_by_the_env_and_stops_the_learner_with_its_agent_type(
     assert_eq!(episodes.invalid_actions, 8.0 * 20.0);
     let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
     let (n, n_h) = mappo.agent_counts();
-    let e = learner::divergence::check_batch(7, &batch, n, n_h).unwrap_err().to_string();
+    let e = learner::algo::divergence::check_batch(7, &batch, n, n_h).unwrap_err().to_string();
     assert!(e.contains("iteration 7") && e.contains("diff-drive agents") && e.contains("non-finite"), "{e}");
     // Parameters that went NaN are named, with the agent type.
-    let e = learner::divergence::check_parameters(7, "policy", &mappo.actor).unwrap_err().to_string();
+    let e = learner::algo::divergence::check_parameters(7, "policy", &mappo.actor).unwrap_err().to_string();
     assert!(e.contains("head_diff_drive") && e.contains("agent type: diff-drive"), "{e}");
     let fresh = Mappo::new(&cfg).unwrap();
-    assert!(learner::divergence::check_parameters(1, "policy", &fresh.actor).is_ok());
+    assert!(learner::algo::divergence::check_parameters(1, "policy", &fresh.actor).is_ok());
 }

@@ -131,9 +131,9 @@ fn rotation_keeps_the_newest_n_and_the_final_checkpoint_and_tensorboard_has_ever
     // checkpoint_every = 1: 4 periodic checkpoints of which the newest 2 stay, + the final.
     assert_eq!(checkpoints(&dir), vec![3, 4, 5]);
 
-    let files = learner::tensorboard::event_files(&dir).unwrap();
+    let files = learner::run::tensorboard::event_files(&dir).unwrap();
     assert_eq!(files.len(), 1, "{files:?}");
-    let events = learner::tensorboard::read_events(&files[0]).unwrap();
+    let events = learner::run::tensorboard::read_events(&files[0]).unwrap();
     assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
     let steps: Vec<i64> = events.iter().filter(|e| !e.scalars.is_empty()).map(|e| e.step).collect();
     assert_eq!(steps, vec![1, 2, 3, 4, 5]);
@@ -162,9 +162,9 @@ fn rotation_keeps_the_newest_n_and_the_final_checkpoint_and_tensorboard_has_ever
     std::thread::sleep(std::time::Duration::from_millis(1100));
     let out = skein(&["train", "--resume", all.to_str().unwrap(), "--workers", "0", "--iterations", "4"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    let files = learner::tensorboard::event_files(&all).unwrap();
+    let files = learner::run::tensorboard::event_files(&all).unwrap();
     assert_eq!(files.len(), 2, "{files:?}");
-    let second = learner::tensorboard::read_events(&files[1]).unwrap();
+    let second = learner::run::tensorboard::read_events(&files[1]).unwrap();
     assert!(second.iter().any(|e| e.session_start && e.step == 4), "{second:?}");
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&all);

@@ -2,5 +2,5 @@
 //! code they were compiled with (cargo gives a package's tests its own binaries only).
 
 fn main() -> std::process::ExitCode {
-    learner::cli::main()
+    learner::commands::main()
 }

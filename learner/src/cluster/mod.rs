@@ -273,7 +273,7 @@ impl Cluster {
             .context("cannot start a worker process")?;
         // Its lines go to the terminal and the run's train.log, as the learner's do.
         if let Some(err) = child.stderr.take() {
-            self.log_threads.push(crate::run_log::forward(err, &format!("worker-{id}"))?);
+            self.log_threads.push(crate::run::run_log::forward(err, &format!("worker-{id}"))?);
         }
         self.children.insert(id, child);
         Ok(id)

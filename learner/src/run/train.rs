@@ -1,12 +1,14 @@
 //! `skein train`: collect with the in-process collector, update with MAPPO, log one row
 //! per iteration to `metrics.csv` and `metrics.jsonl` in the run directory.
 
+use crate::algo::divergence;
+use crate::algo::mappo::{Mappo, StepStats, explained_variance};
 use crate::cluster::{Cluster, ClusterOptions};
-use crate::mappo::{Mappo, StepStats, explained_variance};
-use crate::progress::{self, EpisodeWindow, IterationClock, IterationLine};
-use crate::run_dir::{self, Outcome, RunInfo};
-use crate::{checkpoint, divergence};
-use crate::{run_log, say};
+use crate::run::checkpoint;
+use crate::run::progress::{self, EpisodeWindow, IterationClock, IterationLine};
+use crate::run::run_dir::{self, Outcome, RunInfo};
+use crate::run::run_log;
+use crate::say;
 use actor::collector::CollectorSnapshot;
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
@@ -610,7 +612,7 @@ fn collect_and_learn(
     pool: &rayon::ThreadPool,
 ) -> anyhow::Result<Option<IterationOutput>> {
     let t0 = Instant::now();
-    // A policy that turned non-finite stops the run (crate::divergence).
+    // A policy that turned non-finite stops the run (crate::algo::divergence).
     let learn = |mappo: &mut Mappo, chunks: &[Chunk<'_>]| {
         pool.install(|| -> anyhow::Result<_> {
             let batch = mappo.prepare(chunks)?;
@@ -721,7 +723,7 @@ fn train(args: &TrainArgs, resolved: Resolved, run_dir: &Path, run_id: &str) -> 
             start - 1
         );
     }
-    let threads = crate::mappo::learner_threads(&cfg);
+    let threads = crate::algo::mappo::learner_threads(&cfg);
     let mut info =
         info.unwrap_or(RunInfo { run_id: run_id.to_string(), seed: cfg.train.seed, iterations, sessions: vec![] });
     info.iterations = iterations;
@@ -830,7 +832,7 @@ fn iterate(
 ) -> anyhow::Result<LoopEnd> {
     let Loop { start, iterations, workers, in_process, restore_envs } = lp;
     let learner_pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(crate::mappo::learner_threads(cfg))
+        .num_threads(crate::algo::mappo::learner_threads(cfg))
         .build()
         .context("cannot start the learner's threads")?;
     let mut cluster = if !in_process {
@@ -882,7 +884,7 @@ fn iterate(
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}").expect("a valid template"));
     bar.set_message(format!("starting; ETA - ({} iterations left)", iterations - start + 1));
     run_log::set_bar(Some(bar.clone()));
-    let mut tb = crate::tensorboard::EventWriter::create(run_dir, start)?;
+    let mut tb = crate::run::tensorboard::EventWriter::create(run_dir, start)?;
     let mut ckpts = Checkpoints {
         dir: run_dir.join("checkpoints"),
         keep: cfg.train.keep_checkpoints,
@@ -993,7 +995,7 @@ fn iterate(
     result?;
     // The training figures (`skein report` redraws them at any time).
     if completed >= start
-        && let Err(e) = crate::report::training_figures(run_dir)
+        && let Err(e) = crate::plots::report::training_figures(run_dir)
     {
         say!("skein train: could not draw the training figures: {e:#}");
     }

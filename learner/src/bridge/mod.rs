@@ -23,6 +23,8 @@
 //! is read; refusals are counted by cause and logged. A chunk is published only once its
 //! whole payload has been read, so a cut link never delivers half a chunk.
 
+pub mod netns;
+
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;

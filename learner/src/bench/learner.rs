@@ -1,8 +1,8 @@
 //! `skein bench learner-step`, `inference` and `collect`: the cost of one MAPPO
 //! minibatch step and of one policy forward over a batch of envs, on real collected data.
 
-use crate::bench_sim::median;
-use crate::mappo::Mappo;
+use crate::algo::mappo::Mappo;
+use crate::bench::sim::median;
 use actor::Collector;
 use serde::Serialize;
 use shared::config::Config;
@@ -58,7 +58,7 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     let mb = cfg.mappo.minibatch_size;
     let steps_per_env = 20.min(mb);
     let envs = mb.div_ceil(steps_per_env);
-    let threads = crate::mappo::learner_threads(&cfg);
+    let threads = crate::algo::mappo::learner_threads(&cfg);
     let mut collector = Collector::new(&cfg, 0..envs as u64, steps_per_env)?;
     let mut mappo = Mappo::new(&cfg)?;
     let layout = collector.chunk_layout();

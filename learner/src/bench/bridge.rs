@@ -8,11 +8,11 @@
 //! - whole training iterations with one remote worker (`--workers 0 --listen` here,
 //!   `skein worker --remote` there) against one local worker.
 
-use crate::bench_dist::{column, metrics_rows};
-use crate::bench_sim::median;
+use crate::bench::dist::{column, metrics_rows};
+use crate::bench::sim::median;
+use crate::bridge::netns::{VethPair, iceoryx2_host_dir};
 use crate::bridge::{Side, zenoh_config};
-use crate::netns::{VethPair, iceoryx2_host_dir};
-use crate::train::{TrainArgs, run as train_run, run_id_of};
+use crate::run::train::{TrainArgs, run as train_run, run_id_of};
 use anyhow::{Context, bail};
 use serde::Serialize;
 use shared::bridge::{FrameKind, encode, read_frame};

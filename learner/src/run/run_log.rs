@@ -105,6 +105,6 @@ pub fn forward(from: impl std::io::Read + Send + 'static, name: &str) -> anyhow:
 #[macro_export]
 macro_rules! say {
     ($($arg:tt)*) => {
-        $crate::run_log::line(&format!($($arg)*))
+        $crate::run::run_log::line(&format!($($arg)*))
     };
 }

@@ -1,5 +1,7 @@
 //! The `skein` command line (clap).
 
+pub mod config;
+
 use clap::{Parser, Subcommand};
 use std::io::Write;
 use std::path::PathBuf;
@@ -28,7 +30,7 @@ impl std::error::Error for UsageError {}
 #[macro_export]
 macro_rules! usage_bail {
     ($($arg:tt)*) => {
-        return Err(anyhow::Error::new($crate::cli::UsageError(format!($($arg)*))))
+        return Err(anyhow::Error::new($crate::commands::UsageError(format!($($arg)*))))
     };
 }
 
@@ -68,7 +70,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Train the team with MAPPO (default: the embedded paper config, R4).
-    Train(crate::train::TrainArgs),
+    Train(crate::run::train::TrainArgs),
     /// An environment worker: joins the run RUN_ID on this machine and collects rollouts
     /// for it until the learner stops it or goes away.
     Worker {
@@ -92,11 +94,11 @@ pub enum Command {
     /// `--connect` on a worker host (`skein worker --remote` starts one itself).
     Bridge(crate::bridge::BridgeArgs),
     /// Evaluate a trained run (or the random / greedy baseline) with the paper's protocol.
-    Eval(crate::eval_cmd::EvalArgs),
+    Eval(crate::eval::EvalArgs),
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
     Ablate(crate::ablate::AblateArgs),
     /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
-    Render(crate::render::RenderArgs),
+    Render(crate::plots::render::RenderArgs),
     /// A live dashboard of a running training: curves, workers, one env's arena.
     Monitor {
         /// The run to watch (default: the only one alive here; else they are listed).
@@ -132,20 +134,20 @@ pub enum Command {
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Env-steps per second of the batched simulator with random actions.
-    Sim(crate::bench_sim::BenchSimArgs),
+    Sim(crate::bench::sim::BenchSimArgs),
     /// One MAPPO minibatch step (forward, backward, Adam for actor and critic).
-    LearnerStep(crate::bench_learner::BenchLearnerArgs),
+    LearnerStep(crate::bench::learner::BenchLearnerArgs),
     /// One policy forward over train.n_envs envs.
-    Inference(crate::bench_learner::BenchLearnerArgs),
+    Inference(crate::bench::learner::BenchLearnerArgs),
     /// One worker's chunk collection (sim, filter, inference, sampling) on one thread.
-    Collect(crate::bench_learner::BenchCollectArgs),
+    Collect(crate::bench::learner::BenchCollectArgs),
     /// One rollout chunk (a worker's share of the config) through iceoryx2.
-    Transport(crate::bench_dist::BenchTransportArgs),
+    Transport(crate::bench::dist::BenchTransportArgs),
     /// Whole training iterations with worker processes.
-    Train(crate::bench_dist::BenchTrainArgs),
+    Train(crate::bench::dist::BenchTrainArgs),
     /// Rollout chunks between hosts through bridge frames over Zenoh, and training with a
     /// remote worker against a local one.
-    Bridge(crate::bench_bridge::BenchBridgeArgs),
+    Bridge(crate::bench::bridge::BenchBridgeArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -165,9 +167,9 @@ pub enum ConfigCommand {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Command::Train(args) => crate::train::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Train(args) => crate::run::train::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Worker { run, remote: Some(endpoint), workers, .. } => {
-            let n = crate::train::machine_workers(workers)?;
+            let n = crate::run::train::machine_workers(workers)?;
             crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
         }
         Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
@@ -178,39 +180,39 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let _ = writeln!(std::io::stderr(), "skein worker {id}: {} chunks; {}", report.chunks, report.reason);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Eval(args) => crate::eval_cmd::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Eval(args) => crate::eval::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::Render(args) => crate::render::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Render(args) => crate::plots::render::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Monitor { run } => crate::monitor::monitor(run.as_deref()).map(|_| ExitCode::SUCCESS),
         Command::Status { run, json } => {
             crate::monitor::status(run.as_deref(), json, std::time::Duration::from_secs(5)).map(|_| ExitCode::SUCCESS)
         }
         Command::Report { run_dir } => {
-            let files = crate::report::training_figures(&run_dir)?;
+            let files = crate::plots::report::training_figures(&run_dir)?;
             eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench { what: BenchCommand::Sim(args) } => crate::bench_sim::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::LearnerStep(args) } => {
-            crate::bench_learner::learner_step(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::learner::learner_step(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Inference(args) } => {
-            crate::bench_learner::inference(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::learner::inference(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Collect(args) } => {
-            crate::bench_learner::collect(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::learner::collect(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Transport(args) } => {
-            crate::bench_dist::transport(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::dist::transport(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Train(args) } => {
-            crate::bench_dist::train(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::dist::train(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Bridge(args) } => {
-            crate::bench_bridge::run(&args).map(|_| ExitCode::SUCCESS)
+            crate::bench::bridge::run(&args).map(|_| ExitCode::SUCCESS)
         }
-        Command::Config { what: ConfigCommand::Check { file } } => crate::config_cmd::check(&file),
-        Command::Config { what: ConfigCommand::Show { file } } => crate::config_cmd::show(file.as_deref()),
+        Command::Config { what: ConfigCommand::Check { file } } => crate::commands::config::check(&file),
+        Command::Config { what: ConfigCommand::Show { file } } => crate::commands::config::show(file.as_deref()),
     }
 }
 

@@ -8,8 +8,8 @@
 //! critic's forward and backward are independent, so they run side by side on the
 //! learner's rayon pool.
 
-use crate::adam::{Adam, clip_factor, grad_norm};
-use crate::gae::{GaeInputs, GaeShape, gae};
+use crate::algo::adam::{Adam, clip_factor, grad_norm};
+use crate::algo::gae::{GaeInputs, GaeShape, gae};
 use candle_core::Result;
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;

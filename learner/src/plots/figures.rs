@@ -93,7 +93,7 @@ pub enum Panel {
 pub fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
-        let font: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");
+        let font: &'static [u8] = include_bytes!("../../assets/DejaVuSans.ttf");
         // The embedded font parses (checked by the figure tests); nothing to do otherwise.
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, font);
     });

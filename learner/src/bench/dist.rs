@@ -1,8 +1,8 @@
 //! `skein bench transport` (one paper-sized rollout chunk through iceoryx2) and
 //! `skein bench train` (whole iterations with worker processes).
 
-use crate::bench_sim::median;
-use crate::train::{TrainArgs, run as train_run};
+use crate::bench::sim::median;
+use crate::run::train::{TrainArgs, run as train_run};
 use serde::Serialize;
 use shared::config::Config;
 use shared::rollout::ChunkLayout;

@@ -1,7 +1,7 @@
 //! `skein report RUN_DIR`: redraws a run's training figures from its metrics (at any time,
 //! also while it trains: rows are read as they are, a half-written last line is skipped).
 
-use crate::figures::{self, LinePanel, PALETTE, Panel, Series};
+use crate::plots::figures::{self, LinePanel, PALETTE, Panel, Series};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 

@@ -8,7 +8,7 @@
 //! - `run.json`: skein's version and the git revision it was built from, host, cores,
 //!   thread and worker counts, seed, the iterations asked for, and one entry per session
 //!   (start, end, iterations done, how it ended);
-//! - `train.log`: everything the run printed ([`crate::run_log`]).
+//! - `train.log`: everything the run printed ([`crate::run::run_log`]).
 //!
 //! A new run goes only into a directory that does not exist or is empty; default
 //! directories are `runs/run-<UTC date>-<time>`, with a suffix when taken. A training
@@ -377,7 +377,7 @@ mod tests {
         std::fs::write(d.join("config.toml"), "x").unwrap();
         let e = claim_new(Some(&d), false).unwrap_err();
         assert!(format!("{e:#}").contains("--resume"), "{e:#}");
-        assert!(e.is::<crate::cli::UsageError>());
+        assert!(e.is::<crate::commands::UsageError>());
         {
             let _held = RunLock::take(&d).unwrap();
             let e = claim_new(Some(&d), true).unwrap_err();

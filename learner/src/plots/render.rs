@@ -4,8 +4,8 @@
 //! and a clock with the targets count. `.gif` animates it; `.svg` and `.png` draw the
 //! whole episode at once (trajectories, and the last frame's state).
 
-use crate::eval_cmd::{PolicyChoice, load_policy};
-use crate::figures::{DIFF_DRIVE_COLOR, HOLONOMIC_COLORS};
+use crate::eval::{PolicyChoice, load_policy};
+use crate::plots::figures::{DIFF_DRIVE_COLOR, HOLONOMIC_COLORS};
 use actor::eval::{EvalPolicy, EvalSpec, evaluate_with};
 use anyhow::Context;
 use plotters::coord::Shift;
@@ -265,7 +265,7 @@ fn draw_frame<DB: DrawingBackend>(
 
 /// Writes `frames` to `out`: an animated GIF or one SVG with the trajectories.
 pub fn write(out: &Path, scene: &Scene, frames: &[Frame], size: u32, frame_ms: u32) -> anyhow::Result<()> {
-    crate::figures::register_font();
+    crate::plots::figures::register_font();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }

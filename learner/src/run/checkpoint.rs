@@ -9,7 +9,7 @@
 //! bits and all but 2^-32 of other damage; the checksums guard against accidents, not
 //! against someone forging a checkpoint.)
 
-use crate::mappo::Mappo;
+use crate::algo::mappo::Mappo;
 use actor::Collector;
 use actor::collector::CollectorSnapshot;
 use anyhow::{Context, bail};

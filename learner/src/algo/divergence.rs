@@ -5,7 +5,7 @@
 //! `scale` is NaN or infinite writes them so) and its parameters after the update, and
 //! fails with the iteration, the agent type and what broke.
 
-use crate::mappo::Batch;
+use crate::algo::mappo::Batch;
 use shared::model::dense::FlatParams;
 
 /// The agent type a policy parameter belongs to, from its name (`head_holonomic.*`,

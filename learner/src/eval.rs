@@ -2,9 +2,9 @@
 //! greedy baselines; writes `eval/<name>/` (metrics.json and CSVs), draws the evaluation
 //! figures into the run's `figures/`, and prints a summary table.
 
-use crate::checkpoint;
-use crate::figures;
-use crate::mappo::Mappo;
+use crate::algo::mappo::Mappo;
+use crate::plots::figures;
+use crate::run::checkpoint;
 use actor::eval::{EvalPolicy, EvalSpec, EvalSummary, Evaluation, evaluate};
 use anyhow::{Context, bail};
 use serde::Serialize;

@@ -1,0 +1,6 @@
+//! `skein bench ...`: benchmarks that print JSON on `--json`.
+
+pub mod bridge;
+pub mod dist;
+pub mod learner;
+pub mod sim;

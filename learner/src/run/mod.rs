@@ -1,0 +1,9 @@
+//! One training run (`skein train`): the iteration loop, the run directory and its lock,
+//! metrics, checkpoints, the log, the progress line and TensorBoard's event file.
+
+pub mod checkpoint;
+pub mod progress;
+pub mod run_dir;
+pub mod run_log;
+pub mod tensorboard;
+pub mod train;
