@@ -1,5 +1,6 @@
-//! The in-process collector: steps a VecEnv with the policy (TanhNormal samples through
-//! the safety filter) and writes one rollout chunk per call.
+//! The collector, the same in a worker process and in the learner's (`--workers 0`):
+//! steps a VecEnv of a range of envs with the policy (TanhNormal samples through the
+//! safety filter) and writes one rollout chunk per call, in place.
 
 use crate::episode_stats::EpisodeStats;
 use crate::sampler::Sampler;
@@ -81,6 +82,17 @@ pub struct Collector {
     block: usize,
     layout: ChunkLayout,
     bytes_copied: u64,
+}
+
+/// The chunk's slots one step writes: state t + 1, reward t, final states t.
+struct Next<'a> {
+    obs: &'a mut [f32],
+    pos: &'a mut [f32],
+    vel: &'a mut [f32],
+    reward: &'a mut [f32],
+    final_obs: &'a mut [f32],
+    final_pos: &'a mut [f32],
+    final_vel: &'a mut [f32],
 }
 
 impl Collector {
@@ -172,101 +184,148 @@ impl Collector {
         if policy.net.act_dim() != l.act_dim {
             return Err(CollectError::ActDim { got: policy.net.act_dim(), expected: l.act_dim });
         }
-        let (e, n, a) = (l.n_envs, l.n_agents, l.act_dim);
         let (so, sp, sa) = (l.per_step(Section::Obs), l.per_step(Section::Pos), l.per_step(Section::Adjacency));
         let (sz, sl, sf) = (l.per_step(Section::Z), l.per_step(Section::LogProb), l.per_step(Section::Terminated));
         let mut stats = EpisodeStats::default();
         let [obs, pos, vel, adj, z, logp, reward, term, trunc, f_obs, f_pos, f_vel] = l.sections_mut(chunk);
-        // State 0: observed into the chunk (observing is a pure function of the envs).
-        {
-            let o = &mut self.out;
-            let bufs = StepBuffers {
-                obs: &mut obs[..so],
-                pos: &mut pos[..sp],
-                vel: &mut vel[..sp],
-                agent_type: &mut o.agent_type,
-                adjacency: &mut o.adjacency,
-                reward: &mut o.reward,
-                reward_terms: &mut o.reward_terms,
-                done: &mut o.done,
-                terminated: &mut o.terminated,
-                truncated: &mut o.truncated,
-                final_obs: &mut o.final_obs,
-                final_pos: &mut o.final_pos,
-                final_vel: &mut o.final_vel,
-                alpha: &mut o.alpha,
-                infeasible: &mut o.infeasible,
-            };
-            self.envs.observe(bufs)?;
-        }
-        for (d, s) in adj[..sa].iter_mut().zip(&self.out.adjacency) {
-            *d = *s as f32;
-        }
-        self.bytes_copied += (sa * 4) as u64;
+        self.observe_first(&mut obs[..so], &mut pos[..sp], &mut vel[..sp], &mut adj[..sa])?;
         for t in 0..l.n_steps {
-            let o = &self.out;
-            let (ot, pt, vt) = (&obs[t * so..(t + 1) * so], &pos[t * sp..(t + 1) * sp], &vel[t * sp..(t + 1) * sp]);
-            self.features.build_into(e, ot, pt, vt, &o.adjacency, &o.agent_type, &mut self.graph);
-            let g = &self.graph;
-            let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
-            policy.net.forward_blocked(policy.params, &input, self.block, &mut self.work);
-            self.sampler.fill_normal(&mut self.noise, n * a);
-            // z = loc + scale ε and its log-probability, straight into the chunk.
-            let (loc, scale) = (&self.work.loc, &self.work.scale);
-            let zt = &mut z[t * sz..(t + 1) * sz];
-            let (noise, actions, lp) = (&self.noise, &mut self.actions, &mut logp[t * sl..(t + 1) * sl]);
-            simd(
-                #[inline(always)]
-                || {
-                    for (k, zv) in zt.iter_mut().enumerate() {
-                        *zv = loc[k] + scale[k] * noise[k];
-                        actions[k] = tanh(*zv);
-                    }
-                    for (q, lq) in lp[..e * n].iter_mut().enumerate() {
-                        let r = q * a..(q + 1) * a;
-                        *lq = log_prob(&loc[r.clone()], &scale[r.clone()], &zt[r]);
-                    }
-                },
+            let (fr, fp) = (t * so..(t + 1) * so, t * sp..(t + 1) * sp);
+            self.sample_into(
+                policy,
+                (&obs[fr.clone()], &pos[fp.clone()], &vel[fp.clone()]),
+                &mut z[t * sz..(t + 1) * sz],
+                &mut logp[t * sl..(t + 1) * sl],
             );
             // The step writes state t + 1, reward t and final states t in place.
-            let fr = t * so..(t + 1) * so;
-            let fp = t * sp..(t + 1) * sp;
-            f_obs[fr.clone()].fill(0.0);
-            f_pos[fp.clone()].fill(0.0);
-            f_vel[fp.clone()].fill(0.0);
-            let o = &mut self.out;
-            let bufs = StepBuffers {
+            self.step_into(Next {
                 obs: &mut obs[(t + 1) * so..(t + 2) * so],
                 pos: &mut pos[(t + 1) * sp..(t + 2) * sp],
                 vel: &mut vel[(t + 1) * sp..(t + 2) * sp],
-                agent_type: &mut o.agent_type,
-                adjacency: &mut o.adjacency,
                 reward: &mut reward[t * sl..(t + 1) * sl],
-                reward_terms: &mut o.reward_terms,
-                done: &mut o.done,
-                terminated: &mut o.terminated,
-                truncated: &mut o.truncated,
                 final_obs: &mut f_obs[fr],
                 final_pos: &mut f_pos[fp.clone()],
                 final_vel: &mut f_vel[fp],
-                alpha: &mut o.alpha,
-                infeasible: &mut o.infeasible,
-            };
-            self.envs.step(&self.actions, bufs)?;
+            })?;
             on_step(t, &self.envs);
-            let o = &self.out;
-            for (d, s) in adj[(t + 1) * sa..(t + 2) * sa].iter_mut().zip(&o.adjacency) {
-                *d = *s as f32;
-            }
-            for env in 0..e {
-                term[t * sf + env] = o.terminated[env] as f32;
-                trunc[t * sf + env] = o.truncated[env] as f32;
-                if o.done[env] == 1 {
-                    stats.add(self.envs.last_episode(env), &self.kinds);
-                }
-            }
-            self.bytes_copied += ((sa + 2 * sf) * 4) as u64;
+            self.flags_into(
+                &mut adj[(t + 1) * sa..(t + 2) * sa],
+                &mut term[t * sf..(t + 1) * sf],
+                &mut trunc[t * sf..(t + 1) * sf],
+                &mut stats,
+            );
         }
         Ok(stats)
+    }
+
+    /// State 0 of a chunk, observed into its first slots (observing is a pure function
+    /// of the envs), and its adjacency converted from u8.
+    fn observe_first(
+        &mut self,
+        obs: &mut [f32],
+        pos: &mut [f32],
+        vel: &mut [f32],
+        adj: &mut [f32],
+    ) -> Result<(), CollectError> {
+        let o = &mut self.out;
+        let bufs = StepBuffers {
+            obs,
+            pos,
+            vel,
+            agent_type: &mut o.agent_type,
+            adjacency: &mut o.adjacency,
+            reward: &mut o.reward,
+            reward_terms: &mut o.reward_terms,
+            done: &mut o.done,
+            terminated: &mut o.terminated,
+            truncated: &mut o.truncated,
+            final_obs: &mut o.final_obs,
+            final_pos: &mut o.final_pos,
+            final_vel: &mut o.final_vel,
+            alpha: &mut o.alpha,
+            infeasible: &mut o.infeasible,
+        };
+        self.envs.observe(bufs)?;
+        for (d, s) in adj.iter_mut().zip(&self.out.adjacency) {
+            *d = *s as f32;
+        }
+        self.bytes_copied += (adj.len() * 4) as u64;
+        Ok(())
+    }
+
+    /// The policy on state (obs, pos, vel) of every env: z = loc + scale ε and its
+    /// log-probability, straight into the chunk's `z` and `logp` of this step; the
+    /// actions a = tanh(z) into `self.actions`.
+    fn sample_into(&mut self, policy: PolicyRef<'_>, state: (&[f32], &[f32], &[f32]), z: &mut [f32], logp: &mut [f32]) {
+        let l = self.layout;
+        let (e, n, a) = (l.n_envs, l.n_agents, l.act_dim);
+        let (ot, pt, vt) = state;
+        let o = &self.out;
+        self.features.build_into(e, ot, pt, vt, &o.adjacency, &o.agent_type, &mut self.graph);
+        let g = &self.graph;
+        let input = PolicyInput { frames: e, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
+        policy.net.forward_blocked(policy.params, &input, self.block, &mut self.work);
+        self.sampler.fill_normal(&mut self.noise, n * a);
+        let (loc, scale) = (&self.work.loc, &self.work.scale);
+        let (noise, actions) = (&self.noise, &mut self.actions);
+        simd(
+            #[inline(always)]
+            || {
+                for (k, zv) in z.iter_mut().enumerate() {
+                    *zv = loc[k] + scale[k] * noise[k];
+                    actions[k] = tanh(*zv);
+                }
+                for (q, lq) in logp[..e * n].iter_mut().enumerate() {
+                    let r = q * a..(q + 1) * a;
+                    *lq = log_prob(&loc[r.clone()], &scale[r.clone()], &z[r]);
+                }
+            },
+        );
+    }
+
+    /// One step of every env under `self.actions`, writing the next state, the reward
+    /// and the final states (zeroed first: only envs whose episode ended write them)
+    /// into the chunk's slots `next`.
+    fn step_into(&mut self, next: Next<'_>) -> Result<(), CollectError> {
+        next.final_obs.fill(0.0);
+        next.final_pos.fill(0.0);
+        next.final_vel.fill(0.0);
+        let o = &mut self.out;
+        let bufs = StepBuffers {
+            obs: next.obs,
+            pos: next.pos,
+            vel: next.vel,
+            agent_type: &mut o.agent_type,
+            adjacency: &mut o.adjacency,
+            reward: next.reward,
+            reward_terms: &mut o.reward_terms,
+            done: &mut o.done,
+            terminated: &mut o.terminated,
+            truncated: &mut o.truncated,
+            final_obs: next.final_obs,
+            final_pos: next.final_pos,
+            final_vel: next.final_vel,
+            alpha: &mut o.alpha,
+            infeasible: &mut o.infeasible,
+        };
+        self.envs.step(&self.actions, bufs)?;
+        Ok(())
+    }
+
+    /// After a step: the next state's adjacency and this step's terminated / truncated
+    /// flags converted into the chunk, and the episodes that ended added to `stats`.
+    fn flags_into(&mut self, adj: &mut [f32], term: &mut [f32], trunc: &mut [f32], stats: &mut EpisodeStats) {
+        let o = &self.out;
+        for (d, s) in adj.iter_mut().zip(&o.adjacency) {
+            *d = *s as f32;
+        }
+        for env in 0..self.layout.n_envs {
+            term[env] = o.terminated[env] as f32;
+            trunc[env] = o.truncated[env] as f32;
+            if o.done[env] == 1 {
+                stats.add(self.envs.last_episode(env), &self.kinds);
+            }
+        }
+        self.bytes_copied += ((adj.len() + term.len() + trunc.len()) * 4) as u64;
     }
 }

@@ -5,12 +5,14 @@
 
 use crate::Collector;
 use anyhow::Context;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use shared::config::Config;
+use shared::config::{Config, TrainMode};
 use shared::model::dense::{PolicyRef, build_policy};
 use shared::rollout::ChunkLayout;
 use shared::services::{Control, ControlPorts, RunServices, node, rollout_backpressure};
-use shared::stats::{LiveAgent, LiveEnv, LiveTarget, WorkerStats};
+use shared::stats::{LiveAgent, LiveEnv, LiveTarget, StatsRecord, WorkerStats};
 use shared::wire::{self, MAGIC, Plan, RolloutHeader};
 use std::time::{Duration, Instant};
 
@@ -43,190 +45,310 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
     // One thread per worker process (DESIGN.md, hot-path rules): a machine runs one
     // worker per core, and their sims must not compete for every core each.
     let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
-    let node = node(&wire::worker_node(run, id))?;
-    let services = RunServices::open_or_create(&node, run)?;
-    let config_sub = services.config.subscriber_builder().create().context("config subscriber")?;
-    let plan_sub = services.plan.subscriber_builder().create().context("plan subscriber")?;
-    let weights_sub = services.weights.subscriber_builder().create().context("weights subscriber")?;
-    let stats_pub = services.stats.publisher_builder().create().context("stats publisher")?;
-    let control = ControlPorts::new(&services)?;
-    let run_hash = wire::run_hash(run);
+    Worker::join(run, id)?.serve()
+}
 
-    // The config, from the learner's history.
-    let (_, cfg) = shared::services::receive_config(&config_sub, run, JOIN_TIMEOUT)?;
-    let (mut params, policy) = build_policy(&cfg)?;
-    let schema = policy_schema(&params);
-    let max_chunk = ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps_per_chunk(&cfg)).len();
-    let publisher = services
-        .rollouts
-        .publisher_builder()
-        .initial_max_slice_len(max_chunk)
-        .max_loaned_samples(shared::shm::ROLLOUT_LOANS)
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .set_backpressure_handler(rollout_backpressure)
-        .create()
-        .map_err(|e| {
-            let free = shared::shm::available(std::path::Path::new(shared::shm::SHM_DIR))
-                .map_or_else(|e| format!("unknown ({e})"), shared::shm::human_bytes);
-            anyhow::anyhow!(
-                "cannot create the rollout publisher ({e:?}): its shared memory holds {} chunks of {} floats \
-                 (train.n_envs = {} envs x {} steps) and {} has {free} free",
-                shared::services::ROLLOUTS.samples(shared::shm::ROLLOUT_LOANS).unwrap_or(0),
-                max_chunk,
-                cfg.train.n_envs,
-                steps_per_chunk(&cfg),
-                shared::shm::SHM_DIR
-            )
-        })?;
+/// A worker's iceoryx2 ports. Fields drop in order: the ports, then the services, then
+/// the node they were made on.
+struct Ports {
+    plan_sub: Subscriber<ipc::Service, Plan, ()>,
+    weights_sub: Subscriber<ipc::Service, [f32], wire::WeightsHeader>,
+    restore_sub: Subscriber<ipc::Service, [u8], wire::EnvsHeader>,
+    stats_pub: Publisher<ipc::Service, StatsRecord, ()>,
+    rollouts_pub: Publisher<ipc::Service, [f32], RolloutHeader>,
+    snapshot_pub: Publisher<ipc::Service, [u8], wire::EnvsHeader>,
+    control: ControlPorts,
+    services: RunServices,
+    _node: Node<ipc::Service>,
+}
 
-    let snapshot_pub = services
-        .snapshots
-        .publisher_builder()
-        .initial_max_slice_len(SNAPSHOT_INITIAL_BYTES)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .max_loaned_samples(1)
-        .create()
-        .context("snapshots publisher")?;
-    let restore_sub = services.restore.subscriber_builder().create().context("restore subscriber")?;
-    let mut keep = EnvKeeper::default();
-    let started = Instant::now();
+/// One worker process: its ports, the run's config and policy, and what it has seen.
+struct Worker {
+    id: u32,
+    run: String,
+    run_hash: u64,
+    ports: Ports,
+    cfg: Config,
+    /// The policy's layout and the newest weights taken (checked against `schema`).
+    policy: shared::model::dense::DensePolicy,
+    params: shared::model::dense::FlatParams,
+    schema: u64,
+    keep: EnvKeeper,
+    started: Instant,
+    /// The newest plan of this run, and the newest weights version.
+    plan: Option<Plan>,
+    version: Option<u64>,
+    /// The collector of the current assignment (with its steps per chunk).
+    collector: Option<(wire::Assignment, u32, Collector)>,
+    /// (plan epoch, weights version) of the last chunk published.
+    last_done: Option<(u64, u64)>,
+    report: WorkerReport,
+    liveness: Liveness,
+    seq: u64,
+    stats: WorkerStats,
+    last_stats: Instant,
+}
 
-    let mut plan: Option<Plan> = None;
-    let mut version: Option<u64> = None;
-    let mut collector: Option<(wire::Assignment, u32, Collector)> = None;
-    let mut last_done: Option<(u64, u64)> = None;
-    let mut report = WorkerReport::default();
-    let mut last_check = Instant::now() - LIVENESS_PERIOD;
-    let mut learner_seen = Instant::now();
-    let mut learner_bridge = false;
-    let mut seq = 0u64;
-    let mut stats = WorkerStats::default();
-    let mut last_stats = Instant::now() - HEARTBEAT;
-    loop {
-        if last_stats.elapsed() >= HEARTBEAT {
-            stats.busy = 0.0;
-            stats.sent_unix_s = shared::stats::unix_now_s();
-            let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
-            last_stats = Instant::now();
-        }
-        if shared::services::stop_requested() {
-            report.reason = "interrupted".into();
-            return Ok(report);
-        }
-        if last_check.elapsed() >= LIVENESS_PERIOD {
-            last_check = Instant::now();
-            let peers = wire::scan(run);
-            learner_bridge = peers.learner_bridge;
-            if peers.learner {
-                learner_seen = Instant::now();
-            } else if learner_seen.elapsed() > LEARNER_GRACE {
-                report.reason = "the learner is gone".into();
-                return Ok(report);
+/// What a worker knows of its learner's liveness (the node list).
+struct Liveness {
+    last_check: Instant,
+    learner_seen: Instant,
+    /// A bridge stands in for the learner (it reads `stats` too).
+    learner_bridge: bool,
+}
+
+/// What the worker does next, once it has read what arrived.
+enum Next {
+    /// Sleep on `control` until something arrives (or `IDLE_WAIT`).
+    Wait,
+    /// Leave, for this reason.
+    Leave(&'static str),
+    /// Collect one chunk of assignment `a` with weights version `v` (under the newest
+    /// plan).
+    Collect { v: u64, a: wire::Assignment },
+}
+
+impl Worker {
+    /// Joins run `run`: opens its services and ports, takes the config from the
+    /// learner's history (waiting up to `JOIN_TIMEOUT`), builds the policy.
+    fn join(run: &str, id: u32) -> anyhow::Result<Self> {
+        let node = node(&wire::worker_node(run, id))?;
+        let services = RunServices::open_or_create(&node, run)?;
+        let config_sub = services.config.subscriber_builder().create().context("config subscriber")?;
+        let (_, cfg) = shared::services::receive_config(&config_sub, run, JOIN_TIMEOUT)?;
+        let (params, policy) = build_policy(&cfg)?;
+        let schema = policy_schema(&params);
+        let ports = Ports {
+            plan_sub: services.plan.subscriber_builder().create().context("plan subscriber")?,
+            weights_sub: services.weights.subscriber_builder().create().context("weights subscriber")?,
+            restore_sub: services.restore.subscriber_builder().create().context("restore subscriber")?,
+            stats_pub: services.stats.publisher_builder().create().context("stats publisher")?,
+            rollouts_pub: rollouts_publisher(&services, &cfg)?,
+            snapshot_pub: services
+                .snapshots
+                .publisher_builder()
+                .initial_max_slice_len(SNAPSHOT_INITIAL_BYTES)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .max_loaned_samples(1)
+                .create()
+                .context("snapshots publisher")?,
+            control: ControlPorts::new(&services)?,
+            services,
+            _node: node,
+        };
+        Ok(Worker {
+            id,
+            run: run.to_string(),
+            run_hash: wire::run_hash(run),
+            ports,
+            cfg,
+            policy,
+            params,
+            schema,
+            keep: EnvKeeper::default(),
+            started: Instant::now(),
+            plan: None,
+            version: None,
+            collector: None,
+            last_done: None,
+            report: WorkerReport::default(),
+            liveness: Liveness {
+                last_check: Instant::now() - LIVENESS_PERIOD,
+                learner_seen: Instant::now(),
+                learner_bridge: false,
+            },
+            seq: 0,
+            stats: WorkerStats::default(),
+            last_stats: Instant::now() - HEARTBEAT,
+        })
+    }
+
+    /// Follows the plan until the learner stops the worker or goes away.
+    fn serve(mut self) -> anyhow::Result<WorkerReport> {
+        loop {
+            self.heartbeat();
+            match self.next()? {
+                Next::Leave(reason) => {
+                    self.report.reason = reason.into();
+                    return Ok(self.report);
+                }
+                Next::Wait => {
+                    self.ports.control.wait(IDLE_WAIT);
+                }
+                Next::Collect { v, a } => {
+                    let p = self.plan.context("a plan to collect under")?;
+                    if self.prepare_collector(p, v, a)? {
+                        self.collect_and_publish(p, v, a)?;
+                    } else {
+                        self.ports.control.wait(IDLE_WAIT);
+                    }
+                }
             }
         }
-        while let Some(s) = plan_sub.receive().context("plan")? {
+    }
+
+    /// Reads what arrived and decides: leave, wait, or collect (answering a snapshot
+    /// request of the plan first).
+    fn next(&mut self) -> anyhow::Result<Next> {
+        if shared::services::stop_requested() {
+            return Ok(Next::Leave("interrupted"));
+        }
+        if !self.learner_alive() {
+            return Ok(Next::Leave("the learner is gone"));
+        }
+        self.receive()?;
+        let Some(p) = self.plan else { return Ok(Next::Wait) };
+        if p.stop != 0 {
+            return Ok(Next::Leave("stopped by the learner"));
+        }
+        let (Some(v), Some(a)) = (self.version, p.assignment(self.id)) else { return Ok(Next::Wait) };
+        if p.mode() == TrainMode::Sync && p.snapshot != 0 && self.keep.answered != p.snapshot {
+            self.answer_snapshot(p, a)?;
+        }
+        // Sync: one chunk per (plan, weights version). Async: never wait.
+        if p.mode() == TrainMode::Sync && self.last_done == Some((p.epoch, v)) {
+            // Waiting for the learner to train: asleep until it publishes weights.
+            return Ok(Next::Wait);
+        }
+        Ok(Next::Collect { v, a })
+    }
+
+    /// A heartbeat on `stats` every `HEARTBEAT` (not busy).
+    fn heartbeat(&mut self) {
+        if self.last_stats.elapsed() >= HEARTBEAT {
+            self.stats.busy = 0.0;
+            self.stats.sent_unix_s = shared::stats::unix_now_s();
+            let _ = self.ports.stats_pub.send_copy(self.stats.to_record(self.run_hash, self.id));
+            self.last_stats = Instant::now();
+        }
+    }
+
+    /// Whether the learner (or a bridge standing in for it) is in the node list, or left
+    /// it less than `LEARNER_GRACE` ago; looked at every `LIVENESS_PERIOD`.
+    fn learner_alive(&mut self) -> bool {
+        let l = &mut self.liveness;
+        if l.last_check.elapsed() >= LIVENESS_PERIOD {
+            l.last_check = Instant::now();
+            let peers = wire::scan(&self.run);
+            l.learner_bridge = peers.learner_bridge;
+            if peers.learner {
+                l.learner_seen = Instant::now();
+            } else if l.learner_seen.elapsed() > LEARNER_GRACE {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Takes the plans, weights (checked: run, schema, size, checksum) and resumed envs
+    /// that arrived; refuses and logs the others.
+    fn receive(&mut self) -> anyhow::Result<()> {
+        let (id, run_hash) = (self.id, self.run_hash);
+        while let Some(s) = self.ports.plan_sub.receive().context("plan")? {
             let p = *s.payload();
             if p.magic == MAGIC && p.run == run_hash {
-                plan = Some(p);
+                self.plan = Some(p);
             } else {
                 say(format!("skein worker {id}: refused a plan of another run or version"));
             }
         }
-        while let Some(s) = weights_sub.receive().context("weights")? {
+        while let Some(s) = self.ports.weights_sub.receive().context("weights")? {
             let h = *s.user_header();
             let w = s.payload();
+            let n = self.params.len();
             let ok = h.magic == MAGIC
                 && h.run == run_hash
-                && h.schema == schema
-                && h.n_params as usize == params.len()
-                && w.len() == params.len()
+                && h.schema == self.schema
+                && h.n_params as usize == n
+                && w.len() == n
                 && wire::checksum(w) == h.checksum;
             if ok {
-                params.data.copy_from_slice(w);
-                version = Some(h.version);
+                self.params.data.copy_from_slice(w);
+                self.version = Some(h.version);
             } else {
                 say(format!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len()));
             }
         }
-        while let Some(s) = restore_sub.receive().context("restore")? {
+        while let Some(s) = self.ports.restore_sub.receive().context("restore")? {
             match crate::env_transfer::decode(s.user_header(), s.payload(), run_hash) {
-                Ok(snap) => keep.restore = Some((s.user_header().version, snap)),
+                Ok(snap) => self.keep.restore = Some((s.user_header().version, snap)),
                 Err(e) => say(format!("skein worker {id}: refused the resumed envs: {e}")),
             }
         }
-        let Some(p) = plan else {
-            control.wait(IDLE_WAIT);
-            continue;
+        Ok(())
+    }
+
+    /// Answers plan `p`'s snapshot request with its envs of assignment `a` as they stand
+    /// before the chunk of that version, or that it cannot.
+    fn answer_snapshot(&mut self, p: Plan, a: wire::Assignment) -> anyhow::Result<()> {
+        let id = self.id;
+        self.keep.answered = p.snapshot;
+        let current =
+            self.collector.as_ref().filter(|(ca, steps, _)| *ca == a && *steps == p.n_steps).map(|(_, _, c)| c);
+        let next = self.last_done.map(|(_, lv)| lv + 1);
+        let snap = match (self.keep.envs_before(p.snapshot, a, current, next), current) {
+            (Some(snap), _) => Some(snap),
+            // No envs of this assignment yet: the next chunk starts from the envs it
+            // is about to build.
+            (None, None) => Some(self.keep.build(&self.cfg, a, p.n_steps, p.snapshot, id)?.snapshot()),
+            (None, Some(_)) => None,
         };
-        if p.stop != 0 {
-            report.reason = "stopped by the learner".into();
-            return Ok(report);
-        }
-        let (Some(v), Some(a)) = (version, p.assignment(id)) else {
-            control.wait(IDLE_WAIT);
-            continue;
-        };
-        if p.mode == 0 && p.snapshot != 0 && keep.answered != p.snapshot {
-            keep.answered = p.snapshot;
-            let current =
-                collector.as_ref().filter(|(ca, steps, _)| *ca == a && *steps == p.n_steps).map(|(_, _, c)| c);
-            let next = last_done.map(|(_, lv)| lv + 1);
-            let snap = match (keep.envs_before(p.snapshot, a, current, next), current) {
-                (Some(snap), _) => Some(snap),
-                // No envs of this assignment yet: the next chunk starts from the envs it
-                // is about to build.
-                (None, None) => Some(keep.build(&cfg, a, p.n_steps, p.snapshot, id)?.snapshot()),
-                (None, Some(_)) => None,
-            };
-            let sent = match &snap {
-                Some(snap) => send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, Some(snap)),
-                None => {
-                    say(format!("skein worker {id}: its envs before version {} are not at hand", p.snapshot));
-                    send_snapshot(&snapshot_pub, run_hash, id, p.snapshot, a, None)
-                }
-            };
-            if let Err(e) = sent {
-                say(format!("skein worker {id}: could not answer the snapshot request {}: {e:#}", p.snapshot));
+        let sent = match &snap {
+            Some(snap) => send_snapshot(&self.ports.snapshot_pub, self.run_hash, id, p.snapshot, a, Some(snap)),
+            None => {
+                say(format!("skein worker {id}: its envs before version {} are not at hand", p.snapshot));
+                send_snapshot(&self.ports.snapshot_pub, self.run_hash, id, p.snapshot, a, None)
             }
+        };
+        if let Err(e) = sent {
+            say(format!("skein worker {id}: could not answer the snapshot request {}: {e:#}", p.snapshot));
         }
-        // Sync: one chunk per (plan, weights version). Async: never wait.
-        if p.mode == 0 && last_done == Some((p.epoch, v)) {
-            // Waiting for the learner to train: asleep until it publishes weights.
-            control.wait(IDLE_WAIT);
-            continue;
-        }
-        if collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
-            // A resumed run's first envs come from its checkpoint: wait for them.
+        Ok(())
+    }
+
+    /// Makes sure a collector of assignment `a` (and the plan's steps) is at hand; a
+    /// resumed run's first one waits for its envs (up to `RESTORE_WAIT`). Returns false
+    /// while it waits.
+    fn prepare_collector(&mut self, p: Plan, v: u64, a: wire::Assignment) -> anyhow::Result<bool> {
+        if self.collector.as_ref().is_none_or(|(ca, steps, _)| *ca != a || *steps != p.n_steps) {
             let resumed = p.restore != 0 && p.restore == v;
-            if collector.is_none() && resumed && keep.restore.is_none() && started.elapsed() < RESTORE_WAIT {
-                control.wait(IDLE_WAIT);
-                continue;
+            let pending = self.keep.restore.is_none();
+            if self.collector.is_none() && resumed && pending && self.started.elapsed() < RESTORE_WAIT {
+                return Ok(false);
             }
-            if resumed && keep.restore.is_none() {
-                say(format!("skein worker {id}: the resumed envs did not arrive; starting afresh"));
+            if resumed && pending {
+                say(format!("skein worker {}: the resumed envs did not arrive; starting afresh", self.id));
             }
-            collector = Some((a, p.n_steps, keep.build(&cfg, a, p.n_steps, v, id)?));
+            self.collector = Some((a, p.n_steps, self.keep.build(&self.cfg, a, p.n_steps, v, self.id)?));
         }
-        let (_, _, col) = collector.as_mut().expect("just built");
-        if p.mode == 0 {
-            keep.before = Some((v, a, col.snapshot()));
+        Ok(true)
+    }
+
+    /// Loans a chunk's sample, lets the collector write into it (streaming env 0 to a
+    /// monitor that watches), fills its header and publishes it, then its throughput.
+    fn collect_and_publish(&mut self, p: Plan, v: u64, a: wire::Assignment) -> anyhow::Result<()> {
+        let (id, run_hash) = (self.id, self.run_hash);
+        let (_, _, col) = self.collector.as_mut().context("a collector of the assignment")?;
+        if p.mode() == TrainMode::Sync {
+            self.keep.before = Some((v, a, col.snapshot()));
         }
         let layout = col.chunk_layout();
-        let mut sample = publisher.loan_slice(layout.len()).context("loan")?;
+        let mut sample = self.ports.rollouts_pub.loan_slice(layout.len()).context("loan")?;
         let copied_before = col.bytes_copied();
         let t_collect = Instant::now();
         // A monitor besides the learner (or a worker host's bridge, which stands in for
         // it) and the learner host's bridge reads `stats`: stream env 0 of this worker's
         // range to it, step by step (nothing is sent while no monitor is attached).
-        let readers = 1 + usize::from(learner_bridge);
-        let watched = services.stats.dynamic_config().number_of_subscribers() > readers;
-        let (arena, comm_radius) = (cfg.env.arena_size, cfg.env.comm.comm_radius);
-        let episodes =
-            col.collect_with(PolicyRef { net: &policy, params: &params.data }, sample.payload_mut(), |_, envs| {
-                if watched && let Some(r) = live_env_of(envs, arena, comm_radius, v).to_record(run_hash, id) {
-                    let _ = stats_pub.send_copy(r);
-                }
-            })?;
+        let readers = 1 + usize::from(self.liveness.learner_bridge);
+        let watched = self.ports.services.stats.dynamic_config().number_of_subscribers() > readers;
+        let (arena, comm_radius) = (self.cfg.env.arena_size, self.cfg.env.comm.comm_radius);
+        let stats_pub = &self.ports.stats_pub;
+        let policy = PolicyRef { net: &self.policy, params: &self.params.data };
+        let episodes = col.collect_with(policy, sample.payload_mut(), |_, envs| {
+            if watched && let Some(r) = live_env_of(envs, arena, comm_radius, v).to_record(run_hash, id) {
+                let _ = stats_pub.send_copy(r);
+            }
+        })?;
         let copied = col.bytes_copied() - copied_before;
         *sample.user_header_mut() = RolloutHeader {
             magic: MAGIC,
@@ -234,7 +356,7 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             run: run_hash,
             worker: id,
             n_steps: layout.n_steps as u32,
-            seq,
+            seq: self.seq,
             policy_version: v,
             plan_epoch: p.epoch,
             env_start: a.env_start,
@@ -248,18 +370,18 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
         };
         let collect_s = t_collect.elapsed().as_secs_f64();
         if let Err(e) = sample.send() {
-            say(format!("skein worker {id}: chunk {seq} not delivered ({e:?})"));
+            say(format!("skein worker {id}: chunk {} not delivered ({e})", self.seq));
         }
-        control.notify(Control::Rollout);
-        seq += 1;
-        report.chunks += 1;
-        report.bytes_copied += copied;
+        self.ports.control.notify(Control::Rollout);
+        self.seq += 1;
+        self.report.chunks += 1;
+        self.report.bytes_copied += copied;
         let frames = (layout.n_envs * layout.n_steps) as f64;
-        stats = WorkerStats {
+        self.stats = WorkerStats {
             env_start: a.env_start as f64,
             n_envs: a.n_envs as f64,
-            chunks: report.chunks as f64,
-            frames: stats.frames + frames,
+            chunks: self.report.chunks as f64,
+            frames: self.stats.frames + frames,
             collect_s,
             frames_per_s: frames / collect_s.max(1e-9),
             policy_version: v as f64,
@@ -267,10 +389,41 @@ pub fn run(run: &str, id: u32) -> anyhow::Result<WorkerReport> {
             busy: 1.0,
             sent_unix_s: shared::stats::unix_now_s(),
         };
-        let _ = stats_pub.send_copy(stats.to_record(run_hash, id));
-        last_stats = Instant::now();
-        last_done = Some((p.epoch, v));
+        let _ = self.ports.stats_pub.send_copy(self.stats.to_record(run_hash, id));
+        self.last_stats = Instant::now();
+        self.last_done = Some((p.epoch, v));
+        Ok(())
     }
+}
+
+/// The rollouts publisher, sized for the largest chunk a worker of this run can be
+/// given (all envs); an error names the shared memory it needed and what is free.
+fn rollouts_publisher(
+    services: &RunServices,
+    cfg: &Config,
+) -> anyhow::Result<Publisher<ipc::Service, [f32], RolloutHeader>> {
+    let max_chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps_per_chunk(cfg)).len();
+    services
+        .rollouts
+        .publisher_builder()
+        .initial_max_slice_len(max_chunk)
+        .max_loaned_samples(shared::shm::ROLLOUT_LOANS)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(rollout_backpressure)
+        .create()
+        .map_err(|e| {
+            let free = shared::shm::available(std::path::Path::new(shared::shm::SHM_DIR))
+                .map_or_else(|e| format!("unknown ({e})"), shared::shm::human_bytes);
+            anyhow::anyhow!(
+                "cannot create the rollout publisher ({e}): its shared memory holds {} chunks of {} floats \
+                 (train.n_envs = {} envs x {} steps) and {} has {free} free",
+                shared::services::ROLLOUTS.samples(shared::shm::ROLLOUT_LOANS).unwrap_or(0),
+                max_chunk,
+                cfg.train.n_envs,
+                steps_per_chunk(cfg),
+                shared::shm::SHM_DIR
+            )
+        })
 }
 
 /// The first size of a worker's snapshot sample; it grows (powers of two) to fit.
@@ -347,7 +500,7 @@ impl EnvKeeper {
 /// Publishes envs `a` of this worker as they stand before the chunk of `version`, or
 /// (`None`) that it cannot, so that the learner stops waiting at once.
 fn send_snapshot(
-    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], wire::EnvsHeader>,
+    publisher: &Publisher<ipc::Service, [u8], wire::EnvsHeader>,
     run_hash: u64,
     id: u32,
     version: u64,
@@ -358,9 +511,9 @@ fn send_snapshot(
     let n_envs = if snap.is_some() { a.n_envs } else { 0 };
     let mut s = publisher
         .loan_slice_uninit(bytes.len())
-        .map_err(|e| anyhow::anyhow!("no shared memory for {} bytes of envs: {e:?}", bytes.len()))?;
+        .with_context(|| format!("no shared memory for {} bytes of envs", bytes.len()))?;
     *s.user_header_mut() = crate::env_transfer::header(run_hash, id, version, a.env_start, n_envs, &bytes);
-    s.write_from_slice(&bytes).send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    s.write_from_slice(&bytes).send().context("cannot send the envs")?;
     Ok(())
 }
 

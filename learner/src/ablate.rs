@@ -3,14 +3,18 @@
 //! evaluates each and the random and greedy baselines with the same seeds, and draws
 //! Figs. 2-4 with the paper's colours plus `summary.md`.
 
+use crate::commands::ConfigArgs;
 use crate::eval::{self, EvalArgs, EvalReport, PolicyChoice};
 use crate::plots::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
 use crate::plots::report::{column, read_rows};
 use crate::run::checkpoint;
-use crate::run::train::{self, TrainArgs};
+use crate::run::options::{RunStart, TrainOptions};
+use crate::run::train;
 use actor::eval::ci95;
 use anyhow::{Context, bail};
 use shared::config::Config;
+use shared::metrics::MetricsRow;
+use sim::RewardScheme;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -18,8 +22,8 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Clone, clap::Args)]
 pub struct AblateArgs {
     /// Reward schemes, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "R1,R2,R3,R4")]
-    pub schemes: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "R1,R2,R3,R4", value_parser = parse_scheme)]
+    pub schemes: Vec<RewardScheme>,
     /// Training iterations per scheme (default: train.iterations of the config).
     #[arg(long)]
     pub iterations: Option<u64>,
@@ -29,12 +33,9 @@ pub struct AblateArgs {
     /// Output directory: one run per scheme, figures/, summary.md.
     #[arg(long, default_value = "ablation")]
     pub out: PathBuf,
-    /// Base config (default: the embedded paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Override a config field of every run (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
+    /// The base config of every run (its reward scheme is each run's own).
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Evaluation envs per scheme.
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
@@ -62,9 +63,20 @@ pub enum Plan {
     Reuse(u64),
 }
 
+/// A `--schemes` entry: R1, R2, R3 or R4.
+fn parse_scheme(s: &str) -> Result<RewardScheme, String> {
+    match s {
+        "R1" => Ok(RewardScheme::R1),
+        "R2" => Ok(RewardScheme::R2),
+        "R3" => Ok(RewardScheme::R3),
+        "R4" => Ok(RewardScheme::R4),
+        _ => Err(format!("unknown scheme {s:?} (expected R1, R2, R3 or R4)")),
+    }
+}
+
 /// What to do with `run_dir` for `scheme` and `iterations`; refuses a directory that
 /// holds another scheme's run or a run without any checkpoint.
-pub fn plan_run(run_dir: &Path, scheme: &str, iterations: u64) -> anyhow::Result<Plan> {
+pub fn plan_run(run_dir: &Path, scheme: RewardScheme, iterations: u64) -> anyhow::Result<Plan> {
     if !run_dir.exists() {
         return Ok(Plan::Train);
     }
@@ -72,14 +84,17 @@ pub fn plan_run(run_dir: &Path, scheme: &str, iterations: u64) -> anyhow::Result
     let cfg = Config::load(&cfg_path).with_context(|| {
         format!("{} exists but is not a skein run: remove it or choose another --out", run_dir.display())
     })?;
-    let have = format!("{:?}", cfg.env.reward.scheme);
+    let have = cfg.env.reward.scheme;
     if have != scheme {
-        bail!("{} holds a run of scheme {have}, not {scheme}: remove it or choose another --out", run_dir.display());
+        bail!(
+            "{} holds a run of scheme {have:?}, not {scheme:?}: remove it or choose another --out",
+            run_dir.display()
+        );
     }
     let ckpts = run_dir.join("checkpoints");
     let latest = if ckpts.is_dir() { checkpoint::latest(&ckpts)? } else { None };
     let Some(latest) = latest else {
-        bail!("{} holds a run without a checkpoint: remove it to train {scheme} again", run_dir.display());
+        bail!("{} holds a run without a checkpoint: remove it to train {scheme:?} again", run_dir.display());
     };
     let done = checkpoint::read_meta(&latest)?.iteration;
     Ok(if done >= iterations { Plan::Reuse(done) } else { Plan::Resume(done) })
@@ -90,59 +105,55 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     if args.schemes.is_empty() {
         crate::usage_bail!("--schemes: name at least one of R1, R2, R3, R4");
     }
-    for s in &args.schemes {
-        if !["R1", "R2", "R3", "R4"].contains(&s.as_str()) {
-            crate::usage_bail!("--schemes: unknown scheme {s:?} (expected R1, R2, R3 or R4)");
-        }
-    }
-    let base = Config::resolve(args.config.as_deref(), &args.sets)?;
+    let base = args.config.resolve()?;
     let iterations = args.iterations.unwrap_or(base.train.iterations);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut entries = Vec::new();
-    for scheme in &args.schemes {
-        let run_dir = args.out.join(scheme);
+    for &scheme in &args.schemes {
+        let label = format!("{scheme:?}");
+        let run_dir = args.out.join(&label);
         match plan_run(&run_dir, scheme, iterations)? {
             Plan::Reuse(done) => {
-                eprintln!("skein ablate: {scheme}: reusing {} (iteration {done})", run_dir.display())
+                eprintln!("skein ablate: {label}: reusing {} (iteration {done})", run_dir.display())
             }
             Plan::Resume(done) => {
                 eprintln!(
-                    "skein ablate: {scheme}: resuming {} from iteration {done} to {iterations}",
+                    "skein ablate: {label}: resuming {} from iteration {done} to {iterations}",
                     run_dir.display()
                 );
-                let finish = train::run(&TrainArgs {
-                    resume: Some(run_dir.clone()),
+                let finish = train::run(&TrainOptions {
                     iterations: Some(iterations),
                     workers: args.workers,
-                    ..train_args_base()
+                    ..TrainOptions::new(RunStart::Resume(run_dir.clone()))
                 })?;
-                if stopped(finish, scheme) {
+                if stopped(finish, &label) {
                     return Ok(());
                 }
             }
             Plan::Train => {
-                eprintln!("skein ablate: {scheme}: training {} for {iterations} iterations", run_dir.display());
-                let mut sets = args.sets.clone();
-                sets.push(format!("env.reward.scheme=\"{scheme}\""));
-                let finish = train::run(&TrainArgs {
-                    config: args.config.clone(),
-                    sets,
-                    run_dir: Some(run_dir.clone()),
+                eprintln!("skein ablate: {label}: training {} for {iterations} iterations", run_dir.display());
+                let mut config = base.clone();
+                config.env.reward.scheme = scheme;
+                let finish = train::run(&TrainOptions {
                     iterations: Some(iterations),
                     workers: args.workers,
-                    ..train_args_base()
+                    ..TrainOptions::new(RunStart::New {
+                        config: Box::new(config),
+                        run_dir: Some(run_dir.clone()),
+                        force: false,
+                    })
                 })?;
-                if stopped(finish, scheme) {
+                if stopped(finish, &label) {
                     return Ok(());
                 }
             }
         }
         let (_, report) =
             eval::run(&EvalArgs { target: Some(run_dir.clone()), name: Some("ablation".into()), ..eval_base(args) })?;
-        entries.push(Entry { label: scheme.clone(), iterations: report.iteration, run_dir: Some(run_dir), report });
+        entries.push(Entry { label, iterations: report.iteration, run_dir: Some(run_dir), report });
     }
     // Baselines on the same scenes, with the first scheme's envs and reward.
-    let first = args.out.join(&args.schemes[0]);
+    let first = args.out.join(format!("{:?}", args.schemes[0]));
     for (label, policy) in [("random", PolicyChoice::Random), ("greedy", PolicyChoice::Greedy)] {
         let (_, report) = eval::run(&EvalArgs {
             target: Some(first.clone()),
@@ -175,19 +186,6 @@ fn stopped(finish: train::Finish, scheme: &str) -> bool {
     finish == train::Finish::Interrupted
 }
 
-fn train_args_base() -> TrainArgs {
-    TrainArgs {
-        config: None,
-        sets: Vec::new(),
-        run_dir: None,
-        iterations: None,
-        resume: None,
-        workers: None,
-        envs_per_worker: None,
-        ..TrainArgs::default()
-    }
-}
-
 fn eval_base(args: &AblateArgs) -> EvalArgs {
     EvalArgs {
         target: None,
@@ -206,11 +204,11 @@ fn eval_base(args: &AblateArgs) -> EvalArgs {
 /// Figs. 2, 3 and 4 of the paper for the trained schemes.
 fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
     let schemes: Vec<(usize, &Entry)> = entries.iter().filter(|e| e.run_dir.is_some()).enumerate().collect();
-    let rows: Vec<Vec<serde_json::Value>> = schemes
+    let rows: Vec<Vec<MetricsRow>> = schemes
         .iter()
         .map(|(_, e)| read_rows(e.run_dir.as_deref().expect("a trained scheme")))
         .collect::<Result<_, _>>()?;
-    let curves = |field: &str| -> Vec<Series> {
+    let curves = |field: fn(&MetricsRow) -> f64| -> Vec<Series> {
         schemes
             .iter()
             .zip(&rows)
@@ -227,9 +225,9 @@ fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
     };
     let mut out = Vec::new();
     let fig2 = [
-        line("(a) Mean episode reward: team", "return per agent", curves("return_mean")),
-        line("(b) Holonomic agents", "return per agent", curves("return_holonomic")),
-        line("(c) Diff-drive agent", "return", curves("return_diff_drive")),
+        line("(a) Mean episode reward: team", "return per agent", curves(|r| r.return_mean)),
+        line("(b) Holonomic agents", "return per agent", curves(|r| r.return_holonomic)),
+        line("(c) Diff-drive agent", "return", curves(|r| r.return_diff_drive)),
     ];
     out.extend(figures::draw(&dir.join("fig2-episode-reward"), &fig2, 3)?);
     let targets: Vec<Series> = schemes
@@ -248,8 +246,8 @@ fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
             .collect(),
     });
     let fig3 = [
-        line("(a) Entropy: holonomic agents", "entropy (nats)", curves("entropy_holonomic")),
-        line("(a) Entropy: diff-drive agent", "entropy (nats)", curves("entropy_diff_drive")),
+        line("(a) Entropy: holonomic agents", "entropy (nats)", curves(|r| r.entropy_holonomic)),
+        line("(a) Entropy: diff-drive agent", "entropy (nats)", curves(|r| r.entropy_diff_drive)),
         Panel::Line(LinePanel {
             title: "(b) Targets acquired over time (mean ± std)".into(),
             x_label: "step".into(),

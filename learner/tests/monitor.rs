@@ -4,6 +4,7 @@
 use learner::monitor::{MonitorState, draw};
 use ratatui::Terminal;
 use ratatui::backend::TestBackend;
+use shared::metrics::MetricsRow;
 use shared::stats::{IterationStats, LiveAgent, LiveEnv, LiveTarget, WorkerStats};
 use std::collections::BTreeSet;
 use std::time::Instant;
@@ -21,19 +22,22 @@ fn recorded(run: &str) -> MonitorState {
     let now = Instant::now();
     for it in 1..=12 {
         let i = IterationStats {
-            iteration: it as f64,
             iterations: 40.0,
-            frames: 12000.0 * it as f64,
-            return_mean: 0.1 * it as f64,
-            return_holonomic: 0.1 * it as f64,
-            return_diff_drive: 0.05 * it as f64,
-            targets_acquired: 0.2 * it as f64,
-            entropy_holonomic: 12.0 - 0.1 * it as f64,
-            entropy_diff_drive: 12.0 - 0.2 * it as f64,
-            frames_per_s: 850.0,
             policy_version: it as f64,
             live_workers: 2.0,
             elapsed_s: 14.0 * it as f64,
+            row: MetricsRow {
+                iteration: it,
+                frames: 12000 * it,
+                return_mean: 0.1 * it as f64,
+                return_holonomic: 0.1 * it as f64,
+                return_diff_drive: 0.05 * it as f64,
+                targets_acquired: 0.2 * it as f64,
+                entropy_holonomic: 12.0 - 0.1 * it as f64,
+                entropy_diff_drive: 12.0 - 0.2 * it as f64,
+                frames_per_s: 850.0,
+                ..Default::default()
+            },
             ..Default::default()
         };
         s.ingest(&i.to_record(hash, u32::MAX), now);
@@ -106,10 +110,10 @@ fn the_status_eta_after_a_resume_counts_the_iterations_left_at_the_recent_rate()
     let hash = shared::wire::run_hash(run);
     let mut s = MonitorState::new(run);
     let i = IterationStats {
-        iteration: 113.0,
         iterations: 834.0,
         elapsed_s: 28.6,
         eta_s: 721.0 * 14.3,
+        row: MetricsRow { iteration: 113, ..Default::default() },
         ..Default::default()
     };
     s.ingest(&i.to_record(hash, u32::MAX), Instant::now());
@@ -117,7 +121,7 @@ fn the_status_eta_after_a_resume_counts_the_iterations_left_at_the_recent_rate()
     assert!((eta - 721.0 * 14.3).abs() < 1e-9, "{eta}");
     assert!(screen(&s, 160, 48).contains("ETA 2:51:50"), "{}", screen(&s, 160, 48));
     let mut fresh = MonitorState::new(run);
-    let unknown = IterationStats { eta_s: f64::NAN, ..i };
+    let unknown = IterationStats { eta_s: f64::NAN, ..i.clone() };
     fresh.ingest(&unknown.to_record(hash, u32::MAX), Instant::now());
     assert_eq!(fresh.status().eta_s, None);
 }

@@ -93,7 +93,7 @@ pub struct FrameHeader {
     pub run: u64,
     /// [`FrameKind`] as u32.
     pub kind: u32,
-    /// The worker that sent it, or `u32::MAX` for the learner's side.
+    /// The sender ([`crate::wire::Sender::id`]: a worker, or the learner's side).
     pub source: u32,
     /// Bytes of the typed header after this one ([`FrameKind::header_len`]).
     pub header_len: u32,
@@ -173,7 +173,7 @@ pub fn encode<H: bytemuck::Pod>(kind: FrameKind, run: u64, source: u32, header: 
 
 /// A config frame (no typed header).
 pub fn encode_config(run: u64, toml: &[u8]) -> Vec<u8> {
-    encode(FrameKind::Config, run, u32::MAX, &NoHeader, toml)
+    encode(FrameKind::Config, run, crate::wire::Sender::Learner.id(), &NoHeader, toml)
 }
 
 /// The empty typed header of config frames.

@@ -11,6 +11,7 @@
 
 pub mod bridge;
 pub mod config;
+pub mod metrics;
 pub mod model;
 pub mod rollout;
 pub mod services;

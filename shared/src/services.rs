@@ -123,7 +123,7 @@ pub fn receive_config(
     let origin = wire::service(run, "config");
     let t0 = std::time::Instant::now();
     loop {
-        if let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+        if let Some(s) = sub.receive().context("config")? {
             let text = std::str::from_utf8(s.payload()).context("the run's config is not UTF-8")?.to_string();
             let cfg = crate::config::Config::from_toml_str(&text, &origin)?;
             return Ok((text, cfg));
@@ -145,16 +145,13 @@ pub fn quiet_logs() {
 
 fn name(run: &str, what: &str) -> anyhow::Result<ServiceName> {
     let n = wire::service(run, what);
-    ServiceName::new(&n).map_err(|e| anyhow::anyhow!("{n} is not a valid service name: {e:?}"))
+    ServiceName::new(&n).with_context(|| format!("{n} is not a valid service name"))
 }
 
 /// A node named `node_name`.
 pub fn node(node_name: &str) -> anyhow::Result<Node<ipc::Service>> {
-    let n = NodeName::new(node_name).map_err(|e| anyhow::anyhow!("{node_name} is not a valid node name: {e:?}"))?;
-    NodeBuilder::new()
-        .name(&n)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("cannot create node {node_name}: {e:?}"))
+    let n = NodeName::new(node_name).with_context(|| format!("{node_name} is not a valid node name"))?;
+    NodeBuilder::new().name(&n).create::<ipc::Service>().with_context(|| format!("cannot create node {node_name}"))
 }
 
 impl RunServices {
@@ -265,10 +262,8 @@ pub struct ControlPorts {
 impl ControlPorts {
     /// Opens a notifier and a listener on `services.control`.
     pub fn new(services: &RunServices) -> anyhow::Result<Self> {
-        let notifier =
-            services.control.notifier_builder().create().map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
-        let listener =
-            services.control.listener_builder().create().map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+        let notifier = services.control.notifier_builder().create().context("control notifier")?;
+        let listener = services.control.listener_builder().create().context("control listener")?;
         Ok(ControlPorts { notifier, listener })
     }
 

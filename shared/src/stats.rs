@@ -6,6 +6,7 @@
 //! the typed views [`WorkerStats`] and [`IterationStats`] convert to and from it and
 //! refuse a record of another kind, run or size.
 
+use crate::metrics::MetricsRow;
 use crate::wire::{MAGIC, fnv1a};
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -37,7 +38,7 @@ pub struct StatsRecord {
     pub run: u64,
     /// [`StatsKind`] as u32.
     pub kind: u32,
-    /// The worker id, or `u32::MAX` for the learner.
+    /// The sender ([`crate::wire::Sender::id`]: a worker's id, or the learner's).
     pub source: u32,
     /// The publishing process.
     pub pid: u32,
@@ -193,43 +194,66 @@ stats_view!(
     }
 );
 
-stats_view!(
-    /// The learner's summary of one iteration (the numeric columns of metrics.csv).
-    IterationStats, StatsKind::Iteration, {
-        iteration,
-        iterations,
-        frames,
-        episodes,
-        return_mean,
-        return_holonomic,
-        return_diff_drive,
-        return_dist,
-        return_goal,
-        return_coll,
-        return_comm,
-        targets_acquired,
-        collisions,
-        filter_interventions,
-        infeasible,
-        invalid_actions,
-        entropy_holonomic,
-        entropy_diff_drive,
-        policy_loss,
-        value_loss,
-        approx_kl,
-        clip_fraction,
-        frames_per_s,
-        collect_s,
-        learn_s,
-        policy_version,
-        policy_lag,
-        live_workers,
-        elapsed_s,
-        /// Seconds left: the mean of the recent iteration times x the iterations left
-        /// (NaN before the first iteration of this learner process).
-        eta_s,
+/// The learner's record of one iteration: the number columns of its [`MetricsRow`] and
+/// where the run stands.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct IterationStats {
+    /// Iterations the run is asked for.
+    pub iterations: f64,
+    /// The policy version the learner published after it.
+    pub policy_version: f64,
+    /// Workers alive.
+    pub live_workers: f64,
+    /// Seconds since this learner process started training.
+    pub elapsed_s: f64,
+    /// Seconds left: the mean of the recent iteration times x the iterations left
+    /// (NaN before the first iteration of this learner process).
+    pub eta_s: f64,
+    /// The iteration's metrics (its string columns do not travel: they are empty).
+    pub row: MetricsRow,
+}
+
+impl IterationStats {
+    /// The fields before the row's number columns, in record order.
+    const PROGRESS: [&'static str; 5] = ["iterations", "policy_version", "live_workers", "elapsed_s", "eta_s"];
+
+    /// The field names, in record order.
+    pub fn fields() -> &'static [&'static str] {
+        static FIELDS: std::sync::OnceLock<Vec<&'static str>> = std::sync::OnceLock::new();
+        FIELDS.get_or_init(|| {
+            let numbers = MetricsRow::default().numbers().into_iter().map(|(name, _)| name);
+            Self::PROGRESS.into_iter().chain(numbers).collect()
+        })
     }
-);
+
+    /// The values in record order.
+    pub fn values(&self) -> Vec<f64> {
+        let progress = [self.iterations, self.policy_version, self.live_workers, self.elapsed_s, self.eta_s];
+        progress.into_iter().chain(self.row.numbers().into_iter().map(|(_, x)| x)).collect()
+    }
+
+    /// As a record of run `run` from `source`.
+    pub fn to_record(&self, run: u64, source: u32) -> StatsRecord {
+        StatsRecord::new(run, StatsKind::Iteration, source, Self::fields(), &self.values())
+    }
+
+    /// From a record of run `run`; refuses another run, kind or build.
+    pub fn from_record(r: &StatsRecord, run: u64) -> Result<Self, StatsError> {
+        let names = Self::fields();
+        let v = r.checked(run, StatsKind::Iteration, names)?;
+        let value = |name: &str| names.iter().position(|n| *n == name).map(|k| v[k]);
+        let [iterations, policy_version, live_workers, elapsed_s, eta_s] =
+            Self::PROGRESS.map(|n| value(n).unwrap_or(0.0));
+        Ok(IterationStats {
+            iterations,
+            policy_version,
+            live_workers,
+            elapsed_s,
+            eta_s,
+            row: MetricsRow::from_numbers(value),
+        })
+    }
+}
 
 /// Now, s since the Unix epoch (0 if the clock is before it).
 pub fn unix_now_s() -> f64 {
@@ -374,8 +398,28 @@ mod tests {
         let mut bad = r;
         bad.n_values = 3;
         assert!(matches!(WorkerStats::from_record(&bad, 7), Err(StatsError::Schema { .. })));
-        assert!(IterationStats::FIELDS.len() <= STATS_VALUES);
+        assert!(IterationStats::fields().len() <= STATS_VALUES);
         assert_eq!(r.host(), host_name().chars().take(HOST_BYTES).collect::<String>());
+    }
+
+    #[test]
+    fn an_iteration_record_round_trips_every_number_column_of_its_row() {
+        let row = MetricsRow {
+            iteration: 12,
+            frames: 144_000,
+            return_mean: -0.25,
+            explained_variance: f64::NAN,
+            chunk_bytes: 9_876_543,
+            frames_by_worker: "0:6000".into(),
+            ..Default::default()
+        };
+        let i = IterationStats { iterations: 834.0, eta_s: 60.0, row: row.clone(), ..Default::default() };
+        let back = IterationStats::from_record(&i.to_record(7, u32::MAX), 7).unwrap();
+        assert_eq!((back.iterations, back.eta_s), (834.0, 60.0));
+        assert_eq!((back.row.iteration, back.row.frames, back.row.chunk_bytes), (12, 144_000, 9_876_543));
+        assert_eq!(back.row.return_mean, -0.25);
+        assert!(back.row.explained_variance.is_nan());
+        assert!(back.row.frames_by_worker.is_empty(), "strings do not travel on stats");
     }
 
     #[test]

@@ -2,17 +2,23 @@
 //! services"): service and node names, the headers of rollout chunks and weights, the
 //! work plan, the schema hash, and the checks a receiver makes before reading a payload.
 //!
-//! Services, all `skein/<run-id>/<name>`:
+//! Services, all `skein/<run-id>/<name>` (built in `crate::services`):
 //! - `rollouts`: `[f32]` chunks in the layout of [`ChunkLayout`] with a [`RolloutHeader`];
 //!   many workers -> the learner.
 //! - `weights`: `[f32]` actor parameters (name order) with a [`WeightsHeader`]; history 1
 //!   so a worker that joins late gets the latest at once.
-//! - `plan`: one [`Plan`] (which worker simulates which envs, steps per chunk, stop);
-//!   history 1.
+//! - `plan`: one [`Plan`] (which worker simulates which envs, steps per chunk, mode,
+//!   stop, a snapshot request, a resumed run's restore version); history 1.
+//! - `config`: the run's TOML; history 1.
+//! - `stats`: [`crate::stats::StatsRecord`]s (throughput, iterations, live envs).
+//! - `snapshots`: a worker's envs ([`EnvsHeader`] + JSON) for a checkpoint.
+//! - `restore`: a resumed run's envs, all of them; history 1.
+//! - `control`: events that wake a sleeping side.
 //!
 //! Liveness is iceoryx2's node list: the learner's node is `skein-<run>-learner`, a
 //! worker's `skein-<run>-worker-<id>`.
 
+use crate::config::TrainMode;
 use crate::rollout::ChunkLayout;
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -155,7 +161,7 @@ pub struct EnvsHeader {
     pub run: u64,
     /// The envs stand before the chunk collected with this weights version.
     pub version: u64,
-    /// The sending worker (`u32::MAX`: the learner).
+    /// The sender ([`Sender::id`]).
     pub worker: u32,
     /// First global env index.
     pub env_start: u32,
@@ -167,6 +173,34 @@ pub struct EnvsHeader {
     pub len: u64,
     /// [`checksum_bytes`] of the payload.
     pub checksum: u64,
+}
+
+/// Who sent a header, frame or stats record: the learner or a worker. The wire carries
+/// it as a `u32`, the worker's id or [`Sender::LEARNER_ID`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sender {
+    /// The learner (or a bridge speaking for it).
+    Learner,
+    /// Worker `id`.
+    Worker(u32),
+}
+
+impl Sender {
+    /// The learner's id on the wire; no worker may take it.
+    pub const LEARNER_ID: u32 = u32::MAX;
+
+    /// Its id on the wire.
+    pub const fn id(self) -> u32 {
+        match self {
+            Sender::Learner => Self::LEARNER_ID,
+            Sender::Worker(w) => w,
+        }
+    }
+
+    /// The sender of an id read off the wire.
+    pub const fn of(id: u32) -> Sender {
+        if id == Self::LEARNER_ID { Sender::Learner } else { Sender::Worker(id) }
+    }
 }
 
 /// FNV-1a of bytes (a transfer check, not a defence).
@@ -202,7 +236,8 @@ pub struct Plan {
     pub n_steps: u32,
     /// 1: every worker exits.
     pub stop: u32,
-    /// 0: sync (one chunk per weights version), 1: async (workers never wait).
+    /// [`Plan::MODE_SYNC`] (one chunk per weights version) or [`Plan::MODE_ASYNC`]
+    /// (workers never wait); read it with [`Plan::mode`].
     pub mode: u32,
     /// Valid entries of `workers`.
     pub n_workers: u32,
@@ -226,7 +261,7 @@ impl Default for Plan {
             epoch: 0,
             n_steps: 0,
             stop: 0,
-            mode: 0,
+            mode: Plan::MODE_SYNC,
             n_workers: 0,
             snapshot: 0,
             restore: 0,
@@ -236,6 +271,24 @@ impl Default for Plan {
 }
 
 impl Plan {
+    /// `mode` on the wire: sync.
+    pub const MODE_SYNC: u32 = 0;
+    /// `mode` on the wire: async.
+    pub const MODE_ASYNC: u32 = 1;
+
+    /// The collection mode (a value other than [`Plan::MODE_ASYNC`] is sync).
+    pub fn mode(&self) -> TrainMode {
+        if self.mode == Self::MODE_ASYNC { TrainMode::Async } else { TrainMode::Sync }
+    }
+
+    /// Sets the collection mode.
+    pub fn set_mode(&mut self, mode: TrainMode) {
+        self.mode = match mode {
+            TrainMode::Sync => Self::MODE_SYNC,
+            TrainMode::Async => Self::MODE_ASYNC,
+        };
+    }
+
     /// The assignment of `worker`, if it has one.
     pub fn assignment(&self, worker: u32) -> Option<Assignment> {
         self.workers[..(self.n_workers as usize).min(MAX_WORKERS)].iter().copied().find(|a| a.worker == worker)

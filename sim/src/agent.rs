@@ -16,6 +16,15 @@ pub enum AgentKind {
 }
 
 impl AgentKind {
+    /// Both types, in the order of every per-type array (`[holonomic, diff drive]`): the
+    /// policy's heads, entropies, per-type returns.
+    pub const ALL: [AgentKind; 2] = [AgentKind::Holonomic, AgentKind::DiffDrive];
+
+    /// Its index in a per-type array.
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+
     /// The code written into the `agent_type` buffer: 0 holonomic, 1 differential drive.
     pub fn code(self) -> u8 {
         match self {

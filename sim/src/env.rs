@@ -4,7 +4,7 @@
 use crate::agent::{AgentKind, AgentState, Vec2};
 use crate::config::EnvConfig;
 use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
-use crate::layout::{Layout, N_TERMS, StepBuffers};
+use crate::layout::{Layout, N_TERMS, RewardTerm, StepBuffers};
 use crate::lidar::RayFan;
 use crate::metrics::EpisodeMetrics;
 use crate::safety_filter::{FilterOutcome, FilterParams, bits, braking_speed_bound, filter_action};
@@ -191,41 +191,66 @@ impl Env {
     /// clipped; movement is scaled by u_max), writing into `out` (one env's buffers). An
     /// agent's action with a non-finite entry (NaN, infinity) is replaced by zero, movement
     /// and message, and counted in its episode's `invalid_actions`.
+    ///
+    /// The phases, in order: check the actions, filter them (all agents decide on the
+    /// pre-step state), integrate, pass the messages, then the reward terms (coverage,
+    /// distance, collisions, communication), the weighted rewards and metrics, and the end
+    /// of an episode (auto-reset) or the next observation.
     pub fn step(&mut self, params: &Params, actions: &[f32], out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
-        let cfg = &params.cfg;
-        let lay = &params.layout;
-        let n = self.agents.len();
-        let dc = lay.comm_dim;
-        let u_max = cfg.agents.u_max;
-        // Every entry of a valid action is finite; an invalid one acts as zero.
-        for i in 0..n {
-            let valid = actions[i * lay.act_dim..(i + 1) * lay.act_dim].iter().all(|x| x.is_finite());
+        self.check_actions(params, actions);
+        self.filter_actions(params, actions);
+        self.remember_target_distances();
+        self.integrate(params);
+        self.pass_messages(params, actions);
+        self.t += 1;
+        self.scratch.raw.fill([0.0; N_TERMS]);
+        self.cover_targets(params);
+        self.distance_terms();
+        self.collision_terms(params);
+        self.comm_terms(params);
+        self.write_rewards(params, out);
+        self.finish_step(params, out)
+    }
+
+    /// Marks each agent's action valid when every entry is finite; counts the others.
+    fn check_actions(&mut self, params: &Params, actions: &[f32]) {
+        let act_dim = params.layout.act_dim;
+        for i in 0..self.agents.len() {
+            let valid = actions[i * act_dim..(i + 1) * act_dim].iter().all(|x| x.is_finite());
             self.scratch.valid[i] = valid;
             self.episode.invalid_actions[i] += u32::from(!valid);
         }
-        let valid = &self.scratch.valid;
-        let entry = |i: usize, k: usize| if valid[i] { actions[i * lay.act_dim + k].clamp(-1.0, 1.0) } else { 0.0 };
+    }
 
-        // Safety filter on the pre-step state of every agent (all decide at once).
+    /// The safety filter on the pre-step state of every agent (all decide at once).
+    fn filter_actions(&mut self, params: &Params, actions: &[f32]) {
+        let cfg = &params.cfg;
+        let act_dim = params.layout.act_dim;
         let mut neighbours = std::mem::take(&mut self.scratch.neighbours);
         self.neighbour_masks(cfg.comm.comm_radius, &mut neighbours);
-        for i in 0..n {
-            let u = Vec2::new(entry(i, 0) as f64, entry(i, 1) as f64) * u_max;
+        for i in 0..self.agents.len() {
+            let entry = |k| action_entry(&self.scratch.valid, actions, act_dim, i, k) as f64;
+            let u = Vec2::new(entry(0), entry(1)) * cfg.agents.u_max;
             self.scratch.outcome[i] =
                 filter_action(&params.filter, &self.agents, i, neighbours[i], u, &mut self.scratch.path);
         }
         self.scratch.neighbours = neighbours;
+    }
 
-        // D^{t-1} over the targets unacquired at the start of the step.
+    /// D^{t-1} over the targets unacquired at the start of the step.
+    fn remember_target_distances(&mut self) {
         for (o, t) in self.scratch.open_at_start.iter_mut().zip(&self.targets) {
             *o = !t.acquired;
         }
-        for i in 0..n {
+        for i in 0..self.agents.len() {
             self.scratch.d_prev[i] =
                 self.nearest_target(self.agents[i].pos, &self.scratch.open_at_start).unwrap_or(0.0);
         }
+    }
 
-        // Integrate.
+    /// Moves every agent under its filtered action, then clamps it to the walls.
+    fn integrate(&mut self, params: &Params) {
+        let cfg = &params.cfg;
         let half = cfg.arena_size / 2.0;
         for (a, o) in self.agents.iter_mut().zip(&self.scratch.outcome) {
             match a.kind {
@@ -247,19 +272,22 @@ impl Env {
             }
             clamp_to_walls(&mut a.pos, &mut a.vel, half, a.radius);
         }
+    }
 
-        // Messages c^t pass through the filter untouched.
-        for i in 0..n {
+    /// Messages c^t pass through the filter untouched.
+    fn pass_messages(&mut self, params: &Params, actions: &[f32]) {
+        let (dc, act_dim) = (params.layout.comm_dim, params.layout.act_dim);
+        for i in 0..self.agents.len() {
             for (k, m) in self.messages[i * dc..(i + 1) * dc].iter_mut().enumerate() {
-                *m = entry(i, 2 + k);
+                *m = action_entry(&self.scratch.valid, actions, act_dim, i, 2 + k);
             }
         }
+    }
 
-        self.t += 1;
+    /// Coverage: every agent within ρ_cov of an open target gets r_goal; it is acquired.
+    fn cover_targets(&mut self, params: &Params) {
+        let cfg = &params.cfg;
         let raw = &mut self.scratch.raw;
-        raw.fill([0.0; N_TERMS]);
-
-        // Coverage: every agent within ρ_cov of an open target gets r_goal; it is acquired.
         let rho2 = cfg.targets.rho_cov * cfg.targets.rho_cov;
         for (g, target) in self.targets.iter_mut().enumerate() {
             if target.acquired {
@@ -267,7 +295,7 @@ impl Env {
             }
             for (i, a) in self.agents.iter().enumerate() {
                 if (a.pos - target.pos).norm_squared() <= rho2 {
-                    raw[i][1] += cfg.reward.r_goal;
+                    raw[i][RewardTerm::Goal.index()] += cfg.reward.r_goal;
                     if !target.acquired {
                         target.acquired = true;
                         self.episode.targets_acquired += 1;
@@ -278,15 +306,21 @@ impl Env {
                 }
             }
         }
+    }
 
-        // r_dist = D^{t-1} - D^t over the same target set.
-        for i in 0..n {
+    /// r_dist = D^{t-1} - D^t over the same target set.
+    fn distance_terms(&mut self) {
+        for i in 0..self.agents.len() {
             let now = self.nearest_target(self.agents[i].pos, &self.scratch.open_at_start);
-            self.scratch.raw[i][0] = now.map_or(0.0, |d| self.scratch.d_prev[i] - d);
+            self.scratch.raw[i][RewardTerm::Dist.index()] = now.map_or(0.0, |d| self.scratch.d_prev[i] - d);
         }
+    }
 
-        // Collisions at the end of the step.
+    /// Collisions at the end of the step: r_coll for both agents of every overlapping pair.
+    fn collision_terms(&mut self, params: &Params) {
+        let r_coll = params.cfg.reward.r_coll;
         let raw = &mut self.scratch.raw;
+        let n = self.agents.len();
         let mut overlapping = 0u64;
         for i in 0..n {
             for j in i + 1..n {
@@ -294,8 +328,8 @@ impl Env {
                 let d = (a.pos - b.pos).norm();
                 self.episode.min_pair_distance = self.episode.min_pair_distance.min(d);
                 if d < a.radius + b.radius {
-                    raw[i][2] += cfg.reward.r_coll;
-                    raw[j][2] += cfg.reward.r_coll;
+                    raw[i][RewardTerm::Coll.index()] += r_coll;
+                    raw[j][RewardTerm::Coll.index()] += r_coll;
                     self.episode.collisions += 1;
                     overlapping |= (1 << i) | (1 << j);
                 }
@@ -304,8 +338,13 @@ impl Env {
         for i in bits(overlapping) {
             self.episode.collisions_per_agent[i] += 1;
         }
+    }
 
-        // r_comm = Σ_{j≠i} (1 - cos²(c_i, c_j)); a message of norm < 1e-6 is orthogonal to all.
+    /// r_comm = Σ_{j≠i} (1 - cos²(c_i, c_j)); a message of norm < 1e-6 is orthogonal to all.
+    fn comm_terms(&mut self, params: &Params) {
+        let dc = params.layout.comm_dim;
+        let raw = &mut self.scratch.raw;
+        let n = self.agents.len();
         for i in 0..n {
             let ci = &self.messages[i * dc..(i + 1) * dc];
             let ni = dot(ci, ci);
@@ -318,14 +357,17 @@ impl Env {
                     let d = dot(ci, cj);
                     1.0 - (d * d / (ni * nj)).min(1.0)
                 };
-                raw[i][3] += term;
-                raw[j][3] += term;
+                raw[i][RewardTerm::Comm.index()] += term;
+                raw[j][RewardTerm::Comm.index()] += term;
             }
         }
+    }
 
-        // Rewards, filter outcome and metrics.
+    /// The weighted terms r_i = Σ_k w_k r_k, the filter's outcome, and their metrics.
+    fn write_rewards(&mut self, params: &Params, out: &mut StepBuffers<'_>) {
         let w = params.term_weights;
-        for i in 0..n {
+        let raw = &self.scratch.raw;
+        for i in 0..self.agents.len() {
             let mut total = 0.0;
             for k in 0..N_TERMS {
                 let v = w[k] * raw[i][k];
@@ -342,9 +384,14 @@ impl Env {
             self.episode.infeasible[i] += o.infeasible as u32;
         }
         self.episode.length = self.t;
+    }
 
+    /// Termination (every target acquired) and truncation (t = T); the observation after
+    /// the step; at an episode's end its final state and metrics, then the reset and the
+    /// new episode's first observation.
+    fn finish_step(&mut self, params: &Params, out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
         let terminated = self.targets.iter().all(|t| t.acquired);
-        let truncated = !terminated && self.t >= cfg.max_steps;
+        let truncated = !terminated && self.t >= params.cfg.max_steps;
         out.terminated[0] = terminated as u8;
         out.truncated[0] = truncated as u8;
         out.done[0] = (terminated || truncated) as u8;
@@ -513,4 +560,9 @@ impl Env {
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (*x as f64) * (*y as f64)).sum()
+}
+
+/// Entry `k` of agent `i`'s action, clipped to [-1, 1]; 0 for an invalid (non-finite) one.
+fn action_entry(valid: &[bool], actions: &[f32], act_dim: usize, i: usize, k: usize) -> f32 {
+    if valid[i] { actions[i * act_dim + k].clamp(-1.0, 1.0) } else { 0.0 }
 }

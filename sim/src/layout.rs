@@ -7,6 +7,30 @@ use crate::config::EnvConfig;
 /// Number of reward terms: [dist, goal, coll, comm].
 pub const N_TERMS: usize = 4;
 
+/// The reward terms of the paper's eq:reward, in the order of every `[_; N_TERMS]` array
+/// and of the last axis of the `reward_terms` buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RewardTerm {
+    /// r_dist: progress towards the nearest open target.
+    Dist,
+    /// r_goal: reaching a target.
+    Goal,
+    /// r_coll: a collision.
+    Coll,
+    /// r_comm: communication orthogonality.
+    Comm,
+}
+
+impl RewardTerm {
+    /// Every term, in array order.
+    pub const ALL: [RewardTerm; N_TERMS] = [RewardTerm::Dist, RewardTerm::Goal, RewardTerm::Coll, RewardTerm::Comm];
+
+    /// Its index in a `[_; N_TERMS]` array.
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+}
+
 /// The shapes of every buffer of a batch of envs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Layout {

@@ -39,7 +39,7 @@ pub mod vec_env;
 pub use agent::{AgentKind, AgentState, Vec2};
 pub use config::{ConfigError, ConfigErrors, EnvConfig, FilterKind, RewardScheme};
 pub use env::Env;
-pub use layout::{Layout, N_TERMS, StepBuffers, StepOutput};
+pub use layout::{Layout, N_TERMS, RewardTerm, StepBuffers, StepOutput};
 pub use metrics::EpisodeMetrics;
 pub use spawn::Target;
 pub use vec_env::{SimError, VecEnv};

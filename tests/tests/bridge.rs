@@ -94,7 +94,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
         )
     };
     assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
-    let run = learner::run::train::run_id_of(&run_dir);
+    let run = learner::run::options::run_id_of(&run_dir);
     let worker =
         skein_on(&hosts, false, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
 
@@ -214,7 +214,7 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
         .unwrap();
     let text = || std::fs::read_to_string(&log).unwrap_or_default();
     assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
-    let run = learner::run::train::run_id_of(&run_dir);
+    let run = learner::run::options::run_id_of(&run_dir);
     let session = zenoh_peer(&endpoint);
     std::thread::sleep(Duration::from_millis(500));
     let put = |key: &str, bytes: Vec<u8>| session.put(format!("skein/{run}/{key}"), bytes).wait().unwrap();

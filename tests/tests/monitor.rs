@@ -23,7 +23,7 @@ fn shown_iteration(screen: &str) -> Option<u64> {
 fn the_dashboard_follows_a_training_marks_a_killed_worker_dead_and_quits_on_q() {
     let dir = scratch("monitor");
     let child = start_train(&dir, &["--workers", "2", "--iterations", "400"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
     let session = format!("skein-test-{}", std::process::id());
     let exe = env!("CARGO_BIN_EXE_skein-e2e");

@@ -53,7 +53,7 @@ fn one_worker_and_three_workers_give_the_same_weights() {
 fn a_worker_killed_mid_run_is_replaced_and_the_run_completes() {
     let dir = scratch("kill-worker");
     let child = start_train(&dir, &["--workers", "2", "--iterations", "25", "--respawn"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let victims = pids_with(&["worker", "--run", &run, "--worker-id", "0"]);
     assert_eq!(victims.len(), 1, "worker 0 of run {run}: {victims:?}");
@@ -75,7 +75,7 @@ fn a_worker_killed_mid_run_is_replaced_and_the_run_completes() {
 fn a_worker_started_by_hand_joins_and_contributes() {
     let dir = scratch("join");
     let child = start_train(&dir, &["--workers", "1", "--iterations", "30"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
     let mut extra = skein().args(["worker", "--run", &run]).spawn().expect("worker starts");
     let (ok, err) = finish(child);
@@ -91,7 +91,7 @@ fn a_worker_started_by_hand_joins_and_contributes() {
 fn workers_exit_when_the_learner_is_killed_and_the_run_resumes() {
     let dir = scratch("kill-learner");
     let child = start_train(&dir, &["--workers", "2", "--iterations", "40", "--set", "train.checkpoint_every=1"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let workers = pids_with(&["worker", "--run", &run]);
     assert_eq!(workers.len(), 2, "{workers:?}");
@@ -173,7 +173,7 @@ fn send_foreign_chunk(run: &str, spoil: impl Fn(&mut shared::wire::RolloutHeader
 fn chunks_with_a_wrong_schema_or_a_lying_size_are_refused() {
     let dir = scratch("foreign");
     let child = start_train(&dir, &["--workers", "1", "--iterations", "60"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
     send_foreign_chunk(&run, |h| h.schema ^= 0xdead);
     send_foreign_chunk(&run, |h| h.n_envs = 1000);
@@ -188,7 +188,7 @@ fn chunks_with_a_wrong_schema_or_a_lying_size_are_refused() {
 fn ctrl_c_stops_every_process_with_a_final_checkpoint() {
     let dir = scratch("ctrl-c");
     let child = start_train(&dir, &["--workers", "2", "--iterations", "200"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let workers = pids_with(&["worker", "--run", &run]);
     let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
@@ -235,7 +235,7 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
     use shared::stats::{IterationStats, WorkerStats};
     let dir = scratch("stats");
     let child = start_train(&dir, &["--workers", "2", "--iterations", "200"]);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
     // A reader of the run's `stats` service, as a monitor is: it may attach at any time.
     shared::services::quiet_logs();
@@ -252,7 +252,7 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
                 assert!(r.pid > 0 && !r.host().is_empty());
                 workers.insert(r.source, w);
             } else if let Ok(i) = IterationStats::from_record(&r, run_hash) {
-                iterations.push(i.iteration);
+                iterations.push(i.row.iteration);
             } else if let Ok(l) = shared::stats::LiveEnv::from_record(&r, run_hash) {
                 // A reader besides the learner is attached: the workers stream env 0 of
                 // their range.
@@ -284,7 +284,7 @@ fn hung_worker_drill(name: &str, extra: &[&str], while_hung: impl Fn(&str)) -> S
     let dir = scratch(name);
     let flags = [&["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2"][..], extra].concat();
     let child = start_train(&dir, &flags);
-    let run = learner::run::train::run_id_of(&dir);
+    let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let victim = pids_with(&["worker", "--run", &run, "--worker-id", "1"]);
     assert_eq!(victim.len(), 1, "{victim:?}");

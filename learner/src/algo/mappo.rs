@@ -26,6 +26,7 @@ use shared::model::dense::{
 };
 use shared::model::features::{EDGE_DIM, GraphArrays};
 use shared::rollout::{Chunk, Section};
+use sim::AgentKind;
 use sim::seeding::{Stream, env_rng, fill_normal, uniform};
 
 /// The learner's networks and optimisers.
@@ -491,9 +492,10 @@ impl Shard {
             PolicyInput { frames: mb.frames, nodes: &mb.graph.nodes, edges: &mb.graph.edges, mask: &mb.graph.mask };
         net.forward_graph(params, &input, work);
         let (mut g_gat, g_heads) = net.split_grads(actor_grads);
-        for (t, g) in g_heads.into_iter().enumerate() {
+        for (kind, g) in AgentKind::ALL.into_iter().zip(g_heads) {
             let Some(mut g) = g else { continue };
-            sums[t] = type_step(ctx, t, mb, &mut work.heads[t], d_loc, d_scale, noise, &mut g);
+            let t = kind.index();
+            sums[t] = type_step(ctx, kind, mb, &mut work.heads[t], d_loc, d_scale, noise, &mut g);
         }
         net.backward_graph(params, &input, work, &mut g_gat);
     }
@@ -515,12 +517,12 @@ impl Shard {
     }
 }
 
-/// Type `t`'s head on a shard: its loss terms, their gradients with respect to loc and
+/// `kind`'s head on a shard: its loss terms, their gradients with respect to loc and
 /// scale, and the head's backward (into its part of the gradients).
 #[allow(clippy::too_many_arguments)]
 fn type_step(
     ctx: &StepContext<'_>,
-    t: usize,
+    kind: AgentKind,
     mb: &Minibatch,
     hw: &mut HeadWork,
     d_loc: &mut Vec<f32>,
@@ -531,9 +533,9 @@ fn type_step(
     let (net, params, m) = (ctx.policy, ctx.actor, ctx.m);
     let mut sums = TypeSums::default();
     let (f, a) = (mb.frames, net.act_dim());
-    let (start, count) = net.type_rows(t);
+    let (start, count) = net.type_rows(kind);
     let n = mb.logp_old.len() / f.max(1);
-    net.forward_head(t, params, f, hw);
+    net.forward_head(kind, params, f, hw);
     let rows = f * count;
     let d_loc = sized(d_loc, rows * a);
     let d_scale = sized(d_scale, rows * a);
@@ -588,7 +590,7 @@ fn type_step(
             }
         },
     );
-    net.backward_head(t, params, f, hw, d_loc, d_scale, grads);
+    net.backward_head(kind, params, f, hw, d_loc, d_scale, grads);
     sums
 }
 

@@ -8,15 +8,17 @@
 //! - whole training iterations with one remote worker (`--workers 0 --listen` here,
 //!   `skein worker --remote` there) against one local worker.
 
-use crate::bench::dist::{column, metrics_rows};
+use crate::bench::dist::column;
 use crate::bench::sim::median;
 use crate::bridge::netns::{VethPair, iceoryx2_host_dir};
 use crate::bridge::{Side, zenoh_config};
-use crate::run::train::{TrainArgs, run as train_run, run_id_of};
+use crate::commands::ConfigArgs;
+use crate::plots::report::read_rows;
+use crate::run::options::{RunStart, TrainOptions, run_id_of};
+use crate::run::train::run as train_run;
 use anyhow::{Context, bail};
 use serde::Serialize;
 use shared::bridge::{FrameKind, encode, read_frame};
-use shared::config::Config;
 use shared::rollout::ChunkLayout;
 use shared::wire::{MAGIC, Plan, RolloutHeader, run_hash};
 use std::io::Read;
@@ -27,9 +29,8 @@ use zenoh::Wait;
 /// Options of `skein bench bridge`.
 #[derive(Debug, clap::Args)]
 pub struct BenchBridgeArgs {
-    /// Config whose chunk size is sent and which is trained (default: the paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Workers the envs are split over (a chunk is one worker's share).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -81,10 +82,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     }
     crate::usage_ensure!(args.repeats >= 1, "--repeats must be >= 1");
     crate::usage_ensure!(args.workers >= 1, "--workers must be >= 1");
-    let cfg = match &args.config {
-        Some(p) => Config::load(p)?,
-        None => Config::paper(),
-    };
+    let cfg = args.config.resolve()?;
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let layout = ChunkLayout::for_config(&cfg, cfg.train.n_envs.div_ceil(args.workers), steps);
     let pair = VethPair::create("bb", false);
@@ -162,14 +160,13 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     if args.iterations > 0 {
         let base = std::env::temp_dir().join(format!("skein-bench-bridge-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&base);
-        let targs = |dir: PathBuf, workers: usize, listen: Option<String>| TrainArgs {
-            config: args.config.clone(),
-            sets: vec![format!("train.checkpoint_every={}", u64::MAX / 2)],
-            run_dir: Some(dir),
+        let mut cfg = cfg.clone();
+        cfg.train.checkpoint_every = u64::MAX / 2;
+        let targs = |dir: PathBuf, workers: usize, listen: Option<String>| TrainOptions {
             iterations: Some(args.iterations),
             workers: Some(workers),
             listen,
-            ..TrainArgs::default()
+            ..TrainOptions::new(RunStart::New { config: Box::new(cfg.clone()), run_dir: Some(dir), force: false })
         };
         train_run(&targs(base.join("local"), 1, None))?;
         local = Some(timings(&base.join("local"))?);
@@ -231,8 +228,8 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
 
 /// Median seconds per iteration and collection seconds of a run's metrics.
 fn timings(run_dir: &std::path::Path) -> anyhow::Result<(f64, f64)> {
-    let rows = metrics_rows(run_dir)?;
-    let (c, l) = (column(&rows, "collect_s"), column(&rows, "learn_s"));
+    let rows = read_rows(run_dir)?;
+    let (c, l) = (column(&rows, |r| r.collect_s), column(&rows, |r| r.learn_s));
     Ok((median(c.iter().zip(&l).map(|(a, b)| a + b).collect()), median(c)))
 }
 

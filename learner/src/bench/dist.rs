@@ -2,21 +2,23 @@
 //! `skein bench train` (whole iterations with worker processes).
 
 use crate::bench::sim::median;
-use crate::run::train::{TrainArgs, run as train_run};
+use crate::commands::ConfigArgs;
+use crate::plots::report::read_rows;
+use crate::run::options::{RunStart, TrainOptions};
+use crate::run::train::run as train_run;
+use anyhow::Context;
 use serde::Serialize;
-use shared::config::Config;
+use shared::metrics::MetricsRow;
 use shared::rollout::ChunkLayout;
 use shared::services::{RunServices, node};
 use shared::wire::{self, RolloutHeader};
-use std::path::PathBuf;
 use std::time::Instant;
 
 /// Options of `skein bench transport`.
 #[derive(Debug, clap::Args)]
 pub struct BenchTransportArgs {
-    /// Config whose chunk size is sent (default: the paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Workers the envs are split over (the chunk is one worker's share).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -44,7 +46,7 @@ struct TransportResult {
 /// the last value in place, release.
 pub fn transport(args: &BenchTransportArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.repeats >= 1 && args.workers >= 1, "--repeats and --workers must be >= 1");
-    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let cfg = args.config.resolve()?;
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let layout = ChunkLayout::for_config(&cfg, cfg.train.n_envs.div_ceil(args.workers), steps);
     let run = format!("bench-transport-{}", std::process::id());
@@ -52,24 +54,20 @@ pub fn transport(args: &BenchTransportArgs) -> anyhow::Result<()> {
     let sub_node = node(&format!("skein-{run}-bench-sub"))?;
     let ps = RunServices::open_or_create(&pub_node, &run)?;
     let ss = RunServices::open_or_create(&sub_node, &run)?;
-    let publisher = ps
-        .rollouts
-        .publisher_builder()
-        .initial_max_slice_len(layout.len())
-        .create()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let subscriber = ss.rollouts.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let publisher =
+        ps.rollouts.publisher_builder().initial_max_slice_len(layout.len()).create().context("rollouts publisher")?;
+    let subscriber = ss.rollouts.subscriber_builder().create().context("rollouts subscriber")?;
     let mut times = Vec::with_capacity(args.repeats);
     let mut read_times = Vec::with_capacity(args.repeats);
     let mut sink = 0f32;
     for k in 0..args.repeats + 3 {
-        let mut s = publisher.loan_slice(layout.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut s = publisher.loan_slice(layout.len()).context("cannot loan a chunk")?;
         s.payload_mut()[layout.len() - 1] = k as f32;
         *s.user_header_mut() = RolloutHeader { seq: k as u64, payload_len: layout.len() as u64, ..Default::default() };
         let t = Instant::now();
-        s.send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        s.send().context("cannot send a chunk")?;
         let got = loop {
-            if let Some(r) = subscriber.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            if let Some(r) = subscriber.receive().context("cannot receive a chunk")? {
                 break r;
             }
         };
@@ -111,9 +109,8 @@ pub fn transport(args: &BenchTransportArgs) -> anyhow::Result<()> {
 /// Options of `skein bench train`.
 #[derive(Debug, clap::Args)]
 pub struct BenchTrainArgs {
-    /// Config file (default: the embedded paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Worker processes.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -139,15 +136,9 @@ struct TrainResult {
     workers_frames_per_s: f64,
 }
 
-/// The rows of a run's metrics.jsonl.
-pub fn metrics_rows(run_dir: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl"))?;
-    Ok(text.lines().map(serde_json::from_str).collect::<Result<_, _>>()?)
-}
-
-/// One numeric column of metrics rows (NaN where missing).
-pub fn column(rows: &[serde_json::Value], key: &str) -> Vec<f64> {
-    rows.iter().map(|r| r[key].as_f64().unwrap_or(f64::NAN)).collect()
+/// One value of every metrics row.
+pub fn column(rows: &[MetricsRow], value: fn(&MetricsRow) -> f64) -> Vec<f64> {
+    rows.iter().map(value).collect()
 }
 
 /// Trains `iterations` iterations into a temporary run directory and reports medians.
@@ -155,20 +146,17 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.iterations >= 1, "--iterations must be >= 1");
     let dir = std::env::temp_dir().join(format!("skein-bench-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let targs = TrainArgs {
-        config: args.config.clone(),
-        sets: vec![format!("train.checkpoint_every={}", u64::MAX / 2)],
-        run_dir: Some(dir.clone()),
+    let mut cfg = args.config.resolve()?;
+    cfg.train.checkpoint_every = u64::MAX / 2;
+    let opts = TrainOptions {
         iterations: Some(args.iterations),
-        resume: None,
         workers: Some(args.workers),
-        envs_per_worker: None,
-        ..TrainArgs::default()
+        ..TrainOptions::new(RunStart::New { config: Box::new(cfg), run_dir: Some(dir.clone()), force: false })
     };
-    train_run(&targs)?;
-    let rows = metrics_rows(&dir)?;
-    let (c, l) = (column(&rows, "collect_s"), column(&rows, "learn_s"));
-    let frames = rows.first().and_then(|r| r["frames"].as_f64()).unwrap_or(0.0);
+    train_run(&opts)?;
+    let rows = read_rows(&dir)?;
+    let (c, l) = (column(&rows, |r| r.collect_s), column(&rows, |r| r.learn_s));
+    let frames = rows.first().map_or(0.0, |r| r.frames as f64);
     let res = TrainResult {
         bench: "train",
         workers: args.workers,
@@ -177,14 +165,7 @@ pub fn train(args: &BenchTrainArgs) -> anyhow::Result<()> {
         collection_s: median(c.clone()),
         learner_s: median(l),
         collection_frames_per_s: median(c.iter().map(|s| frames / s).collect()),
-        workers_frames_per_s: median(
-            rows.iter()
-                .map(|r| {
-                    let each = r["worker_frames_per_s"].as_str().unwrap_or("");
-                    each.split(';').filter_map(|p| p.split_once(':')?.1.parse::<f64>().ok()).sum()
-                })
-                .collect(),
-        ),
+        workers_frames_per_s: median(column(&rows, MetricsRow::workers_frames_per_s)),
     };
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {

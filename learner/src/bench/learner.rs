@@ -3,22 +3,21 @@
 
 use crate::algo::mappo::Mappo;
 use crate::bench::sim::median;
+use crate::commands::ConfigArgs;
 use actor::Collector;
+use anyhow::Context;
 use serde::Serialize;
-use shared::config::Config;
 use shared::model::Features;
 use shared::model::dense::{BlockedPolicyWork, PolicyInput};
 use shared::model::features::GraphArrays;
 use shared::rollout::Chunk;
-use std::path::PathBuf;
 use std::time::Instant;
 
 /// Options of the learner benchmarks.
 #[derive(Debug, clap::Args)]
 pub struct BenchLearnerArgs {
-    /// Config file (default: the embedded paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Timed repetitions; the median is reported.
     #[arg(long, default_value_t = 20)]
     pub steps: usize,
@@ -50,7 +49,7 @@ struct LearnerStepResult {
 /// actor and critic.
 pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
-    let mut cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let mut cfg = args.config.resolve()?;
     if let Some(t) = args.threads {
         crate::usage_ensure!(t >= 1, "--threads must be >= 1");
         cfg.train.learner_threads = t;
@@ -112,7 +111,7 @@ struct InferenceResult {
 /// blocks the collector uses.
 pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
-    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let cfg = args.config.resolve()?;
     let n_envs = cfg.train.n_envs;
     let envs = sim::VecEnv::new(&cfg.env, n_envs, cfg.train.seed)?;
     let mut out = sim::StepOutput::new(envs.layout());
@@ -160,9 +159,8 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
 /// Options of `skein bench collect`.
 #[derive(Debug, clap::Args)]
 pub struct BenchCollectArgs {
-    /// Config file (default: the embedded paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Envs of the one collector (default: train.n_envs / 2, one worker's share of two).
     #[arg(long)]
     pub envs: Option<usize>,
@@ -198,7 +196,7 @@ struct CollectResult {
 /// forward, sampling and log-probs, written into a chunk buffer.
 pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.chunks >= 1, "--chunks must be >= 1");
-    let cfg = Config::resolve(args.config.as_deref(), &[])?;
+    let cfg = args.config.resolve()?;
     let n_envs = args.envs.unwrap_or((cfg.train.n_envs / 2).max(1));
     crate::usage_ensure!(n_envs >= 1, "--envs must be >= 1");
     let n_steps = actor::worker::steps_per_chunk(&cfg);
@@ -209,8 +207,8 @@ pub fn collect(args: &BenchCollectArgs) -> anyhow::Result<()> {
     let run = format!("bench-live-{}", std::process::id());
     let node = shared::services::node(&format!("skein-{run}-bench"))?;
     let services = shared::services::RunServices::open_or_create(&node, &run)?;
-    let publisher = services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let reader = services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let publisher = services.stats.publisher_builder().create().context("stats publisher")?;
+    let reader = services.stats.subscriber_builder().create().context("stats subscriber")?;
     let (arena, rc, hash) = (cfg.env.arena_size, cfg.env.comm.comm_radius, shared::wire::run_hash(&run));
     let (mut streamed, mut live_s) = (0u64, 0.0f64);
     let mut one = |col: &mut Collector, chunk: &mut [f32]| -> anyhow::Result<()> {

@@ -2,12 +2,12 @@
 //! random policy (as VMAS's baseline script measures its own), with the configured
 //! safety filter, on all threads and on one.
 
+use crate::commands::ConfigArgs;
 use anyhow::Context;
 use serde::Serialize;
 use shared::config::Config;
 use sim::scripted::RandomPolicy;
 use sim::{StepOutput, VecEnv};
-use std::path::PathBuf;
 use std::time::Instant;
 
 /// Options of `skein bench sim`.
@@ -25,9 +25,8 @@ pub struct BenchSimArgs {
     /// Threads of the parallel run (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Config file (default: the embedded paper config).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
@@ -100,10 +99,7 @@ pub fn run(args: &BenchSimArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.envs >= 1, "--envs must be >= 1");
     crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
     crate::usage_ensure!(args.repeats >= 1, "--repeats must be >= 1");
-    let cfg = match &args.config {
-        Some(p) => Config::load(p)?,
-        None => Config::paper(),
-    };
+    let cfg = args.config.resolve()?;
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     crate::usage_ensure!(threads >= 1, "--threads must be >= 1");
     let pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).build().context("cannot start threads");

@@ -36,7 +36,7 @@ use shared::config::Config;
 use shared::rollout::ChunkLayout;
 use shared::services::{Control, ControlPorts, RunServices, node, rollout_backpressure};
 use shared::stats::{StatsKind, StatsRecord};
-use shared::wire::{self, MAGIC, Plan, RolloutHeader, WeightsHeader};
+use shared::wire::{self, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Read;
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
@@ -187,14 +187,30 @@ pub struct Bridge {
     stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
     stats_pub: Publisher<ipc::Service, StatsRecord, ()>,
     echo: VecDeque<u64>,
-    /// Learner side.
-    learner: Option<LearnerSide>,
-    /// Worker side.
-    workers: Option<WorkerSide>,
+    /// Which end of the link this bridge is.
+    role: Role,
     last_tick: Instant,
     stopping: Option<Instant>,
     /// What was relayed.
     pub counters: BridgeCounters,
+}
+
+/// A bridge's end of the link, with what only that end holds.
+enum Role {
+    /// On the learner's host (`--listen`).
+    Learner(LearnerSide),
+    /// On a worker host (`--connect`).
+    Workers(WorkerSide),
+}
+
+impl Role {
+    /// The Zenoh key direction this end sends on.
+    fn sends(&self) -> &'static str {
+        match self {
+            Role::Learner(_) => "down",
+            Role::Workers(_) => "up",
+        }
+    }
 }
 
 type RolloutPublisher = Publisher<ipc::Service, [f32], RolloutHeader>;
@@ -252,158 +268,22 @@ impl Bridge {
         let own = node(&node_name)?;
         let services = RunServices::open_or_create(&own, run)?;
         let control = ControlPorts::new(&services)?;
-        let stats_sub =
-            services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
-        let stats_pub =
-            services.stats.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+        let stats_sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
+        let stats_pub = services.stats.publisher_builder().create().context("stats publisher")?;
         let run_hash = wire::run_hash(run);
 
         // The learner's side needs the run's config first (chunk sizes).
-        let learner = if learner_side {
-            let config_sub = services
-                .config
-                .subscriber_builder()
-                .create()
-                .map_err(|e| anyhow::anyhow!("config subscriber: {e:?}"))?;
-            let (text, cfg) = shared::services::receive_config(&config_sub, run, timeout)?;
-            let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-            let latest = Latest {
-                frames: BTreeMap::from([("config", Arc::new(frames::encode_config(run_hash, text.as_bytes())))]),
-            };
-            Some(LearnerSide {
-                weights_sub: services
-                    .weights
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?,
-                plan_sub: services
-                    .plan
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| anyhow::anyhow!("plan subscriber: {e:?}"))?,
-                config_sub,
-                remote: BTreeMap::new(),
-                max_chunk: ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps).len(),
-                latest: Arc::new(Mutex::new(latest)),
-                token: None,
-                learner_seen: None,
-            })
+        let role = if learner_side {
+            Role::Learner(LearnerSide::open(&services, run, timeout)?)
         } else {
-            None
+            Role::Workers(WorkerSide::open(&services, run, patience)?)
         };
-
         let session = zenoh::open(zenoh_config(&side)?)
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot open a Zenoh session on {endpoint}: {e}"))?;
         let (tx, rx) = std::sync::mpsc::channel();
-        let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
-        let dir = if learner_side { "up" } else { "down" };
-        let frame_tx = tx.clone();
-        let sub = session
-            .declare_subscriber(format!("skein/{run}/{dir}/*"))
-            .callback(move |s: zenoh::sample::Sample| {
-                let kind = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
-                let _ = frame_tx.send(Event::Frame { kind, bytes: s.payload().clone() });
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))?;
-        keep.push(Box::new(sub));
-        let alive_key =
-            if learner_side { format!("skein/{run}/alive/worker/*") } else { format!("skein/{run}/alive/learner") };
-        let alive_tx = tx.clone();
-        let alive = session
-            .liveliness()
-            .declare_subscriber(alive_key)
-            .history(true)
-            .callback(move |s: zenoh::sample::Sample| {
-                let what = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
-                let put = s.kind() == zenoh::sample::SampleKind::Put;
-                let _ = alive_tx.send(Event::Alive { what, put });
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("zenoh liveliness subscriber: {e}"))?;
-        keep.push(Box::new(alive));
-        if let Some(l) = &learner {
-            let latest = l.latest.clone();
-            let prefix = format!("skein/{run}/latest");
-            let q = session
-                .declare_queryable(format!("{prefix}/*"))
-                .callback(move |q: zenoh::query::Query| {
-                    let frames: Vec<(&'static str, Arc<Vec<u8>>)> = match latest.lock() {
-                        Ok(l) => l.frames.iter().map(|(k, v)| (*k, v.clone())).collect(),
-                        Err(_) => Vec::new(),
-                    };
-                    for (k, v) in frames {
-                        let _ = q.reply(format!("{prefix}/{k}"), v.as_slice().to_vec()).wait();
-                    }
-                })
-                .wait()
-                .map_err(|e| anyhow::anyhow!("zenoh queryable: {e}"))?;
-            keep.push(Box::new(q));
-        }
-
-        // Wake-ups of this host's `control` service reach the channel from a thread of
-        // its own (iceoryx2 ports stay on the thread that made them).
-        let wake_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let (wake_run, wake_name, stop) = (run.to_string(), format!("{node_name}-wake"), wake_stop.clone());
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
-        let wake_thread = std::thread::Builder::new()
-            .name("skein-bridge-wake".into())
-            .spawn(move || {
-                let ports = shared::services::node(&wake_name).and_then(|n| {
-                    let s = RunServices::open_or_create(&n, &wake_run)?;
-                    Ok((ControlPorts::new(&s)?, n))
-                });
-                let (ports, _n) = match ports {
-                    Ok(p) => {
-                        let _ = ready_tx.send(Ok(()));
-                        p
-                    }
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e));
-                        return;
-                    }
-                };
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    if ports.wait(TICK) && tx.send(Event::Local).is_err() {
-                        return;
-                    }
-                }
-            })
-            .context("cannot start the bridge's wake-up thread")?;
-        ready_rx.recv().context("the bridge's wake-up thread ended")??;
-
-        let workers = if learner_side {
-            None
-        } else {
-            Some(WorkerSide {
-                rollouts_sub: services.rollouts.subscriber_builder().buffer_size(2).create().map_err(|e| {
-                    anyhow::anyhow!("rollout subscriber (another bridge of run {run} runs on this host): {e:?}")
-                })?,
-                weights_pub: None,
-                plan_pub: services
-                    .plan
-                    .publisher_builder()
-                    .create()
-                    .map_err(|e| anyhow::anyhow!("plan publisher: {e:?}"))?,
-                config_pub: services
-                    .config
-                    .publisher_builder()
-                    .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
-                    .create()
-                    .map_err(|e| anyhow::anyhow!("config publisher: {e:?}"))?,
-                learner_node: None,
-                learner_up: false,
-                lost_since: None,
-                patience,
-                tokens: BTreeMap::new(),
-                version: None,
-                epoch: None,
-                config: None,
-                n_params: 0,
-                last_sync: Instant::now() - SYNC_PERIOD,
-            })
-        };
+        let keep = subscribe(&session, run, &role, &tx)?;
+        let (wake_stop, wake_thread) = wake_on_control(run, &node_name, tx)?;
         let mut b = Bridge {
             run: run.to_string(),
             run_hash,
@@ -418,34 +298,43 @@ impl Bridge {
             stats_sub,
             stats_pub,
             echo: VecDeque::new(),
-            learner,
-            workers,
+            role,
             last_tick: Instant::now() - TICK,
             stopping: None,
             counters: BridgeCounters::default(),
         };
         if !learner_side {
-            // Wait for the learner host: its token and then the run's config.
-            let t0 = Instant::now();
-            while b.workers.as_ref().is_some_and(|w| w.config.is_none()) {
-                if t0.elapsed() > timeout {
-                    bail!(
-                        "no learner of run {run} answered at {endpoint} within {:.0} s (is `skein bridge --run {run} --listen ...` running there?)",
-                        timeout.as_secs_f64()
-                    );
-                }
-                if shared::services::stop_requested() {
-                    bail!("interrupted");
-                }
-                b.step(Duration::from_millis(50))?;
-            }
+            b.wait_for_learner(&endpoint, timeout)?;
         }
         Ok(b)
     }
 
+    /// Worker side: steps until the learner host's token and then the run's config
+    /// arrived, or `timeout` passed.
+    fn wait_for_learner(&mut self, endpoint: &str, timeout: Duration) -> anyhow::Result<()> {
+        let run = self.run.clone();
+        let t0 = Instant::now();
+        while self.config_text().is_none() {
+            if t0.elapsed() > timeout {
+                bail!(
+                    "no learner of run {run} answered at {endpoint} within {:.0} s (is `skein bridge --run {run} --listen ...` running there?)",
+                    timeout.as_secs_f64()
+                );
+            }
+            if shared::services::stop_requested() {
+                bail!("interrupted");
+            }
+            self.step(Duration::from_millis(50))?;
+        }
+        Ok(())
+    }
+
     /// The worker-side bridge's config text, once it arrived.
     pub fn config_text(&self) -> Option<&str> {
-        self.workers.as_ref().and_then(|w| w.config.as_deref())
+        match &self.role {
+            Role::Workers(w) => w.config.as_deref(),
+            Role::Learner(_) => None,
+        }
     }
 
     /// Whether the bridge is done: the learner stopped the run (and the stop had time to
@@ -454,18 +343,15 @@ impl Bridge {
         if self.stopping.is_some_and(|t| t.elapsed() > STOP_LINGER) {
             return Some("the learner stopped the run".into());
         }
-        if let Some(l) = &self.learner
-            && l.learner_seen.is_some_and(|t| t.elapsed() > LEARNER_GRACE)
-        {
-            return Some("the learner is gone".into());
+        match &self.role {
+            Role::Learner(l) if l.learner_seen.is_some_and(|t| t.elapsed() > LEARNER_GRACE) => {
+                Some("the learner is gone".into())
+            }
+            Role::Workers(w) if w.learner_node.is_none() && w.lost_since.is_some() => {
+                Some(format!("the learner host was unreachable for {:.0} s", w.patience.as_secs_f64()))
+            }
+            _ => None,
         }
-        if let Some(w) = &self.workers
-            && w.learner_node.is_none()
-            && w.lost_since.is_some()
-        {
-            return Some(format!("the learner host was unreachable for {:.0} s", w.patience.as_secs_f64()));
-        }
-        None
     }
 
     /// Handles what arrives within `timeout` (returns earlier when something did).
@@ -517,208 +403,203 @@ impl Bridge {
         }
     }
 
-    /// A frame from Zenoh: checked, then published on this host.
+    /// A frame from Zenoh: checked ([`frames::read_frame`]), then published on this
+    /// host. Each end takes only its direction's kinds: chunks and stats up to the
+    /// learner's host; weights, plans, the config and stats down to a worker host.
     fn on_frame(&mut self, key: &str, bytes: &zenoh::bytes::ZBytes) -> Result<(), Refused> {
         let kind = FrameKind::ALL
             .into_iter()
             .find(|k| k.name() == key)
             .ok_or(Refused::Kind { got: 0, expected: "a known key (rollouts, weights, plan, config, stats)" })?;
-        let allowed: &[FrameKind] = if self.learner.is_some() {
-            &[FrameKind::Rollout, FrameKind::Stats]
-        } else {
-            &[FrameKind::Weights, FrameKind::Plan, FrameKind::Config, FrameKind::Stats]
+        let allowed = match (&self.role, kind) {
+            (_, FrameKind::Stats) => true,
+            (Role::Learner(_), k) => k == FrameKind::Rollout,
+            (Role::Workers(_), k) => matches!(k, FrameKind::Weights | FrameKind::Plan | FrameKind::Config),
         };
-        if !allowed.contains(&kind) {
+        if !allowed {
             return Err(Refused::Kind { got: kind as u32, expected: "this direction" });
         }
         let total = bytes.len();
         let mut r = bytes.reader();
-        let max = match kind {
-            FrameKind::Rollout => 4 * self.learner.as_ref().map_or(0, |l| l.max_chunk) as u64,
-            FrameKind::Config => shared::services::MAX_CONFIG_BYTES as u64,
+        let max = match (&self.role, kind) {
+            (Role::Learner(l), FrameKind::Rollout) => 4 * l.max_chunk as u64,
+            (_, FrameKind::Config) => shared::services::MAX_CONFIG_BYTES as u64,
             _ => frames::MAX_FRAME_PAYLOAD,
         };
         let head = frames::read_frame(&mut r, total, self.run_hash, kind, max)?;
-        let n = head.frame.payload_len as usize;
         match kind {
-            FrameKind::Rollout => {
-                let h: RolloutHeader = head.header_as();
-                let l = self.learner.as_mut().expect("learner side");
-                if h.worker != head.frame.source || h.payload_len * 4 != n as u64 || h.magic != MAGIC {
-                    return Err(Refused::Content(format!(
-                        "a chunk whose header (worker {}, {} values) does not match its frame (worker {}, {n} bytes)",
-                        h.worker, h.payload_len, head.frame.source
-                    )));
-                }
-                let Some((_, publisher)) = l.remote.get(&h.worker) else {
-                    return Err(Refused::Content(format!(
-                        "a chunk of worker {}, which is not a live remote worker",
-                        h.worker
-                    )));
-                };
-                let mut s = publisher
-                    .loan_slice(n / 4)
-                    .map_err(|e| Refused::Content(format!("cannot loan a {n}-byte sample: {e:?}")))?;
-                // The whole payload first; a short read drops the sample unsent.
-                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
-                    .map_err(|e| Refused::Content(format!("a chunk whose payload ended early: {e}")))?;
-                *s.user_header_mut() = h;
-                if let Err(e) = s.send() {
-                    eprintln!(
-                        "skein bridge: chunk {} of worker {} not delivered to the learner ({e:?})",
-                        h.seq, h.worker
-                    );
-                }
-                self.control.notify(Control::Rollout);
-                self.counters.chunks += 1;
-            }
-            FrameKind::Stats => {
-                let rec: StatsRecord = head.header_as();
-                if rec.magic != MAGIC || rec.run != self.run_hash {
-                    return Err(Refused::Content("a stats record of another run".into()));
-                }
-                self.remember(&rec);
-                let _ = self.stats_pub.send_copy(rec);
-            }
-            FrameKind::Plan => {
-                let p: Plan = head.header_as();
-                if p.magic != MAGIC || p.run != self.run_hash || p.n_workers as usize > wire::MAX_WORKERS {
-                    return Err(Refused::Content("a plan of another run or with too many workers".into()));
-                }
-                let w = self.workers.as_mut().expect("worker side");
-                if w.epoch.is_some_and(|e| p.epoch <= e) {
-                    return Ok(());
-                }
-                w.epoch = Some(p.epoch);
-                let s = w.plan_pub.loan_uninit().map_err(|e| Refused::Content(format!("{e:?}")))?;
-                let _ = s.write_payload(p).send();
-                self.control.notify(Control::Plan);
-                if p.stop != 0 && self.stopping.is_none() {
-                    self.stopping = Some(Instant::now());
-                }
-            }
-            FrameKind::Config => {
-                let mut text = vec![0u8; n];
-                r.read_exact(&mut text).map_err(|e| Refused::Content(format!("truncated config: {e}")))?;
-                let text =
-                    String::from_utf8(text).map_err(|_| Refused::Content("a config that is not UTF-8".into()))?;
-                let cfg = Config::from_toml_str(&text, "the learner's config")
-                    .map_err(|e| Refused::Content(format!("a config that does not parse: {e:#}")))?;
-                let w = self.workers.as_mut().expect("worker side");
-                if w.config.is_none() {
-                    // The actor's size, which every weights frame must have.
-                    let (params, _) = shared::model::dense::build_policy(&cfg)
-                        .map_err(|e| Refused::Content(format!("a config whose policy cannot be built: {e:#}")))?;
-                    w.n_params = params.len();
-                    let s =
-                        w.config_pub.loan_slice_uninit(text.len()).map_err(|e| Refused::Content(format!("{e:?}")))?;
-                    let _ = s.write_from_fn(|i| text.as_bytes()[i]).send();
-                    let _ = w.config_pub.update_connections();
-                    w.config = Some(text);
-                }
-            }
-            FrameKind::Weights => {
-                let h: WeightsHeader = head.header_as();
-                if h.magic != MAGIC || h.run != self.run_hash || h.n_params * 4 != n as u64 {
-                    return Err(Refused::Content("weights whose header does not match the frame".into()));
-                }
-                let w = self.workers.as_mut().expect("worker side");
-                if w.config.is_none() || w.version.is_some_and(|v| h.version <= v) {
-                    // Before the config (the catch-up query brings both in order), or
-                    // not newer than what the workers have.
-                    return Ok(());
-                }
-                if h.n_params as usize != w.n_params {
-                    return Err(Refused::Content(format!(
-                        "weights of {} values, the run's policy has {}",
-                        h.n_params, w.n_params
-                    )));
-                }
-                let len = n / 4;
-                if w.weights_pub.as_ref().is_none_or(|(cap, _)| *cap < len) {
-                    let p = self
-                        .services
-                        .weights
-                        .publisher_builder()
-                        .initial_max_slice_len(len)
-                        .create()
-                        .map_err(|e| Refused::Content(format!("weights publisher: {e:?}")))?;
-                    w.weights_pub = Some((len, p));
-                }
-                let (_, p) = w.weights_pub.as_ref().expect("just made");
-                let mut s = p.loan_slice(len).map_err(|e| Refused::Content(format!("{e:?}")))?;
-                r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
-                    .map_err(|e| Refused::Content(format!("truncated weights: {e}")))?;
-                if wire::checksum(s.payload()) != h.checksum {
-                    return Err(Refused::Content("weights whose checksum does not match".into()));
-                }
-                *s.user_header_mut() = h;
-                let _ = s.send();
-                let _ = p.update_connections();
-                w.version = Some(h.version);
-                self.control.notify(Control::Weights);
-            }
+            FrameKind::Rollout => self.on_rollout(&head, &mut r)?,
+            FrameKind::Stats => self.on_stats(&head)?,
+            FrameKind::Plan => self.on_plan(&head)?,
+            FrameKind::Config => self.on_config(&head, &mut r)?,
+            FrameKind::Weights => self.on_weights(&head, &mut r)?,
         }
         self.counters.frames_received += 1;
         self.counters.bytes_received += total as u64;
         Ok(())
     }
 
-    fn on_alive(&mut self, what: &str, put: bool) -> anyhow::Result<()> {
-        if let Some(l) = &mut self.learner {
-            let Ok(id) = what.parse::<u32>() else {
-                eprintln!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
-                return Ok(());
-            };
-            if put && !l.remote.contains_key(&id) {
-                if wire::scan(&self.run).workers.contains(&id) {
-                    eprintln!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
-                    return Ok(());
-                }
-                let n = node(&wire::worker_node(&self.run, id))?;
+    /// Learner side: a remote worker's chunk, published on its stand-in's publisher once
+    /// the whole payload has been read.
+    fn on_rollout(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
+        let Role::Learner(l) = &mut self.role else { return Err(wrong_end(FrameKind::Rollout)) };
+        let h: RolloutHeader = head.header_as();
+        let n = head.frame.payload_len as usize;
+        if h.worker != head.frame.source || h.payload_len * 4 != n as u64 || h.magic != MAGIC {
+            return Err(Refused::Content(format!(
+                "a chunk whose header (worker {}, {} values) does not match its frame (worker {}, {n} bytes)",
+                h.worker, h.payload_len, head.frame.source
+            )));
+        }
+        let Some((_, publisher)) = l.remote.get(&h.worker) else {
+            return Err(Refused::Content(format!("a chunk of worker {}, which is not a live remote worker", h.worker)));
+        };
+        let mut s =
+            publisher.loan_slice(n / 4).map_err(|e| Refused::Content(format!("cannot loan a {n}-byte sample: {e}")))?;
+        // The whole payload first; a short read drops the sample unsent.
+        r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
+            .map_err(|e| Refused::Content(format!("a chunk whose payload ended early: {e}")))?;
+        *s.user_header_mut() = h;
+        if let Err(e) = s.send() {
+            eprintln!("skein bridge: chunk {} of worker {} not delivered to the learner ({e})", h.seq, h.worker);
+        }
+        self.control.notify(Control::Rollout);
+        self.counters.chunks += 1;
+        Ok(())
+    }
+
+    /// Either side: a stats record of the run, published here and remembered so that it
+    /// does not travel back.
+    fn on_stats(&mut self, head: &frames::FrameHead) -> Result<(), Refused> {
+        let rec: StatsRecord = head.header_as();
+        if rec.magic != MAGIC || rec.run != self.run_hash {
+            return Err(Refused::Content("a stats record of another run".into()));
+        }
+        self.remember(&rec);
+        let _ = self.stats_pub.send_copy(rec);
+        Ok(())
+    }
+
+    /// Worker side: a plan newer than the last one published here.
+    fn on_plan(&mut self, head: &frames::FrameHead) -> Result<(), Refused> {
+        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Plan)) };
+        let p: Plan = head.header_as();
+        if p.magic != MAGIC || p.run != self.run_hash || p.n_workers as usize > wire::MAX_WORKERS {
+            return Err(Refused::Content("a plan of another run or with too many workers".into()));
+        }
+        if w.epoch.is_some_and(|e| p.epoch <= e) {
+            return Ok(());
+        }
+        w.epoch = Some(p.epoch);
+        let s = w.plan_pub.loan_uninit().map_err(|e| Refused::Content(format!("{e}")))?;
+        let _ = s.write_payload(p).send();
+        self.control.notify(Control::Plan);
+        if p.stop != 0 && self.stopping.is_none() {
+            self.stopping = Some(Instant::now());
+        }
+        Ok(())
+    }
+
+    /// Worker side: the run's config (the first one only), which sizes the weights.
+    fn on_config(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
+        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Config)) };
+        let mut text = vec![0u8; head.frame.payload_len as usize];
+        r.read_exact(&mut text).map_err(|e| Refused::Content(format!("truncated config: {e}")))?;
+        let text = String::from_utf8(text).map_err(|_| Refused::Content("a config that is not UTF-8".into()))?;
+        let cfg = Config::from_toml_str(&text, "the learner's config")
+            .map_err(|e| Refused::Content(format!("a config that does not parse: {e:#}")))?;
+        if w.config.is_none() {
+            // The actor's size, which every weights frame must have.
+            let (params, _) = shared::model::dense::build_policy(&cfg)
+                .map_err(|e| Refused::Content(format!("a config whose policy cannot be built: {e:#}")))?;
+            w.n_params = params.len();
+            let s = w.config_pub.loan_slice_uninit(text.len()).map_err(|e| Refused::Content(format!("{e}")))?;
+            let _ = s.write_from_fn(|i| text.as_bytes()[i]).send();
+            let _ = w.config_pub.update_connections();
+            w.config = Some(text);
+        }
+        Ok(())
+    }
+
+    /// Worker side: weights newer than the last published here, of the run's size, whose
+    /// checksum holds.
+    fn on_weights(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
+        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Weights)) };
+        let h: WeightsHeader = head.header_as();
+        let n = head.frame.payload_len as usize;
+        if h.magic != MAGIC || h.run != self.run_hash || h.n_params * 4 != n as u64 {
+            return Err(Refused::Content("weights whose header does not match the frame".into()));
+        }
+        if w.config.is_none() || w.version.is_some_and(|v| h.version <= v) {
+            // Before the config (the catch-up query brings both in order), or
+            // not newer than what the workers have.
+            return Ok(());
+        }
+        if h.n_params as usize != w.n_params {
+            return Err(Refused::Content(format!(
+                "weights of {} values, the run's policy has {}",
+                h.n_params, w.n_params
+            )));
+        }
+        let len = n / 4;
+        let publisher = match w.weights_pub.take() {
+            Some((cap, p)) if cap >= len => (cap, p),
+            _ => {
                 let p = self
                     .services
-                    .rollouts
+                    .weights
                     .publisher_builder()
-                    .initial_max_slice_len(l.max_chunk)
-                    .max_loaned_samples(1)
-                    .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                    .set_backpressure_handler(rollout_backpressure)
+                    .initial_max_slice_len(len)
                     .create()
-                    .map_err(|e| anyhow::anyhow!("rollout publisher for remote worker {id}: {e:?}"))?;
-                l.remote.insert(id, (n, p));
-                self.counters.joins += 1;
-                eprintln!("skein bridge: remote worker {id} joined");
-            } else if !put && l.remote.remove(&id).is_some() {
-                self.counters.leaves += 1;
-                eprintln!("skein bridge: remote worker {id} left");
+                    .map_err(|e| Refused::Content(format!("weights publisher: {e}")))?;
+                (len, p)
             }
-        } else if let Some(w) = &mut self.workers {
-            if what != "learner" {
-                return Ok(());
-            }
-            w.learner_up = put;
-            if put {
-                w.lost_since = None;
-                if w.learner_node.is_none() {
-                    w.learner_node = Some(node(&wire::learner_node(&self.run))?);
+        };
+        let (_, p) = w.weights_pub.insert(publisher);
+        let mut s = p.loan_slice(len).map_err(|e| Refused::Content(format!("{e}")))?;
+        r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
+            .map_err(|e| Refused::Content(format!("truncated weights: {e}")))?;
+        if wire::checksum(s.payload()) != h.checksum {
+            return Err(Refused::Content("weights whose checksum does not match".into()));
+        }
+        *s.user_header_mut() = h;
+        let _ = s.send();
+        let _ = p.update_connections();
+        w.version = Some(h.version);
+        self.control.notify(Control::Weights);
+        Ok(())
+    }
+
+    fn on_alive(&mut self, what: &str, put: bool) -> anyhow::Result<()> {
+        match &mut self.role {
+            Role::Learner(l) => l.on_worker_token(&self.run, &self.services, &mut self.counters, what, put)?,
+            Role::Workers(w) => {
+                if what != "learner" {
+                    return Ok(());
                 }
-                w.last_sync = Instant::now() - SYNC_PERIOD;
-                eprintln!("skein bridge: connected to the learner of run {}", self.run);
-            } else {
-                w.lost_since = Some(Instant::now());
-                self.counters.leaves += 1;
-                eprintln!(
-                    "skein bridge: lost the learner host; its workers wait up to {:.0} s",
-                    w.patience.as_secs_f64()
-                );
+                w.learner_up = put;
+                if put {
+                    w.lost_since = None;
+                    if w.learner_node.is_none() {
+                        w.learner_node = Some(node(&wire::learner_node(&self.run))?);
+                    }
+                    w.last_sync = Instant::now() - SYNC_PERIOD;
+                    eprintln!("skein bridge: connected to the learner of run {}", self.run);
+                } else {
+                    w.lost_since = Some(Instant::now());
+                    self.counters.leaves += 1;
+                    eprintln!(
+                        "skein bridge: lost the learner host; its workers wait up to {:.0} s",
+                        w.patience.as_secs_f64()
+                    );
+                }
             }
         }
         Ok(())
     }
 
     fn put(&mut self, kind: FrameKind, bytes: Vec<u8>, block: bool) {
-        let dir = if self.learner.is_some() { "down" } else { "up" };
+        let dir = self.role.sends();
         let n = bytes.len() as u64;
         let cc = if block { CongestionControl::Block } else { CongestionControl::Drop };
         match self.session.put(frames::key(&self.run, dir, kind), bytes).congestion_control(cc).wait() {
@@ -734,25 +615,25 @@ impl Bridge {
     fn relay_local(&mut self) -> anyhow::Result<()> {
         let run = self.run_hash;
         let mut out: Vec<(FrameKind, Vec<u8>, bool)> = Vec::new();
-        if let Some(l) = &mut self.learner {
-            while let Some(s) = l.weights_sub.receive().map_err(|e| anyhow::anyhow!("weights: {e:?}"))? {
+        if let Role::Learner(l) = &mut self.role {
+            while let Some(s) = l.weights_sub.receive().context("weights")? {
                 let f = frames::encode(
                     FrameKind::Weights,
                     run,
-                    u32::MAX,
+                    Sender::Learner.id(),
                     s.user_header(),
                     bytemuck::cast_slice(s.payload()),
                 );
                 out.push((FrameKind::Weights, f, true));
             }
-            while let Some(s) = l.plan_sub.receive().map_err(|e| anyhow::anyhow!("plan: {e:?}"))? {
+            while let Some(s) = l.plan_sub.receive().context("plan")? {
                 let p = *s.payload();
                 if p.stop != 0 && self.stopping.is_none() {
                     self.stopping = Some(Instant::now());
                 }
-                out.push((FrameKind::Plan, frames::encode(FrameKind::Plan, run, u32::MAX, &p, &[]), true));
+                out.push((FrameKind::Plan, frames::encode(FrameKind::Plan, run, Sender::Learner.id(), &p, &[]), true));
             }
-            while let Some(s) = l.config_sub.receive().map_err(|e| anyhow::anyhow!("config: {e:?}"))? {
+            while let Some(s) = l.config_sub.receive().context("config")? {
                 out.push((FrameKind::Config, frames::encode_config(run, s.payload()), true));
             }
             if let Ok(mut latest) = l.latest.lock() {
@@ -761,8 +642,8 @@ impl Bridge {
                 }
             }
         }
-        if let Some(w) = &mut self.workers {
-            while let Some(s) = w.rollouts_sub.receive().map_err(|e| anyhow::anyhow!("rollouts: {e:?}"))? {
+        if let Role::Workers(w) = &mut self.role {
+            while let Some(s) = w.rollouts_sub.receive().context("rollouts")? {
                 let h = *s.user_header();
                 if !w.learner_up {
                     self.counters.chunks_dropped += 1;
@@ -778,7 +659,7 @@ impl Bridge {
         }
         // Stats: everything local but what a bridge brought here and the per-step
         // live env (a monitor's view, too chatty for the link).
-        while let Some(s) = self.stats_sub.receive().map_err(|e| anyhow::anyhow!("stats: {e:?}"))? {
+        while let Some(s) = self.stats_sub.receive().context("stats")? {
             let r = *s.payload();
             if r.kind == StatsKind::LiveEnv as u32 || self.echo.contains(&wire::fnv1a(bytemuck::bytes_of(&r))) {
                 continue;
@@ -795,7 +676,7 @@ impl Bridge {
     fn tick(&mut self) -> anyhow::Result<()> {
         let peers = wire::scan(&self.run);
         let _ = self.stats_pub.update_connections();
-        if let Some(l) = &mut self.learner {
+        if let Role::Learner(l) = &mut self.role {
             if peers.learner {
                 l.learner_seen = Some(Instant::now());
                 if l.token.is_none() {
@@ -806,7 +687,7 @@ impl Bridge {
                 l.token = None;
             }
         }
-        if let Some(w) = &mut self.workers {
+        if let Role::Workers(w) = &mut self.role {
             let _ = w.plan_pub.update_connections();
             let _ = w.config_pub.update_connections();
             if let Some((_, p)) = &w.weights_pub {
@@ -859,6 +740,199 @@ impl Bridge {
         }
         Ok(())
     }
+}
+
+impl LearnerSide {
+    /// The learner host's ports; waits up to `timeout` for the run's config (the chunk
+    /// sizes come from it).
+    fn open(services: &RunServices, run: &str, timeout: Duration) -> anyhow::Result<Self> {
+        let config_sub = services.config.subscriber_builder().create().context("config subscriber")?;
+        let (text, cfg) = shared::services::receive_config(&config_sub, run, timeout)?;
+        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+        let latest = Latest {
+            frames: BTreeMap::from([("config", Arc::new(frames::encode_config(wire::run_hash(run), text.as_bytes())))]),
+        };
+        Ok(LearnerSide {
+            weights_sub: services.weights.subscriber_builder().create().context("weights subscriber")?,
+            plan_sub: services.plan.subscriber_builder().create().context("plan subscriber")?,
+            config_sub,
+            remote: BTreeMap::new(),
+            max_chunk: ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps).len(),
+            latest: Arc::new(Mutex::new(latest)),
+            token: None,
+            learner_seen: None,
+        })
+    }
+    /// A remote worker's liveliness token came (`put`) or went: its stand-in node and
+    /// rollouts publisher on this host are made or dropped. A token with the id of a
+    /// worker of this host is refused.
+    fn on_worker_token(
+        &mut self,
+        run: &str,
+        services: &RunServices,
+        counters: &mut BridgeCounters,
+        what: &str,
+        put: bool,
+    ) -> anyhow::Result<()> {
+        let Ok(id) = what.parse::<u32>() else {
+            eprintln!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
+            return Ok(());
+        };
+        if put && !self.remote.contains_key(&id) {
+            if wire::scan(run).workers.contains(&id) {
+                eprintln!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
+                return Ok(());
+            }
+            let n = node(&wire::worker_node(run, id))?;
+            let p = services
+                .rollouts
+                .publisher_builder()
+                .initial_max_slice_len(self.max_chunk)
+                .max_loaned_samples(1)
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(rollout_backpressure)
+                .create()
+                .with_context(|| format!("rollout publisher for remote worker {id}"))?;
+            self.remote.insert(id, (n, p));
+            counters.joins += 1;
+            eprintln!("skein bridge: remote worker {id} joined");
+        } else if !put && self.remote.remove(&id).is_some() {
+            counters.leaves += 1;
+            eprintln!("skein bridge: remote worker {id} left");
+        }
+        Ok(())
+    }
+}
+
+impl WorkerSide {
+    /// A worker host's ports; the one rollouts subscriber of the run on this host.
+    fn open(services: &RunServices, run: &str, patience: Duration) -> anyhow::Result<Self> {
+        Ok(WorkerSide {
+            rollouts_sub: services.rollouts.subscriber_builder().buffer_size(2).create().map_err(|e| {
+                anyhow::anyhow!("rollout subscriber (another bridge of run {run} runs on this host): {e}")
+            })?,
+            weights_pub: None,
+            plan_pub: services.plan.publisher_builder().create().context("plan publisher")?,
+            config_pub: services
+                .config
+                .publisher_builder()
+                .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
+                .create()
+                .context("config publisher")?,
+            learner_node: None,
+            learner_up: false,
+            lost_since: None,
+            patience,
+            tokens: BTreeMap::new(),
+            version: None,
+            epoch: None,
+            config: None,
+            n_params: 0,
+            last_sync: Instant::now() - SYNC_PERIOD,
+        })
+    }
+}
+
+/// The Zenoh subscriptions that feed `tx`: frames coming this way, the other side's
+/// liveliness tokens, and (learner side) the queryable of the newest config, plan and
+/// weights. Returns what must be kept alive.
+fn subscribe(
+    session: &zenoh::Session,
+    run: &str,
+    role: &Role,
+    tx: &std::sync::mpsc::Sender<Event>,
+) -> anyhow::Result<Vec<Box<dyn std::any::Any>>> {
+    let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
+    let (dir, alive_key) = match role {
+        Role::Learner(_) => ("up", format!("skein/{run}/alive/worker/*")),
+        Role::Workers(_) => ("down", format!("skein/{run}/alive/learner")),
+    };
+    let frame_tx = tx.clone();
+    let sub = session
+        .declare_subscriber(format!("skein/{run}/{dir}/*"))
+        .callback(move |s: zenoh::sample::Sample| {
+            let kind = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+            let _ = frame_tx.send(Event::Frame { kind, bytes: s.payload().clone() });
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))?;
+    keep.push(Box::new(sub));
+    let alive_tx = tx.clone();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(alive_key)
+        .history(true)
+        .callback(move |s: zenoh::sample::Sample| {
+            let what = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+            let put = s.kind() == zenoh::sample::SampleKind::Put;
+            let _ = alive_tx.send(Event::Alive { what, put });
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh liveliness subscriber: {e}"))?;
+    keep.push(Box::new(alive));
+    if let Role::Learner(l) = role {
+        let latest = l.latest.clone();
+        let prefix = format!("skein/{run}/latest");
+        let q = session
+            .declare_queryable(format!("{prefix}/*"))
+            .callback(move |q: zenoh::query::Query| {
+                let frames: Vec<(&'static str, Arc<Vec<u8>>)> = match latest.lock() {
+                    Ok(l) => l.frames.iter().map(|(k, v)| (*k, v.clone())).collect(),
+                    Err(_) => Vec::new(),
+                };
+                for (k, v) in frames {
+                    let _ = q.reply(format!("{prefix}/{k}"), v.as_slice().to_vec()).wait();
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh queryable: {e}"))?;
+        keep.push(Box::new(q));
+    }
+    Ok(keep)
+}
+
+/// A thread with a node of its own (`<node_name>-wake`) that turns this host's
+/// `control` events into `Event::Local` (iceoryx2 ports stay on the thread that made
+/// them); it ends when the flag is set. Returns once its ports exist.
+fn wake_on_control(
+    run: &str,
+    node_name: &str,
+    tx: std::sync::mpsc::Sender<Event>,
+) -> anyhow::Result<(Arc<std::sync::atomic::AtomicBool>, std::thread::JoinHandle<()>)> {
+    let wake_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (wake_run, wake_name, stop) = (run.to_string(), format!("{node_name}-wake"), wake_stop.clone());
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+    let wake_thread = std::thread::Builder::new()
+        .name("skein-bridge-wake".into())
+        .spawn(move || {
+            let ports = shared::services::node(&wake_name).and_then(|n| {
+                let s = RunServices::open_or_create(&n, &wake_run)?;
+                Ok((ControlPorts::new(&s)?, n))
+            });
+            let (ports, _n) = match ports {
+                Ok(p) => {
+                    let _ = ready_tx.send(Ok(()));
+                    p
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if ports.wait(TICK) && tx.send(Event::Local).is_err() {
+                    return;
+                }
+            }
+        })
+        .context("cannot start the bridge's wake-up thread")?;
+    ready_rx.recv().context("the bridge's wake-up thread ended")??;
+    Ok((wake_stop, wake_thread))
+}
+
+/// A frame of `kind` that this end of the link does not take.
+fn wrong_end(kind: FrameKind) -> Refused {
+    Refused::Kind { got: kind as u32, expected: "this direction" }
 }
 
 /// A liveliness token on `key` (undeclared when dropped, or when the link goes).

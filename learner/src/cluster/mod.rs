@@ -12,11 +12,11 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use shared::config::Config;
+use shared::config::{Config, TrainMode};
 use shared::rollout::{Chunk, ChunkLayout};
 use shared::services::{Control, ControlPorts, RunServices, node};
 use shared::stats::{IterationStats, StatsRecord, WorkerStats};
-use shared::wire::{self, EnvsHeader, MAGIC, Plan, RolloutHeader, WeightsHeader};
+use shared::wire::{self, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
 use std::collections::{BTreeMap, BTreeSet};
 use std::os::unix::process::CommandExt;
 use std::process::{Child, Command};
@@ -39,8 +39,8 @@ pub struct ClusterOptions {
     pub workers: usize,
     /// Start a new worker in place of one that died.
     pub respawn: bool,
-    /// `sync` (0) or `async` (1).
-    pub mode: u32,
+    /// How chunks and weights versions meet (`train.mode`).
+    pub mode: TrainMode,
     /// Chunks older than this many policy versions are dropped (async).
     pub max_policy_lag: u64,
     /// Start `skein bridge --listen` on this endpoint, for workers on other hosts.
@@ -136,6 +136,41 @@ pub struct Cluster {
     pub counters: ClusterCounters,
 }
 
+/// The thread that publishes the learner's iteration records on `stats` (see
+/// [`stats_relay`]), and the channel that feeds it.
+fn spawn_stats_relay(run: &str) -> anyhow::Result<(std::sync::mpsc::Sender<StatsRecord>, std::thread::JoinHandle<()>)> {
+    let (relay_tx, relay_rx) = std::sync::mpsc::channel();
+    let relay_run = run.to_string();
+    let thread = std::thread::Builder::new()
+        .name("skein-stats".into())
+        .spawn(move || {
+            if let Err(e) = stats_relay(&relay_run, relay_rx) {
+                crate::say!("skein train: the stats relay stopped: {e:#}");
+            }
+        })
+        .context("cannot start the stats relay thread")?;
+    Ok((relay_tx, thread))
+}
+
+/// Publishes the run's resolved config (history 1: workers that join later read it).
+fn publish_config(publisher: &Publisher<ipc::Service, [u8], ()>, config_toml: &str) -> anyhow::Result<()> {
+    let sample = publisher.loan_slice_uninit(config_toml.len()).context("cannot loan a sample for the config")?;
+    let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
+    sample.send().context("cannot publish the config")?;
+    Ok(())
+}
+
+/// Starts `skein bridge --listen ENDPOINT` for run `run`. It keeps this terminal: it may
+/// outlive the learner (to relay the stop), and a pipe would close under it.
+fn start_bridge(run: &str, endpoint: &str) -> anyhow::Result<Child> {
+    crate::bridge::check_endpoint(endpoint)?;
+    let exe = std::env::current_exe().context("cannot find the skein binary to start the bridge")?;
+    Command::new(exe)
+        .args(["bridge", "--run", run, "--listen", endpoint])
+        .spawn()
+        .context("cannot start `skein bridge`")
+}
+
 impl Cluster {
     /// Creates the services of `run` and starts `opts.workers` workers.
     pub fn start(
@@ -174,22 +209,11 @@ impl Cluster {
             .create()
             .context("config publisher")?;
         let rollouts = services.rollouts.subscriber_builder().buffer_size(2).create().context("rollout subscriber")?;
-        let (relay_tx, relay_rx) = std::sync::mpsc::channel();
-        let relay_run = run.to_string();
-        let stats_relay_thread = std::thread::Builder::new()
-            .name("skein-stats".into())
-            .spawn(move || {
-                if let Err(e) = stats_relay(&relay_run, relay_rx) {
-                    crate::say!("skein train: the stats relay stopped: {e:#}");
-                }
-            })
-            .context("cannot start the stats relay thread")?;
+        let (relay_tx, stats_relay_thread) = spawn_stats_relay(run)?;
         let stats_sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
         let snapshots_sub = services.snapshots.subscriber_builder().create().context("snapshots subscriber")?;
         let control = ControlPorts::new(&services)?;
-        let sample = config_pub.loan_slice_uninit(config_toml.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let sample = sample.write_from_fn(|i| config_toml.as_bytes()[i]);
-        sample.send().context("cannot publish the config")?;
+        publish_config(&config_pub, config_toml)?;
         let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
         let mut c = Cluster {
             run: run.to_string(),
@@ -215,7 +239,11 @@ impl Cluster {
             hung: BTreeSet::new(),
             slowest_chunk_s: 0.0,
             live: BTreeSet::new(),
-            plan: Plan { run: wire::run_hash(run), n_steps: steps as u32, mode: opts.mode, ..Plan::default() },
+            plan: {
+                let mut plan = Plan { run: wire::run_hash(run), n_steps: steps as u32, ..Plan::default() };
+                plan.set_mode(opts.mode);
+                plan
+            },
             n_envs: cfg.train.n_envs,
             per_env: ChunkLayout::for_config(cfg, 1, steps),
             weights_schema,
@@ -227,30 +255,28 @@ impl Cluster {
             c.spawn()?;
         }
         if let Some(endpoint) = c.opts.listen.clone() {
-            crate::bridge::check_endpoint(&endpoint)?;
-            let exe = std::env::current_exe().context("cannot find the skein binary to start the bridge")?;
-            // The bridge keeps this terminal: it may outlive the learner (to relay the
-            // stop), and a pipe would close under it.
-            let child = Command::new(exe)
-                .args(["bridge", "--run", run, "--listen", &endpoint])
-                .spawn()
-                .context("cannot start `skein bridge`")?;
-            c.bridge = Some(child);
+            c.bridge = Some(start_bridge(run, &endpoint)?);
         }
-        // The first plan waits for the workers started here (so that their first chunks
-        // split the envs as every later iteration does), or for START_TIMEOUT.
+        c.wait_for_workers()?;
+        Ok(c)
+    }
+
+    /// The first plan waits for the workers started here (so that their first chunks
+    /// split the envs as every later iteration does), or for `START_TIMEOUT`; fails when
+    /// every one of them exited.
+    fn wait_for_workers(&mut self) -> anyhow::Result<()> {
         let t = Instant::now();
         while t.elapsed() < START_TIMEOUT {
-            let peers = wire::scan(&c.run);
-            if peers.workers.len() >= c.opts.workers {
+            let peers = wire::scan(&self.run);
+            if peers.workers.len() >= self.opts.workers {
                 break;
             }
-            if c.children.values_mut().all(|ch| matches!(ch.try_wait(), Ok(Some(_)))) && c.opts.workers > 0 {
+            if self.children.values_mut().all(|ch| matches!(ch.try_wait(), Ok(Some(_)))) && self.opts.workers > 0 {
                 bail!("every worker process exited before joining the run");
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        Ok(c)
+        Ok(())
     }
 
     /// Workers alive now.
@@ -281,7 +307,7 @@ impl Cluster {
 
     /// Publishes `params` as policy `version` (workers take the newest).
     pub fn publish_weights(&self, version: u64, params: &[f32]) -> anyhow::Result<()> {
-        let mut s = self.weights.loan_slice_uninit(params.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut s = self.weights.loan_slice_uninit(params.len()).context("cannot loan a sample for the weights")?;
         *s.user_header_mut() = WeightsHeader {
             magic: MAGIC,
             schema: self.weights_schema,
@@ -315,7 +341,7 @@ impl Cluster {
     }
 
     fn collect_snapshot(&mut self, version: u64) -> Result<CollectorSnapshot, String> {
-        if self.opts.mode != 0 {
+        if self.opts.mode == TrainMode::Async {
             return Err("async mode".into());
         }
         if self.bridge.is_some() {
@@ -369,7 +395,7 @@ impl Cluster {
                         self.hang_timeout().as_secs_f64()
                     ));
                 }
-                Err(e) => return Err(format!("snapshots: {e:?}")),
+                Err(e) => return Err(format!("snapshots: {e}")),
             }
         }
         CollectorSnapshot::join(parts.into_values().collect(), self.n_envs)
@@ -380,13 +406,16 @@ impl Cluster {
     /// for a chunk of that version, whatever the split (history 1 reaches the late).
     pub fn publish_restore(&mut self, version: u64, snap: &CollectorSnapshot) -> anyhow::Result<()> {
         let bytes = env_transfer::encode(snap);
-        let publisher =
-            self.services.restore.publisher_builder().initial_max_slice_len(bytes.len()).create().map_err(|e| {
-                anyhow::anyhow!("cannot create the restore publisher for {} bytes of envs: {e:?}", bytes.len())
-            })?;
+        let publisher = self
+            .services
+            .restore
+            .publisher_builder()
+            .initial_max_slice_len(bytes.len())
+            .create()
+            .with_context(|| format!("cannot create the restore publisher for {} bytes of envs", bytes.len()))?;
         let n_envs = u32::try_from(snap.envs.len()).context("too many envs to restore")?;
-        let mut s = publisher.loan_slice_uninit(bytes.len()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        *s.user_header_mut() = env_transfer::header(self.run_hash, u32::MAX, version, 0, n_envs, &bytes);
+        let mut s = publisher.loan_slice_uninit(bytes.len()).context("cannot loan a sample for the resumed envs")?;
+        *s.user_header_mut() = env_transfer::header(self.run_hash, Sender::Learner.id(), version, 0, n_envs, &bytes);
         s.write_from_slice(&bytes).send().context("cannot publish the resumed envs")?;
         self.restore_pub = Some(publisher);
         self.plan.restore = version;
@@ -397,7 +426,7 @@ impl Cluster {
     }
 
     fn publish_plan(&self) -> anyhow::Result<()> {
-        let s = self.plan_pub.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let s = self.plan_pub.loan_uninit().context("cannot loan a sample for the plan")?;
         s.write_payload(self.plan).send().context("cannot publish the plan")?;
         self.control.notify(Control::Plan);
         Ok(())
@@ -406,7 +435,7 @@ impl Cluster {
     /// Publishes the summary of an iteration on `stats` (for monitors; never blocks).
     pub fn publish_iteration(&self, it: &IterationStats) {
         if let Some(tx) = &self.stats_relay {
-            let _ = tx.send(it.to_record(self.run_hash, u32::MAX));
+            let _ = tx.send(it.to_record(self.run_hash, Sender::Learner.id()));
         }
     }
 
@@ -414,7 +443,7 @@ impl Cluster {
     fn read_stats(&mut self) {
         while let Ok(Some(s)) = self.stats_sub.receive() {
             let r = *s.payload();
-            if r.source == u32::MAX {
+            if Sender::of(r.source) == Sender::Learner {
                 continue;
             }
             if let Ok(w) = WorkerStats::from_record(&r, self.run_hash) {
@@ -577,8 +606,10 @@ impl Cluster {
                         .assignment(h.worker)
                         .is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs)
                     && layout.n_steps == self.plan.n_steps as usize;
-                let fresh =
-                    if self.opts.mode == 0 { h.policy_version == version } else { lag <= self.opts.max_policy_lag };
+                let fresh = match self.opts.mode {
+                    TrainMode::Sync => h.policy_version == version,
+                    TrainMode::Async => lag <= self.opts.max_policy_lag,
+                };
                 if !(current && fresh) {
                     self.counters.stale += 1;
                     if h.plan_epoch < self.plan.epoch {

@@ -1,6 +1,7 @@
 //! The `skein` command line (clap).
 
 pub mod config;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::io::Write;
@@ -59,6 +60,24 @@ pub fn exit_status(e: &anyhow::Error) -> u8 {
     if usage { 2 } else { 1 }
 }
 
+/// `--config FILE` and `--set KEY=VALUE`, for every command that builds a config.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArgs {
+    /// Config file (default: the embedded paper config, reward scheme R4).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config field, e.g. `--set env.safety.filter=braking` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+impl ConfigArgs {
+    /// The config: the file (or the paper's), then every `--set`, validated.
+    pub fn resolve(&self) -> anyhow::Result<shared::config::Config> {
+        Ok(shared::config::Config::resolve(self.config.as_deref(), &self.sets)?)
+    }
+}
+
 /// skein: safe heterogeneous multi-robot teams trained with MAPPO.
 #[derive(Debug, Parser)]
 #[command(name = "skein", version, about, after_help = EXIT_STATUS_HELP)]
@@ -70,7 +89,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Train the team with MAPPO (default: the embedded paper config, R4).
-    Train(crate::run::train::TrainArgs),
+    Train(crate::commands::train::TrainArgs),
     /// An environment worker: joins the run RUN_ID on this machine and collects rollouts
     /// for it until the learner stops it or goes away.
     Worker {
@@ -167,14 +186,18 @@ pub enum ConfigCommand {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Command::Train(args) => crate::run::train::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Train(args) => crate::commands::train::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Worker { run, remote: Some(endpoint), workers, .. } => {
-            let n = crate::run::train::machine_workers(workers)?;
+            let n = crate::run::options::machine_workers(workers)?;
             crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
         }
         Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Worker { run, worker_id, remote: None, .. } => {
             let id = worker_id.unwrap_or_else(std::process::id);
+            crate::usage_ensure!(
+                id != shared::wire::Sender::LEARNER_ID,
+                "--worker-id {id}: that id stands for the learner on the wire; pick another"
+            );
             let report = actor::worker::run(&run, id)?;
             // Ignoring a failed write: the learner that reads this pipe may be gone.
             let _ = writeln!(std::io::stderr(), "skein worker {id}: {} chunks; {}", report.chunks, report.reason);

@@ -132,7 +132,7 @@ impl MonitorState {
         let kind = r.kind;
         let ok = if kind == StatsKind::Iteration as u32 {
             IterationStats::from_record(r, self.run_hash).map(|it| {
-                if self.iterations.last().is_none_or(|l| it.iteration > l.iteration) {
+                if self.iterations.last().is_none_or(|l| it.row.iteration > l.row.iteration) {
                     self.iterations.push(it);
                     if self.iterations.len() > HISTORY {
                         self.iterations.remove(0);
@@ -256,12 +256,12 @@ impl MonitorState {
         let it = self.latest();
         Status {
             run: self.run.clone(),
-            iteration: it.map(|i| i.iteration as u64),
+            iteration: it.map(|i| i.row.iteration),
             iterations: it.map(|i| i.iterations as u64),
-            frames: it.map(|i| i.frames as u64),
-            frames_per_s: it.map(|i| i.frames_per_s),
-            return_mean: it.map(|i| i.return_mean),
-            policy_lag: it.map(|i| i.policy_lag as u64),
+            frames: it.map(|i| i.row.frames),
+            frames_per_s: it.map(|i| i.row.frames_per_s),
+            return_mean: it.map(|i| i.row.return_mean),
+            policy_lag: it.map(|i| i.row.policy_lag),
             elapsed_s: it.map(|i| i.elapsed_s),
             eta_s: it.and_then(eta),
             workers: self.workers.values().map(|w| WorkerRow { state: self.worker_state(w), ..w.clone() }).collect(),
@@ -321,11 +321,11 @@ fn header(s: &MonitorState) -> Paragraph<'static> {
         Some(i) => format!(
             "run {}   iteration {}/{}   {:.0} frames/s   policy v{} lag {}   elapsed {}   ETA {}   workers {}",
             s.run,
-            i.iteration,
+            i.row.iteration,
             i.iterations,
-            i.frames_per_s,
+            i.row.frames_per_s,
             i.policy_version,
-            i.policy_lag,
+            i.row.policy_lag,
             hms(i.elapsed_s),
             eta(i).map_or("-".into(), hms),
             i.live_workers
@@ -338,7 +338,7 @@ fn header(s: &MonitorState) -> Paragraph<'static> {
 type Curve = (&'static str, Color, Vec<(f64, f64)>);
 
 fn curve(s: &MonitorState, name: &'static str, color: Color, f: fn(&IterationStats) -> f64) -> Curve {
-    (name, color, s.iterations.iter().map(|i| (i.iteration, f(i))).filter(|p| p.1.is_finite()).collect())
+    (name, color, s.iterations.iter().map(|i| (i.row.iteration as f64, f(i))).filter(|p| p.1.is_finite()).collect())
 }
 
 fn draw_curves(f: &mut Frame, s: &MonitorState, area: Rect) {
@@ -346,32 +346,32 @@ fn draw_curves(f: &mut Frame, s: &MonitorState, area: Rect) {
         (
             "mean return",
             vec![
-                curve(s, "total", Color::Cyan, |i| i.return_mean),
-                curve(s, "holonomic", Color::Yellow, |i| i.return_holonomic),
-                curve(s, "diff-drive", Color::Green, |i| i.return_diff_drive),
+                curve(s, "total", Color::Cyan, |i| i.row.return_mean),
+                curve(s, "holonomic", Color::Yellow, |i| i.row.return_holonomic),
+                curve(s, "diff-drive", Color::Green, |i| i.row.return_diff_drive),
             ],
         ),
-        ("targets per episode", vec![curve(s, "targets", Color::Red, |i| i.targets_acquired)]),
+        ("targets per episode", vec![curve(s, "targets", Color::Red, |i| i.row.targets_acquired)]),
         (
             "safety per episode",
             vec![
-                curve(s, "collisions", Color::Red, |i| i.collisions),
-                curve(s, "interventions", Color::Blue, |i| i.filter_interventions),
-                curve(s, "invalid actions", Color::Magenta, |i| i.invalid_actions),
+                curve(s, "collisions", Color::Red, |i| i.row.collisions),
+                curve(s, "interventions", Color::Blue, |i| i.row.filter_interventions),
+                curve(s, "invalid actions", Color::Magenta, |i| i.row.invalid_actions),
             ],
         ),
         (
             "entropy",
             vec![
-                curve(s, "holonomic", Color::Yellow, |i| i.entropy_holonomic),
-                curve(s, "diff-drive", Color::Green, |i| i.entropy_diff_drive),
+                curve(s, "holonomic", Color::Yellow, |i| i.row.entropy_holonomic),
+                curve(s, "diff-drive", Color::Green, |i| i.row.entropy_diff_drive),
             ],
         ),
         (
             "losses",
             vec![
-                curve(s, "policy", Color::Magenta, |i| i.policy_loss),
-                curve(s, "value", Color::Cyan, |i| i.value_loss),
+                curve(s, "policy", Color::Magenta, |i| i.row.policy_loss),
+                curve(s, "value", Color::Cyan, |i| i.row.value_loss),
             ],
         ),
     ];
@@ -532,15 +532,14 @@ impl StatsReader {
         }
         let node = shared::services::node(&format!("skein-monitor-{}-{}", std::process::id(), unique()))?;
         let services = shared::services::RunServices::open_or_create(&node, run)?;
-        let sub =
-            services.stats.subscriber_builder().create().map_err(|e| anyhow::anyhow!("stats subscriber: {e:?}"))?;
+        let sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
         Ok(StatsReader { _node: node, sub, run: run.to_string() })
     }
 
     /// Feeds everything that arrived into `state`; marks liveness.
     pub fn poll(&self, state: &mut MonitorState) -> anyhow::Result<()> {
         let now = Instant::now();
-        while let Some(s) = self.sub.receive().map_err(|e| anyhow::anyhow!("stats: {e:?}"))? {
+        while let Some(s) = self.sub.receive().context("stats")? {
             state.ingest(s.payload(), now);
         }
         state.set_alive(&shared::wire::scan(&self.run).workers);

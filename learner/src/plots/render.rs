@@ -273,7 +273,7 @@ pub fn write(out: &Path, scene: &Scene, frames: &[Frame], size: u32, frame_ms: u
     match ext.as_deref() {
         Some("gif") => {
             let root = BitMapBackend::gif(out, (size, size), frame_ms)
-                .map_err(|e| anyhow::anyhow!("cannot write {}: {e:?}", out.display()))?
+                .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?
                 .into_drawing_area();
             for f in frames {
                 draw_frame(&root, scene, f, None).map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -2,6 +2,8 @@
 //! metrics, checkpoints, the log, the progress line and TensorBoard's event file.
 
 pub mod checkpoint;
+pub mod metrics;
+pub mod options;
 pub mod progress;
 pub mod run_dir;
 pub mod run_log;

@@ -17,6 +17,7 @@
 //! policy lag, bytes). The step is the iteration.
 
 use anyhow::{Context, bail};
+use shared::metrics::MetricsRow;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -162,16 +163,16 @@ impl EventWriter {
             .with_context(|| format!("cannot write {}", self.path.display()))
     }
 
-    /// One iteration's scalars: every numeric field of `row` (a metrics row as JSON) at
-    /// step `iteration`; fields without a value (NaN, as null) are left out.
-    pub fn write_row(&mut self, iteration: u64, row: &serde_json::Value) -> anyhow::Result<()> {
-        let Some(obj) = row.as_object() else { bail!("a metrics row is a JSON object") };
-        let scalars = obj
-            .iter()
-            .filter_map(|(k, v)| Some((tag_of(k)?, v.as_f64()? as f32)))
+    /// One iteration's scalars: every number column of `row` at step `row.iteration`;
+    /// columns without a value (NaN) are left out.
+    pub fn write_row(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
+        let scalars = row
+            .numbers()
+            .into_iter()
+            .filter_map(|(k, v)| Some((tag_of(k)?, v as f32)))
             .filter(|(_, x)| x.is_finite())
             .collect();
-        self.write(&Event { wall_time: now_s(), step: iteration as i64, scalars, ..Event::default() })
+        self.write(&Event { wall_time: now_s(), step: row.iteration as i64, scalars, ..Event::default() })
     }
 }
 
@@ -303,9 +304,17 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let mut w = EventWriter::create(&dir, 4).unwrap();
-        let row = serde_json::json!({"iteration": 4, "return_mean": 2.5, "value_loss": 0.25,
-            "collisions": 0.0, "frames_per_s": 1234.0, "targets_acquired": null, "frames_by_worker": "1:20"});
-        w.write_row(4, &row).unwrap();
+        let row = MetricsRow {
+            iteration: 4,
+            return_mean: 2.5,
+            value_loss: 0.25,
+            collisions: 0.0,
+            frames_per_s: 1234.0,
+            targets_acquired: f64::NAN,
+            frames_by_worker: "1:20".into(),
+            ..Default::default()
+        };
+        w.write_row(&row).unwrap();
         let path = w.path().to_path_buf();
         drop(w);
         let events = read_events(&path).unwrap();
@@ -313,17 +322,18 @@ mod tests {
         assert_eq!(events[0].file_version.as_deref(), Some(FILE_VERSION));
         assert!(events[1].session_start && events[1].step == 4);
         assert_eq!(events[2].step, 4);
-        let mut tags = events[2].scalars.clone();
-        tags.sort_by(|a, b| a.0.cmp(&b.0));
-        assert_eq!(
-            tags,
-            vec![
-                ("charts/return_mean".to_string(), 2.5),
-                ("losses/value_loss".to_string(), 0.25),
-                ("perf/frames_per_s".to_string(), 1234.0),
-                ("safety/collisions".to_string(), 0.0),
-            ]
-        );
+        let tags = &events[2].scalars;
+        for (tag, value) in [
+            ("charts/return_mean", 2.5),
+            ("losses/value_loss", 0.25),
+            ("perf/frames_per_s", 1234.0),
+            ("safety/collisions", 0.0),
+        ] {
+            assert!(tags.iter().any(|(t, v)| t == tag && *v == value), "{tag} = {value} in {tags:?}");
+        }
+        // Every number column but the step itself and the NaN one; no string column.
+        assert_eq!(tags.len(), row.numbers().len() - 2, "{tags:?}");
+        assert!(!tags.iter().any(|(t, _)| t.ends_with("targets_acquired") || t.ends_with("frames_by_worker")));
         let mut bytes = std::fs::read(&path).unwrap();
         let last = bytes.len() - 6;
         bytes[last] ^= 0x40;

@@ -13,6 +13,7 @@ use crate::config::ModelConfig;
 use crate::model::features::{EDGE_DIM, Features};
 use crate::model::tanh_normal::softplus_bias;
 use candle_core::Result;
+use sim::AgentKind;
 use std::ops::Range;
 
 /// The policy's layout inside its flat parameters.
@@ -152,9 +153,13 @@ impl DensePolicy {
         self.act_dim
     }
 
-    /// (first agent, agent count) of type `t`'s head (count 0: the team has none).
-    pub fn type_rows(&self, t: usize) -> (usize, usize) {
-        [(0, self.n_holonomic), (self.n_holonomic, self.n - self.n_holonomic)][t]
+    /// (first agent, agent count) of `kind`'s head (count 0: the team has none). The
+    /// holonomic agents come first.
+    pub fn type_rows(&self, kind: AgentKind) -> (usize, usize) {
+        match kind {
+            AgentKind::Holonomic => (0, self.n_holonomic),
+            AgentKind::DiffDrive => (self.n_holonomic, self.n - self.n_holonomic),
+        }
     }
 
     /// Splits a gradient vector into the GATv2's part and each head's, which the staged
@@ -188,13 +193,13 @@ impl DensePolicy {
         let (f, n, a_n) = (x.frames, self.n, self.act_dim);
         sized(&mut work.loc, f * n * a_n);
         sized(&mut work.scale, f * n * a_n);
-        for t in 0..2 {
-            let (start, count) = self.type_rows(t);
+        for kind in AgentKind::ALL {
+            let (start, count) = self.type_rows(kind);
             if count == 0 {
                 continue;
             }
-            self.forward_head(t, params, f, &mut work.heads[t]);
-            let hw = &work.heads[t];
+            self.forward_head(kind, params, f, &mut work.heads[kind.index()]);
+            let hw = &work.heads[kind.index()];
             for (r, q) in type_row_pairs(f, n, start, count) {
                 copy_row(&mut work.loc, r, &hw.loc, q, a_n);
                 copy_row(&mut work.scale, r, &hw.scale, q, a_n);
@@ -215,16 +220,16 @@ impl DensePolicy {
     ) {
         let (f, n, a_n) = (x.frames, self.n, self.act_dim);
         let (mut g_gat, g_heads) = self.split_grads(grads);
-        for (t, g) in g_heads.into_iter().enumerate() {
+        for (kind, g) in AgentKind::ALL.into_iter().zip(g_heads) {
             let Some(mut g) = g else { continue };
-            let (start, count) = self.type_rows(t);
+            let (start, count) = self.type_rows(kind);
             let dl = sized(&mut work.d_loc_t, f * count * a_n);
             let ds = sized(&mut work.d_scale_t, f * count * a_n);
             for (r, q) in type_row_pairs(f, n, start, count) {
                 copy_row(dl, q, d_loc, r, a_n);
                 copy_row(ds, q, d_scale, r, a_n);
             }
-            self.backward_head(t, params, f, &mut work.heads[t], dl, ds, &mut g);
+            self.backward_head(kind, params, f, &mut work.heads[kind.index()], dl, ds, &mut g);
         }
         self.backward_graph(params, x, work, &mut g_gat);
     }
@@ -305,9 +310,9 @@ impl DensePolicy {
                     }
                 }
                 elu_inplace(gat);
-                for t in 0..2 {
-                    let (start, count) = self.type_rows(t);
-                    let hin = sized(&mut work.heads[t].input, f * count * kh);
+                for kind in AgentKind::ALL {
+                    let (start, count) = self.type_rows(kind);
+                    let hin = sized(&mut work.heads[kind.index()].input, f * count * kh);
                     for (r, q) in type_row_pairs(f, n, start, count) {
                         copy_row(hin, q, gat, r, kh);
                     }
@@ -316,14 +321,14 @@ impl DensePolicy {
         )
     }
 
-    /// Stage 2 of `forward`, one per type and independent of the other: type `t`'s head
+    /// Stage 2 of `forward`, one per type and independent of the other: `kind`'s head
     /// over the input rows `forward_graph` left in `hw`, into `hw.loc` / `hw.scale`.
-    pub fn forward_head(&self, t: usize, params: &[f32], frames: usize, hw: &mut HeadWork) {
+    pub fn forward_head(&self, kind: AgentKind, params: &[f32], frames: usize, hw: &mut HeadWork) {
         simd(
             #[inline(always)]
             || {
-                let Some(head) = &self.type_heads[t] else { return };
-                let (a_n, rows) = (self.act_dim, frames * self.type_rows(t).1);
+                let Some(head) = &self.type_heads[kind.index()] else { return };
+                let (a_n, rows) = (self.act_dim, frames * self.type_rows(kind).1);
                 let out = head.forward(params, &hw.input, rows, &mut hw.mlp);
                 let loc = sized(&mut hw.loc, rows * a_n);
                 for q in 0..rows {
@@ -344,7 +349,7 @@ impl DensePolicy {
     #[allow(clippy::too_many_arguments)]
     pub fn backward_head(
         &self,
-        t: usize,
+        kind: AgentKind,
         params: &[f32],
         frames: usize,
         hw: &mut HeadWork,
@@ -355,8 +360,8 @@ impl DensePolicy {
         simd(
             #[inline(always)]
             || {
-                let Some(head) = &self.type_heads[t] else { return };
-                let (a_n, rows, kh) = (self.act_dim, frames * self.type_rows(t).1, self.heads * self.hidden);
+                let Some(head) = &self.type_heads[kind.index()] else { return };
+                let (a_n, rows, kh) = (self.act_dim, frames * self.type_rows(kind).1, self.heads * self.hidden);
                 let out = hw.mlp.output(rows * 2 * a_n);
                 let d_out = sized(&mut hw.d_out, rows * 2 * a_n);
                 for q in 0..rows {
@@ -383,12 +388,12 @@ impl DensePolicy {
                 let (f, n, k, h) = (x.frames, self.n, self.heads, self.hidden);
                 let (kh, rows, pairs) = (k * h, f * n, f * n * n);
                 let d_gat = sized(&mut work.d_gat, rows * kh);
-                for t in 0..2 {
-                    let (start, count) = self.type_rows(t);
-                    if self.type_heads[t].is_none() || count == 0 {
+                for kind in AgentKind::ALL {
+                    let (start, count) = self.type_rows(kind);
+                    if self.type_heads[kind.index()].is_none() || count == 0 {
                         continue;
                     }
-                    let d_in = &work.heads[t].d_in;
+                    let d_in = &work.heads[kind.index()].d_in;
                     for (r, q) in type_row_pairs(f, n, start, count) {
                         copy_row(d_gat, r, d_in, q, kh);
                     }

@@ -1,0 +1,81 @@
+//! `skein train`: its flags, turned into [`TrainOptions`] for [`crate::run::train::run`].
+
+use crate::commands::ConfigArgs;
+use crate::run::options::{RunStart, TrainOptions};
+use crate::run::train::Finish;
+use std::path::PathBuf;
+
+/// Options of `skein train`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Run directory, new or empty (default: runs/run-<UTC date>-<time>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Delete what a previous run left in --run-dir first (only a skein run directory).
+    #[arg(long, requires = "run_dir")]
+    pub force: bool,
+    /// Iterations to run in all (default: train.iterations of the config; for --resume,
+    /// the iterations the run was started for).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Continue the run in this directory from its last checkpoint (its own config).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir", "force"])]
+    pub resume: Option<PathBuf>,
+    /// Worker processes on this machine (default: `workers` of
+    /// configs/machines/<hostname>.toml, else the number of cores). 0 collects in the
+    /// learner's own process (and checkpoints the envs, so a resume is exact).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Envs per worker: sets train.n_envs to workers x this (frames_per_batch follows,
+    /// keeping the steps per env).
+    #[arg(long)]
+    pub envs_per_worker: Option<usize>,
+    /// The run's id: the name of its shared-memory services, for `skein worker --run` and
+    /// `skein monitor --run` (default: the run directory's parent and name; a resume
+    /// keeps the id the run had). Letters, digits, '-' and '_', at most 40.
+    #[arg(long, value_name = "ID")]
+    pub run_id: Option<String>,
+    /// Start a new worker in place of one that dies.
+    #[arg(long)]
+    pub respawn: bool,
+    /// Also take workers from other hosts: start `skein bridge --listen ENDPOINT`
+    /// (tcp/ADDR:PORT) for this run; worker hosts join with `skein worker --run RUN_ID
+    /// --remote tcp/THIS_HOST:PORT`. With `--workers 0` every worker is remote.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
+    /// Show the `skein monitor` dashboard in this terminal instead of the progress bar
+    /// (`q` stops the training cleanly, as Ctrl-C does). Needs worker processes.
+    #[arg(long)]
+    pub monitor: bool,
+}
+
+impl TrainArgs {
+    /// The options these flags ask for (the config resolved: file, then `--set`s).
+    pub fn options(&self) -> anyhow::Result<TrainOptions> {
+        let start = match &self.resume {
+            Some(dir) => RunStart::Resume(dir.clone()),
+            None => RunStart::New {
+                config: Box::new(self.config.resolve()?),
+                run_dir: self.run_dir.clone(),
+                force: self.force,
+            },
+        };
+        Ok(TrainOptions {
+            start,
+            iterations: self.iterations,
+            workers: self.workers,
+            envs_per_worker: self.envs_per_worker,
+            run_id: self.run_id.clone(),
+            respawn: self.respawn,
+            listen: self.listen.clone(),
+            monitor: self.monitor,
+        })
+    }
+}
+
+/// Runs `skein train`.
+pub fn run(args: &TrainArgs) -> anyhow::Result<Finish> {
+    crate::run::train::run(&args.options()?)
+}

@@ -1,0 +1,217 @@
+//! A run's `metrics.csv` and `metrics.jsonl`: one [`MetricsRow`] per iteration, built
+//! from the collection's episodes and the update's statistics, appended to both files,
+//! and cut back to a checkpoint when a run resumes. Reading is
+//! [`shared::metrics::read_jsonl`].
+
+use crate::algo::mappo::StepStats;
+use actor::EpisodeStats;
+use anyhow::{Context, bail};
+use shared::metrics::MetricsRow;
+use shared::stats::IterationStats;
+use std::io::Write;
+use std::path::Path;
+use std::time::Duration;
+
+/// Where one iteration's time went.
+#[derive(Debug, Clone, Copy)]
+pub struct IterationTime {
+    /// Frames collected.
+    pub frames: usize,
+    /// Seconds of collection.
+    pub collect_s: f64,
+    /// Seconds of the update.
+    pub learn_s: f64,
+}
+
+/// The row of iteration `it` (`frames` trained on so far) from its episodes, the update's
+/// statistics and explained variance `ev`; the worker columns are left for the caller.
+pub fn row_of(it: u64, frames: u64, ep: &EpisodeStats, s: &StepStats, ev: f64, time: IterationTime) -> MetricsRow {
+    use sim::{AgentKind, RewardTerm};
+    MetricsRow {
+        iteration: it,
+        frames,
+        episodes: ep.episodes,
+        return_mean: ep.mean(ep.return_sum),
+        return_holonomic: ratio(ep.return_holonomic),
+        return_diff_drive: ratio(ep.return_diff_drive),
+        return_dist: ep.mean(ep.return_terms[RewardTerm::Dist.index()]),
+        return_goal: ep.mean(ep.return_terms[RewardTerm::Goal.index()]),
+        return_coll: ep.mean(ep.return_terms[RewardTerm::Coll.index()]),
+        return_comm: ep.mean(ep.return_terms[RewardTerm::Comm.index()]),
+        targets_acquired: ep.mean(ep.targets),
+        collisions: ep.mean(ep.collisions),
+        filter_interventions: ep.mean(ep.interventions),
+        infeasible: ep.mean(ep.infeasible),
+        invalid_actions: ep.mean(ep.invalid_actions),
+        episode_length: ep.mean(ep.length),
+        entropy_holonomic: s.entropy[AgentKind::Holonomic.index()],
+        entropy_diff_drive: s.entropy[AgentKind::DiffDrive.index()],
+        policy_loss: s.policy_loss,
+        value_loss: s.value_loss,
+        approx_kl: s.approx_kl,
+        clip_fraction: s.clip_fraction,
+        explained_variance: ev,
+        grad_norm_actor: s.grad_norm[0],
+        grad_norm_critic: s.grad_norm[1],
+        frames_per_s: time.frames as f64 / (time.collect_s + time.learn_s),
+        collect_s: time.collect_s,
+        learn_s: time.learn_s,
+        policy_lag: 0,
+        frames_by_worker: String::new(),
+        worker_frames_per_s: String::new(),
+        chunk_bytes: 0,
+        collector_bytes_copied: 0,
+    }
+}
+
+/// The record the learner publishes on `stats` for monitors: `row` and where the run
+/// stands (`iterations` asked for, policy `version`, `live` workers, time).
+pub fn iteration_stats(
+    row: &MetricsRow,
+    iterations: u64,
+    version: u64,
+    live: usize,
+    elapsed: Duration,
+    eta_s: f64,
+) -> IterationStats {
+    IterationStats {
+        iterations: iterations as f64,
+        policy_version: version as f64,
+        live_workers: live as f64,
+        elapsed_s: elapsed.as_secs_f64(),
+        eta_s,
+        row: row.clone(),
+    }
+}
+
+fn ratio((s, c): (f64, u64)) -> f64 {
+    if c == 0 { f64::NAN } else { s / c as f64 }
+}
+
+/// Appends rows to the CSV and JSONL files of a run.
+pub struct MetricsWriter {
+    csv: std::fs::File,
+    jsonl: std::fs::File,
+    header_written: bool,
+}
+
+impl MetricsWriter {
+    /// New, empty files in `dir`.
+    pub fn create(dir: &Path) -> anyhow::Result<Self> {
+        let open = |name: &str| {
+            std::fs::File::create(dir.join(name)).with_context(|| format!("cannot create {}", dir.join(name).display()))
+        };
+        Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written: false })
+    }
+
+    /// Reopens a run's files keeping only the rows up to `iteration` (the checkpoint a
+    /// resumed run continues from); rows written after it (before a crash) are cut back,
+    /// atomically, then redone. Both files must then hold iterations 1..=iteration, each
+    /// once and in order: metrics that do not belong to the checkpoint are refused.
+    pub fn resume(dir: &Path, iteration: u64) -> anyhow::Result<Self> {
+        let (csv, jsonl) = (dir.join("metrics.csv"), dir.join("metrics.jsonl"));
+        // Both files are checked before either is changed.
+        let (header_written, csv_body) =
+            cut_back(&csv, iteration, Some("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
+        let (_, jsonl_body) =
+            cut_back(&jsonl, iteration, None, &|l| serde_json::from_str::<MetricsRow>(l).ok().map(|r| r.iteration))?;
+        for (path, body) in [(&csv, csv_body), (&jsonl, jsonl_body)] {
+            if let Some(body) = body {
+                replace_atomically(path, &body)?;
+            }
+        }
+        let open = |name: &str| {
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(dir.join(name))
+                .with_context(|| format!("cannot open {}", dir.join(name).display()))
+        };
+        Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written })
+    }
+
+    /// Appends `row` to both files.
+    pub fn write(&mut self, row: &MetricsRow) -> anyhow::Result<()> {
+        let v = serde_json::to_value(row)?;
+        let obj = v.as_object().expect("a struct serialises to an object");
+        if !self.header_written {
+            writeln!(self.csv, "{}", MetricsRow::COLUMNS.join(","))?;
+            self.header_written = true;
+        }
+        let cells: Vec<String> = obj.values().map(|x| if x.is_null() { "nan".into() } else { x.to_string() }).collect();
+        writeln!(self.csv, "{}", cells.join(","))?;
+        writeln!(self.jsonl, "{}", serde_json::to_string(row)?)?;
+        self.csv.flush()?;
+        self.jsonl.flush()?;
+        Ok(())
+    }
+}
+
+/// A metrics file cut back to the rows of iterations 1..=`iteration`: whether it has its
+/// header line (`header`: the prefix of one, for the CSV), and its new text where that
+/// differs. Refuses a file whose rows up to the checkpoint are not exactly
+/// 1..=iteration, or that holds a line that is no row. Changes nothing.
+fn cut_back(
+    path: &Path,
+    iteration: u64,
+    header: Option<&str>,
+    iter_of: &dyn Fn(&str) -> Option<u64>,
+) -> anyhow::Result<(bool, Option<String>)> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && iteration == 0 => String::new(),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {} to resume", path.display())),
+    };
+    let mut kept: Vec<&str> = Vec::new();
+    let mut iterations = Vec::new();
+    let mut has_header = false;
+    for (n, line) in text.lines().enumerate() {
+        if n == 0 && header.is_some_and(|h| line.starts_with(h)) {
+            has_header = true;
+            kept.push(line);
+            continue;
+        }
+        let Some(i) = iter_of(line) else {
+            bail!("{} line {}: not a metrics row: the file is damaged; resume refused", path.display(), n + 1);
+        };
+        if i <= iteration {
+            kept.push(line);
+            iterations.push(i);
+        }
+    }
+    if iterations.iter().copied().ne(1..=iteration) {
+        bail!(
+            "{}: holds iterations {} up to the checkpoint's iteration {iteration}, not 1..={iteration} once each: \
+             these metrics do not belong to that checkpoint; resume refused (nothing was changed)",
+            path.display(),
+            ranges(&iterations)
+        );
+    }
+    let mut body = kept.join("\n");
+    if !body.is_empty() {
+        body.push('\n');
+    }
+    Ok((has_header, (body != text).then_some(body)))
+}
+
+/// Replaces `path` by `body`: a temporary file, synced, renamed over it.
+fn replace_atomically(path: &Path, body: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, body).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).with_context(|| format!("cannot sync {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))
+}
+
+/// `1-3, 6-8` for [1, 2, 3, 6, 7, 8]; `none` for [].
+fn ranges(its: &[u64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut k = 0;
+    while k < its.len() {
+        let start = its[k];
+        while k + 1 < its.len() && its[k + 1] == its[k] + 1 {
+            k += 1;
+        }
+        out.push(if its[k] == start { start.to_string() } else { format!("{start}-{}", its[k]) });
+        k += 1;
+    }
+    if out.is_empty() { "none".into() } else { out.join(", ") }
+}

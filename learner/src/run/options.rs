@@ -1,0 +1,256 @@
+//! What a training is asked to do ([`TrainOptions`], the library's form of `skein
+//! train`'s flags) and what that resolves to before anything is written ([`resolve`]):
+//! the config with every option applied and validated, the worker count (flags, this
+//! machine's `configs/machines/<hostname>.toml`, the cores), the iterations, and the
+//! checks that refuse a run up front (shared memory, run ids).
+
+use crate::run::run_dir::RunInfo;
+use actor::Collector;
+use anyhow::Context;
+use shared::config::{Config, ConfigLoadError, TrainMode};
+use shared::rollout::ChunkLayout;
+use std::path::{Path, PathBuf};
+
+/// Where a training's config and directory come from.
+#[derive(Debug, Clone)]
+pub enum RunStart {
+    /// A new run of `config` into `run_dir` (default: `runs/run-<UTC date>-<time>`);
+    /// `force` first empties a directory a previous skein run left.
+    New { config: Box<Config>, run_dir: Option<PathBuf>, force: bool },
+    /// The run in this directory, from its newest checkpoint, with its own config.
+    Resume(PathBuf),
+}
+
+/// What one training session does: the library's form of `skein train`'s flags
+/// (`commands::train::TrainArgs` documents each), built by that command, `skein ablate`
+/// and the benchmarks.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// A new run or a resume.
+    pub start: RunStart,
+    /// Iterations in all (default: train.iterations; for a resume, the run's own).
+    pub iterations: Option<u64>,
+    /// Worker processes on this machine (default: the machine file, else the cores; 0
+    /// collects in the learner's process).
+    pub workers: Option<usize>,
+    /// Envs per worker (sets train.n_envs to workers x this).
+    pub envs_per_worker: Option<usize>,
+    /// The run's id (default: from the run directory; a resume keeps its own).
+    pub run_id: Option<String>,
+    /// Start a new worker in place of one that dies.
+    pub respawn: bool,
+    /// Take workers of other hosts through `skein bridge --listen` on this endpoint.
+    pub listen: Option<String>,
+    /// Show the dashboard in this terminal instead of the progress bar.
+    pub monitor: bool,
+}
+
+impl TrainOptions {
+    /// `start` with every other option at its default.
+    pub fn new(start: RunStart) -> Self {
+        TrainOptions {
+            start,
+            iterations: None,
+            workers: None,
+            envs_per_worker: None,
+            run_id: None,
+            respawn: false,
+            listen: None,
+            monitor: false,
+        }
+    }
+}
+
+/// `configs/machines/<hostname>.toml`: how many workers this machine runs.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MachineFile {
+    /// Worker processes.
+    workers: Option<usize>,
+    /// Envs per worker.
+    envs_per_worker: Option<usize>,
+}
+
+/// This machine's `configs/machines/<hostname>.toml`, if it has one.
+fn machine_file() -> anyhow::Result<Option<MachineFile>> {
+    let h = shared::stats::host_name();
+    let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file = toml::from_str::<MachineFile>(&text)
+        .with_context(|| format!("{} is not a machine file (fields: workers, envs_per_worker)", path.display()))?;
+    Ok(Some(file))
+}
+
+/// Worker processes this machine runs: `flag`, else `workers` of its machine file, else
+/// one per core.
+pub fn machine_workers(flag: Option<usize>) -> anyhow::Result<usize> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    Ok(flag.or(machine_file()?.and_then(|f| f.workers)).unwrap_or(cores))
+}
+
+/// Workers and envs per worker: the options, else the machine file, else one per core.
+fn machine_plan(opts: &TrainOptions) -> anyhow::Result<(usize, Option<usize>)> {
+    let file = machine_file()?;
+    let workers = machine_workers(opts.workers)?;
+    let envs = opts.envs_per_worker.or(file.as_ref().and_then(|f| f.envs_per_worker));
+    Ok((workers, envs))
+}
+
+/// What `skein train` will do, resolved from its flags and files before anything is
+/// written: the effective config (flags applied, validated), the workers, the iterations.
+pub(crate) struct Resolved {
+    pub cfg: Config,
+    /// The run directory of a resume.
+    pub resume: Option<PathBuf>,
+    /// The run's `run.json` (a resume of a run that has one).
+    pub info: Option<RunInfo>,
+    /// Worker processes on this machine (0: collection in the learner's process).
+    pub workers: usize,
+    /// The last iteration to run.
+    pub iterations: u64,
+}
+
+/// Applies every option to the config and validates the result, creating nothing.
+pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
+    let (mut cfg, info) = match &opts.start {
+        RunStart::Resume(dir) => {
+            let cfg =
+                Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
+            (cfg, RunInfo::read(dir)?)
+        }
+        RunStart::New { config, .. } => {
+            let cfg = Config::clone(config);
+            cfg.validate().map_err(|errors| ConfigLoadError::Invalid { origin: "the run's config".into(), errors })?;
+            (cfg, None)
+        }
+    };
+    let resume = match &opts.start {
+        RunStart::Resume(dir) => Some(dir.clone()),
+        RunStart::New { .. } => None,
+    };
+    let (workers, envs_per_worker) = machine_plan(opts)?;
+    crate::usage_ensure!(
+        workers <= shared::wire::MAX_WORKERS,
+        "--workers {workers}: at most {} workers per run",
+        shared::wire::MAX_WORKERS
+    );
+    if let (Some(e), true, None) = (envs_per_worker, workers > 0, &resume) {
+        crate::usage_ensure!(e >= 1, "--envs-per-worker must be >= 1");
+        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+        let Some((n_envs, frames)) = workers.checked_mul(e).and_then(|n| Some((n, n.checked_mul(steps)?))) else {
+            crate::usage_bail!("--workers {workers} x --envs-per-worker {e} x {steps} steps: too many frames to count");
+        };
+        cfg.train.n_envs = n_envs;
+        cfg.train.frames_per_batch = frames;
+        cfg.validate().map_err(|errors| ConfigLoadError::Invalid {
+            origin: format!("--workers {workers} --envs-per-worker {e} (train.n_envs = {n_envs})"),
+            errors,
+        })?;
+    }
+    // A resume continues to the iterations the run was started for, unless told.
+    let iterations = opts.iterations.or(info.as_ref().map(|i| i.iterations)).unwrap_or(cfg.train.iterations);
+    crate::usage_ensure!(iterations >= 1, "--iterations must be >= 1");
+    let in_process = workers == 0 && opts.listen.is_none();
+    crate::usage_ensure!(
+        !(opts.monitor && in_process),
+        "--monitor shows the workers' stats: it needs worker processes (--workers >= 1)"
+    );
+    if workers > 0 {
+        shm_preflight(&cfg, workers, resume.is_some())?;
+    }
+    Ok(Resolved { cfg, resume, info, workers, iterations })
+}
+
+/// Refuses (a usage error) a run whose workers would write more into shared memory
+/// than `/dev/shm` has free (see `shared::shm::ShmNeed`: past it a worker dies of
+/// SIGBUS mid-run), with the numbers and what to change. Where `/dev/shm` cannot be
+/// read, nothing is checked.
+fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result<()> {
+    use shared::shm::{self, human_bytes};
+    let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+    let share = cfg.train.n_envs.div_ceil(workers);
+    let chunk = ChunkLayout::for_config(cfg, share, steps).checked_len();
+    let asynchronous = cfg.train.mode == TrainMode::Async;
+    let n_params = shared::model::dense::build_policy(cfg)?.0.len();
+    let snapshot = snapshot_bytes(cfg, share, steps)?;
+    // A resumed run's learner publishes every env once (`restore`).
+    let restore = if resuming { snapshot_bytes(cfg, cfg.train.n_envs, steps)? } else { Some(0) };
+    let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
+        return Ok(());
+    };
+    let change =
+        "lower train.n_envs or train.frames_per_batch, or enlarge /dev/shm (mount -o remount,size=SIZE /dev/shm)";
+    let need = chunk.and_then(|c| {
+        let mut need = shm::run_need(workers, c, asynchronous, n_params, snapshot?)?;
+        need.learner = need.learner.checked_add(restore?)?;
+        need.total = need.total.checked_add(restore?)?;
+        Some(need)
+    });
+    let Some(need) = need else {
+        crate::usage_bail!(
+            "train.n_envs = {} x {steps} steps per chunk with --workers {workers}: more shared memory than can be \
+             counted; {change}",
+            cfg.train.n_envs
+        );
+    };
+    crate::usage_ensure!(
+        need.total <= free,
+        "the run writes {} into shared memory and {} has {} free: each of the {workers} worker processes writes \
+         {} chunk(s) of {} at a time ({share} of train.n_envs = {} envs x {steps} steps{}), the learner {}. \
+         To fit: {change}",
+        human_bytes(need.total),
+        shm::SHM_DIR,
+        human_bytes(free),
+        need.in_flight,
+        human_bytes(need.chunk_bytes),
+        cfg.train.n_envs,
+        match (asynchronous, snapshot) {
+            (true, _) => ", async mode".to_string(),
+            (false, Some(b)) => format!("; and its envs for checkpoints, {}", human_bytes(b)),
+            (false, None) => String::new(),
+        },
+        human_bytes(need.learner)
+    );
+    Ok(())
+}
+
+/// The bytes a worker of `envs` envs writes when a checkpoint asks for its envs: the
+/// JSON of one fresh env twice over (numbers grow longer than a fresh env's as episodes
+/// run: 2.5 kB per env measured mid-run for the paper team) per env, and the first
+/// sample of its snapshots publisher. `None` on overflow.
+fn snapshot_bytes(cfg: &Config, envs: usize, steps: usize) -> anyhow::Result<Option<u64>> {
+    let one = actor::env_transfer::encode(&Collector::new(cfg, 0..1, steps)?.snapshot()).len() as u64;
+    Ok(one
+        .checked_mul(2)
+        .and_then(|b| b.checked_mul(envs as u64)?.checked_add(actor::worker::SNAPSHOT_INITIAL_BYTES as u64)))
+}
+
+/// Checks a `--run-id`: 1 to 40 of [A-Za-z0-9_-] (it names shared-memory services).
+pub(crate) fn check_run_id(id: &str) -> anyhow::Result<()> {
+    crate::usage_ensure!(
+        !id.is_empty() && id.len() <= 40 && id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+        "--run-id {id:?}: expected 1 to 40 letters, digits, '-' or '_'"
+    );
+    Ok(())
+}
+
+/// The run id of a run directory: "<parent>-<name>" of its canonical path, reduced to
+/// [A-Za-z0-9_-], its last 40 characters.
+pub fn run_id_of(dir: &Path) -> String {
+    // "<parent>-<name>": an ablation's DIR/R1 and another's OTHER/R1 do not meet.
+    let path = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let part = |p: Option<&std::ffi::OsStr>| p.map(|n| n.to_string_lossy().into_owned());
+    let name = part(path.file_name()).unwrap_or_else(|| "run".into());
+    let full = match part(path.parent().and_then(Path::file_name)) {
+        Some(parent) => format!("{parent}-{name}"),
+        None => name,
+    };
+    let id: Vec<char> =
+        full.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    // The last 40 characters: the run's own name is the part that tells runs apart.
+    let id: String = id[id.len().saturating_sub(40)..].iter().collect();
+    if id.is_empty() { "run".into() } else { id }
+}
