@@ -249,7 +249,7 @@ impl Worker {
             if p.magic == MAGIC && p.run == run_hash {
                 self.plan = Some(p);
             } else {
-                say(format!("skein worker {id}: refused a plan of another run or version"));
+                tracing::warn!("skein worker {id}: refused a plan of another run or version");
             }
         }
         while let Some(s) = self.ports.weights_sub.receive().context("weights")? {
@@ -266,13 +266,13 @@ impl Worker {
                 self.params.data.copy_from_slice(w);
                 self.version = Some(h.version);
             } else {
-                say(format!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len()));
+                tracing::warn!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len());
             }
         }
         while let Some(s) = self.ports.restore_sub.receive().context("restore")? {
             match crate::env_transfer::decode(s.user_header(), s.payload(), run_hash) {
                 Ok(snap) => self.keep.restore = Some((s.user_header().version, snap)),
-                Err(e) => say(format!("skein worker {id}: refused the resumed envs: {e}")),
+                Err(e) => tracing::warn!("skein worker {id}: refused the resumed envs: {e}"),
             }
         }
         Ok(())
@@ -296,12 +296,12 @@ impl Worker {
         let sent = match &snap {
             Some(snap) => send_snapshot(&self.ports.snapshot_pub, self.run_hash, id, p.snapshot, a, Some(snap)),
             None => {
-                say(format!("skein worker {id}: its envs before version {} are not at hand", p.snapshot));
+                tracing::warn!("skein worker {id}: its envs before version {} are not at hand", p.snapshot);
                 send_snapshot(&self.ports.snapshot_pub, self.run_hash, id, p.snapshot, a, None)
             }
         };
         if let Err(e) = sent {
-            say(format!("skein worker {id}: could not answer the snapshot request {}: {e:#}", p.snapshot));
+            tracing::warn!("skein worker {id}: could not answer the snapshot request {}: {e:#}", p.snapshot);
         }
         Ok(())
     }
@@ -317,7 +317,7 @@ impl Worker {
                 return Ok(false);
             }
             if resumed && pending {
-                say(format!("skein worker {}: the resumed envs did not arrive; starting afresh", self.id));
+                tracing::warn!("skein worker {}: the resumed envs did not arrive; starting afresh", self.id);
             }
             self.collector = Some((a, p.n_steps, self.keep.build(&self.cfg, a, p.n_steps, v, self.id)?));
         }
@@ -370,7 +370,7 @@ impl Worker {
         };
         let collect_s = t_collect.elapsed().as_secs_f64();
         if let Err(e) = sample.send() {
-            say(format!("skein worker {id}: chunk {} not delivered ({e})", self.seq));
+            tracing::warn!("skein worker {id}: chunk {} not delivered ({e})", self.seq);
         }
         self.ports.control.notify(Control::Rollout);
         self.seq += 1;
@@ -489,7 +489,7 @@ impl EnvKeeper {
                 )),
             };
             if let Err(e) = restored {
-                say(format!("skein worker {id}: the resumed envs do not fit ({e}); starting afresh"));
+                tracing::warn!("skein worker {id}: the resumed envs do not fit ({e}); starting afresh");
                 col = Collector::new(cfg, a.env_start as u64..(a.env_start + a.n_envs) as u64, n_steps as usize)?;
             }
         }
@@ -548,12 +548,4 @@ pub fn policy_schema(p: &shared::model::dense::FlatParams) -> u64 {
 /// Steps per env per chunk: frames_per_batch / n_envs.
 pub fn steps_per_chunk(cfg: &Config) -> usize {
     cfg.train.frames_per_batch / cfg.train.n_envs
-}
-
-/// One line on stderr. A worker's stderr is a pipe to the learner that started it (which
-/// copies it to the run's train.log); when the learner is gone the write fails, and a
-/// worker on its way out must not panic over that.
-fn say(line: String) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{line}");
 }

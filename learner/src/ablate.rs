@@ -114,10 +114,10 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
         let run_dir = args.out.join(&label);
         match plan_run(&run_dir, scheme, iterations)? {
             Plan::Reuse(done) => {
-                eprintln!("skein ablate: {label}: reusing {} (iteration {done})", run_dir.display())
+                tracing::info!("skein ablate: {label}: reusing {} (iteration {done})", run_dir.display())
             }
             Plan::Resume(done) => {
-                eprintln!(
+                tracing::info!(
                     "skein ablate: {label}: resuming {} from iteration {done} to {iterations}",
                     run_dir.display()
                 );
@@ -131,7 +131,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
                 }
             }
             Plan::Train => {
-                eprintln!("skein ablate: {label}: training {} for {iterations} iterations", run_dir.display());
+                tracing::info!("skein ablate: {label}: training {} for {iterations} iterations", run_dir.display());
                 let mut config = base.clone();
                 config.env.reward.scheme = scheme;
                 let finish = train::run(&TrainOptions {
@@ -167,7 +167,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     let summary = summary_md(&entries, iterations);
     eval::write_atomic(&args.out.join("summary.md"), &summary)?;
     print!("{summary}");
-    eprintln!(
+    tracing::info!(
         "skein ablate: {} figure files in {}, summary in {}",
         figs.len(),
         args.out.join("figures").display(),
@@ -181,7 +181,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
 /// same command continues it.
 fn stopped(finish: train::Finish, scheme: &str) -> bool {
     if finish == train::Finish::Interrupted {
-        eprintln!("skein ablate: stopped during {scheme}; run the same command again to continue");
+        tracing::info!("skein ablate: stopped during {scheme}; run the same command again to continue");
     }
     finish == train::Finish::Interrupted
 }

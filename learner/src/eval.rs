@@ -196,7 +196,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print!("{}", table(&report));
-        eprintln!("skein eval: results in {}, figures in {}", dir.display(), root.join("figures").display());
+        tracing::info!("skein eval: results in {}, figures in {}", dir.display(), root.join("figures").display());
     }
     Ok((dir, report))
 }

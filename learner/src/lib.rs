@@ -18,6 +18,7 @@ pub mod bridge;
 pub mod cluster;
 pub mod commands;
 pub mod eval;
+pub mod log;
 pub mod monitor;
 pub mod plots;
 pub mod run;

@@ -171,3 +171,24 @@ fn a_set_is_blamed_for_its_own_mistakes_and_a_config_file_has_a_size_limit() {
     assert!(!out.status.success() && text(&out.stderr).contains("larger than 1048576 bytes"), "{}", text(&out.stderr));
     assert!(t.elapsed() < std::time::Duration::from_secs(10));
 }
+
+/// `-q` keeps the terminal to warnings and errors while train.log still gets every line;
+/// without it the same lines reach the terminal.
+#[test]
+fn quiet_training_says_nothing_on_the_terminal_but_its_log_has_every_line() {
+    let dir = std::env::temp_dir().join(format!("skein-cli-{}-quiet", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
+    let d = dir.to_str().unwrap();
+    let out = skein(&["-q", "train", "--config", config, "--workers", "0", "--iterations", "1", "--run-dir", d]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let terminal = text(&out.stderr);
+    assert!(!terminal.contains("skein train:"), "-q printed info lines: {terminal}");
+    let log = std::fs::read_to_string(dir.join("train.log")).unwrap();
+    assert!(log.contains("skein train: done"), "{log}");
+    assert!(log.contains("iteration 1/1"), "{log}");
+    let loud = skein(&["train", "--config", config, "--workers", "0", "--iterations", "1", "--run-dir", d, "--force"]);
+    assert!(loud.status.success(), "{}", text(&loud.stderr));
+    assert!(text(&loud.stderr).contains("skein train: done"), "{}", text(&loud.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -19,17 +19,41 @@ pub const MAX_CONFIG_BYTES: usize = 256 * 1024;
 pub const ROLLOUT_SEND_TIMEOUT: Duration = Duration::from_millis(1000);
 
 /// The shape of `rollouts`: every worker publishes, only the learner subscribes.
-pub const ROLLOUTS: PubSubShape =
-    PubSubShape { max_publishers: MAX_PEERS, max_subscribers: 1, buffer: 2, borrowed: 2, history: 0 };
+pub const ROLLOUTS: PubSubShape = PubSubShape {
+    max_publishers: MAX_PEERS,
+    max_subscribers: 1,
+    buffer: 2,
+    borrowed: 2,
+    history: 0,
+    safe_overflow: false,
+};
 /// The shape of `weights`: the learner publishes, every worker subscribes.
-pub const WEIGHTS: PubSubShape =
-    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 1, history: 1 };
+pub const WEIGHTS: PubSubShape = PubSubShape {
+    max_publishers: 2,
+    max_subscribers: MAX_PEERS,
+    buffer: 1,
+    borrowed: 1,
+    history: 1,
+    safe_overflow: true,
+};
 /// The shape of `plan`.
-pub const PLAN: PubSubShape =
-    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 2, history: 1 };
+pub const PLAN: PubSubShape = PubSubShape {
+    max_publishers: 2,
+    max_subscribers: MAX_PEERS,
+    buffer: 1,
+    borrowed: 2,
+    history: 1,
+    safe_overflow: true,
+};
 /// The shape of `config`.
-pub const CONFIG: PubSubShape =
-    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 2, history: 1 };
+pub const CONFIG: PubSubShape = PubSubShape {
+    max_publishers: 2,
+    max_subscribers: MAX_PEERS,
+    buffer: 1,
+    borrowed: 2,
+    history: 1,
+    safe_overflow: true,
+};
 /// The shape of `stats`.
 pub const STATS: PubSubShape = PubSubShape {
     max_publishers: MAX_PEERS,
@@ -37,14 +61,27 @@ pub const STATS: PubSubShape = PubSubShape {
     buffer: STATS_BUFFER,
     borrowed: 2,
     history: 1,
+    safe_overflow: true,
 };
 
 /// The shape of `snapshots`: every worker answers a snapshot request, the learner reads.
-pub const SNAPSHOTS: PubSubShape =
-    PubSubShape { max_publishers: MAX_PEERS, max_subscribers: 1, buffer: 2, borrowed: 1, history: 0 };
+pub const SNAPSHOTS: PubSubShape = PubSubShape {
+    max_publishers: MAX_PEERS,
+    max_subscribers: 1,
+    buffer: 2,
+    borrowed: 1,
+    history: 0,
+    safe_overflow: true,
+};
 /// The shape of `restore`: the learner publishes a resumed run's envs once (history 1).
-pub const RESTORE: PubSubShape =
-    PubSubShape { max_publishers: 2, max_subscribers: MAX_PEERS, buffer: 1, borrowed: 1, history: 1 };
+pub const RESTORE: PubSubShape = PubSubShape {
+    max_publishers: 2,
+    max_subscribers: MAX_PEERS,
+    buffer: 1,
+    borrowed: 1,
+    history: 1,
+    safe_overflow: true,
+};
 
 /// The run's services, opened or created by one node.
 pub struct RunServices {
@@ -158,78 +195,30 @@ impl RunServices {
     /// Opens the services of `run`, creating those that do not exist yet.
     pub fn open_or_create(node: &Node<ipc::Service>, run: &str) -> anyhow::Result<Self> {
         let peers = MAX_PEERS;
-        let rollouts = node
-            .service_builder(&name(run, "rollouts")?)
-            .publish_subscribe::<[f32]>()
-            .user_header::<RolloutHeader>()
-            .max_publishers(ROLLOUTS.max_publishers)
-            .max_subscribers(ROLLOUTS.max_subscribers)
-            .subscriber_max_buffer_size(ROLLOUTS.buffer)
-            .subscriber_max_borrowed_samples(ROLLOUTS.borrowed)
-            .history_size(ROLLOUTS.history)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .with_context(|| format!("cannot open {}", wire::service(run, "rollouts")))?;
-        let weights = node
-            .service_builder(&name(run, "weights")?)
-            .publish_subscribe::<[f32]>()
-            .user_header::<WeightsHeader>()
-            .max_publishers(WEIGHTS.max_publishers)
-            .max_subscribers(WEIGHTS.max_subscribers)
-            .subscriber_max_buffer_size(WEIGHTS.buffer)
-            .subscriber_max_borrowed_samples(WEIGHTS.borrowed)
-            .history_size(WEIGHTS.history)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .with_context(|| format!("cannot open {}", wire::service(run, "weights")))?;
-        let plan = node
-            .service_builder(&name(run, "plan")?)
-            .publish_subscribe::<Plan>()
-            .max_publishers(PLAN.max_publishers)
-            .max_subscribers(PLAN.max_subscribers)
-            .subscriber_max_buffer_size(PLAN.buffer)
-            .subscriber_max_borrowed_samples(PLAN.borrowed)
-            .history_size(PLAN.history)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .with_context(|| format!("cannot open {}", wire::service(run, "plan")))?;
-        let config = node
-            .service_builder(&name(run, "config")?)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(CONFIG.max_publishers)
-            .max_subscribers(CONFIG.max_subscribers)
-            .subscriber_max_buffer_size(CONFIG.buffer)
-            .subscriber_max_borrowed_samples(CONFIG.borrowed)
-            .history_size(CONFIG.history)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .with_context(|| format!("cannot open {}", wire::service(run, "config")))?;
-        let stats = node
-            .service_builder(&name(run, "stats")?)
-            .publish_subscribe::<StatsRecord>()
-            .max_publishers(STATS.max_publishers)
-            .max_subscribers(STATS.max_subscribers)
-            .subscriber_max_buffer_size(STATS.buffer)
-            .subscriber_max_borrowed_samples(STATS.borrowed)
-            .history_size(STATS.history)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .with_context(|| format!("cannot open {}", wire::service(run, "stats")))?;
-        let envs = |what: &str, shape: PubSubShape| {
-            node.service_builder(&name(run, what)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<EnvsHeader>()
-                .max_publishers(shape.max_publishers)
-                .max_subscribers(shape.max_subscribers)
-                .subscriber_max_buffer_size(shape.buffer)
-                .subscriber_max_borrowed_samples(shape.borrowed)
-                .history_size(shape.history)
-                .enable_safe_overflow(true)
-                .open_or_create()
-                .with_context(|| format!("cannot open {}", wire::service(run, what)))
-        };
-        let snapshots = envs("snapshots", SNAPSHOTS)?;
-        let restore = envs("restore", RESTORE)?;
+        // One publish-subscribe service `what` of `run` with payload `$payload`, user
+        // header `$header` and the settings of `$shape`.
+        macro_rules! pubsub {
+            ($what:literal, $payload:ty, $header:ty, $shape:expr) => {
+                node.service_builder(&name(run, $what)?)
+                    .publish_subscribe::<$payload>()
+                    .user_header::<$header>()
+                    .max_publishers($shape.max_publishers)
+                    .max_subscribers($shape.max_subscribers)
+                    .subscriber_max_buffer_size($shape.buffer)
+                    .subscriber_max_borrowed_samples($shape.borrowed)
+                    .history_size($shape.history)
+                    .enable_safe_overflow($shape.safe_overflow)
+                    .open_or_create()
+                    .with_context(|| format!("cannot open {}", wire::service(run, $what)))?
+            };
+        }
+        let rollouts = pubsub!("rollouts", [f32], RolloutHeader, ROLLOUTS);
+        let weights = pubsub!("weights", [f32], WeightsHeader, WEIGHTS);
+        let plan = pubsub!("plan", Plan, (), PLAN);
+        let config = pubsub!("config", [u8], (), CONFIG);
+        let stats = pubsub!("stats", StatsRecord, (), STATS);
+        let snapshots = pubsub!("snapshots", [u8], EnvsHeader, SNAPSHOTS);
+        let restore = pubsub!("restore", [u8], EnvsHeader, RESTORE);
         let control = node
             .service_builder(&name(run, "control")?)
             .event()

@@ -22,6 +22,9 @@ pub struct PubSubShape {
     pub borrowed: usize,
     /// Samples a late subscriber receives.
     pub history: usize,
+    /// Whether a full subscriber queue drops its oldest sample (`false`: the publisher
+    /// applies backpressure instead).
+    pub safe_overflow: bool,
 }
 
 impl PubSubShape {
@@ -121,7 +124,14 @@ mod tests {
 
     #[test]
     fn samples_follow_iceoryx2s_rule() {
-        let s = PubSubShape { max_publishers: 3, max_subscribers: 4, buffer: 2, borrowed: 1, history: 1 };
+        let s = PubSubShape {
+            max_publishers: 3,
+            max_subscribers: 4,
+            buffer: 2,
+            borrowed: 1,
+            history: 1,
+            safe_overflow: true,
+        };
         assert_eq!(s.samples(2), Some(4 * 3 + 1 + 2));
         let huge = PubSubShape { max_subscribers: usize::MAX, ..s };
         assert_eq!(huge.samples(1), None);

@@ -89,7 +89,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     let (link, ip_a) = match &pair {
         Ok(p) => ("veth".to_string(), p.ip_a.clone()),
         Err(e) => {
-            eprintln!("skein bench bridge: no network namespace ({e}); measuring over loopback");
+            tracing::info!("skein bench bridge: no network namespace ({e}); measuring over loopback");
             ("loopback".to_string(), "127.0.0.1".to_string())
         }
     };

@@ -25,6 +25,7 @@
 
 pub mod netns;
 
+use crate::cluster::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -392,7 +393,7 @@ impl Bridge {
         // Log the first of each cause, then every 100th.
         let n = self.counters.refused_by[r.reason()];
         if n == 1 || n.is_multiple_of(100) {
-            eprintln!("skein bridge: refused a frame on {key:?} ({n} so far of this cause): {r}");
+            tracing::warn!("skein bridge: refused a frame on {key:?} ({n} so far of this cause): {r}");
         }
     }
 
@@ -461,7 +462,7 @@ impl Bridge {
             .map_err(|e| Refused::Content(format!("a chunk whose payload ended early: {e}")))?;
         *s.user_header_mut() = h;
         if let Err(e) = s.send() {
-            eprintln!("skein bridge: chunk {} of worker {} not delivered to the learner ({e})", h.seq, h.worker);
+            tracing::warn!("skein bridge: chunk {} of worker {} not delivered to the learner ({e})", h.seq, h.worker);
         }
         self.control.notify(Control::Rollout);
         self.counters.chunks += 1;
@@ -584,11 +585,11 @@ impl Bridge {
                         w.learner_node = Some(node(&wire::learner_node(&self.run))?);
                     }
                     w.last_sync = Instant::now() - SYNC_PERIOD;
-                    eprintln!("skein bridge: connected to the learner of run {}", self.run);
+                    tracing::info!("skein bridge: connected to the learner of run {}", self.run);
                 } else {
                     w.lost_since = Some(Instant::now());
                     self.counters.leaves += 1;
-                    eprintln!(
+                    tracing::info!(
                         "skein bridge: lost the learner host; its workers wait up to {:.0} s",
                         w.patience.as_secs_f64()
                     );
@@ -607,7 +608,7 @@ impl Bridge {
                 self.counters.frames_sent += 1;
                 self.counters.bytes_sent += n;
             }
-            Err(e) => eprintln!("skein bridge: cannot send a {} frame: {e}", kind.name()),
+            Err(e) => tracing::warn!("skein bridge: cannot send a {} frame: {e}", kind.name()),
         }
     }
 
@@ -702,7 +703,7 @@ impl Bridge {
                 }
             }
             if w.lost_since.is_some_and(|t| t.elapsed() > w.patience) && w.learner_node.is_some() {
-                eprintln!("skein bridge: the learner host stayed unreachable; the workers here leave");
+                tracing::warn!("skein bridge: the learner host stayed unreachable; the workers here leave");
                 w.learner_node = None;
             }
             let behind = w.config.is_none() || w.version.is_none() || w.epoch.is_none();
@@ -775,12 +776,12 @@ impl LearnerSide {
         put: bool,
     ) -> anyhow::Result<()> {
         let Ok(id) = what.parse::<u32>() else {
-            eprintln!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
+            tracing::warn!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
             return Ok(());
         };
         if put && !self.remote.contains_key(&id) {
             if wire::scan(run).workers.contains(&id) {
-                eprintln!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
+                tracing::warn!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
                 return Ok(());
             }
             let n = node(&wire::worker_node(run, id))?;
@@ -795,10 +796,10 @@ impl LearnerSide {
                 .with_context(|| format!("rollout publisher for remote worker {id}"))?;
             self.remote.insert(id, (n, p));
             counters.joins += 1;
-            eprintln!("skein bridge: remote worker {id} joined");
+            tracing::info!("skein bridge: remote worker {id} joined");
         } else if !put && self.remote.remove(&id).is_some() {
             counters.leaves += 1;
-            eprintln!("skein bridge: remote worker {id} left");
+            tracing::info!("skein bridge: remote worker {id} left");
         }
         Ok(())
     }
@@ -966,8 +967,8 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
     let mut b =
         Bridge::start(&args.run, side.clone(), secs(args.timeout, "timeout")?, secs(args.patience, "patience")?)?;
     match &side {
-        Side::Learner { listen } => eprintln!("skein bridge: relaying run {} on {listen}", args.run),
-        Side::Workers { connect } => eprintln!("skein bridge: relaying run {} to {connect}", args.run),
+        Side::Learner { listen } => tracing::info!("skein bridge: relaying run {} on {listen}", args.run),
+        Side::Workers { connect } => tracing::info!("skein bridge: relaying run {} to {connect}", args.run),
     }
     // Ctrl-C reaches a learner and its bridge together: the learner's side keeps
     // relaying until the learner's stop plan went out (or the learner is gone), so that
@@ -987,7 +988,7 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
         b.step(TICK)?;
     };
     let c = b.counters.clone();
-    eprintln!(
+    tracing::info!(
         "skein bridge: {reason}; sent {} frames ({:.1} MB), received {} ({:.1} MB), {} chunks, refused {}",
         c.frames_sent,
         c.bytes_sent as f64 / 1e6,
@@ -1023,19 +1024,12 @@ pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<Bri
         Duration::from_secs(30),
         Duration::from_secs(60),
     )?;
-    let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
     let base = remote_id_base();
-    let spawn = |id: u32| {
-        std::process::Command::new(&exe)
-            .args(["worker", "--run", run, "--worker-id", &id.to_string()])
-            .spawn()
-            .with_context(|| format!("cannot start worker {id}"))
-    };
-    let mut children = BTreeMap::new();
+    let mut workers = Supervisor::new(run, Attach::Inherit);
     for k in 0..n as u32 {
-        children.insert(base + k, spawn(base + k)?);
+        workers.spawn(base + k)?;
     }
-    eprintln!("skein worker: {n} workers (ids {base}..{}) for run {run} via {endpoint}", base + n as u32 - 1);
+    tracing::info!("skein worker: {n} workers (ids {base}..{}) for run {run} via {endpoint}", base + n as u32 - 1);
     let reason = loop {
         if shared::services::stop_requested() {
             break "interrupted".to_string();
@@ -1044,30 +1038,18 @@ pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<Bri
             break r;
         }
         b.step(TICK)?;
-        for (id, child) in children.iter_mut() {
-            if let Ok(Some(status)) = child.try_wait()
-                && b.stopping.is_none()
-            {
-                eprintln!("skein worker: worker {id} exited ({status}); starting it again");
-                *child = spawn(*id)?;
+        for (id, status) in workers.reap() {
+            if b.stopping.is_none() {
+                tracing::info!("skein worker: worker {id} exited ({status}); starting it again");
+                workers.spawn(id)?;
             }
         }
     };
     // Let the workers read the stop (or see their learner go), then make sure they did.
-    let t = Instant::now();
-    while t.elapsed() < Duration::from_secs(5) {
-        children.retain(|_, c| !matches!(c.try_wait(), Ok(Some(_))));
-        if children.is_empty() {
-            break;
-        }
+    workers.stop(Duration::from_secs(5), "skein worker", || {
         let _ = b.step(Duration::from_millis(20));
-    }
-    for (id, c) in children.iter_mut() {
-        eprintln!("skein worker: worker {id} did not stop in time; killing it");
-        let _ = c.kill();
-        let _ = c.wait();
-    }
+    });
     let c = b.counters.clone();
-    eprintln!("skein worker: {reason}; relayed {} chunks, refused {} frames", c.chunks, c.refused);
+    tracing::info!("skein worker: {reason}; relayed {} chunks, refused {} frames", c.chunks, c.refused);
     Ok(c)
 }

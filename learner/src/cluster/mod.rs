@@ -6,6 +6,8 @@
 
 use actor::collector::CollectorSnapshot;
 use actor::env_transfer;
+pub mod supervisor;
+
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -18,9 +20,9 @@ use shared::services::{Control, ControlPorts, RunServices, node};
 use shared::stats::{IterationStats, StatsRecord, WorkerStats};
 use shared::wire::{self, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
 use std::collections::{BTreeMap, BTreeSet};
-use std::os::unix::process::CommandExt;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
+use supervisor::{Attach, Supervisor};
 
 /// How often the node list is read while waiting for chunks.
 const MEMBERSHIP_PERIOD: Duration = Duration::from_millis(50);
@@ -112,10 +114,8 @@ pub struct Cluster {
     control: ControlPorts,
     /// The newest throughput record of each worker, and when it arrived.
     worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
-    children: BTreeMap<u32, Child>,
-    /// Threads copying the workers' stderr into the run's log (joined at the stop, so
-    /// a worker's last line is in train.log).
-    log_threads: Vec<std::thread::JoinHandle<()>>,
+    /// The worker processes started here.
+    workers: Supervisor,
     /// The `skein bridge --listen` process, with `listen`.
     bridge: Option<Child>,
     next_id: u32,
@@ -145,7 +145,7 @@ fn spawn_stats_relay(run: &str) -> anyhow::Result<(std::sync::mpsc::Sender<Stats
         .name("skein-stats".into())
         .spawn(move || {
             if let Err(e) = stats_relay(&relay_run, relay_rx) {
-                crate::say!("skein train: the stats relay stopped: {e:#}");
+                tracing::info!("skein train: the stats relay stopped: {e:#}");
             }
         })
         .context("cannot start the stats relay thread")?;
@@ -231,8 +231,7 @@ impl Cluster {
             services,
             control,
             worker_stats: BTreeMap::new(),
-            children: BTreeMap::new(),
-            log_threads: Vec::new(),
+            workers: Supervisor::new(run, Attach::PipedOwnGroup),
             bridge: None,
             next_id: 0,
             heard: BTreeMap::new(),
@@ -271,7 +270,7 @@ impl Cluster {
             if peers.workers.len() >= self.opts.workers {
                 break;
             }
-            if self.children.values_mut().all(|ch| matches!(ch.try_wait(), Ok(Some(_)))) && self.opts.workers > 0 {
+            if self.opts.workers > 0 && self.workers.all_exited() {
                 bail!("every worker process exited before joining the run");
             }
             std::thread::sleep(Duration::from_millis(5));
@@ -284,24 +283,14 @@ impl Cluster {
         &self.live
     }
 
+    /// Starts the next worker. In a process group of its own: the terminal's Ctrl-C
+    /// reaches the learner only, which stops the workers through the plan once they have
+    /// answered its last snapshot request (so that the final checkpoint holds their
+    /// envs); its lines go to the terminal and the run's train.log, as the learner's do.
     fn spawn(&mut self) -> anyhow::Result<u32> {
         let id = self.next_id;
         self.next_id += 1;
-        let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
-        // A process group of its own: the terminal's Ctrl-C reaches the learner only,
-        // which stops the workers through the plan once they have answered its last
-        // snapshot request (so that the final checkpoint holds their envs).
-        let mut child = Command::new(exe)
-            .args(["worker", "--run", &self.run, "--worker-id", &id.to_string()])
-            .process_group(0)
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .context("cannot start a worker process")?;
-        // Its lines go to the terminal and the run's train.log, as the learner's do.
-        if let Some(err) = child.stderr.take() {
-            self.log_threads.push(crate::run::run_log::forward(err, &format!("worker-{id}"))?);
-        }
-        self.children.insert(id, child);
+        self.workers.spawn(id)?;
         Ok(id)
     }
 
@@ -334,7 +323,7 @@ impl Cluster {
             Ok(snap) => return Some(snap),
             Err(why) => why,
         };
-        crate::say!(
+        tracing::info!(
             "skein train: the checkpoint of iteration {version} holds no envs ({why}); a resume from it starts them afresh"
         );
         None
@@ -479,42 +468,32 @@ impl Cluster {
         let _ = self.weights.update_connections();
         let peers = wire::scan(&self.run);
         // Reap children that exited.
-        let mut exited = Vec::new();
-        for (id, child) in self.children.iter_mut() {
-            if let Ok(Some(status)) = child.try_wait() {
-                exited.push((*id, status));
-            }
-        }
-        for (id, status) in &exited {
-            self.children.remove(id);
+        for (id, status) in &self.workers.reap() {
             if !peers.workers.contains(id) {
-                crate::say!("skein train: worker {id} exited ({status}){}", sigbus_hint(status));
+                tracing::info!("skein train: worker {id} exited ({status}){}", sigbus_hint(status));
             }
         }
         let now = self.responsive(&peers.workers);
         for w in now.difference(&self.live) {
-            crate::say!("skein train: worker {w} joined");
+            tracing::info!("skein train: worker {w} joined");
             self.counters.joins += 1;
         }
         let gone: Vec<u32> = self.live.difference(&now).copied().collect();
         for w in &gone {
             if !self.hung.contains(w) {
-                crate::say!("skein train: worker {w} left");
+                tracing::info!("skein train: worker {w} left");
                 self.counters.leaves += 1;
-            } else if self.opts.respawn
-                && let Some(mut child) = self.children.remove(w)
-            {
+            } else if self.opts.respawn {
                 // A hung worker of ours is replaced like a dead one.
-                let _ = child.kill();
-                let _ = child.wait();
+                self.workers.kill(*w);
             }
         }
         if self.opts.respawn {
             // Workers of other hosts come back by themselves when their link returns.
-            let died = gone.iter().filter(|&&w| w < wire::REMOTE_WORKER_IDS && !self.children.contains_key(&w)).count();
+            let died = gone.iter().filter(|&&w| w < wire::REMOTE_WORKER_IDS && !self.workers.contains(w)).count();
             for _ in 0..died {
                 let id = self.spawn()?;
-                crate::say!("skein train: started worker {id} in place of one that left");
+                tracing::info!("skein train: started worker {id} in place of one that left");
             }
         }
         let changed = now != self.live;
@@ -557,7 +536,7 @@ impl Cluster {
             let silent = heard.elapsed();
             if silent > timeout {
                 if self.hung.insert(w) {
-                    crate::say!(
+                    tracing::info!(
                         "skein train: worker {w} is hung: nothing from it for {:.1} s (timeout {:.1} s); its envs go to the others",
                         silent.as_secs_f64(),
                         timeout.as_secs_f64()
@@ -567,7 +546,7 @@ impl Cluster {
                 continue;
             }
             if self.hung.remove(&w) {
-                crate::say!("skein train: worker {w} is heard of again; it rejoins with a new plan");
+                tracing::info!("skein train: worker {w} is heard of again; it rejoins with a new plan");
             }
             out.insert(w);
         }
@@ -595,7 +574,7 @@ impl Cluster {
                     Ok(l) => l,
                     Err(e) => {
                         self.counters.rejected += 1;
-                        crate::say!("skein train: refused a chunk from worker {}: {e}", h.worker);
+                        tracing::warn!("skein train: refused a chunk from worker {}: {e}", h.worker);
                         continue;
                     }
                 };
@@ -615,7 +594,7 @@ impl Cluster {
                     if h.plan_epoch < self.plan.epoch {
                         // A worker that missed a re-split (it was hung, or the plan
                         // changed mid-chunk): its chunk tiles the old split, not this one.
-                        crate::say!(
+                        tracing::info!(
                             "skein train: dropped a stale chunk of worker {} made under plan {} (the plan is now {})",
                             h.worker,
                             h.plan_epoch,
@@ -636,17 +615,17 @@ impl Cluster {
                 && let Ok(Some(status)) = b.try_wait()
             {
                 self.bridge = None;
-                if self.live.is_empty() && self.children.is_empty() {
+                if self.live.is_empty() && self.workers.is_empty() {
                     bail!("`skein bridge` exited ({status}) and no worker is alive here");
                 }
-                crate::say!("skein train: `skein bridge` exited ({status}); workers of other hosts cannot join");
+                tracing::info!("skein train: `skein bridge` exited ({status}); workers of other hosts cannot join");
             }
             let remote = self.bridge.is_some();
-            if self.live.is_empty() && self.children.is_empty() && !self.opts.respawn && !remote {
+            if self.live.is_empty() && self.workers.is_empty() && !self.opts.respawn && !remote {
                 bail!("no worker is alive to collect rollouts (start one with `skein worker --run {}`)", self.run);
             }
             if waiting_since.elapsed() > Duration::from_secs(30) {
-                crate::say!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
+                tracing::info!("skein train: still waiting for rollouts ({} workers alive)", self.live.len());
                 waiting_since = Instant::now();
             }
             // Asleep until a worker announces a chunk (or the next membership look).
@@ -665,26 +644,12 @@ impl Cluster {
     pub fn stop(&mut self) {
         let c = &self.counters;
         if c.rejected + c.stale > 0 {
-            crate::say!("skein train: {} chunks with a bad header, {} stale chunks dropped", c.rejected, c.stale);
+            tracing::info!("skein train: {} chunks with a bad header, {} stale chunks dropped", c.rejected, c.stale);
         }
         self.plan.stop = 1;
         self.plan.epoch += 1;
         let _ = self.publish_plan();
-        let t = Instant::now();
-        while !self.children.is_empty() && t.elapsed() < STOP_GRACE {
-            self.children.retain(|_, c| !matches!(c.try_wait(), Ok(Some(_))));
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        for (id, c) in self.children.iter_mut() {
-            crate::say!("skein train: worker {id} did not stop in time; killing it");
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-        self.children.clear();
-        // Every worker has exited: their pipes reach end of file.
-        for t in self.log_threads.drain(..) {
-            let _ = t.join();
-        }
+        self.workers.stop(STOP_GRACE, "skein train", || std::thread::sleep(Duration::from_millis(10)));
         // The bridge relays the stop to the other hosts and then exits by itself.
         if let Some(mut b) = self.bridge.take() {
             let t = Instant::now();
@@ -692,7 +657,7 @@ impl Cluster {
                 std::thread::sleep(Duration::from_millis(10));
             }
             if matches!(b.try_wait(), Ok(None)) {
-                crate::say!("skein train: the bridge did not stop in time; killing it");
+                tracing::warn!("skein train: the bridge did not stop in time; killing it");
                 let _ = b.kill();
             }
             let _ = b.wait();

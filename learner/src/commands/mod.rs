@@ -82,6 +82,12 @@ impl ConfigArgs {
 #[derive(Debug, Parser)]
 #[command(name = "skein", version, about, after_help = EXIT_STATUS_HELP)]
 pub struct Cli {
+    /// More lines on the terminal (-v debug, -vv trace); the log file always has info.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count, conflicts_with = "quiet")]
+    pub verbose: u8,
+    /// Only warnings and errors on the terminal (train.log still gets every line).
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -199,8 +205,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 "--worker-id {id}: that id stands for the learner on the wire; pick another"
             );
             let report = actor::worker::run(&run, id)?;
-            // Ignoring a failed write: the learner that reads this pipe may be gone.
-            let _ = writeln!(std::io::stderr(), "skein worker {id}: {} chunks; {}", report.chunks, report.reason);
+            tracing::info!("skein worker {id}: {} chunks; {}", report.chunks, report.reason);
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => crate::eval::run(&args).map(|_| ExitCode::SUCCESS),
@@ -212,7 +217,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Report { run_dir } => {
             let files = crate::plots::report::training_figures(&run_dir)?;
-            eprintln!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());
+            tracing::info!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim::run(&args).map(|_| ExitCode::SUCCESS),
@@ -246,7 +251,9 @@ pub fn main() -> ExitCode {
     if let Err(e) = shared::services::install_stop_handler() {
         let _ = writeln!(std::io::stderr(), "warning: {e:#}");
     }
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    crate::log::init(if cli.quiet { -1 } else { cli.verbose.min(2) as i8 });
+    match run(cli) {
         Ok(code) => code,
         Err(e) => {
             // A worker's stderr may be a pipe whose reader (the learner) is gone.

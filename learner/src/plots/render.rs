@@ -313,7 +313,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let steps = args.steps.unwrap_or(cfg.env.max_steps as usize);
     let (scene, frames) = record(cfg, policy, seed, steps)?;
     write(&args.out, &scene, &frames, args.size, args.frame_ms)?;
-    eprintln!(
+    tracing::info!(
         "skein render: {} frames of policy {} to {} in {:.2} s",
         frames.len(),
         policy.name(),

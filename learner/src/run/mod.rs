@@ -6,6 +6,5 @@ pub mod metrics;
 pub mod options;
 pub mod progress;
 pub mod run_dir;
-pub mod run_log;
 pub mod tensorboard;
 pub mod train;

@@ -8,7 +8,7 @@
 //! - `run.json`: skein's version and the git revision it was built from, host, cores,
 //!   thread and worker counts, seed, the iterations asked for, and one entry per session
 //!   (start, end, iterations done, how it ended);
-//! - `train.log`: everything the run printed ([`crate::run::run_log`]).
+//! - `train.log`: everything the run printed ([`crate::log`]).
 //!
 //! A new run goes only into a directory that does not exist or is empty; default
 //! directories are `runs/run-<UTC date>-<time>`, with a suffix when taken. A training

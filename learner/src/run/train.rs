@@ -6,13 +6,12 @@
 use crate::algo::divergence;
 use crate::algo::mappo::{Mappo, StepStats, explained_variance};
 use crate::cluster::{Cluster, ClusterOptions};
+use crate::log;
 use crate::run::checkpoint;
 use crate::run::metrics::{self, IterationTime, MetricsWriter};
 use crate::run::options::{Resolved, RunStart, TrainOptions, check_run_id, resolve, run_id_of};
 use crate::run::progress::{self, EpisodeWindow, IterationClock, IterationLine};
 use crate::run::run_dir::{self, Outcome, RunInfo};
-use crate::run::run_log;
-use crate::say;
 use actor::collector::CollectorSnapshot;
 use actor::{Collector, EpisodeStats};
 use anyhow::{Context, bail};
@@ -54,12 +53,12 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
              same parent and name). Pick another with --run-id ID, or another directory name"
         );
     }
-    run_log::open(&run_dir.join("train.log"))?;
+    log::open(&run_dir.join("train.log"))?;
     let result = train(opts, resolved, &run_dir, &run_id);
     if let Err(e) = &result {
-        run_log::file_only(&format!("error: {e:#}"));
+        log::file_only(&format!("error: {e:#}"));
     }
-    run_log::close();
+    log::close();
     result
 }
 
@@ -94,11 +93,13 @@ fn start_run(
     let in_process = collector.is_some();
     let meta = checkpoint::load(&ckpt, mappo, collector)?;
     match (&meta.collector, in_process) {
-        (Some(_), true) => say!("skein train: envs and sampling streams restored from {}", ckpt.display()),
+        (Some(_), true) => tracing::info!("skein train: envs and sampling streams restored from {}", ckpt.display()),
         (Some(e), false) => {
-            say!("skein train: the workers take their envs from {} ({} envs)", ckpt.display(), e.envs.len())
+            tracing::info!("skein train: the workers take their envs from {} ({} envs)", ckpt.display(), e.envs.len())
         }
-        (None, _) => say!("skein train: {} holds no envs: they start afresh from their seeds", ckpt.display()),
+        (None, _) => {
+            tracing::info!("skein train: {} holds no envs: they start afresh from their seeds", ckpt.display())
+        }
     }
     if meta.config_toml != config_toml {
         bail!(
@@ -215,7 +216,7 @@ impl Checkpoints<'_> {
         checkpoint::save(&self.dir, mappo, envs, it, frames, self.config_toml)?;
         self.last_saved = it;
         let removed = checkpoint::rotate(&self.dir, self.keep)?;
-        run_log::file_only(&format!("skein train: checkpoint {it:08} written; removed {removed:?}"));
+        log::file_only(&format!("skein train: checkpoint {it:08} written; removed {removed:?}"));
         Ok(())
     }
 
@@ -225,7 +226,7 @@ impl Checkpoints<'_> {
         checkpoint::rotate(&self.dir, self.keep)?;
         checkpoint::save(&self.dir, mappo, envs, it, frames, self.config_toml)?;
         self.last_saved = it;
-        run_log::file_only(&format!("skein train: final checkpoint {it:08} written"));
+        log::file_only(&format!("skein train: final checkpoint {it:08} written"));
         Ok(())
     }
 }
@@ -288,14 +289,18 @@ fn train(opts: &TrainOptions, resolved: Resolved, run_dir: &Path, run_id: &str) 
     info.write(run_dir)?;
     let r = result?;
     if r.interrupted {
-        say!(
+        tracing::info!(
             "skein train: interrupted after iteration {}; `skein train --resume {}` continues",
             r.completed,
             run_dir.display()
         );
         Ok(Finish::Interrupted)
     } else {
-        say!("skein train: done, {} frames; metrics in {}", learning.frames, run_dir.join("metrics.csv").display());
+        tracing::info!(
+            "skein train: done, {} frames; metrics in {}",
+            learning.frames,
+            run_dir.join("metrics.csv").display()
+        );
         Ok(Finish::Done)
     }
 }
@@ -338,7 +343,7 @@ impl Dashboard {
     fn start(run_id: &str) -> anyhow::Result<Self> {
         let (run_id, done) = (run_id.to_string(), Arc::new(AtomicBool::new(false)));
         let flag = done.clone();
-        run_log::set_terminal(false);
+        log::set_terminal(false);
         let thread = std::thread::Builder::new().name("skein-monitor".into()).spawn(move || {
             let r = crate::monitor::monitor_until(Some(&run_id), &flag);
             if !flag.load(Ordering::SeqCst) {
@@ -353,11 +358,11 @@ impl Dashboard {
     fn stop(self) {
         self.done.store(true, Ordering::SeqCst);
         match self.thread.join() {
-            Ok(Err(e)) => say!("skein train: the dashboard failed: {e:#}"),
-            Err(_) => say!("skein train: the dashboard thread panicked"),
+            Ok(Err(e)) => tracing::warn!("skein train: the dashboard failed: {e:#}"),
+            Err(_) => tracing::warn!("skein train: the dashboard thread panicked"),
             Ok(Ok(())) => {}
         }
-        run_log::set_terminal(true);
+        log::set_terminal(true);
     }
 }
 
@@ -368,7 +373,7 @@ fn progress_bar(start: u64, iterations: u64, hidden: bool) -> indicatif::Progres
     bar.set_position(start - 1);
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}").expect("a valid template"));
     bar.set_message(format!("starting; ETA - ({} iterations left)", iterations - start + 1));
-    run_log::set_bar(Some(bar.clone()));
+    log::set_bar(Some(bar.clone()));
     bar
 }
 
@@ -409,10 +414,10 @@ impl Session<'_> {
     fn announce(&self, mappo: &Mappo, start: u64, iterations: u64, workers: usize, steps: usize) {
         let cfg = self.cfg;
         if start > 1 {
-            say!("skein train: resuming {} from iteration {}", self.run_dir.display(), start - 1);
+            tracing::info!("skein train: resuming {} from iteration {}", self.run_dir.display(), start - 1);
         }
         let (pa, pc) = mappo.parameter_counts();
-        say!(
+        tracing::info!(
             "skein train: {} envs x {} steps = {} frames per iteration, iterations {}..={}; policy {} parameters, critic {}; {}; seed {}; skein {} ({}); run directory {}",
             cfg.train.n_envs,
             steps,
@@ -447,12 +452,14 @@ impl Session<'_> {
         };
         let schema = actor::worker::policy_schema(&mappo.actor);
         let mut c = Cluster::start(cfg, self.config_toml, run_id, schema, mappo.actor.len(), cluster_opts)?;
-        say!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
+        tracing::info!("skein train: run id {run_id} (join with `skein worker --run {run_id}`)");
         // Before the weights: a worker builds its first envs once it has both. Workers
         // of other hosts would never see them (the bridge does not carry them).
         match (&lp.restore_envs, &self.opts.listen) {
             (Some(envs), None) => c.publish_restore(lp.start - 1, envs)?,
-            (Some(_), Some(_)) => say!("skein train: workers of other hosts take part: the envs start afresh"),
+            (Some(_), Some(_)) => {
+                tracing::info!("skein train: workers of other hosts take part: the envs start afresh")
+            }
             (None, _) => {}
         }
         c.publish_weights(lp.start - 1, &mappo.actor.data)?;
@@ -535,7 +542,7 @@ impl Session<'_> {
         if completed >= start
             && let Err(e) = crate::plots::report::training_figures(self.run_dir)
         {
-            say!("skein train: could not draw the training figures: {e:#}");
+            tracing::warn!("skein train: could not draw the training figures: {e:#}");
         }
         if interrupted && completed > ckpts.last_saved {
             ckpts.last(&learning.mappo, final_envs, completed, learning.frames)?;
@@ -611,10 +618,10 @@ impl Progress {
         self.bar.inc(1);
         // The bar shows the iteration on a terminal; elsewhere (nohup, a pipe) the
         // summary line does.
-        if run_log::bar_visible() {
-            run_log::file_only(&line.summary(&workers_msg));
+        if log::bar_visible() {
+            log::file_only(&line.summary(&workers_msg));
         } else {
-            run_log::line(&line.summary(&workers_msg));
+            log::line(&line.summary(&workers_msg));
         }
     }
 
@@ -625,8 +632,8 @@ impl Progress {
         } else {
             self.bar.finish()
         }
-        run_log::set_bar(None);
-        run_log::file_only(&format!("{completed}/{} it  {}", self.iterations, self.bar.message()));
+        log::set_bar(None);
+        log::file_only(&format!("{completed}/{} it  {}", self.iterations, self.bar.message()));
     }
 }
 
