@@ -248,11 +248,11 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 /// with [`exit_status`] on failure (clap exits 2 for flags it refuses itself). The `skein` binary is this function (and so is the test crate's copy).
 pub fn main() -> ExitCode {
     shared::services::quiet_logs();
-    if let Err(e) = shared::services::install_stop_handler() {
-        let _ = writeln!(std::io::stderr(), "warning: {e:#}");
-    }
     let cli = Cli::parse();
     crate::log::init(if cli.quiet { -1 } else { cli.verbose.min(2) as i8 });
+    if let Err(e) = shared::services::install_stop_handler() {
+        tracing::warn!("{e:#}");
+    }
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
