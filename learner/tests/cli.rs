@@ -192,3 +192,31 @@ fn quiet_training_says_nothing_on_the_terminal_but_its_log_has_every_line() {
     assert!(text(&loud.stderr).contains("skein train: done"), "{}", text(&loud.stderr));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `train.precision = "bf16"` where oneDNN is not available (forced with SKEIN_NO_ONEDNN)
+/// says so once and trains exactly as f32 does: the same weights, byte for byte.
+#[test]
+fn bf16_without_onednn_falls_back_to_f32_results_with_a_notice() {
+    let dir = std::env::temp_dir().join(format!("skein-cli-{}-fallback", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
+    let train = |name: &str, precision: &str| {
+        let d = dir.join(name);
+        let set = format!("train.precision=\"{precision}\"");
+        let out = Command::new(env!("CARGO_BIN_EXE_skein"))
+            .args(["train", "--config", config, "--set", &set, "--workers", "0", "--iterations", "2"])
+            .args(["--run-dir", d.to_str().unwrap()])
+            .env("SKEIN_NO_ONEDNN", "1")
+            .output()
+            .expect("skein runs");
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        (std::fs::read(d.join("checkpoints/00000002/weights.safetensors")).unwrap(), text(&out.stderr))
+    };
+    let (w32, quiet) = train("f32", "f32");
+    let (w16, notice) = train("bf16", "bf16");
+    assert!(!quiet.contains("train.precision"), "{quiet}");
+    assert_eq!(notice.matches("train.precision = \"bf16\"").count(), 1, "{notice}");
+    assert!(notice.contains("SKEIN_NO_ONEDNN is set; the products run in f32"), "{notice}");
+    assert!(w16 == w32, "the fallback's weights differ from f32's");
+    let _ = std::fs::remove_dir_all(&dir);
+}

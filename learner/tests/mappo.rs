@@ -18,7 +18,20 @@ fn small_paper(sets: &[&str]) -> Config {
 
 #[test]
 fn first_minibatch_of_an_iteration_has_ratio_one_and_no_clipping() {
-    let cfg = small_paper(&["mappo.epochs=2"]);
+    first_minibatch_is_on_policy(&small_paper(&["mappo.epochs=2"]));
+}
+
+/// Under bf16 products too: the collector's log π (blocked inference) and the update's
+/// first pass (minibatch shapes) run the same bf16 products, and a row's result does not
+/// depend on how many rows the product has, so the first ratio is 1 to f32 rounding.
+#[test]
+fn first_minibatch_under_bf16_has_ratio_one_and_no_clipping() {
+    first_minibatch_is_on_policy(&small_paper(&["mappo.epochs=2", "train.precision=\"bf16\""]));
+}
+
+fn first_minibatch_is_on_policy(cfg: &Config) {
+    let tol = 1e-5;
+    let cfg = cfg.clone();
     let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
     let mut mappo = Mappo::new(&cfg).unwrap();
     let layout = collector.chunk_layout();
@@ -27,9 +40,9 @@ fn first_minibatch_of_an_iteration_has_ratio_one_and_no_clipping() {
         collector.collect(mappo.policy(), &mut chunk).unwrap();
         let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
         let (mean, first) = mappo.update(&batch).unwrap();
-        assert!((first.ratio_mean - 1.0).abs() < 1e-5, "iteration {iteration}: first ratio {}", first.ratio_mean);
+        assert!((first.ratio_mean - 1.0).abs() < tol, "iteration {iteration}: first ratio {}", first.ratio_mean);
         assert_eq!(first.clip_fraction, 0.0, "iteration {iteration}");
-        assert!(first.approx_kl.abs() < 1e-5);
+        assert!(first.approx_kl.abs() < tol, "iteration {iteration}: first approx KL {}", first.approx_kl);
         // Later minibatches do move the policy.
         assert!(mean.ratio_mean != 1.0 || mean.approx_kl != 0.0);
     }
@@ -78,8 +91,19 @@ fn random_return(cfg: &Config, episodes_per_env: usize) -> (f64, f64) {
 
 #[test]
 fn training_on_a_small_problem_clearly_beats_the_random_policy() {
+    learns_the_small_problem(shared::config::Precision::F32);
+}
+
+/// The same bar with bf16 products (f32 where this machine has no bf16 path).
+#[test]
+fn training_under_bf16_clearly_beats_the_random_policy() {
+    learns_the_small_problem(shared::config::Precision::Bf16);
+}
+
+fn learns_the_small_problem(precision: shared::config::Precision) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/learn_single.toml");
-    let cfg = Config::load(&path).unwrap();
+    let mut cfg = Config::load(&path).unwrap();
+    cfg.train.precision = precision;
     let (random_ret, random_targets) = random_return(&cfg, 5);
     let mut collector =
         Collector::new(&cfg, 0..cfg.train.n_envs as u64, cfg.train.frames_per_batch / cfg.train.n_envs).unwrap();

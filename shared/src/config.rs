@@ -65,6 +65,22 @@ pub struct TrainConfig {
     /// 5 s + 3 x the slowest seen (60 s before the first), so a slow chunk under load is
     /// not taken for a hang.
     pub worker_timeout_s: f64,
+    /// The networks' matrix products: `f32` (default), or `bf16`: bf16 operands with f32
+    /// accumulation and output through oneDNN (on AMX where the CPU has it), f32 master
+    /// weights, Adam and element-wise math. `bf16` falls back to f32, saying so once,
+    /// where oneDNN or a bf16 path is missing. Workers and the learner use the same.
+    pub precision: Precision,
+}
+
+/// The arithmetic of the networks' matrix products (`train.precision`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// f32 operands and accumulation (the `gemm` crate).
+    #[default]
+    F32,
+    /// bf16 operands, f32 accumulation and output (oneDNN).
+    Bf16,
 }
 
 /// How collection and learning take turns.
@@ -91,6 +107,7 @@ impl Default for TrainConfig {
             mode: TrainMode::Sync,
             max_policy_lag: 1,
             worker_timeout_s: 0.0,
+            precision: Precision::F32,
         }
     }
 }

@@ -7,6 +7,7 @@ use crate::commands::ConfigArgs;
 use actor::Collector;
 use anyhow::Context;
 use serde::Serialize;
+use shared::config::Precision;
 use shared::model::Features;
 use shared::model::dense::{BlockedPolicyWork, PolicyInput};
 use shared::model::features::GraphArrays;
@@ -24,9 +25,42 @@ pub struct BenchLearnerArgs {
     /// Threads (learner-step: default `train.learner_threads` of the config; inference: 1).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The networks' products (sets `train.precision`).
+    #[arg(long, value_enum)]
+    pub precision: Option<PrecisionArg>,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--precision`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PrecisionArg {
+    F32,
+    Bf16,
+}
+
+impl BenchLearnerArgs {
+    /// The config, with `--precision` applied.
+    fn config(&self) -> anyhow::Result<shared::config::Config> {
+        let mut cfg = self.config.resolve()?;
+        match self.precision {
+            Some(PrecisionArg::F32) => cfg.train.precision = Precision::F32,
+            Some(PrecisionArg::Bf16) => cfg.train.precision = Precision::Bf16,
+            None => {}
+        }
+        Ok(cfg)
+    }
+}
+
+/// The precision the products run in under `cfg` ("f32" or "bf16"), and oneDNN's
+/// instruction set where it is loaded.
+fn precision_of(cfg: &shared::config::Config) -> (&'static str, Option<String>) {
+    let p = match shared::model::dense::kernels::effective_precision(cfg.train.precision) {
+        Precision::F32 => "f32",
+        Precision::Bf16 => "bf16",
+    };
+    (p, shared::model::dense::onednn::onednn().ok().map(|d| d.isa_name().to_string()))
 }
 
 fn pool(threads: usize) -> anyhow::Result<rayon::ThreadPool> {
@@ -40,6 +74,10 @@ struct LearnerStepResult {
     frames_per_minibatch: usize,
     agents: usize,
     threads: usize,
+    /// The precision the products ran in.
+    precision: &'static str,
+    /// oneDNN's instruction set, where it is loaded.
+    onednn_isa: Option<String>,
     ms_per_step: f64,
     ms_per_step_min: f64,
     steps: usize,
@@ -49,7 +87,7 @@ struct LearnerStepResult {
 /// actor and critic.
 pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
-    let mut cfg = args.config.resolve()?;
+    let mut cfg = args.config()?;
     if let Some(t) = args.threads {
         crate::usage_ensure!(t >= 1, "--threads must be >= 1");
         cfg.train.learner_threads = t;
@@ -77,11 +115,14 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
         }
         Ok(times)
     })?;
+    let (precision, onednn_isa) = precision_of(&cfg);
     let res = LearnerStepResult {
         bench: "learner-step",
         frames_per_minibatch: mb,
         agents: layout.n_agents,
         threads,
+        precision,
+        onednn_isa,
         ms_per_step_min: times.iter().copied().fold(f64::INFINITY, f64::min),
         ms_per_step: median(times),
         steps: args.steps,
@@ -90,8 +131,14 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&res)?);
     } else {
         println!(
-            "learner-step: {} frames x {} agents: {:.1} ms per minibatch step (median of {}, min {:.1}) on {} threads",
-            res.frames_per_minibatch, res.agents, res.ms_per_step, res.steps, res.ms_per_step_min, res.threads
+            "learner-step: {} frames x {} agents: {:.1} ms per minibatch step (median of {}, min {:.1}) on {} threads, {}",
+            res.frames_per_minibatch,
+            res.agents,
+            res.ms_per_step,
+            res.steps,
+            res.ms_per_step_min,
+            res.threads,
+            res.precision
         );
     }
     Ok(())
@@ -103,6 +150,7 @@ struct InferenceResult {
     n_envs: usize,
     agents: usize,
     threads: usize,
+    precision: &'static str,
     ms_per_forward: f64,
     frames_per_s: f64,
 }
@@ -111,7 +159,7 @@ struct InferenceResult {
 /// blocks the collector uses.
 pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     crate::usage_ensure!(args.steps >= 1, "--steps must be >= 1");
-    let cfg = args.config.resolve()?;
+    let cfg = args.config()?;
     let n_envs = cfg.train.n_envs;
     let envs = sim::VecEnv::new(&cfg.env, n_envs, cfg.train.seed)?;
     let mut out = sim::StepOutput::new(envs.layout());
@@ -142,6 +190,7 @@ pub fn inference(args: &BenchLearnerArgs) -> anyhow::Result<()> {
         n_envs,
         agents: envs.layout().n_agents,
         threads,
+        precision: precision_of(&cfg).0,
         ms_per_forward: s * 1e3,
         frames_per_s: n_envs as f64 / s,
     };

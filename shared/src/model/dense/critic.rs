@@ -5,6 +5,7 @@
 use super::kernels::{Grads, simd, sized};
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
+use crate::config::Precision;
 use crate::config::{CriticOutput, ModelConfig};
 use crate::model::critic::CriticDims;
 use crate::model::features::Features;
@@ -49,6 +50,13 @@ impl DenseCritic {
             out_b: p.range("out.bias", &[1])?,
             output: m.critic_output,
         })
+    }
+
+    /// The same network with its products in `precision`.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.phi.set_precision(precision);
+        self.rho.set_precision(precision);
+        self
     }
 
     /// V [F, N] of `critic_in` [F, N, C] into `work.values`.

@@ -2,7 +2,10 @@
 //! `gemm` crate (the kernels candle itself calls, here into preallocated buffers), the
 //! linear layer's forward and backward, ELU with a vectorisable exp, and buffer sizing.
 
+use super::onednn::{self, Operand};
+use crate::config::Precision;
 use gemm::{Parallelism, gemm};
+use std::cell::RefCell;
 
 /// Runs `f` compiled for the widest instruction set this CPU has (AVX-512, AVX2 + FMA, or
 /// the baseline), chosen at run time: the loops inlined into `f` vectorise to that width.
@@ -78,6 +81,89 @@ pub fn matmul(dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
     }
 }
 
+/// `dst` = a b (or += when `accumulate`) in `precision`: f32 through [`matmul`], bf16
+/// operands with f32 accumulation through oneDNN (the operands rounded to bf16 into
+/// buffers this thread reuses). `Bf16` is only ever asked for where oneDNN is available
+/// (see [`effective_precision`]); should it not be, the product runs in f32.
+pub fn product(precision: Precision, dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+    match (precision, onednn::onednn()) {
+        (Precision::Bf16, Ok(dnn)) => matmul_bf16(dnn, dst, a, b, accumulate),
+        _ => matmul(dst, a, b, accumulate),
+    }
+}
+
+/// The precision a network of `asked` precision runs in on this machine: `Bf16` only
+/// where oneDNN loads and has a bf16 path; otherwise `F32`, and the first time the reason
+/// is logged.
+pub fn effective_precision(asked: Precision) -> Precision {
+    static NOTICE: std::sync::Once = std::sync::Once::new();
+    if asked == Precision::F32 {
+        return Precision::F32;
+    }
+    let why = match onednn::onednn() {
+        Ok(dnn) if dnn.has_bf16() => return Precision::Bf16,
+        Ok(_) => "this CPU has neither AMX nor AVX512-BF16 for oneDNN".to_string(),
+        Err(e) => e.to_string(),
+    };
+    NOTICE.call_once(|| tracing::warn!("train.precision = \"bf16\": {why}; the products run in f32"));
+    Precision::F32
+}
+
+thread_local! {
+    /// bf16 copies of the two operands of the thread's last product (reused).
+    static BF16_OPERANDS: RefCell<(Vec<u16>, Vec<u16>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// A view as a BLAS operand: row-major `data` with leading dimension `ld`, transposed or
+/// not.
+fn blas_layout(m: &Mat<'_>) -> (bool, usize) {
+    if m.col_stride == 1 && m.row_stride as usize >= m.cols.max(1) {
+        (false, m.row_stride as usize)
+    } else {
+        (true, m.col_stride as usize)
+    }
+}
+
+/// [`matmul`] with the operands rounded to bf16, accumulated in f32 by oneDNN.
+fn matmul_bf16(dnn: &onednn::OneDnn, dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+    assert_eq!(a.cols, b.rows, "inner dimensions of a product");
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert!(dst.len() >= m * n, "product of {m}x{n} into {} values", dst.len());
+    if m == 0 || n == 0 || k == 0 {
+        return matmul(dst, a, b, accumulate);
+    }
+    BF16_OPERANDS.with(|ops| {
+        let mut ops = ops.borrow_mut();
+        let (ab, bb) = &mut *ops;
+        for (buf, v) in [(&mut *ab, &a), (&mut *bb, &b)] {
+            let src = &v.data[..v.rows * v.cols];
+            buf.resize(src.len(), 0);
+            simd(
+                #[inline(always)]
+                || {
+                    for (h, x) in buf.iter_mut().zip(src) {
+                        *h = onednn::to_bf16(*x);
+                    }
+                },
+            );
+        }
+        let ((ta, lda), (tb, ldb)) = (blas_layout(&a), blas_layout(&b));
+        // SAFETY: `ab` and `bb` hold the views' rows x cols values in the views' own
+        // layout (a view covers exactly its first rows x cols values), which the
+        // (transposed, leading dimension) pairs describe; `dst` holds m x n values and is
+        // a unique borrow, apart from the operand buffers.
+        unsafe {
+            dnn.gemm_bf16(
+                (m, n, k),
+                Operand { data: ab.as_ptr(), transposed: ta, ld: lda },
+                Operand { data: bb.as_ptr(), transposed: tb, ld: ldb },
+                dst.as_mut_ptr(),
+                accumulate,
+            );
+        }
+    });
+}
+
 /// A contiguous part of a gradient vector laid out as the parameters: the values of the
 /// parameter offsets `base..base + len`. Disjoint parts can be filled in parallel.
 #[derive(Debug)]
@@ -136,6 +222,8 @@ pub struct LinearSlot {
     pub in_dim: usize,
     /// Output width.
     pub out_dim: usize,
+    /// The arithmetic of its products.
+    pub precision: Precision,
 }
 
 impl LinearSlot {
@@ -149,7 +237,7 @@ impl LinearSlot {
         let (i, o) = (self.in_dim, self.out_dim);
         let y = &mut y[..rows * o];
         let w = Mat::new(&params[self.w.clone()], o, i).t();
-        matmul(y, Mat::new(x, rows, i), w, false);
+        product(self.precision, y, Mat::new(x, rows, i), w, false);
         let b = self.b.as_ref().map(|b| &params[b.clone()]);
         simd(
             #[inline(always)]
@@ -184,12 +272,13 @@ impl LinearSlot {
     ) {
         let (i, o) = (self.in_dim, self.out_dim);
         let dy = &dy[..rows * o];
-        matmul(grads.at(self.w.clone()), Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
+        product(self.precision, grads.at(self.w.clone()), Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
         if let Some(b) = &self.b {
             add_rows(grads.at(b.clone()), dy);
         }
         if let Some(dx) = dx {
-            matmul(&mut dx[..rows * i], Mat::new(dy, rows, o), Mat::new(&params[self.w.clone()], o, i), false);
+            let w = Mat::new(&params[self.w.clone()], o, i);
+            product(self.precision, &mut dx[..rows * i], Mat::new(dy, rows, o), w, false);
         }
     }
 }

@@ -3,6 +3,7 @@
 
 use super::kernels::{Grads, LinearSlot, elu_backward_inplace, sized};
 use super::params::FlatParams;
+use crate::config::Precision;
 use candle_core::Result;
 
 /// Layers `dims[0] -> ... -> dims[n]` named `<prefix>.l<k>.{weight,bias}`.
@@ -39,6 +40,7 @@ impl DenseMlp {
                     b: Some(p.range(&format!("{prefix}.l{k}.bias"), &[w[1]])?),
                     in_dim: w[0],
                     out_dim: w[1],
+                    precision: Precision::F32,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -46,6 +48,13 @@ impl DenseMlp {
             candle_core::bail!("an MLP needs at least one layer ({prefix})");
         }
         Ok(DenseMlp { layers, elu_out })
+    }
+
+    /// Every layer's products in `precision`.
+    pub fn set_precision(&mut self, precision: Precision) {
+        for l in &mut self.layers {
+            l.precision = precision;
+        }
     }
 
     /// The offsets of all its parameters (one contiguous range: they share a prefix).

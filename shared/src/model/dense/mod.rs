@@ -8,6 +8,7 @@
 pub mod critic;
 pub mod kernels;
 pub mod mlp;
+pub mod onednn;
 pub mod params;
 pub mod policy;
 pub mod tanh_normal;
@@ -22,7 +23,8 @@ use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
 
 /// The policy of `cfg`: its parameters as the candle reference network names and shapes
-/// them (values: candle's initialisation) and their layout.
+/// them (values: candle's initialisation) and their layout, its products in
+/// `train.precision` where this machine has it.
 pub fn build_policy(cfg: &Config) -> Result<(FlatParams, DensePolicy)> {
     let f = Features::new(&cfg.env);
     let lay = sim::Layout::new(&cfg.env, 1);
@@ -30,7 +32,8 @@ pub fn build_policy(cfg: &Config) -> Result<(FlatParams, DensePolicy)> {
     let vm = VarMap::new();
     Policy::new(&cfg.model, &f, n_h, n_d, lay.act_dim, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
     let p = FlatParams::from_varmap(&vm)?;
-    let net = DensePolicy::new(&cfg.model, &f, n_h, n_d, lay.act_dim, &p)?;
+    let net = DensePolicy::new(&cfg.model, &f, n_h, n_d, lay.act_dim, &p)?
+        .with_precision(kernels::effective_precision(cfg.train.precision));
     Ok((p, net))
 }
 
@@ -40,6 +43,6 @@ pub fn build_critic(cfg: &Config) -> Result<(FlatParams, DenseCritic)> {
     let vm = VarMap::new();
     Critic::new(&cfg.model, &f, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
     let p = FlatParams::from_varmap(&vm)?;
-    let net = DenseCritic::new(&cfg.model, &f, &p)?;
+    let net = DenseCritic::new(&cfg.model, &f, &p)?.with_precision(kernels::effective_precision(cfg.train.precision));
     Ok((p, net))
 }

@@ -10,6 +10,7 @@ use super::kernels::{Grads, LinearSlot, elu_backward_inplace, elu_inplace, sigmo
 use super::mlp::{DenseMlp, MlpWork};
 use super::params::FlatParams;
 use crate::config::ModelConfig;
+use crate::config::Precision;
 use crate::model::features::{EDGE_DIM, Features};
 use crate::model::tanh_normal::softplus_bias;
 use candle_core::Result;
@@ -125,6 +126,7 @@ impl DensePolicy {
                 b: if bias { Some(p.range(&format!("gat.{name}.bias"), &[kh])?) } else { None },
                 in_dim: i,
                 out_dim: kh,
+                precision: Precision::F32,
             })
         };
         let dims: Vec<usize> = std::iter::once(kh).chain(m.head_hidden.iter().copied()).chain([2 * act_dim]).collect();
@@ -146,6 +148,18 @@ impl DensePolicy {
             scale_bias: softplus_bias(m.scale_softplus_at_zero) as f32,
             scale_min: m.scale_min as f32,
         })
+    }
+
+    /// The same network with its products in `precision` (see
+    /// [`super::kernels::effective_precision`]).
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        for slot in [&mut self.w_s, &mut self.w_t, &mut self.w_e] {
+            slot.precision = precision;
+        }
+        for head in self.type_heads.iter_mut().flatten() {
+            head.set_precision(precision);
+        }
+        self
     }
 
     /// Action entries per agent.
