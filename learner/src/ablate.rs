@@ -152,6 +152,33 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
             eval::run(&EvalArgs { target: Some(run_dir.clone()), name: Some("ablation".into()), ..eval_base(args) })?;
         entries.push(Entry { label, iterations: report.iteration, run_dir: Some(run_dir), report });
     }
+    // R4's policy under the other filters, on the same scenes: what the paper's filter
+    // contributes, and skein's braking filter in its place.
+    if args.schemes.contains(&RewardScheme::R4) {
+        let r4 = args.out.join("R4");
+        for (label, filter) in [("R4, braking filter", "braking"), ("R4, no filter", "off")] {
+            let (_, report) = eval::run(&EvalArgs {
+                target: Some(r4.clone()),
+                sets: vec![format!("env.safety.filter=\"{filter}\"")],
+                name: Some(format!("ablation-filter-{filter}")),
+                ..eval_base(args)
+            })?;
+            entries.push(Entry { label: label.into(), iterations: report.iteration, run_dir: None, report });
+        }
+    }
+    // R4 trained under the braking filter (`DIR/R4-braking`, trained by `skein train`),
+    // where there is one: evaluated under its own filter, and its curves drawn.
+    let braking = args.out.join("R4-braking");
+    if braking.join("checkpoints").is_dir() {
+        let (_, report) =
+            eval::run(&EvalArgs { target: Some(braking.clone()), name: Some("ablation".into()), ..eval_base(args) })?;
+        entries.push(Entry {
+            label: "R4-braking".into(),
+            iterations: report.iteration,
+            run_dir: Some(braking),
+            report,
+        });
+    }
     // Baselines on the same scenes, with the first scheme's envs and reward.
     let first = args.out.join(format!("{:?}", args.schemes[0]));
     for (label, policy) in [("random", PolicyChoice::Random), ("greedy", PolicyChoice::Greedy)] {

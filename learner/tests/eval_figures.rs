@@ -199,3 +199,43 @@ fn eval_refuses_a_path_that_is_no_run_and_trained_without_one() {
     let out = skein(&["eval"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("needs a run directory"));
 }
+
+/// With R4 among the schemes, the ablation also evaluates R4's policy under the braking
+/// filter (no collision, by the filter's invariant) and with no filter, and takes in an
+/// `R4-braking` run trained next to it; all on the same scenes.
+#[test]
+fn ablate_evaluates_r4_under_the_other_filters_and_an_r4_braking_run() {
+    let out = scratch("ablate-r4");
+    let o = out.to_str().unwrap();
+    let braking = out.join("R4-braking");
+    ok(skein(&[
+        "train",
+        "--config",
+        &tiny(),
+        "--set",
+        "env.reward.scheme=\"R4\"",
+        "--set",
+        "env.safety.filter=\"braking\"",
+        "--iterations",
+        "2",
+        "--workers",
+        "0",
+        "--run-dir",
+        braking.to_str().unwrap(),
+    ]));
+    let args = ["ablate", "--config", &tiny(), "--schemes", "R4", "--iterations", "2", "--workers", "0", "--out", o];
+    ok(skein(&[&args[..], &["--episodes", "30", "--steps", "40"]].concat()));
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    for row in ["| R4 |", "| R4, braking filter |", "| R4, no filter |", "| R4-braking |", "| random |"] {
+        assert!(summary.contains(row), "summary.md lacks {row}:\n{summary}");
+    }
+    let metrics = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    };
+    let under_braking = metrics(&out.join("R4/eval/ablation-filter-braking"));
+    assert_eq!(under_braking["filter"], "braking");
+    assert_eq!(under_braking["collisions_mean"].as_f64(), Some(0.0), "{under_braking}");
+    assert_eq!(metrics(&out.join("R4/eval/ablation-filter-off"))["filter"], "off");
+    assert_eq!(metrics(&braking.join("eval/ablation"))["filter"], "braking");
+    let _ = std::fs::remove_dir_all(&out);
+}
