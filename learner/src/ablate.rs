@@ -152,8 +152,27 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
             eval::run(&EvalArgs { target: Some(run_dir.clone()), name: Some("ablation".into()), ..eval_base(args) })?;
         entries.push(Entry { label, iterations: report.iteration, run_dir: Some(run_dir), report });
     }
-    // R4's policy under the other filters, on the same scenes: what the paper's filter
-    // contributes, and skein's braking filter in its place.
+    entries.extend(other_evaluations(args)?);
+    let figs = draw_figures(&args.out.join("figures"), &entries)?;
+    let summary = summary_md(&entries, iterations);
+    eval::write_atomic(&args.out.join("summary.md"), &summary)?;
+    print!("{summary}");
+    tracing::info!(
+        "skein ablate: {} figure files in {}, summary in {}",
+        figs.len(),
+        args.out.join("figures").display(),
+        args.out.join("summary.md").display()
+    );
+    Ok(())
+}
+
+/// Evaluations beside the schemes', on the same scenes: R4's policy under the braking
+/// filter and with none (where R4 is among the schemes), an `R4-braking` run trained next
+/// to them (`DIR/R4-braking`, by `skein train`), and the random and greedy baselines
+/// (with the first scheme's envs and reward).
+fn other_evaluations(args: &AblateArgs) -> anyhow::Result<Vec<Entry>> {
+    let mut entries = Vec::new();
+    // What the paper's filter contributes, and skein's braking filter in its place.
     if args.schemes.contains(&RewardScheme::R4) {
         let r4 = args.out.join("R4");
         for (label, filter) in [("R4, braking filter", "braking"), ("R4, no filter", "off")] {
@@ -190,17 +209,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
         })?;
         entries.push(Entry { label: label.into(), run_dir: None, iterations: None, report });
     }
-    let figs = draw_figures(&args.out.join("figures"), &entries)?;
-    let summary = summary_md(&entries, iterations);
-    eval::write_atomic(&args.out.join("summary.md"), &summary)?;
-    print!("{summary}");
-    tracing::info!(
-        "skein ablate: {} figure files in {}, summary in {}",
-        figs.len(),
-        args.out.join("figures").display(),
-        args.out.join("summary.md").display()
-    );
-    Ok(())
+    Ok(entries)
 }
 
 /// True (and says so) when a scheme's training was interrupted: the ablation stops
