@@ -150,7 +150,7 @@ pub fn load_policy(
         Some(l) => {
             let meta = checkpoint::read_meta(&l.checkpoint)?;
             let origin = format!("{} (meta.json)", l.checkpoint.display());
-            (Config::from_toml_str_with(&meta.config_toml, &origin, sets)?, Some(meta))
+            (Config::from_run_toml_with(&meta.config_toml, &origin, sets)?, Some(meta))
         }
         None => (Config::resolve(config, sets)?, None),
     };

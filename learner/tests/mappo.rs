@@ -18,7 +18,7 @@ fn small_paper(sets: &[&str]) -> Config {
 
 #[test]
 fn first_minibatch_of_an_iteration_has_ratio_one_and_no_clipping() {
-    first_minibatch_is_on_policy(&small_paper(&["mappo.epochs=2"]));
+    first_minibatch_is_on_policy(&small_paper(&["mappo.epochs=2", "train.precision=\"f32\""]));
 }
 
 /// Under bf16 products too: the collector's log π (blocked inference) and the update's

@@ -65,10 +65,12 @@ pub struct TrainConfig {
     /// 5 s + 3 x the slowest seen (60 s before the first), so a slow chunk under load is
     /// not taken for a hang.
     pub worker_timeout_s: f64,
-    /// The networks' matrix products: `f32` (default), or `bf16`: bf16 operands with f32
+    /// The networks' matrix products: `bf16` (default): bf16 operands with f32
     /// accumulation and output through oneDNN (on AMX where the CPU has it), f32 master
-    /// weights, Adam and element-wise math. `bf16` falls back to f32, saying so once,
-    /// where oneDNN or a bf16 path is missing. Workers and the learner use the same.
+    /// weights, Adam and element-wise math; or `f32`. `bf16` falls back to f32, saying so
+    /// once, where oneDNN or a bf16 path is missing. Workers and the learner use the same.
+    /// The default: the first 60 paper iterations learn alike in both (2 seeds), 1.5x
+    /// faster in bf16 here.
     pub precision: Precision,
 }
 
@@ -79,7 +81,7 @@ pub enum Precision {
     /// f32 operands and accumulation (the `gemm` crate).
     #[default]
     F32,
-    /// bf16 operands, f32 accumulation and output (oneDNN).
+    /// bf16 operands, f32 accumulation and output (oneDNN): `train.precision`'s default.
     Bf16,
 }
 
@@ -107,7 +109,7 @@ impl Default for TrainConfig {
             mode: TrainMode::Sync,
             max_policy_lag: 1,
             worker_timeout_s: 0.0,
-            precision: Precision::F32,
+            precision: Precision::Bf16,
         }
     }
 }
@@ -353,6 +355,31 @@ impl Config {
             errors,
         })?;
         Ok(cfg)
+    }
+
+    /// A run's own config (its `config.toml`, a checkpoint's copy), with `sets` applied.
+    /// skein writes every field there; one without `train.precision` was written before
+    /// that field existed, when the products were f32, and reads as `f32` (not as
+    /// today's default) so that the run resumes and evaluates in its own arithmetic.
+    pub fn from_run_toml_with(text: &str, origin: &str, sets: &[String]) -> Result<Self, ConfigLoadError> {
+        let parsed: Option<toml::Table> = toml::from_str(text).ok();
+        let named = parsed
+            .as_ref()
+            .and_then(|t| t.get("train"))
+            .and_then(|t| t.as_table())
+            .is_some_and(|t| t.contains_key("precision"));
+        if parsed.is_some() && !named {
+            let mut sets_with = vec!["train.precision=\"f32\"".to_string()];
+            sets_with.extend_from_slice(sets);
+            return Self::from_toml_str_with(text, origin, &sets_with);
+        }
+        Self::from_toml_str_with(text, origin, sets)
+    }
+
+    /// A run's `config.toml` (see [`Config::from_run_toml_with`]).
+    pub fn load_run(path: &Path) -> Result<Self, ConfigLoadError> {
+        let text = read_limited(path)?;
+        Self::from_run_toml_with(&text, &path.display().to_string(), &[])
     }
 
     /// Reads, parses and validates a TOML file.

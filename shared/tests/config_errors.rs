@@ -117,3 +117,24 @@ fn learning_sections_are_validated_with_their_paths() {
     assert_err("[model]\ncritic_output = \"pooled\"\n", &["model.critic_output", "per_agent", "shared"]);
     assert_err("[train]\nseeds = 3\n", &["unknown field `seeds`"]);
 }
+
+/// A run's config that does not name `train.precision` was written before the field
+/// existed, when every product was f32: it reads as f32, not as today's default (bf16);
+/// one that names it keeps it; a user's partial config takes the paper's default.
+#[test]
+fn a_run_config_from_before_train_precision_reads_as_f32() {
+    use shared::config::Precision;
+    let mut old = Config::paper().to_toml().unwrap();
+    let line = old.lines().find(|l| l.trim_start().starts_with("precision")).unwrap().to_string();
+    old = old.replace(&format!("{line}\n"), "");
+    assert!(!old.contains("precision"), "{old}");
+    assert_eq!(Config::from_run_toml_with(&old, "old run", &[]).unwrap().train.precision, Precision::F32);
+    let new = Config::paper().to_toml().unwrap();
+    assert_eq!(Config::from_run_toml_with(&new, "new run", &[]).unwrap().train.precision, Precision::Bf16);
+    let sets = ["train.precision=\"bf16\"".to_string()];
+    assert_eq!(Config::from_run_toml_with(&old, "old run", &sets).unwrap().train.precision, Precision::Bf16);
+    assert_eq!(
+        Config::from_toml_str("[train]\nn_envs = 60\nframes_per_batch = 1200\n", "partial").unwrap().train.precision,
+        Precision::Bf16
+    );
+}

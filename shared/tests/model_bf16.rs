@@ -81,8 +81,9 @@ fn agree(what: &str, bf16: &[f32], f32: &[f32], tol: f32) {
 fn check_policy(sets: &[&str], frames: usize) {
     let cfg = config(sets);
     let f = Features::new(&cfg.env);
-    let (params, net32) = build_policy(&cfg).unwrap();
-    let net16 = net32.clone().with_precision(effective_precision(Precision::Bf16));
+    let (params, net) = build_policy(&cfg).unwrap();
+    let net32 = net.clone().with_precision(Precision::F32);
+    let net16 = net.with_precision(effective_precision(Precision::Bf16));
     let g = scenes(&cfg, &f, frames, 7);
     let input = PolicyInput { frames, nodes: &g.nodes, edges: &g.edges, mask: &g.mask };
     let (mut w32, mut w16) = (PolicyWork::default(), PolicyWork::default());
@@ -107,8 +108,9 @@ fn check_policy(sets: &[&str], frames: usize) {
 fn check_critic(sets: &[&str], frames: usize) {
     let cfg = config(sets);
     let f = Features::new(&cfg.env);
-    let (params, net32) = build_critic(&cfg).unwrap();
-    let net16 = net32.clone().with_precision(effective_precision(Precision::Bf16));
+    let (params, net) = build_critic(&cfg).unwrap();
+    let net32 = net.clone().with_precision(Precision::F32);
+    let net16 = net.with_precision(effective_precision(Precision::Bf16));
     let g = scenes(&cfg, &f, frames, 11);
     let (mut w32, mut w16) = (CriticWork::default(), CriticWork::default());
     net32.forward(&params.data, &g.critic_in, frames, &mut w32);

@@ -117,8 +117,8 @@ pub(crate) struct Resolved {
 pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
     let (mut cfg, info) = match &opts.start {
         RunStart::Resume(dir) => {
-            let cfg =
-                Config::load(&dir.join("config.toml")).with_context(|| format!("cannot resume {}", dir.display()))?;
+            let cfg = Config::load_run(&dir.join("config.toml"))
+                .with_context(|| format!("cannot resume {}", dir.display()))?;
             (cfg, RunInfo::read(dir)?)
         }
         RunStart::New { config, .. } => {

@@ -104,7 +104,7 @@ fn start_run(
     // The same config, not the same text: a field a later skein added (with its default)
     // does not make an older run's checkpoint foreign.
     let same = meta.config_toml == config_toml
-        || Config::from_toml_str(&meta.config_toml, "the checkpoint's config").is_ok_and(|c| &c == cfg);
+        || Config::from_run_toml_with(&meta.config_toml, "the checkpoint's config", &[]).is_ok_and(|c| &c == cfg);
     if !same {
         bail!(
             "{}: the checkpoint was written with another config than {}",
