@@ -13,46 +13,13 @@
 //! 2.4-5.7%); they are held to 10%. A wrong transpose, leading dimension or accumulate
 //! flag gives errors of order 100%.
 
-use shared::config::{Config, PAPER_TOML, Precision};
+mod common;
+
+use common::{coefficients, config, scenes};
+use shared::config::Precision;
 use shared::model::Features;
 use shared::model::dense::kernels::effective_precision;
 use shared::model::dense::{CriticWork, PolicyInput, PolicyWork, build_critic, build_policy};
-use shared::model::features::GraphArrays;
-use sim::seeding::{Stream, env_rng, uniform};
-
-fn config(sets: &[&str]) -> Config {
-    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-    Config::from_toml_str_with(PAPER_TOML, "paper", &sets).expect("valid test config")
-}
-
-/// `frames` random scenes: agents in a 10 m square (some pairs within r_c, some not).
-fn scenes(cfg: &Config, f: &Features, frames: usize, seed: u64) -> GraphArrays {
-    let n = f.n_agents;
-    let n_h = cfg.env.agents.n_holonomic as usize;
-    let mut rng = env_rng(seed, 0, Stream::Policy);
-    let mut u = |lo: f64, hi: f64| uniform(&mut rng, lo, hi) as f32;
-    let obs: Vec<f32> = (0..frames * n * f.obs_dim).map(|_| u(-1.0, 1.0)).collect();
-    let pos: Vec<f32> = (0..frames * n * 2).map(|_| u(-5.0, 5.0)).collect();
-    let vel: Vec<f32> = (0..frames * n * 2).map(|_| u(-1.0, 1.0)).collect();
-    let types: Vec<u8> = (0..frames * n).map(|k| (k % n >= n_h) as u8).collect();
-    let rc = cfg.env.comm.comm_radius as f32;
-    let mut adj = vec![0u8; frames * n * n];
-    for fr in 0..frames {
-        for i in 0..n {
-            for j in 0..n {
-                let (a, b) = (fr * n + i, fr * n + j);
-                let d = (pos[2 * a] - pos[2 * b]).hypot(pos[2 * a + 1] - pos[2 * b + 1]);
-                adj[(fr * n + i) * n + j] = (i != j && d <= rc) as u8;
-            }
-        }
-    }
-    f.build_arrays(frames, &obs, &pos, &vel, &adj, &types)
-}
-
-fn coefficients(len: usize, seed: u64) -> Vec<f32> {
-    let mut rng = env_rng(seed, 1, Stream::Policy);
-    (0..len).map(|_| uniform(&mut rng, -1.0, 1.0) as f32).collect()
-}
 
 /// |a - b| / |b| (Euclidean norms): how far the bf16 vector is from the f32 one, as a
 /// share of its length.
