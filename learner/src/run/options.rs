@@ -115,21 +115,17 @@ pub(crate) struct Resolved {
 
 /// Applies every option to the config and validates the result, creating nothing.
 pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
-    let (mut cfg, info) = match &opts.start {
+    let (mut cfg, info, resume) = match &opts.start {
         RunStart::Resume(dir) => {
             let cfg = Config::load_run(&dir.join("config.toml"))
                 .with_context(|| format!("cannot resume {}", dir.display()))?;
-            (cfg, RunInfo::read(dir)?)
+            (cfg, RunInfo::read(dir)?, Some(dir.clone()))
         }
         RunStart::New { config, .. } => {
             let cfg = Config::clone(config);
             cfg.validate().map_err(|errors| ConfigLoadError::Invalid { origin: "the run's config".into(), errors })?;
-            (cfg, None)
+            (cfg, None, None)
         }
-    };
-    let resume = match &opts.start {
-        RunStart::Resume(dir) => Some(dir.clone()),
-        RunStart::New { .. } => None,
     };
     let (workers, envs_per_worker) = machine_plan(opts)?;
     crate::usage_ensure!(

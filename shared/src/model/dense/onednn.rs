@@ -106,11 +106,6 @@ impl OneDnn {
         }
     }
 
-    /// Whether oneDNN dispatches to AMX (bf16 tiles) on this CPU and process.
-    pub fn has_amx(&self) -> bool {
-        self.isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX
-    }
-
     /// Whether oneDNN has a native bf16 path here (AMX or AVX512-BF16).
     pub fn has_bf16(&self) -> bool {
         self.isa & ISA_AVX512_CORE_BF16 == ISA_AVX512_CORE_BF16
