@@ -6,11 +6,11 @@
 //! The tolerance, as |bf16 - f32| / |f32| over a whole output or gradient tensor: bf16
 //! keeps 8 significant bits, so each operand is rounded by at most 2^-9 (0.2%) relative,
 //! with errors of random sign; a chain of a few products then stays near 0.5% (measured
-//! 0.2-0.9% for the outputs and most gradients). Outputs and gradients are held to 2%.
+//! 0.04-0.9% for the outputs and most gradients). Outputs and gradients are held to 2%.
 //! The gradients of the GATv2's target and edge maps (`gat.w_t`, `gat.w_e`) reach them
 //! only through the attention softmax, dl_ij = α_ij (dα_ij - Σ_k α_ik dα_ik): differences
 //! of nearly equal terms, which turn the operands' 0.2% into a few percent (measured
-//! 2.4-5.7%); they are held to 10%. A wrong transpose, leading dimension or accumulate
+//! 2.5-6.4% with the seeded parameters here); they are held to 10%. A wrong transpose, leading dimension or accumulate
 //! flag gives errors of order 100%.
 
 mod common;
@@ -30,6 +30,20 @@ fn rel_err(a: &[f32], b: &[f32]) -> f32 {
     (diff / norm(&mut b.iter().map(|&y| y as f64)).max(1e-30)) as f32
 }
 
+/// Parameters drawn from a seeded stream, U(-1, 1) / sqrt(fan-in) per tensor (as torch
+/// initialises a linear layer): candle's own initialisation is not seeded, and the
+/// errors compared here depend on the parameters.
+fn seeded(params: &mut shared::model::dense::FlatParams, seed: u64) {
+    for k in 0..params.names().len() {
+        let fan_in = params.shape_of(k).last().copied().unwrap_or(1).max(1) as f32;
+        let r = params.range_of(k);
+        let v = coefficients(r.len(), seed + k as u64);
+        for (p, x) in params.data[r].iter_mut().zip(v) {
+            *p = x / fan_in.sqrt();
+        }
+    }
+}
+
 /// Whether this machine runs bf16 products (else the bf16 networks must equal f32's).
 fn bf16_here() -> bool {
     effective_precision(Precision::Bf16) == Precision::Bf16
@@ -38,6 +52,9 @@ fn bf16_here() -> bool {
 /// Checks `bf16` against `f32` (named `what`) within `tol`; exactly equal without bf16.
 fn agree(what: &str, bf16: &[f32], f32: &[f32], tol: f32) {
     let err = rel_err(bf16, f32);
+    if std::env::var_os("SKEIN_PRINT_ERRORS").is_some() {
+        eprintln!("{what}: {err:.2e}");
+    }
     if bf16_here() {
         assert!(err < tol, "{what}: bf16 differs from f32 by {err} (tolerance {tol})");
     } else {
@@ -48,7 +65,8 @@ fn agree(what: &str, bf16: &[f32], f32: &[f32], tol: f32) {
 fn check_policy(sets: &[&str], frames: usize) {
     let cfg = config(sets);
     let f = Features::new(&cfg.env);
-    let (params, net) = build_policy(&cfg).unwrap();
+    let (mut params, net) = build_policy(&cfg).unwrap();
+    seeded(&mut params, 100);
     let net32 = net.clone().with_precision(Precision::F32);
     let net16 = net.with_precision(effective_precision(Precision::Bf16));
     let g = scenes(&cfg, &f, frames, 7);
@@ -75,7 +93,8 @@ fn check_policy(sets: &[&str], frames: usize) {
 fn check_critic(sets: &[&str], frames: usize) {
     let cfg = config(sets);
     let f = Features::new(&cfg.env);
-    let (params, net) = build_critic(&cfg).unwrap();
+    let (mut params, net) = build_critic(&cfg).unwrap();
+    seeded(&mut params, 200);
     let net32 = net.clone().with_precision(Precision::F32);
     let net16 = net.with_precision(effective_precision(Precision::Bf16));
     let g = scenes(&cfg, &f, frames, 11);
