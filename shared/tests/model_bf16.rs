@@ -10,8 +10,9 @@
 //! The gradients of the GATv2's target and edge maps (`gat.w_t`, `gat.w_e`) reach them
 //! only through the attention softmax, dl_ij = α_ij (dα_ij - Σ_k α_ik dα_ik): differences
 //! of nearly equal terms, which turn the operands' 0.2% into a few percent (measured
-//! 2.5-6.4% with the seeded parameters here); they are held to 10%. A wrong transpose, leading dimension or accumulate
-//! flag gives errors of order 100%.
+//! 2.5-6.4% with the seeded parameters here; up to 12.9% seen with candle's unseeded
+//! ones); they are held to 10%. A wrong transpose, leading dimension or accumulate flag
+//! gives errors of order 100%.
 
 mod common;
 
