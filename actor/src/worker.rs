@@ -365,6 +365,8 @@ impl Worker {
             obs_dim: layout.obs_dim as u32,
             act_dim: layout.act_dim as u32,
             bytes_copied: copied.min(u32::MAX as u64) as u32,
+            precision: wire::precision_code(self.policy.precision()),
+            reserved: 0,
             payload_len: layout.len() as u64,
             episodes: episodes.to_array(),
         };

@@ -28,7 +28,9 @@ fn trained(c: &Config) -> (Mappo, Collector) {
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
     collector.collect(mappo.policy(), &mut chunk).unwrap();
-    let batch = mappo.prepare(&[shared::rollout::Chunk { layout, data: &chunk }]).unwrap();
+    let batch = mappo
+        .prepare(&[shared::rollout::Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }])
+        .unwrap();
     mappo.update(&batch).unwrap();
     (mappo, collector)
 }

@@ -3,7 +3,8 @@
 
 use actor::Collector;
 use learner::algo::mappo::Mappo;
-use shared::config::Config;
+use shared::config::{Config, Precision};
+use shared::model::dense::PolicyRef;
 use shared::rollout::Chunk;
 use sim::scripted::RandomPolicy;
 use sim::{StepOutput, VecEnv};
@@ -38,7 +39,7 @@ fn first_minibatch_is_on_policy(cfg: &Config) {
     let mut chunk = vec![0f32; layout.len()];
     for iteration in 0..2 {
         collector.collect(mappo.policy(), &mut chunk).unwrap();
-        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
         let (mean, first) = mappo.update(&batch).unwrap();
         assert!((first.ratio_mean - 1.0).abs() < tol, "iteration {iteration}: first ratio {}", first.ratio_mean);
         assert_eq!(first.clip_fraction, 0.0, "iteration {iteration}");
@@ -46,6 +47,45 @@ fn first_minibatch_is_on_policy(cfg: &Config) {
         // Later minibatches do move the policy.
         assert!(mean.ratio_mean != 1.0 || mean.approx_kl != 0.0);
     }
+}
+
+/// A worker on a host without oneDNN samples in f32 while the learner runs bf16: the
+/// learner recomputes the log π of its chunk (made with the current weights), so the
+/// first minibatch is on-policy again; a chunk made with older weights (async) keeps its
+/// stored log π. Without oneDNN here both run f32 and nothing is recomputed.
+#[test]
+fn a_chunk_sampled_in_f32_gets_its_log_pi_recomputed_by_a_bf16_learner() {
+    let cfg = small_paper(&["mappo.epochs=2", "train.precision=\"bf16\""]);
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let mut f32_cfg = cfg.clone();
+    f32_cfg.train.precision = Precision::F32;
+    let (_, f32_net) = shared::model::dense::build_policy(&f32_cfg).unwrap();
+    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    collector.collect(PolicyRef { net: &f32_net, params: &mappo.actor.data }, &mut chunk).unwrap();
+    let view = |sampled_in, lag| Chunk { layout, data: &chunk, sampled_in, lag };
+    let frames = layout.n_steps * layout.n_envs;
+    let as_sent = mappo.prepare(&[view(Precision::F32, 0)]).unwrap();
+    let stored = mappo.prepare(&[view(mappo.precision(), 0)]).unwrap();
+    let lagged = mappo.prepare(&[view(Precision::F32, 1)]).unwrap();
+    assert_eq!(stored.logp_recomputed + stored.logp_foreign, 0);
+    assert_eq!(lagged.logp_old, stored.logp_old, "a lagged chunk keeps the log π it came with");
+    let max_change = as_sent.logp_old.iter().zip(&stored.logp_old).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    if mappo.precision() == Precision::Bf16 {
+        assert_eq!((as_sent.logp_recomputed, as_sent.logp_foreign), (frames, 0));
+        assert_eq!((lagged.logp_recomputed, lagged.logp_foreign), (0, frames));
+        // bf16 rounding moves log π by far more than the first minibatch's bound.
+        assert!(max_change > 1e-3, "recomputing changed log π by at most {max_change}");
+    } else {
+        eprintln!("no bf16 products on this machine: both sides run f32");
+        assert_eq!(as_sent.logp_recomputed + lagged.logp_foreign, 0);
+        assert_eq!(max_change, 0.0);
+    }
+    let (_, first) = mappo.update(&as_sent).unwrap();
+    assert!((first.ratio_mean - 1.0).abs() < 1e-5, "first ratio {}", first.ratio_mean);
+    assert_eq!(first.clip_fraction, 0.0);
+    assert!(first.approx_kl.abs() < 1e-5, "first approx KL {}", first.approx_kl);
 }
 
 #[test]
@@ -56,7 +96,7 @@ fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
     collector.collect(mappo.policy(), &mut chunk).unwrap();
-    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
     let idx: Vec<u32> = (0..batch.frames as u32).collect();
     let first = mappo.minibatch_step(&batch, &idx).unwrap();
     let mut last = first;
@@ -114,7 +154,7 @@ fn learns_the_small_problem(precision: shared::config::Precision) {
     for _ in 0..cfg.train.iterations {
         let ep = collector.collect(mappo.policy(), &mut chunk).unwrap();
         history.push((ep.mean(ep.return_sum), ep.mean(ep.targets)));
-        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
         mappo.update(&batch).unwrap();
     }
     let tail = &history[history.len() - 6..];
@@ -144,7 +184,7 @@ fn a_nan_policy_is_counted_by_the_env_and_stops_the_learner_with_its_agent_type(
     // its one diff-drive agent.
     assert_eq!(episodes.episodes, 8);
     assert_eq!(episodes.invalid_actions, 8.0 * 20.0);
-    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
     let (n, n_h) = mappo.agent_counts();
     let e = learner::algo::divergence::check_batch(7, &batch, n, n_h).unwrap_err().to_string();
     assert!(e.contains("iteration 7") && e.contains("diff-drive agents") && e.contains("non-finite"), "{e}");

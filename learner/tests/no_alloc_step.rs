@@ -58,7 +58,7 @@ fn a_minibatch_step_allocates_nothing_after_the_first_steps() {
         let layout = collector.chunk_layout();
         let mut chunk = vec![0f32; layout.len()];
         collector.collect(mappo.policy(), &mut chunk).unwrap();
-        let batch = mappo.prepare(&[Chunk { layout, data: &chunk }]).unwrap();
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
         let idx: Vec<u32> = (0..200).collect();
         pool.install(|| {
             for _ in 0..3 {

@@ -85,6 +85,16 @@ pub enum Precision {
     Bf16,
 }
 
+impl Precision {
+    /// The name `train.precision` spells it with.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
 /// How collection and learning take turns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -152,11 +152,17 @@ impl ChunkLayout {
     }
 }
 
-/// A chunk's payload read through its layout.
+/// A chunk's payload read through its layout, and how its log-probabilities were made.
 #[derive(Debug, Clone, Copy)]
 pub struct Chunk<'a> {
     pub layout: ChunkLayout,
     pub data: &'a [f32],
+    /// The arithmetic of the products behind the chunk's log π (the sampling process's
+    /// effective `train.precision`).
+    pub sampled_in: crate::config::Precision,
+    /// Weights versions between the ones the chunk was sampled with and the learner's
+    /// current ones (0 in sync training).
+    pub lag: u64,
 }
 
 impl<'a> Chunk<'a> {

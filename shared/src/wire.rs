@@ -18,12 +18,12 @@
 //! Liveness is iceoryx2's node list: the learner's node is `skein-<run>-learner`, a
 //! worker's `skein-<run>-worker-<id>`.
 
-use crate::config::TrainMode;
+use crate::config::{Precision, TrainMode};
 use crate::rollout::ChunkLayout;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// First 8 bytes of every header: "SKEINv02" (v02: plans carry snapshot requests).
-pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv02");
+pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv03");
 /// Most workers one plan can name.
 pub const MAX_WORKERS: usize = 64;
 /// Worker ids from here up belong to workers on other hosts (`skein worker --remote`);
@@ -125,6 +125,12 @@ pub struct RolloutHeader {
     /// Bytes the worker copied into this chunk from other buffers (the sim and the
     /// policy write the rest in place).
     pub bytes_copied: u32,
+    /// The arithmetic of the products the chunk's log-probabilities came from
+    /// ([`precision_code`]): a worker whose host lacks oneDNN samples in f32 under a
+    /// bf16 config, and the learner then recomputes the chunk's log π.
+    pub precision: u32,
+    /// Zero (keeps the header free of padding).
+    pub reserved: u32,
     /// f32 values in the payload.
     pub payload_len: u64,
     /// The episodes that finished during the chunk (`EpisodeStats` as numbers).
@@ -333,16 +339,43 @@ pub enum Rejected {
         "header says {declared} values for {n_envs} envs x {n_steps} steps ({expected} expected), payload holds {actual}"
     )]
     Size { declared: u64, expected: u64, actual: u64, n_envs: u32, n_steps: u32 },
+    /// A precision code that is neither f32 nor bf16.
+    #[error("precision code {0}, expected 0 (f32) or 1 (bf16)")]
+    Precision(u32),
 }
 
-/// Checks a rollout header against the run and the payload it came with; on success the
-/// chunk's layout, which indexes the payload within its bounds.
+/// The wire code of a precision in [`RolloutHeader::precision`].
+pub const fn precision_code(p: Precision) -> u32 {
+    match p {
+        Precision::F32 => 0,
+        Precision::Bf16 => 1,
+    }
+}
+
+/// The precision of a wire code, if it is one.
+pub const fn precision_of_code(code: u32) -> Option<Precision> {
+    match code {
+        0 => Some(Precision::F32),
+        1 => Some(Precision::Bf16),
+        _ => None,
+    }
+}
+
+/// A rollout chunk's header, checked: the layout that indexes its payload within its
+/// bounds, and the precision its log-probabilities were computed in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CheckedRollout {
+    pub layout: ChunkLayout,
+    pub sampled_in: Precision,
+}
+
+/// Checks a rollout header against the run and the payload it came with.
 pub fn check_rollout(
     h: &RolloutHeader,
     payload_len: usize,
     run: u64,
     expected: &ChunkLayout,
-) -> Result<ChunkLayout, Rejected> {
+) -> Result<CheckedRollout, Rejected> {
     if h.magic != MAGIC {
         return Err(Rejected::Magic(h.magic));
     }
@@ -376,7 +409,8 @@ pub fn check_rollout(
             n_steps: h.n_steps,
         });
     }
-    Ok(layout)
+    let sampled_in = precision_of_code(h.precision).ok_or(Rejected::Precision(h.precision))?;
+    Ok(CheckedRollout { layout, sampled_in })
 }
 
 #[cfg(test)]
@@ -405,7 +439,11 @@ mod tests {
     #[test]
     fn a_matching_header_gives_its_layout() {
         let l = layout();
-        assert_eq!(check_rollout(&header(&l), l.len(), run_hash("r"), &l), Ok(l));
+        let checked = CheckedRollout { layout: l, sampled_in: Precision::F32 };
+        assert_eq!(check_rollout(&header(&l), l.len(), run_hash("r"), &l), Ok(checked));
+        let h = RolloutHeader { precision: precision_code(Precision::Bf16), ..header(&l) };
+        let checked = CheckedRollout { sampled_in: Precision::Bf16, ..checked };
+        assert_eq!(check_rollout(&h, l.len(), run_hash("r"), &l), Ok(checked));
     }
 
     #[test]
@@ -433,6 +471,11 @@ mod tests {
         let mut h = header(&l);
         h.obs_dim = 5;
         assert!(matches!(check_rollout(&h, l.len(), run, &l), Err(Rejected::Shapes { .. })));
+        let mut h = header(&l);
+        h.precision = 2;
+        let e = check_rollout(&h, l.len(), run, &l).unwrap_err();
+        assert_eq!(e, Rejected::Precision(2));
+        assert!(e.to_string().contains("expected 0 (f32) or 1 (bf16)"), "{e}");
     }
 
     #[test]

@@ -14,15 +14,15 @@ use candle_core::Result;
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;
 use rayon::prelude::*;
-use shared::config::{Config, MappoConfig};
+use shared::config::{Config, MappoConfig, Precision};
 use shared::model::Features;
-use shared::model::dense::kernels::{Grads, add_into, simd, sized};
+use shared::model::dense::kernels::{Grads, add_into, effective_precision, simd, sized};
 use shared::model::dense::tanh_normal::{
-    log_jacobian_sum, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
+    log_jacobian_sum, log_prob, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
 };
 use shared::model::dense::{
-    CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork, build_critic,
-    build_policy,
+    BlockedPolicyWork, CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork,
+    build_critic, build_policy,
 };
 use shared::model::features::{EDGE_DIM, GraphArrays};
 use shared::rollout::{Chunk, Section};
@@ -50,6 +50,9 @@ pub struct Mappo {
     shards: Vec<Shard>,
     /// ε of the entropy estimate's fresh samples [M, N, A].
     noise: Vec<f32>,
+    /// The arithmetic of the networks' products here (`train.precision` where this
+    /// machine has it).
+    precision: Precision,
 }
 
 /// A prepared batch: every array has the frames first.
@@ -70,6 +73,12 @@ pub struct Batch {
     pub values: Vec<f32>,
     /// Frames in the batch.
     pub frames: usize,
+    /// Frames whose log π the learner recomputed: sampled with its current weights but
+    /// in another arithmetic (a worker host without oneDNN under `bf16`).
+    pub logp_recomputed: usize,
+    /// Frames sampled in another arithmetic with older weights (async training): their
+    /// stored log π is kept, as the weights they came from are gone.
+    pub logp_foreign: usize,
 }
 
 /// What one minibatch step measured.
@@ -167,7 +176,14 @@ impl Mappo {
             rng: env_rng(cfg.train.seed, u64::MAX - 1, Stream::Policy),
             shards: (0..learner_threads(cfg)).map(|_| Shard::default()).collect(),
             noise: Vec::new(),
+            precision: effective_precision(cfg.train.precision),
         })
+    }
+
+    /// The arithmetic the networks' products run in here: what a chunk's log π must
+    /// have been computed in to be used as it is.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The current policy, to act with.
@@ -210,6 +226,8 @@ impl Mappo {
             returns: Vec::new(),
             values: Vec::new(),
             frames: 0,
+            logp_recomputed: 0,
+            logp_foreign: 0,
         };
         for c in chunks {
             let l = c.layout;
@@ -284,9 +302,41 @@ impl Mappo {
                 }
             }
             let frames = t_n * e;
+            if c.sampled_in != self.precision {
+                if c.lag == 0 {
+                    let range = batch.frames..batch.frames + frames;
+                    self.recompute_logp(&mut batch, range);
+                    batch.logp_recomputed += frames;
+                } else {
+                    batch.logp_foreign += frames;
+                }
+            }
             batch.frames += frames;
         }
         Ok(batch)
+    }
+
+    /// log π(z) of the batch's `frames` under the current weights, in this learner's
+    /// arithmetic and as a worker computes it (blocks of `train.inference_block`
+    /// frames), in place of the stored one: the first minibatch then sees ratio 1.
+    fn recompute_logp(&self, batch: &mut Batch, frames: std::ops::Range<usize>) {
+        let f = &self.features;
+        let (n, nd, a) = (f.n_agents, f.node_dim(), self.policy_net.act_dim());
+        let g = &batch.graph;
+        let input = PolicyInput {
+            frames: frames.len(),
+            nodes: &g.nodes[frames.start * n * nd..frames.end * n * nd],
+            edges: &g.edges[frames.start * n * n * EDGE_DIM..frames.end * n * n * EDGE_DIM],
+            mask: &g.mask[frames.start * n * n..frames.end * n * n],
+        };
+        let mut out = BlockedPolicyWork::default();
+        self.policy_net.forward_blocked(&self.actor.data, &input, self.cfg.train.inference_block, &mut out);
+        let z = &batch.z[frames.start * n * a..frames.end * n * a];
+        let logp = &mut batch.logp_old[frames.start * n..frames.end * n];
+        for (q, lp) in logp.iter_mut().enumerate() {
+            let r = q * a..(q + 1) * a;
+            *lp = log_prob(&out.loc[r.clone()], &out.scale[r.clone()], &z[r]);
+        }
     }
 
     /// One gradient step on the frames `idx` of `batch`.

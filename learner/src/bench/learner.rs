@@ -56,10 +56,7 @@ impl BenchLearnerArgs {
 /// The precision the products run in under `cfg` ("f32" or "bf16"), and oneDNN's
 /// instruction set where it is loaded.
 fn precision_of(cfg: &shared::config::Config) -> (&'static str, Option<String>) {
-    let p = match shared::model::dense::kernels::effective_precision(cfg.train.precision) {
-        Precision::F32 => "f32",
-        Precision::Bf16 => "bf16",
-    };
+    let p = shared::model::dense::kernels::effective_precision(cfg.train.precision).name();
     (p, shared::model::dense::onednn::onednn().ok().map(|d| d.isa_name().to_string()))
 }
 
@@ -101,7 +98,7 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     let layout = collector.chunk_layout();
     let mut chunk = vec![0f32; layout.len()];
     collector.collect(mappo.policy(), &mut chunk)?;
-    let batch = mappo.prepare(&[Chunk { layout, data: &chunk }])?;
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }])?;
     let idx: Vec<u32> = (0..mb as u32).collect();
     let times = pool(threads)?.install(|| -> anyhow::Result<Vec<f64>> {
         for _ in 0..3 {

@@ -14,11 +14,11 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use shared::config::{Config, TrainMode};
+use shared::config::{Config, Precision, TrainMode};
 use shared::rollout::{Chunk, ChunkLayout};
 use shared::services::{Control, ControlPorts, RunServices, node};
 use shared::stats::{IterationStats, StatsRecord, WorkerStats};
-use shared::wire::{self, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
+use shared::wire::{self, CheckedRollout, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -71,25 +71,35 @@ pub struct ClusterCounters {
 
 /// One iteration's chunks, sorted by first env.
 pub struct Gathered {
-    /// (header, layout, sample) per chunk.
-    pub chunks: Vec<(RolloutHeader, ChunkLayout, ChunkSample)>,
+    /// (header, its checked layout and precision, sample) per chunk.
+    pub chunks: Vec<(RolloutHeader, CheckedRollout, ChunkSample)>,
     /// Frames per worker id, for the progress line.
     pub frames_by_worker: BTreeMap<u32, usize>,
     /// Largest policy lag among the chunks.
     pub max_lag: u64,
+    /// The learner's weights version the chunks were gathered for.
+    pub version: u64,
 }
 
 impl Gathered {
     /// Bytes the workers copied into these chunks, and the chunks' bytes.
     pub fn copy_counts(&self) -> (u64, u64) {
-        self.chunks.iter().fold((0, 0), |(c, b), (h, l, _)| (c + h.bytes_copied as u64, b + 4 * l.len() as u64))
+        self.chunks.iter().fold((0, 0), |(c, b), (h, l, _)| (c + h.bytes_copied as u64, b + 4 * l.layout.len() as u64))
     }
 }
 
 impl Gathered {
     /// The chunks as the learner reads them, in place.
     pub fn views(&self) -> Vec<Chunk<'_>> {
-        self.chunks.iter().map(|(_, l, s)| Chunk { layout: *l, data: s.payload() }).collect()
+        self.chunks
+            .iter()
+            .map(|(h, c, s)| Chunk {
+                layout: c.layout,
+                data: s.payload(),
+                sampled_in: c.sampled_in,
+                lag: self.version.saturating_sub(h.policy_version),
+            })
+            .collect()
     }
 }
 
@@ -126,6 +136,10 @@ pub struct Cluster {
     hung: BTreeSet<u32>,
     /// The slowest chunk a worker reported, s.
     slowest_chunk_s: f64,
+    /// The arithmetic of this learner's products, and the workers whose chunks came in
+    /// another one (each told about once).
+    precision: Precision,
+    other_precision: BTreeSet<u32>,
     plan: Plan,
     opts: ClusterOptions,
     n_envs: usize,
@@ -237,6 +251,8 @@ impl Cluster {
             heard: BTreeMap::new(),
             hung: BTreeSet::new(),
             slowest_chunk_s: 0.0,
+            precision: shared::model::dense::kernels::effective_precision(cfg.train.precision),
+            other_precision: BTreeSet::new(),
             live: BTreeSet::new(),
             plan: {
                 let mut plan = Plan { run: wire::run_hash(run), n_steps: steps as u32, ..Plan::default() };
@@ -557,7 +573,7 @@ impl Cluster {
     /// for any chunks within the lag limit that cover every env (async). `None` when
     /// Ctrl-C or SIGTERM arrived meanwhile.
     pub fn gather(&mut self, version: u64) -> anyhow::Result<Option<Gathered>> {
-        let mut chunks: BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)> = BTreeMap::new();
+        let mut chunks: BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)> = BTreeMap::new();
         let mut waiting_since = Instant::now();
         loop {
             if self.last_scan.elapsed() >= MEMBERSHIP_PERIOD && self.refresh()? {
@@ -570,8 +586,8 @@ impl Cluster {
                 if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
                     self.heard.insert(h.worker, Instant::now());
                 }
-                let layout = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
-                    Ok(l) => l,
+                let checked = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
+                    Ok(c) => c,
                     Err(e) => {
                         self.counters.rejected += 1;
                         tracing::warn!("skein train: refused a chunk from worker {}: {e}", h.worker);
@@ -584,7 +600,7 @@ impl Cluster {
                         .plan
                         .assignment(h.worker)
                         .is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs)
-                    && layout.n_steps == self.plan.n_steps as usize;
+                    && checked.layout.n_steps == self.plan.n_steps as usize;
                 let fresh = match self.opts.mode {
                     TrainMode::Sync => h.policy_version == version,
                     TrainMode::Async => lag <= self.opts.max_policy_lag,
@@ -603,7 +619,20 @@ impl Cluster {
                     }
                     continue;
                 }
-                chunks.insert(h.env_start, (h, layout, sample));
+                if checked.sampled_in != self.precision && self.other_precision.insert(h.worker) {
+                    tracing::warn!(
+                        "skein train: worker {} computes its products in {} (this learner: {}; a host without oneDNN runs bf16 as f32): the learner recomputes the log-probabilities of its chunks{}",
+                        h.worker,
+                        checked.sampled_in.name(),
+                        self.precision.name(),
+                        if self.opts.mode == TrainMode::Async {
+                            " made with the current weights; those made with older weights keep theirs"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+                chunks.insert(h.env_start, (h, checked, sample));
             }
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
                 break;
@@ -633,11 +662,11 @@ impl Cluster {
         }
         let mut frames_by_worker = BTreeMap::new();
         let mut max_lag = 0;
-        for (h, l, _) in chunks.values() {
-            *frames_by_worker.entry(h.worker).or_insert(0) += l.n_steps * l.n_envs;
+        for (h, c, _) in chunks.values() {
+            *frames_by_worker.entry(h.worker).or_insert(0) += c.layout.n_steps * c.layout.n_envs;
             max_lag = max_lag.max(version.saturating_sub(h.policy_version));
         }
-        Ok(Some(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag }))
+        Ok(Some(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag, version }))
     }
 
     /// Tells every worker to stop, waits up to 5 s for the ones it started, kills the rest.
@@ -699,13 +728,13 @@ fn stats_relay(run: &str, rx: std::sync::mpsc::Receiver<StatsRecord>) -> anyhow:
 }
 
 /// Do the chunks (by first env) cover envs 0..n exactly once?
-fn tiles(chunks: &BTreeMap<u32, (RolloutHeader, ChunkLayout, ChunkSample)>, n: usize) -> bool {
+fn tiles(chunks: &BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)>, n: usize) -> bool {
     let mut next = 0usize;
-    for (start, (_, l, _)) in chunks {
+    for (start, (_, c, _)) in chunks {
         if *start as usize != next {
             return false;
         }
-        next += l.n_envs;
+        next += c.layout.n_envs;
     }
     next == n
 }

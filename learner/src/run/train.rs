@@ -163,7 +163,8 @@ fn collect_and_learn(
         let copies = (col.bytes_copied() - before, 4 * chunk.len() as u64);
         let collect_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let (frames, stats, ev) = learn(mappo, &[Chunk { layout: col.chunk_layout(), data: chunk }])?;
+        let view = Chunk { layout: col.chunk_layout(), data: chunk, sampled_in: mappo.precision(), lag: 0 };
+        let (frames, stats, ev) = learn(mappo, &[view])?;
         let learn_s = t1.elapsed().as_secs_f64();
         return Ok(Some(IterationOutput {
             frames,

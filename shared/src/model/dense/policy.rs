@@ -162,6 +162,11 @@ impl DensePolicy {
         self
     }
 
+    /// The arithmetic of the network's products.
+    pub fn precision(&self) -> Precision {
+        self.w_s.precision
+    }
+
     /// Action entries per agent.
     pub fn act_dim(&self) -> usize {
         self.act_dim
