@@ -110,8 +110,44 @@ pub fn effective_precision(asked: Precision) -> Precision {
 }
 
 thread_local! {
-    /// bf16 copies of the two operands of the thread's last product (reused).
-    static BF16_OPERANDS: RefCell<(Vec<u16>, Vec<u16>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    /// bf16 copies of the two operands of the thread's last product, and of the output
+    /// gradient that a layer's two backward products share (reused, grown, never shrunk).
+    static BF16_OPERANDS: RefCell<[Vec<u16>; 2]> = const { RefCell::new([Vec::new(), Vec::new()]) };
+    static BF16_DY: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The first `rows * cols` values of `m` rounded to bf16 into `buf` (grown as needed;
+/// what is there is overwritten, not zeroed first).
+fn to_bf16_into<'b>(buf: &'b mut Vec<u16>, m: &Mat<'_>) -> &'b [u16] {
+    let src = &m.data[..m.rows * m.cols];
+    if buf.len() < src.len() {
+        buf.resize(src.len(), 0);
+    }
+    let dst = &mut buf[..src.len()];
+    simd(
+        #[inline(always)]
+        || {
+            for (h, x) in dst.iter_mut().zip(src) {
+                *h = onednn::to_bf16(*x);
+            }
+        },
+    );
+    dst
+}
+
+/// An operand of a bf16 product: an f32 view to round, or a view with its bf16 copy.
+#[derive(Clone, Copy)]
+enum Bf16Operand<'a> {
+    Round(Mat<'a>),
+    Rounded(Mat<'a>, &'a [u16]),
+}
+
+impl<'a> Bf16Operand<'a> {
+    fn mat(&self) -> Mat<'a> {
+        match *self {
+            Bf16Operand::Round(m) | Bf16Operand::Rounded(m, _) => m,
+        }
+    }
 }
 
 /// A view as a BLAS operand: row-major `data` with leading dimension `ld`, transposed or
@@ -126,37 +162,42 @@ fn blas_layout(m: &Mat<'_>) -> (bool, usize) {
 
 /// [`matmul`] with the operands rounded to bf16, accumulated in f32 by oneDNN.
 fn matmul_bf16(dnn: &onednn::OneDnn, dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
-    assert_eq!(a.cols, b.rows, "inner dimensions of a product");
-    let (m, k, n) = (a.rows, a.cols, b.cols);
+    matmul_bf16_of(dnn, dst, Bf16Operand::Round(a), Bf16Operand::Round(b), accumulate)
+}
+
+/// [`matmul_bf16`] where an operand may come rounded already.
+fn matmul_bf16_of(dnn: &onednn::OneDnn, dst: &mut [f32], a: Bf16Operand<'_>, b: Bf16Operand<'_>, accumulate: bool) {
+    let (am, bm) = (a.mat(), b.mat());
+    assert_eq!(am.cols, bm.rows, "inner dimensions of a product");
+    let (m, k, n) = (am.rows, am.cols, bm.cols);
     assert!(dst.len() >= m * n, "product of {m}x{n} into {} values", dst.len());
     if m == 0 || n == 0 || k == 0 {
-        return matmul(dst, a, b, accumulate);
+        return matmul(dst, am, bm, accumulate);
     }
     BF16_OPERANDS.with(|ops| {
         let mut ops = ops.borrow_mut();
-        let (ab, bb) = &mut *ops;
-        for (buf, v) in [(&mut *ab, &a), (&mut *bb, &b)] {
-            let src = &v.data[..v.rows * v.cols];
-            buf.resize(src.len(), 0);
-            simd(
-                #[inline(always)]
-                || {
-                    for (h, x) in buf.iter_mut().zip(src) {
-                        *h = onednn::to_bf16(*x);
-                    }
-                },
-            );
-        }
-        let ((ta, lda), (tb, ldb)) = (blas_layout(&a), blas_layout(&b));
-        // SAFETY: `ab` and `bb` hold the views' rows x cols values in the views' own
-        // layout (a view covers exactly its first rows x cols values), which the
-        // (transposed, leading dimension) pairs describe; `dst` holds m x n values and is
-        // a unique borrow, apart from the operand buffers.
+        let [ab, bb] = &mut *ops;
+        let rounded = |op: Bf16Operand<'_>, buf: &mut Vec<u16>| -> *const u16 {
+            match op {
+                Bf16Operand::Round(v) => to_bf16_into(buf, &v).as_ptr(),
+                Bf16Operand::Rounded(v, h) => {
+                    assert!(h.len() >= v.rows * v.cols, "a bf16 operand of {} values for {}", h.len(), v.rows * v.cols);
+                    h.as_ptr()
+                }
+            }
+        };
+        let (pa, pb) = (rounded(a, ab), rounded(b, bb));
+        let ((ta, lda), (tb, ldb)) = (blas_layout(&am), blas_layout(&bm));
+        // SAFETY: `pa` and `pb` point at the views' rows x cols values in bf16, in the
+        // views' own layout (a view covers exactly its first rows x cols values), which
+        // the (transposed, leading dimension) pairs describe; the buffers are not touched
+        // until the call returns; `dst` holds m x n values and is a unique borrow, apart
+        // from the operands.
         unsafe {
             dnn.gemm_bf16(
                 (m, n, k),
-                Operand { data: ab.as_ptr(), transposed: ta, ld: lda },
-                Operand { data: bb.as_ptr(), transposed: tb, ld: ldb },
+                Operand { data: pa, transposed: ta, ld: lda },
+                Operand { data: pb, transposed: tb, ld: ldb },
                 dst.as_mut_ptr(),
                 accumulate,
             );
@@ -235,9 +276,39 @@ impl LinearSlot {
     /// y = x W^T + b, then ELU when `elu`: the bias and the activation in one pass.
     pub fn forward_act(&self, params: &[f32], x: &[f32], rows: usize, y: &mut [f32], elu: bool) {
         let (i, o) = (self.in_dim, self.out_dim);
-        let y = &mut y[..rows * o];
         let w = Mat::new(&params[self.w.clone()], o, i).t();
-        product(self.precision, y, Mat::new(x, rows, i), w, false);
+        product(self.precision, &mut y[..rows * o], Mat::new(x, rows, i), w, false);
+        self.bias_act(params, rows, y, elu);
+    }
+
+    /// [`Self::forward_act`] that, in bf16, leaves x rounded to bf16 in `x16` for
+    /// [`Self::backward_kept`] (the same product, rounded once instead of twice).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_act_keeping(
+        &self,
+        params: &[f32],
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        elu: bool,
+        x16: &mut Vec<u16>,
+    ) {
+        let (i, o) = (self.in_dim, self.out_dim);
+        let (x_m, w) = (Mat::new(x, rows, i), Mat::new(&params[self.w.clone()], o, i).t());
+        match (self.precision, onednn::onednn()) {
+            (Precision::Bf16, Ok(dnn)) => {
+                let x16 = to_bf16_into(x16, &x_m);
+                matmul_bf16_of(dnn, &mut y[..rows * o], Bf16Operand::Rounded(x_m, x16), Bf16Operand::Round(w), false);
+            }
+            _ => product(self.precision, &mut y[..rows * o], x_m, w, false),
+        }
+        self.bias_act(params, rows, y, elu);
+    }
+
+    /// y += b, then ELU when `elu`, in one pass over the first `rows` rows of y.
+    fn bias_act(&self, params: &[f32], rows: usize, y: &mut [f32], elu: bool) {
+        let o = self.out_dim;
+        let y = &mut y[..rows * o];
         let b = self.b.as_ref().map(|b| &params[b.clone()]);
         simd(
             #[inline(always)]
@@ -270,15 +341,44 @@ impl LinearSlot {
         grads: &mut Grads<'_>,
         dx: Option<&mut [f32]>,
     ) {
+        self.backward_kept(params, (x, &[]), rows, dy, grads, dx)
+    }
+
+    /// [`Self::backward`] after [`Self::forward_act_keeping`] on the same x: `x.1` is
+    /// x rounded to bf16 there (ignored in f32; rounded afresh when it is too short).
+    pub fn backward_kept(
+        &self,
+        params: &[f32],
+        x: (&[f32], &[u16]),
+        rows: usize,
+        dy: &[f32],
+        grads: &mut Grads<'_>,
+        dx: Option<&mut [f32]>,
+    ) {
+        let (x, x16) = x;
         let (i, o) = (self.in_dim, self.out_dim);
         let dy = &dy[..rows * o];
-        product(self.precision, grads.at(self.w.clone()), Mat::new(dy, rows, o).t(), Mat::new(x, rows, i), true);
         if let Some(b) = &self.b {
             add_rows(grads.at(b.clone()), dy);
         }
+        let (dy_m, x_m, w_m) = (Mat::new(dy, rows, o), Mat::new(x, rows, i), Mat::new(&params[self.w.clone()], o, i));
+        if let (Precision::Bf16, Ok(dnn)) = (self.precision, onednn::onednn()) {
+            // dy rounded once for both products; x as the forward rounded it.
+            let x_op = if x16.len() >= rows * i { Bf16Operand::Rounded(x_m, x16) } else { Bf16Operand::Round(x_m) };
+            return BF16_DY.with(|buf| {
+                let mut buf = buf.borrow_mut();
+                let dy16 = to_bf16_into(&mut buf, &dy_m);
+                let dw = grads.at(self.w.clone());
+                matmul_bf16_of(dnn, dw, Bf16Operand::Rounded(dy_m.t(), dy16), x_op, true);
+                if let Some(dx) = dx {
+                    let dx = &mut dx[..rows * i];
+                    matmul_bf16_of(dnn, dx, Bf16Operand::Rounded(dy_m, dy16), Bf16Operand::Round(w_m), false);
+                }
+            });
+        }
+        product(self.precision, grads.at(self.w.clone()), dy_m.t(), x_m, true);
         if let Some(dx) = dx {
-            let w = Mat::new(&params[self.w.clone()], o, i);
-            product(self.precision, &mut dx[..rows * i], Mat::new(dy, rows, o), w, false);
+            product(self.precision, &mut dx[..rows * i], dy_m, w_m, false);
         }
     }
 }

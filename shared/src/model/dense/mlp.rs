@@ -17,6 +17,8 @@ pub struct DenseMlp {
 #[derive(Debug, Default, Clone)]
 pub struct MlpWork {
     acts: Vec<Vec<f32>>,
+    /// Each layer's input rounded to bf16 by the forward, for the backward (bf16 only).
+    inputs16: Vec<Vec<u16>>,
     d_a: Vec<f32>,
     d_b: Vec<f32>,
 }
@@ -76,11 +78,12 @@ impl DenseMlp {
     /// The output [rows, out_dim] for `x` [rows, dims[0]]; activations stay in `work`.
     pub fn forward<'w>(&self, params: &[f32], x: &[f32], rows: usize, work: &'w mut MlpWork) -> &'w [f32] {
         work.acts.resize_with(self.layers.len(), Vec::new);
+        work.inputs16.resize_with(self.layers.len(), Vec::new);
         for (k, l) in self.layers.iter().enumerate() {
             let (before, rest) = work.acts.split_at_mut(k);
             let input: &[f32] = if k == 0 { x } else { &before[k - 1] };
             let y = sized(&mut rest[0], rows * l.out_dim);
-            l.forward_act(params, input, rows, y, self.elu_after(k));
+            l.forward_act_keeping(params, input, rows, y, self.elu_after(k), &mut work.inputs16[k]);
         }
         &work.acts[self.layers.len() - 1][..rows * self.out_dim()]
     }
@@ -109,11 +112,12 @@ impl DenseMlp {
                 elu_backward_inplace(d, &work.acts[k][..rows * l.out_dim]);
             }
             let input: &[f32] = if k == 0 { x } else { &work.acts[k - 1] };
+            let input = (input, work.inputs16.get(k).map_or(&[][..], |v| &v[..]));
             if k > 0 {
-                l.backward(params, input, rows, d, grads, Some(sized(&mut next, rows * l.in_dim)));
+                l.backward_kept(params, input, rows, d, grads, Some(sized(&mut next, rows * l.in_dim)));
                 std::mem::swap(&mut cur, &mut next);
             } else {
-                l.backward(params, input, rows, d, grads, dx.take());
+                l.backward_kept(params, input, rows, d, grads, dx.take());
             }
         }
         work.d_a = cur;

@@ -387,7 +387,9 @@ impl DensePolicy {
                     for a in 0..a_n {
                         d_out[q * 2 * a_n + a] = d_loc[q * a_n + a];
                         let z = out[q * 2 * a_n + a_n + a] + self.scale_bias;
-                        let floored = softplus(z) <= self.scale_min;
+                        // The forward's max(softplus(z), scale_min) took the floor (a NaN z
+                        // does not: its gradient stays NaN, for the divergence check).
+                        let floored = hw.scale[q * a_n + a] <= self.scale_min && !z.is_nan();
                         d_out[q * 2 * a_n + a_n + a] = if floored { 0.0 } else { d_scale[q * a_n + a] * sigmoid(z) };
                     }
                 }
@@ -446,10 +448,15 @@ impl DensePolicy {
                     let ds = &mut d_src[fj * kh..(fj + 1) * kh];
                     for head in 0..k {
                         let a = alpha[p * k + head];
+                        let c = head * h..(head + 1) * h;
+                        let (dh, s, ds) = (&dh[c.clone()], &s[c.clone()], &mut ds[c]);
+                        // The dot in order (as before); the update element-wise, vectorised.
                         let mut dot = 0.0;
-                        for c in head * h..(head + 1) * h {
-                            dot += dh[c] * s[c];
-                            ds[c] += a * dh[c];
+                        for (d, sv) in dh.iter().zip(s) {
+                            dot += d * sv;
+                        }
+                        for (dsv, d) in ds.iter_mut().zip(dh) {
+                            *dsv += a * d;
                         }
                         d_logit[p * k + head] = dot;
                     }
@@ -477,17 +484,21 @@ impl DensePolicy {
                     let d_att = grads.at(self.att.clone());
                     for head in 0..k {
                         let dl = d_logit[p * k + head];
-                        for c in head * h..(head + 1) * h {
-                            d_att[c] += dl * l[c];
-                            let d = dl * att[c];
-                            dp[c] = if l[c] > 0.0 { d } else { d * self.slope };
+                        let c = head * h..(head + 1) * h;
+                        let (da, dp, l, att) = (&mut d_att[c.clone()], &mut dp[c.clone()], &l[c.clone()], &att[c]);
+                        for (((dav, dpv), lv), av) in da.iter_mut().zip(dp.iter_mut()).zip(l).zip(att) {
+                            *dav += dl * lv;
+                            let d = dl * av;
+                            *dpv = if *lv > 0.0 { d } else { d * self.slope };
                         }
                     }
                     let (fi, j) = (p / n, p % n);
                     let fj = (fi / n) * n + j;
-                    for c in 0..kh {
-                        d_src[fj * kh + c] += dp[c];
-                        d_tgt[fi * kh + c] += dp[c];
+                    for (d, v) in d_src[fj * kh..(fj + 1) * kh].iter_mut().zip(dp.iter()) {
+                        *d += v;
+                    }
+                    for (d, v) in d_tgt[fi * kh..(fi + 1) * kh].iter_mut().zip(dp.iter()) {
+                        *d += v;
                     }
                 }
                 self.w_e.backward(params, x.edges, pairs, d_pair, grads, None);
