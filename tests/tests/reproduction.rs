@@ -13,8 +13,8 @@ fn paper_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("reproduction/paper")
 }
 
-/// A scheme's committed evaluation: its folder, its one committed checkpoint, and the
-/// metrics.json `skein ablate` wrote for it.
+/// A scheme's committed evaluation: the checkpoint it evaluated and the metrics.json
+/// `skein ablate` wrote for it.
 struct Committed {
     scheme: String,
     checkpoint: PathBuf,
@@ -26,15 +26,15 @@ fn committed() -> Vec<Committed> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir(paper_dir()).expect("tests/reproduction/paper") {
         let dir = entry.expect("dir entry").path();
-        let metrics = dir.join("eval/ablation/metrics.json");
-        let Ok(text) = std::fs::read_to_string(&metrics) else { continue };
-        let metrics: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", metrics.display()));
-        let ckpts: Vec<PathBuf> = std::fs::read_dir(dir.join("checkpoints"))
-            .map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect())
-            .unwrap_or_default();
-        assert_eq!(ckpts.len(), 1, "{}: one committed checkpoint expected, found {ckpts:?}", dir.display());
+        let path = dir.join("eval/ablation/metrics.json");
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let metrics: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        // The checkpoint the evaluation names (a run's folder keeps one when committed).
+        let named = metrics["checkpoint"].as_str().unwrap_or_else(|| panic!("{}: no checkpoint", path.display()));
+        let checkpoint = dir.join("checkpoints").join(Path::new(named).file_name().expect("a checkpoint path"));
+        assert!(checkpoint.join("meta.json").is_file(), "{}: {named} is not committed", dir.display());
         let scheme = dir.file_name().unwrap().to_string_lossy().into_owned();
-        out.push(Committed { scheme, checkpoint: ckpts[0].clone(), metrics });
+        out.push(Committed { scheme, checkpoint, metrics });
     }
     out.sort_by(|a, b| a.scheme.cmp(&b.scheme));
     out
