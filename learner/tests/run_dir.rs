@@ -104,13 +104,21 @@ fn a_run_directory_explains_itself_refuses_a_second_run_and_resumes() {
     let nothing = skein(&["train", "--resume", dir.to_str().unwrap(), "--workers", "0"]);
     assert_eq!(nothing.status.code(), Some(2), "{}", text(&nothing.stderr));
     assert!(text(&nothing.stderr).contains("nothing to do"), "{}", text(&nothing.stderr));
-    let resumed = skein(&["train", "--resume", dir.to_str().unwrap(), "--workers", "0", "--iterations", "3"]);
+    // Without --workers a resume collects as the run's last session did (here in the
+    // learner's process, whatever this machine's default).
+    let resumed = skein(&["train", "--resume", dir.to_str().unwrap(), "--iterations", "3"]);
     assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    assert!(
+        text(&resumed.stderr).contains("0 worker processes, as the run's last session"),
+        "{}",
+        text(&resumed.stderr)
+    );
     let rows = read(&dir.join("metrics.csv")).lines().count();
     assert_eq!(rows, 4, "a header and iterations 1-3");
     let info: serde_json::Value = serde_json::from_str(&read(&dir.join("run.json"))).unwrap();
     let sessions = info["sessions"].as_array().unwrap();
     assert_eq!(sessions.last().unwrap()["first_iteration"], 3);
+    assert_eq!(sessions.last().unwrap()["worker_processes"], 0);
     assert_eq!(sessions.last().unwrap()["outcome"], "done");
     // The resume with nothing to do did not count as a session.
     assert_eq!(read(&dir.join("command.txt")).matches("--resume").count(), 1);

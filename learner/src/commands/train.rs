@@ -23,9 +23,10 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last checkpoint (its own config).
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir", "force"])]
     pub resume: Option<PathBuf>,
-    /// Worker processes on this machine (default: `workers` of
-    /// configs/machines/<hostname>.toml, else the number of cores). 0 collects in the
-    /// learner's own process (and checkpoints the envs, so a resume is exact).
+    /// Worker processes on this machine (default: for a resume, as many as the run's
+    /// last session had; else `workers` of configs/machines/<hostname>.toml, else the
+    /// number of cores). 0 collects in the learner's own process (and checkpoints the
+    /// envs, so a resume is exact).
     #[arg(long)]
     pub workers: Option<usize>,
     /// Envs per worker: sets train.n_envs to workers x this (frames_per_batch follows,

@@ -91,10 +91,21 @@ pub fn machine_workers(flag: Option<usize>) -> anyhow::Result<usize> {
     Ok(flag.or(machine_file()?.and_then(|f| f.workers)).unwrap_or(cores))
 }
 
-/// Workers and envs per worker: the options, else the machine file, else one per core.
-fn machine_plan(opts: &TrainOptions) -> anyhow::Result<(usize, Option<usize>)> {
+/// Workers and envs per worker: the options, else (a resume) the worker processes of the
+/// run's last session, else the machine file, else one per core.
+fn machine_plan(opts: &TrainOptions, info: Option<&RunInfo>) -> anyhow::Result<(usize, Option<usize>)> {
     let file = machine_file()?;
-    let workers = machine_workers(opts.workers)?;
+    let last = info.and_then(|i| i.sessions.last()).map(|s| s.worker_processes);
+    let workers = match (opts.workers, last) {
+        (Some(w), _) => w,
+        (None, Some(w)) => {
+            tracing::info!(
+                "skein train: {w} worker processes, as the run's last session (--workers N to change; 0 collects in this process)"
+            );
+            w
+        }
+        (None, None) => machine_workers(None)?,
+    };
     let envs = opts.envs_per_worker.or(file.as_ref().and_then(|f| f.envs_per_worker));
     Ok((workers, envs))
 }
@@ -127,7 +138,7 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
             (cfg, None, None)
         }
     };
-    let (workers, envs_per_worker) = machine_plan(opts)?;
+    let (workers, envs_per_worker) = machine_plan(opts, info.as_ref())?;
     crate::usage_ensure!(
         workers <= shared::wire::MAX_WORKERS,
         "--workers {workers}: at most {} workers per run",
