@@ -276,9 +276,9 @@ impl DensePolicy {
                     let fj = (fi / n) * n + j;
                     let row = &mut pair[p * kh..(p + 1) * kh];
                     let (s, t) = (&work.src[fj * kh..(fj + 1) * kh], &work.tgt[fi * kh..(fi + 1) * kh]);
-                    for c in 0..kh {
-                        let v = row[c] + s[c] + t[c];
-                        row[c] = if v > 0.0 { v } else { slope * v };
+                    for ((r, sv), tv) in row.iter_mut().zip(s).zip(t) {
+                        let v = *r + sv + tv;
+                        *r = if v > 0.0 { v } else { slope * v };
                     }
                     for head in 0..k {
                         let r = &row[head * h..(head + 1) * h];
@@ -320,10 +320,10 @@ impl DensePolicy {
                             continue;
                         }
                         let s = &work.src[(f0 + j) * kh..(f0 + j + 1) * kh];
-                        for head in 0..k {
+                        for ((head, o), sv) in out.chunks_exact_mut(h).enumerate().zip(s.chunks_exact(h)) {
                             let a = alpha[p * k + head];
-                            for c in head * h..(head + 1) * h {
-                                out[c] += a * s[c];
+                            for (ov, v) in o.iter_mut().zip(sv) {
+                                *ov += a * v;
                             }
                         }
                     }
