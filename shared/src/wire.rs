@@ -22,7 +22,8 @@ use crate::config::{Precision, TrainMode};
 use crate::rollout::ChunkLayout;
 use iceoryx2::prelude::ZeroCopySend;
 
-/// First 8 bytes of every header: "SKEINv02" (v02: plans carry snapshot requests).
+/// First 8 bytes of every header: "SKEINv03" (v02: plans carry snapshot requests; v03:
+/// rollout headers carry the precision of their log π).
 pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv03");
 /// Most workers one plan can name.
 pub const MAX_WORKERS: usize = 64;

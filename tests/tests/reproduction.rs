@@ -1,6 +1,9 @@
 //! The committed reproduction of the paper (`tests/reproduction/paper/`, issue 18): every
 //! scheme's committed checkpoint, evaluated again with the protocol and seed its committed
-//! evaluation names, gives the committed numbers back exactly. Evaluation only: seconds.
+//! evaluation names, gives the committed numbers back exactly on a machine like the one
+//! that computed them (`host.json`), and within sampling error on another (the products'
+//! rounding depends on the instruction set and on the cache sizes the `gemm` crate blocks
+//! by, and a deterministic episode can turn on one rounding). Evaluation only: seconds.
 
 mod common;
 
@@ -52,6 +55,59 @@ fn scratch_copy(c: &Committed) -> PathBuf {
     dst
 }
 
+/// What of this machine decides the products' rounding, as `host.json` writes it.
+fn host_fingerprint() -> Value {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        cpuinfo
+            .lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+            .unwrap_or_default()
+    };
+    let flags = field("flags");
+    let have: Vec<&str> = flags.split_whitespace().collect();
+    let wanted = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"];
+    let mut caches = serde_json::Map::new();
+    for i in 0..8 {
+        let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
+        let read = |f: &str| std::fs::read_to_string(format!("{dir}/{f}")).map(|s| s.trim().to_string());
+        if let (Ok(level), Ok(kind), Ok(size)) = (read("level"), read("type"), read("size")) {
+            caches.insert(format!("L{level} {kind}"), Value::String(size));
+        }
+    }
+    serde_json::json!({
+        "cpu_model": field("model name"),
+        "cpu_flags": wanted.iter().filter(|f| have.contains(f)).collect::<Vec<_>>(),
+        "caches": caches,
+    })
+}
+
+/// Does this machine round like the one in `host.json`?
+fn like_the_committing_host() -> bool {
+    let text = std::fs::read_to_string(paper_dir().join("host.json")).expect("tests/reproduction/paper/host.json");
+    let mut committed: Value = serde_json::from_str(&text).expect("host.json");
+    committed.as_object_mut().expect("host.json is an object").remove("about");
+    let here = host_fingerprint();
+    if here != committed {
+        eprintln!("this machine is not the one of host.json ({here} against {committed}): sampling error allowed");
+    }
+    here == committed
+}
+
+/// On another machine: the same protocol, and the headline numbers within ~3 standard
+/// errors of 200 episodes (targets: sd ~0.9, so 0.2; fractions: 0.1).
+fn assert_close(scheme: &str, again: &Value, committed: &Value) {
+    for key in ["iteration", "filter", "scheme", "sets", "policy", "spec", "n_targets"] {
+        assert_eq!(again[key], committed[key], "{scheme}: {key}");
+    }
+    for (key, tol) in [("final_targets_mean", 0.2), ("collision_episode_fraction", 0.1), ("terminated_fraction", 0.1)] {
+        let (a, c) = (again[key].as_f64().unwrap_or(f64::NAN), committed[key].as_f64().unwrap_or(f64::NAN));
+        assert!((a - c).abs() <= tol, "{scheme}: {key} {a} here, {c} committed (allowed: ±{tol})");
+    }
+}
+
 /// The metrics without what names the place or the time of a run.
 fn comparable(mut v: Value) -> Value {
     let m = v.as_object_mut().expect("metrics.json is an object");
@@ -65,6 +121,7 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
     let all = committed();
     let schemes: Vec<&str> = all.iter().map(|c| c.scheme.as_str()).collect();
     assert!(schemes.contains(&"R1"), "committed evaluations: {schemes:?}");
+    let exact = like_the_committing_host();
     for c in &all {
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
@@ -79,7 +136,9 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         assert!(out.status.success(), "{}: skein eval failed: {}", c.scheme, String::from_utf8_lossy(&out.stderr));
         let again: Value = serde_json::from_slice(&out.stdout).expect("--json prints metrics.json");
         let (again, committed) = (comparable(again), comparable(c.metrics.clone()));
-        if again != committed {
+        if !exact {
+            assert_close(&c.scheme, &again, &committed);
+        } else if again != committed {
             let diff: Vec<String> = committed
                 .as_object()
                 .unwrap()

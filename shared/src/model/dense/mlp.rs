@@ -17,8 +17,10 @@ pub struct DenseMlp {
 #[derive(Debug, Default, Clone)]
 pub struct MlpWork {
     acts: Vec<Vec<f32>>,
-    /// Each layer's input rounded to bf16 by the forward, for the backward (bf16 only).
+    /// Each layer's input rounded to bf16 by the forward, for the backward (bf16 only),
+    /// and the forward they belong to (its input's address and rows).
     inputs16: Vec<Vec<u16>>,
+    forward_of: (usize, usize),
     d_a: Vec<f32>,
     d_b: Vec<f32>,
 }
@@ -79,6 +81,7 @@ impl DenseMlp {
     pub fn forward<'w>(&self, params: &[f32], x: &[f32], rows: usize, work: &'w mut MlpWork) -> &'w [f32] {
         work.acts.resize_with(self.layers.len(), Vec::new);
         work.inputs16.resize_with(self.layers.len(), Vec::new);
+        work.forward_of = (x.as_ptr() as usize, rows);
         for (k, l) in self.layers.iter().enumerate() {
             let (before, rest) = work.acts.split_at_mut(k);
             let input: &[f32] = if k == 0 { x } else { &before[k - 1] };
@@ -106,13 +109,16 @@ impl DenseMlp {
         let mut next = std::mem::take(&mut work.d_b);
         sized(&mut cur, rows * self.out_dim()).copy_from_slice(&dy[..rows * self.out_dim()]);
         let mut dx = dx;
+        // The forward's bf16 copies only if they are of this x and these rows (else each
+        // layer rounds its input afresh).
+        let kept = work.forward_of == (x.as_ptr() as usize, rows);
         for (k, l) in self.layers.iter().enumerate().rev() {
             let d = &mut cur[..rows * l.out_dim];
             if self.elu_after(k) {
                 elu_backward_inplace(d, &work.acts[k][..rows * l.out_dim]);
             }
             let input: &[f32] = if k == 0 { x } else { &work.acts[k - 1] };
-            let input = (input, work.inputs16.get(k).map_or(&[][..], |v| &v[..]));
+            let input = (input, work.inputs16.get(k).filter(|_| kept).map_or(&[][..], |v| &v[..]));
             if k > 0 {
                 l.backward_kept(params, input, rows, d, grads, Some(sized(&mut next, rows * l.in_dim)));
                 std::mem::swap(&mut cur, &mut next);
