@@ -7,7 +7,7 @@ use crate::sampler::Sampler;
 use shared::config::Config;
 use shared::model::Features;
 use shared::model::dense::kernels::{simd, tanh};
-use shared::model::dense::tanh_normal::log_prob;
+use shared::model::dense::tanh_normal::log_probs_into;
 use shared::model::dense::{BlockedPolicyWork, PolicyInput, PolicyRef};
 use shared::model::features::GraphArrays;
 use shared::rollout::{ChunkLayout, Section};
@@ -275,10 +275,7 @@ impl Collector {
                     *zv = loc[k] + scale[k] * noise[k];
                     actions[k] = tanh(*zv);
                 }
-                for (q, lq) in logp[..e * n].iter_mut().enumerate() {
-                    let r = q * a..(q + 1) * a;
-                    *lq = log_prob(&loc[r.clone()], &scale[r.clone()], &z[r]);
-                }
+                log_probs_into(loc, scale, z, a, &mut logp[..e * n]);
             },
         );
     }

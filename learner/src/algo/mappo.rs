@@ -18,7 +18,7 @@ use shared::config::{Config, MappoConfig, Precision};
 use shared::model::Features;
 use shared::model::dense::kernels::{Grads, add_into, effective_precision, simd, sized};
 use shared::model::dense::tanh_normal::{
-    log_jacobian_sum, log_prob, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward,
+    log_jacobian_sum, log_prob_backward, log_prob_normal, log_prob_reparam, log_prob_reparam_backward, log_probs_into,
 };
 use shared::model::dense::{
     BlockedPolicyWork, CriticWork, DenseCritic, DensePolicy, FlatParams, HeadWork, PolicyInput, PolicyRef, PolicyWork,
@@ -332,11 +332,7 @@ impl Mappo {
         let mut out = BlockedPolicyWork::default();
         self.policy_net.forward_blocked(&self.actor.data, &input, self.cfg.train.inference_block, &mut out);
         let z = &batch.z[frames.start * n * a..frames.end * n * a];
-        let logp = &mut batch.logp_old[frames.start * n..frames.end * n];
-        for (q, lp) in logp.iter_mut().enumerate() {
-            let r = q * a..(q + 1) * a;
-            *lp = log_prob(&out.loc[r.clone()], &out.scale[r.clone()], &z[r]);
-        }
+        log_probs_into(&out.loc, &out.scale, z, a, &mut batch.logp_old[frames.start * n..frames.end * n]);
     }
 
     /// One gradient step on the frames `idx` of `batch`.

@@ -36,6 +36,15 @@ pub fn log_prob(loc: &[f32], scale: &[f32], z: &[f32]) -> f32 {
     log_prob_normal(loc, scale, z) - log_jacobian_sum(z)
 }
 
+/// [`log_prob`] of every agent-sample: `out[q]` for rows q of loc, scale, z [Q, A].
+#[inline(always)]
+pub fn log_probs_into(loc: &[f32], scale: &[f32], z: &[f32], a: usize, out: &mut [f32]) {
+    for (q, lq) in out.iter_mut().enumerate() {
+        let r = q * a..(q + 1) * a;
+        *lq = log_prob(&loc[r.clone()], &scale[r.clone()], &z[r]);
+    }
+}
+
 /// d_loc += g ∂log π(z)/∂μ = g (z - μ)/σ², d_scale += g ∂log π(z)/∂σ = g ((z - μ)²/σ³ - 1/σ).
 #[inline(always)]
 pub fn log_prob_backward(loc: &[f32], scale: &[f32], z: &[f32], g: f32, d_loc: &mut [f32], d_scale: &mut [f32]) {
