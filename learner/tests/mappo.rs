@@ -88,6 +88,47 @@ fn a_chunk_sampled_in_f32_gets_its_log_pi_recomputed_by_a_bf16_learner() {
     assert!(first.approx_kl.abs() < 1e-5, "first approx KL {}", first.approx_kl);
 }
 
+/// Without the entropy bonus the entropy estimate is a statistic only: a step that skips
+/// it trains exactly as one that makes it and reports NaN; with the bonus every step makes
+/// it (its gradient needs it); an update reports the mean of the epochs' estimates.
+#[test]
+fn the_entropy_estimate_is_skipped_only_where_it_changes_nothing() {
+    let step = |sets: &[&str], estimate: bool| {
+        let cfg = small_paper(sets);
+        let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+        let mut mappo = Mappo::new(&cfg).unwrap();
+        let layout = collector.chunk_layout();
+        let mut chunk = vec![0f32; layout.len()];
+        collector.collect(mappo.policy(), &mut chunk).unwrap();
+        let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+        let idx: Vec<u32> = (0..40).collect();
+        let s = mappo.minibatch_step(&batch, &idx, estimate).unwrap();
+        (s, mappo.actor.data.clone(), mappo)
+    };
+    let (with, actor_with, _) = step(&["mappo.entropy_coef=0.0"], true);
+    let (without, actor_without, mappo) = step(&["mappo.entropy_coef=0.0"], false);
+    assert!(with.entropy.iter().all(|e| e.is_finite()), "{:?}", with.entropy);
+    assert!(without.entropy.iter().all(|e| e.is_nan()), "{:?}", without.entropy);
+    assert_eq!(actor_with, actor_without, "skipping the estimate changed the update");
+    assert_eq!((with.policy_loss, with.grad_norm), (without.policy_loss, without.grad_norm));
+    assert!(mappo.estimates_entropy(0) && !mappo.estimates_entropy(1));
+    // With the bonus the estimate is made even when not asked for, and it moves the update.
+    let (bonus, actor_bonus, mappo) = step(&["mappo.entropy_coef=0.1"], false);
+    assert!(bonus.entropy.iter().all(|e| e.is_finite()), "{:?}", bonus.entropy);
+    assert_ne!(actor_bonus, actor_with);
+    assert!(mappo.estimates_entropy(1));
+    // A whole update (2 epochs of 4 steps) reports a finite mean of its estimates.
+    let cfg = small_paper(&["mappo.epochs=2", "mappo.entropy_coef=0.0"]);
+    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
+    let mut mappo = Mappo::new(&cfg).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    collector.collect(mappo.policy(), &mut chunk).unwrap();
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+    let (mean, first) = mappo.update(&batch).unwrap();
+    assert!(mean.entropy.iter().chain(&first.entropy).all(|e| e.is_finite()), "{mean:?} {first:?}");
+}
+
 #[test]
 fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
     let cfg = small_paper(&["mappo.lr=1e-3"]);
@@ -98,10 +139,10 @@ fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
     collector.collect(mappo.policy(), &mut chunk).unwrap();
     let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
     let idx: Vec<u32> = (0..batch.frames as u32).collect();
-    let first = mappo.minibatch_step(&batch, &idx).unwrap();
+    let first = mappo.minibatch_step(&batch, &idx, true).unwrap();
     let mut last = first;
     for _ in 0..30 {
-        last = mappo.minibatch_step(&batch, &idx).unwrap();
+        last = mappo.minibatch_step(&batch, &idx, true).unwrap();
     }
     assert!(last.value_loss < 0.5 * first.value_loss, "value loss {} -> {}", first.value_loss, last.value_loss);
     assert!(last.policy_loss < first.policy_loss, "surrogate loss {} -> {}", first.policy_loss, last.policy_loss);

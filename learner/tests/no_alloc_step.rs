@@ -61,14 +61,15 @@ fn a_minibatch_step_allocates_nothing_after_the_first_steps() {
         let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
         let idx: Vec<u32> = (0..200).collect();
         pool.install(|| {
-            for _ in 0..3 {
-                mappo.minibatch_step(&batch, &idx).unwrap();
+            for i in 0..3 {
+                mappo.minibatch_step(&batch, &idx, i == 0).unwrap();
             }
             ALLOCS.store(0, Ordering::SeqCst);
             BYTES.store(0, Ordering::SeqCst);
             COUNTING.store(true, Ordering::SeqCst);
-            for _ in 0..10 {
-                mappo.minibatch_step(&batch, &idx).unwrap();
+            // Steps with and without the entropy estimate, as an epoch runs them.
+            for i in 0..10 {
+                mappo.minibatch_step(&batch, &idx, i % 5 == 0).unwrap();
             }
             COUNTING.store(false, Ordering::SeqCst);
         });

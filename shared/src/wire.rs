@@ -130,7 +130,7 @@ pub struct RolloutHeader {
     /// ([`precision_code`]): a worker whose host lacks oneDNN samples in f32 under a
     /// bf16 config, and the learner then recomputes the chunk's log π.
     pub precision: u32,
-    /// Zero (keeps the header free of padding).
+    /// Zero (keeps the header free of padding); `check_rollout` refuses anything else.
     pub reserved: u32,
     /// f32 values in the payload.
     pub payload_len: u64,
@@ -343,6 +343,9 @@ pub enum Rejected {
     /// A precision code that is neither f32 nor bf16.
     #[error("precision code {0}, expected 0 (f32) or 1 (bf16)")]
     Precision(u32),
+    /// A header whose reserved field is not zero (another layout of the header).
+    #[error("reserved header field {0:#x}, expected 0 (another version of skein's rollout header?)")]
+    Reserved(u32),
 }
 
 /// The wire code of a precision in [`RolloutHeader::precision`].
@@ -411,6 +414,9 @@ pub fn check_rollout(
         });
     }
     let sampled_in = precision_of_code(h.precision).ok_or(Rejected::Precision(h.precision))?;
+    if h.reserved != 0 {
+        return Err(Rejected::Reserved(h.reserved));
+    }
     Ok(CheckedRollout { layout, sampled_in })
 }
 
@@ -477,6 +483,11 @@ mod tests {
         let e = check_rollout(&h, l.len(), run, &l).unwrap_err();
         assert_eq!(e, Rejected::Precision(2));
         assert!(e.to_string().contains("expected 0 (f32) or 1 (bf16)"), "{e}");
+        let mut h = header(&l);
+        h.reserved = 7;
+        let e = check_rollout(&h, l.len(), run, &l).unwrap_err();
+        assert_eq!(e, Rejected::Reserved(7));
+        assert!(e.to_string().contains("reserved header field 0x7, expected 0"), "{e}");
     }
 
     #[test]

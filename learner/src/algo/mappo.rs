@@ -88,7 +88,8 @@ pub struct StepStats {
     pub policy_loss: f64,
     /// Mean squared error of the values.
     pub value_loss: f64,
-    /// Monte-Carlo entropy estimate -log π(a) per type [holonomic, diff drive].
+    /// Monte-Carlo entropy estimate -log π(a) per type [holonomic, diff drive]; NaN in a
+    /// step that did not estimate it ([`Mappo::estimates_entropy`]).
     pub entropy: [f64; 2],
     /// mean(logp_old - logp).
     pub approx_kl: f64,
@@ -335,8 +336,18 @@ impl Mappo {
         log_probs_into(&out.loc, &out.scale, z, a, &mut batch.logp_old[frames.start * n..frames.end * n]);
     }
 
-    /// One gradient step on the frames `idx` of `batch`.
-    pub fn minibatch_step(&mut self, batch: &Batch, idx: &[u32]) -> Result<StepStats> {
+    /// Does the `b`-th minibatch step of an epoch estimate the policy entropy? Every step
+    /// does when the entropy bonus is on (`mappo.entropy_coef > 0`: its gradient needs
+    /// the estimate); otherwise the estimate is only a statistic, and the first step of
+    /// each epoch makes it (45 estimates of 400 frames per paper iteration, not 1350: the
+    /// fresh normal draws and -log π(a) were ~9% of a bf16 step).
+    pub fn estimates_entropy(&self, b: usize) -> bool {
+        self.cfg.mappo.entropy_coef > 0.0 || b == 0
+    }
+
+    /// One gradient step on the frames `idx` of `batch`; with `estimate_entropy`, the
+    /// Monte-Carlo entropy estimate too (always where the entropy bonus is on).
+    pub fn minibatch_step(&mut self, batch: &Batch, idx: &[u32], estimate_entropy: bool) -> Result<StepStats> {
         if idx.is_empty() {
             candle_core::bail!("an empty minibatch");
         }
@@ -346,7 +357,8 @@ impl Mappo {
         let m = self.cfg.mappo.clone();
         let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
         let adv_norm = if m.normalize_advantage { advantage_norm(&batch.advantages, idx, n) } else { (0.0, 1.0) };
-        let noise = sized(&mut self.noise, idx.len() * n * a);
+        let estimate_entropy = estimate_entropy || m.entropy_coef > 0.0;
+        let noise = sized(&mut self.noise, if estimate_entropy { idx.len() * n * a } else { 0 });
         fill_normal(&mut self.rng, noise);
         let ctx = StepContext {
             policy: &self.policy_net,
@@ -365,7 +377,8 @@ impl Mappo {
             let lo = (s * per).min(idx.len());
             let hi = ((s + 1) * per).min(idx.len());
             shard.gather(batch, &idx[lo..hi], features, a, adv_norm);
-            shard.step(&ctx, &noise[lo * n * a..hi * n * a]);
+            let noise = estimate_entropy.then(|| &noise[lo * n * a..hi * n * a]);
+            shard.step(&ctx, noise);
         });
         // Sum the shards' gradients into the first, then one Adam step per network.
         let (first, rest) = self.shards.split_first_mut().expect("at least one shard");
@@ -398,7 +411,9 @@ impl Mappo {
             value_sq += sh.value_sq;
         }
         let c = (idx.len() * n) as f64;
-        let entropy = |s: &TypeSums| if s.count == 0 { f64::NAN } else { s.entropy / s.count as f64 };
+        let entropy = |s: &TypeSums| {
+            if s.count == 0 || !estimate_entropy { f64::NAN } else { s.entropy / s.count as f64 }
+        };
         Ok(StepStats {
             policy_loss: -(t[0].objective + t[1].objective) / c,
             value_loss: value_sq / c,
@@ -423,17 +438,21 @@ impl Mappo {
         let mut sum = StepStats::default();
         let mut first = None;
         let mut steps = 0.0;
+        let mut entropy_steps = [0.0; 2];
         for _ in 0..m.epochs {
             // A uniform permutation (rand's Fisher-Yates, no modulo bias) from the
             // learner's own stream.
             order.shuffle(&mut self.rng);
             for b in 0..per_epoch {
-                let s = self.minibatch_step(batch, &order[b * mb..(b + 1) * mb])?;
+                let s = self.minibatch_step(batch, &order[b * mb..(b + 1) * mb], self.estimates_entropy(b))?;
                 first.get_or_insert(s);
                 sum.policy_loss += s.policy_loss;
                 sum.value_loss += s.value_loss;
                 for k in 0..2 {
-                    sum.entropy[k] += s.entropy[k];
+                    if !s.entropy[k].is_nan() {
+                        sum.entropy[k] += s.entropy[k];
+                        entropy_steps[k] += 1.0;
+                    }
                     sum.grad_norm[k] += s.grad_norm[k];
                 }
                 sum.approx_kl += s.approx_kl;
@@ -445,7 +464,7 @@ impl Mappo {
         let mean = StepStats {
             policy_loss: sum.policy_loss / steps,
             value_loss: sum.value_loss / steps,
-            entropy: [sum.entropy[0] / steps, sum.entropy[1] / steps],
+            entropy: [sum.entropy[0] / entropy_steps[0], sum.entropy[1] / entropy_steps[1]],
             approx_kl: sum.approx_kl / steps,
             clip_fraction: sum.clip_fraction / steps,
             ratio_mean: sum.ratio_mean / steps,
@@ -515,7 +534,7 @@ impl Shard {
 
     /// Gradients of this shard's share of the loss (a mean over the whole minibatch):
     /// the actor's into `actor_grads`, the critic's into `critic_grads`.
-    fn step(&mut self, ctx: &StepContext<'_>, noise: &[f32]) {
+    fn step(&mut self, ctx: &StepContext<'_>, noise: Option<&[f32]>) {
         self.sums = [TypeSums::default(); 2];
         self.value_sq = 0.0;
         let grads = sized(&mut self.actor_grads, ctx.actor.len());
@@ -531,7 +550,7 @@ impl Shard {
 
     /// The clipped surrogate (and entropy bonus) and its gradient: the GATv2 forward,
     /// each type's head with its loss terms, then the GATv2 backward.
-    fn actor_step(&mut self, ctx: &StepContext<'_>, noise: &[f32]) {
+    fn actor_step(&mut self, ctx: &StepContext<'_>, noise: Option<&[f32]>) {
         let Shard { mb, actor: work, actor_grads, d_loc, d_scale, sums, .. } = self;
         let (net, params) = (ctx.policy, ctx.actor);
         let input =
@@ -564,7 +583,8 @@ impl Shard {
 }
 
 /// `kind`'s head on a shard: its loss terms, their gradients with respect to loc and
-/// scale, and the head's backward (into its part of the gradients).
+/// scale, and the head's backward (into its part of the gradients). `noise` (ε of the
+/// entropy estimate, [frames, agents, A]) is given in the steps that estimate it.
 #[allow(clippy::too_many_arguments)]
 fn type_step(
     ctx: &StepContext<'_>,
@@ -573,7 +593,7 @@ fn type_step(
     hw: &mut HeadWork,
     d_loc: &mut Vec<f32>,
     d_scale: &mut Vec<f32>,
-    noise: &[f32],
+    noise: Option<&[f32]>,
     grads: &mut Grads<'_>,
 ) -> TypeSums {
     let (net, params, m) = (ctx.policy, ctx.actor, ctx.m);
@@ -616,17 +636,19 @@ fn type_step(
                             &mut d_scale[hr.clone()],
                         );
                     }
-                    let eps = &noise[qr];
-                    sums.entropy -= log_prob_reparam(loc, scale, eps) as f64;
-                    if ent_coef > 0.0 {
-                        log_prob_reparam_backward(
-                            loc,
-                            scale,
-                            eps,
-                            ent_coef * inv,
-                            &mut d_loc[hr.clone()],
-                            &mut d_scale[hr],
-                        );
+                    if let Some(noise) = noise {
+                        let eps = &noise[qr];
+                        sums.entropy -= log_prob_reparam(loc, scale, eps) as f64;
+                        if ent_coef > 0.0 {
+                            log_prob_reparam_backward(
+                                loc,
+                                scale,
+                                eps,
+                                ent_coef * inv,
+                                &mut d_loc[hr.clone()],
+                                &mut d_scale[hr],
+                            );
+                        }
                     }
                     sums.kl += (mb.logp_old[q] - lp) as f64;
                     sums.clipped += f64::from(u8::from((ratio - 1.0).abs() > m.clip_epsilon as f32));

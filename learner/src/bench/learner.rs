@@ -75,7 +75,11 @@ struct LearnerStepResult {
     precision: &'static str,
     /// oneDNN's instruction set, where it is loaded.
     onednn_isa: Option<String>,
+    /// Median over the timed steps (ms).
     ms_per_step: f64,
+    /// Mean over the timed steps (ms): it counts the steps that estimate the entropy
+    /// (one per epoch's worth of steps), which the median passes over.
+    ms_per_step_mean: f64,
     ms_per_step_min: f64,
     steps: usize,
 }
@@ -100,14 +104,16 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
     collector.collect(mappo.policy(), &mut chunk)?;
     let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }])?;
     let idx: Vec<u32> = (0..mb as u32).collect();
+    // The steps estimate the entropy as an epoch's do (`Mappo::estimates_entropy`).
+    let per_epoch = (cfg.train.frames_per_batch / mb).max(1);
     let times = pool(threads)?.install(|| -> anyhow::Result<Vec<f64>> {
-        for _ in 0..3 {
-            mappo.minibatch_step(&batch, &idx)?;
+        for i in 0..3 {
+            mappo.minibatch_step(&batch, &idx, mappo.estimates_entropy(i % per_epoch))?;
         }
         let mut times = Vec::with_capacity(args.steps);
-        for _ in 0..args.steps {
+        for i in 0..args.steps {
             let t = Instant::now();
-            mappo.minibatch_step(&batch, &idx)?;
+            mappo.minibatch_step(&batch, &idx, mappo.estimates_entropy(i % per_epoch))?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
         Ok(times)
@@ -121,6 +127,7 @@ pub fn learner_step(args: &BenchLearnerArgs) -> anyhow::Result<()> {
         precision,
         onednn_isa,
         ms_per_step_min: times.iter().copied().fold(f64::INFINITY, f64::min),
+        ms_per_step_mean: times.iter().sum::<f64>() / times.len() as f64,
         ms_per_step: median(times),
         steps: args.steps,
     };
