@@ -1,9 +1,11 @@
 //! The committed reproduction of the paper (`tests/reproduction/paper/`, issue 18): every
 //! scheme's committed checkpoint, evaluated again with the protocol and seed its committed
 //! evaluation names, gives the committed numbers back exactly on a machine like the one
-//! that computed them (`host.json`), and within sampling error on another (the products'
-//! rounding depends on the instruction set and on the cache sizes the `gemm` crate blocks
-//! by, and a deterministic episode can turn on one rounding). Evaluation only: seconds.
+//! that computed them, and within sampling error on another (the products' rounding
+//! depends on the instruction set, bf16 products need AMX or AVX512-BF16, and the `gemm`
+//! crate blocks by the cache sizes; a deterministic episode can turn on one rounding).
+//! That machine is `<scheme>/eval/ablation/host.json` where an evaluation was computed
+//! elsewhere than the others, else `host.json`. Evaluation only: seconds.
 
 mod common;
 
@@ -20,6 +22,8 @@ fn paper_dir() -> PathBuf {
 /// `skein ablate` wrote for it.
 struct Committed {
     scheme: String,
+    /// The evaluation's folder (`<scheme>/eval/ablation`).
+    eval_dir: PathBuf,
     checkpoint: PathBuf,
     metrics: Value,
 }
@@ -37,7 +41,7 @@ fn committed() -> Vec<Committed> {
         let checkpoint = dir.join("checkpoints").join(Path::new(named).file_name().expect("a checkpoint path"));
         assert!(checkpoint.join("meta.json").is_file(), "{}: {named} is not committed", dir.display());
         let scheme = dir.file_name().unwrap().to_string_lossy().into_owned();
-        out.push(Committed { scheme, checkpoint, metrics });
+        out.push(Committed { scheme, eval_dir: dir.join("eval/ablation"), checkpoint, metrics });
     }
     out.sort_by(|a, b| a.scheme.cmp(&b.scheme));
     out
@@ -84,14 +88,21 @@ fn host_fingerprint() -> Value {
     })
 }
 
-/// Does this machine round like the one in `host.json`?
-fn like_the_committing_host() -> bool {
-    let text = std::fs::read_to_string(paper_dir().join("host.json")).expect("tests/reproduction/paper/host.json");
-    let mut committed: Value = serde_json::from_str(&text).expect("host.json");
-    committed.as_object_mut().expect("host.json is an object").remove("about");
+/// Does this machine round like the one that computed `c`'s evaluation (its own
+/// `host.json` beside metrics.json, else the folder's)?
+fn like_the_committing_host(c: &Committed) -> bool {
+    let own = c.eval_dir.join("host.json");
+    let path = if own.is_file() { own } else { paper_dir().join("host.json") };
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut committed: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    committed.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display())).remove("about");
     let here = host_fingerprint();
     if here != committed {
-        eprintln!("this machine is not the one of host.json ({here} against {committed}): sampling error allowed");
+        eprintln!(
+            "{}: this machine is not the one of {} ({here} against {committed}): sampling error allowed",
+            c.scheme,
+            path.display()
+        );
     }
     here == committed
 }
@@ -121,8 +132,8 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
     let all = committed();
     let schemes: Vec<&str> = all.iter().map(|c| c.scheme.as_str()).collect();
     assert!(schemes.contains(&"R1"), "committed evaluations: {schemes:?}");
-    let exact = like_the_committing_host();
     for c in &all {
+        let exact = like_the_committing_host(c);
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
         cmd.arg("eval").arg(scratch_copy(c)).arg("--json").arg("-q");
