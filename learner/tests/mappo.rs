@@ -2,13 +2,24 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use learner::algo::mappo::Mappo;
+use learner::algo::mappo::{Batch, Mappo};
 use shared::config::{Config, Precision};
 use shared::model::dense::PolicyRef;
 use shared::rollout::Chunk;
 use sim::scripted::RandomPolicy;
 use sim::{StepOutput, VecEnv};
 use std::path::Path;
+
+/// A fresh learner of `cfg` and a batch its policy collected in 8 envs x 20 steps.
+fn learner_and_batch(cfg: &Config) -> (Mappo, Batch) {
+    let mut collector = Collector::new(cfg, 0..8, 20).unwrap();
+    let mut mappo = Mappo::new(cfg).unwrap();
+    let layout = collector.chunk_layout();
+    let mut chunk = vec![0f32; layout.len()];
+    collector.collect(mappo.policy(), &mut chunk).unwrap();
+    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+    (mappo, batch)
+}
 
 fn small_paper(sets: &[&str]) -> Config {
     let mut all =
@@ -94,13 +105,7 @@ fn a_chunk_sampled_in_f32_gets_its_log_pi_recomputed_by_a_bf16_learner() {
 #[test]
 fn the_entropy_estimate_is_skipped_only_where_it_changes_nothing() {
     let step = |sets: &[&str], estimate: bool| {
-        let cfg = small_paper(sets);
-        let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
-        let mut mappo = Mappo::new(&cfg).unwrap();
-        let layout = collector.chunk_layout();
-        let mut chunk = vec![0f32; layout.len()];
-        collector.collect(mappo.policy(), &mut chunk).unwrap();
-        let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+        let (mut mappo, batch) = learner_and_batch(&small_paper(sets));
         let idx: Vec<u32> = (0..40).collect();
         let s = mappo.minibatch_step(&batch, &idx, estimate).unwrap();
         (s, mappo.actor.data.clone(), mappo)
@@ -119,12 +124,7 @@ fn the_entropy_estimate_is_skipped_only_where_it_changes_nothing() {
     assert!(mappo.estimates_entropy(1));
     // A whole update (2 epochs of 4 steps) reports a finite mean of its estimates.
     let cfg = small_paper(&["mappo.epochs=2", "mappo.entropy_coef=0.0"]);
-    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
-    let mut mappo = Mappo::new(&cfg).unwrap();
-    let layout = collector.chunk_layout();
-    let mut chunk = vec![0f32; layout.len()];
-    collector.collect(mappo.policy(), &mut chunk).unwrap();
-    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+    let (mut mappo, batch) = learner_and_batch(&cfg);
     let (mean, first) = mappo.update(&batch).unwrap();
     assert!(mean.entropy.iter().chain(&first.entropy).all(|e| e.is_finite()), "{mean:?} {first:?}");
 }
@@ -132,12 +132,7 @@ fn the_entropy_estimate_is_skipped_only_where_it_changes_nothing() {
 #[test]
 fn repeated_steps_on_a_fixed_batch_lower_both_losses() {
     let cfg = small_paper(&["mappo.lr=1e-3"]);
-    let mut collector = Collector::new(&cfg, 0..8, 20).unwrap();
-    let mut mappo = Mappo::new(&cfg).unwrap();
-    let layout = collector.chunk_layout();
-    let mut chunk = vec![0f32; layout.len()];
-    collector.collect(mappo.policy(), &mut chunk).unwrap();
-    let batch = mappo.prepare(&[Chunk { layout, data: &chunk, sampled_in: mappo.precision(), lag: 0 }]).unwrap();
+    let (mut mappo, batch) = learner_and_batch(&cfg);
     let idx: Vec<u32> = (0..batch.frames as u32).collect();
     let first = mappo.minibatch_step(&batch, &idx, true).unwrap();
     let mut last = first;
