@@ -342,7 +342,12 @@ impl Mappo {
     /// each epoch makes it (45 estimates of 400 frames per paper iteration, not 1350: the
     /// fresh normal draws and -log π(a) were ~9% of a bf16 step).
     pub fn estimates_entropy(&self, b: usize) -> bool {
-        self.cfg.mappo.entropy_coef > 0.0 || b == 0
+        self.entropy_bonus_on() || b == 0
+    }
+
+    /// Is the entropy bonus part of the loss (`mappo.entropy_coef > 0`)?
+    fn entropy_bonus_on(&self) -> bool {
+        self.cfg.mappo.entropy_coef > 0.0
     }
 
     /// One gradient step on the frames `idx` of `batch`; with `estimate_entropy`, the
@@ -357,7 +362,7 @@ impl Mappo {
         let m = self.cfg.mappo.clone();
         let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
         let adv_norm = if m.normalize_advantage { advantage_norm(&batch.advantages, idx, n) } else { (0.0, 1.0) };
-        let estimate_entropy = estimate_entropy || m.entropy_coef > 0.0;
+        let estimate_entropy = estimate_entropy || self.entropy_bonus_on();
         let noise = sized(&mut self.noise, if estimate_entropy { idx.len() * n * a } else { 0 });
         fill_normal(&mut self.rng, noise);
         let ctx = StepContext {
