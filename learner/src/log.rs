@@ -1,8 +1,8 @@
 //! The one path for what skein says (not for results, which go to stdout): `tracing`'s
 //! events, formatted as plain lines (`warning: `, `error: `, `debug: ` before the
-//! others' levels), go to stderr (above the progress bar while one is drawn) and, once a
-//! run directory is open, to its `train.log`, so a run started under `nohup` or in a
-//! closed terminal can be read back. The lines of the worker processes a learner starts
+//! others' levels), go to stderr (above the progress bar while one is drawn) and to the
+//! run directory's `train.log` (the lines said before the directory opened included), so
+//! a run started under `nohup` or in a closed terminal can be read back. The lines of the worker processes a learner starts
 //! come through here too ([`forward`]).
 //!
 //! `-q` shows only warnings and errors on the terminal, `-v` adds debug lines; the log
@@ -119,28 +119,40 @@ impl<'a> MakeWriter<'a> for ToLog {
 
 struct Sink {
     file: Option<File>,
+    /// The lines said before the first log file opened (at most [`EARLY_LINES`]): a
+    /// run's first lines (a notice while its config is resolved) come before its
+    /// directory is known, and the file gets them when it opens.
+    early: Option<Vec<String>>,
     bar: Option<indicatif::ProgressBar>,
     /// Whether lines go to the terminal too (not while a dashboard owns it).
     terminal: bool,
 }
 
-static SINK: Mutex<Sink> = Mutex::new(Sink { file: None, bar: None, terminal: true });
+static SINK: Mutex<Sink> = Mutex::new(Sink { file: None, early: Some(Vec::new()), bar: None, terminal: true });
+
+/// How many lines said before the first log file opened it gets.
+const EARLY_LINES: usize = 256;
 
 fn sink() -> std::sync::MutexGuard<'static, Sink> {
     // A thread that panicked while printing leaves nothing half-done that matters here.
     SINK.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Appends this process's lines to `path` from now on (created if missing); installs the
-/// default subscriber if none is (a library caller that did not call [`init`]).
+/// Appends this process's lines to `path` from now on (created if missing), the first
+/// file opened beginning with the lines said before it; installs the default subscriber
+/// if none is (a library caller that did not call [`init`]).
 pub fn open(path: &Path) -> anyhow::Result<()> {
     init(0);
-    let file = std::fs::OpenOptions::new()
+    let mut file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
         .map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))?;
-    sink().file = Some(file);
+    let mut s = sink();
+    for line in s.early.take().unwrap_or_default() {
+        writeln!(file, "{line}").map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    }
+    s.file = Some(file);
     Ok(())
 }
 
@@ -185,6 +197,11 @@ pub fn file_only(line: &str) {
 }
 
 fn to_file(s: &mut Sink, line: &str) {
+    if let Some(early) = &mut s.early
+        && early.len() < EARLY_LINES
+    {
+        early.push(line.to_string());
+    }
     if let Some(f) = &mut s.file
         && writeln!(f, "{line}").is_err()
     {

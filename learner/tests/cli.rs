@@ -220,3 +220,26 @@ fn bf16_without_onednn_falls_back_to_f32_results_with_a_notice() {
     assert!(w16 == w32, "the fallback's weights differ from f32's");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run with worker processes tells of the bf16 fallback once, not once per process:
+/// the learner warns, and the workers it starts on its machine (same CPU, same library)
+/// log it at debug level only.
+#[test]
+fn the_bf16_fallback_notice_is_shown_once_per_run_with_workers() {
+    let dir = std::env::temp_dir().join(format!("skein-cli-{}-fallback-workers", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["train", "--config", config, "--set", "train.precision=\"bf16\"", "--workers", "2"])
+        .args(["--iterations", "1", "--run-dir", dir.to_str().unwrap()])
+        .env("SKEIN_NO_ONEDNN", "1")
+        .output()
+        .expect("skein runs");
+    let terminal = text(&out.stderr);
+    assert!(out.status.success(), "{terminal}");
+    assert_eq!(terminal.matches("train.precision = \"bf16\"").count(), 1, "{terminal}");
+    let log = std::fs::read_to_string(dir.join("train.log")).unwrap();
+    assert_eq!(log.matches("train.precision = \"bf16\"").count(), 1, "{log}");
+    assert!(log.contains("2 worker processes"), "the run did not start its workers: {log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -245,7 +245,7 @@ impl Cluster {
             services,
             control,
             worker_stats: BTreeMap::new(),
-            workers: Supervisor::new(run, Attach::PipedOwnGroup),
+            workers: Supervisor::new(run, Attach::PipedOwnGroup).with_notices_shown(),
             bridge: None,
             next_id: 0,
             heard: BTreeMap::new(),

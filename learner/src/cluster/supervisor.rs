@@ -4,6 +4,7 @@
 //! ([`crate::bridge::remote_workers`]) both supervise their workers through it.
 
 use anyhow::Context;
+use shared::model::dense::kernels::FALLBACK_NOTICE_SHOWN_ENV;
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus};
@@ -24,6 +25,10 @@ pub struct Supervisor {
     run: String,
     attach: Attach,
     children: BTreeMap<u32, Child>,
+    /// Whether the user has been told, by this process or a worker it started, what this
+    /// host's workers would repeat at start (the bf16 fallback): later workers log it
+    /// at debug level ([`FALLBACK_NOTICE_SHOWN_ENV`]).
+    notices_shown: bool,
     /// Threads copying the workers' stderr into the log (joined at the stop, so a
     /// worker's last line is in train.log).
     log_threads: Vec<std::thread::JoinHandle<()>>,
@@ -32,7 +37,19 @@ pub struct Supervisor {
 impl Supervisor {
     /// No workers yet, of run `run`.
     pub fn new(run: &str, attach: Attach) -> Self {
-        Supervisor { run: run.to_string(), attach, children: BTreeMap::new(), log_threads: Vec::new() }
+        Supervisor {
+            run: run.to_string(),
+            attach,
+            children: BTreeMap::new(),
+            notices_shown: false,
+            log_threads: Vec::new(),
+        }
+    }
+
+    /// The same, where this process has already logged the notices a worker would (the
+    /// learner, which resolved the precision for itself): no worker repeats them.
+    pub fn with_notices_shown(self) -> Self {
+        Supervisor { notices_shown: true, ..self }
     }
 
     /// Starts worker `id`.
@@ -40,10 +57,14 @@ impl Supervisor {
         let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
         let mut cmd = Command::new(exe);
         cmd.args(["worker", "--run", &self.run, "--worker-id", &id.to_string()]).args(crate::log::child_flag());
+        if self.notices_shown {
+            cmd.env(FALLBACK_NOTICE_SHOWN_ENV, "1");
+        }
         if self.attach == Attach::PipedOwnGroup {
             cmd.process_group(0).stderr(std::process::Stdio::piped());
         }
         let mut child = cmd.spawn().with_context(|| format!("cannot start worker process {id}"))?;
+        self.notices_shown = true;
         if let Some(err) = child.stderr.take() {
             self.log_threads.push(crate::log::forward(err, &format!("worker-{id}"))?);
         }

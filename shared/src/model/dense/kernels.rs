@@ -92,9 +92,15 @@ pub fn product(precision: Precision, dst: &mut [f32], a: Mat<'_>, b: Mat<'_>, ac
     }
 }
 
+/// Set (to any value) in the environment of a process whose parent on the same machine
+/// has already told the user why bf16 falls back to f32 there: the process then logs
+/// the reason at debug level, so a run with N worker processes warns once, not N + 1
+/// times.
+pub const FALLBACK_NOTICE_SHOWN_ENV: &str = "SKEIN_PRECISION_NOTICE_SHOWN";
+
 /// The precision a network of `asked` precision runs in on this machine: `Bf16` only
 /// where oneDNN loads and has a bf16 path; otherwise `F32`, and the first time the reason
-/// is logged.
+/// is logged (a warning, or a debug line under [`FALLBACK_NOTICE_SHOWN_ENV`]).
 pub fn effective_precision(asked: Precision) -> Precision {
     static NOTICE: std::sync::Once = std::sync::Once::new();
     if asked == Precision::F32 {
@@ -105,7 +111,13 @@ pub fn effective_precision(asked: Precision) -> Precision {
         Ok(_) => "this CPU has neither AMX nor AVX512-BF16 for oneDNN".to_string(),
         Err(e) => e.to_string(),
     };
-    NOTICE.call_once(|| tracing::warn!("train.precision = \"bf16\": {why}; the products run in f32"));
+    NOTICE.call_once(|| {
+        if std::env::var_os(FALLBACK_NOTICE_SHOWN_ENV).is_some() {
+            tracing::debug!("train.precision = \"bf16\": {why}; the products run in f32");
+        } else {
+            tracing::warn!("train.precision = \"bf16\": {why}; the products run in f32");
+        }
+    });
     Precision::F32
 }
 
