@@ -235,3 +235,45 @@ fn resume_cuts_rows_past_the_checkpoint_and_refuses_metrics_that_do_not_fit_it()
     assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap(), jsonl);
     assert!(!dir.join("checkpoints/00000005").exists());
 }
+
+/// A run begun by a skein that wrote fewer metrics columns (before `logp_recomputed` and
+/// `logp_foreign`) resumes: its CSV gets the new columns ("nan" in the old rows) so every
+/// row has the header's width, and its JSONL rows without them still read.
+#[test]
+fn a_run_with_an_earlier_versions_metrics_resumes_with_the_new_columns() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    let dir = tmp("old-columns");
+    let d = dir.to_str().unwrap();
+    let sets = ["--set", "mappo.epochs=1", "--set", "train.checkpoint_every=1"];
+    let out = skein(
+        &[&["train", "--workers", "0", "--config", config, "--iterations", "1", "--run-dir", d][..], &sets].concat(),
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // What an earlier skein wrote: the same files without the two last columns.
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let old_csv: String = csv.lines().map(|l| l.rsplitn(3, ',').nth(2).unwrap().to_string() + "\n").collect();
+    assert!(old_csv.starts_with("iteration,") && old_csv.lines().next().unwrap().ends_with(",collector_bytes_copied"));
+    std::fs::write(dir.join("metrics.csv"), &old_csv).unwrap();
+    let jsonl = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let mut row: serde_json::Map<String, serde_json::Value> = serde_json::from_str(jsonl.trim()).unwrap();
+    assert!(row.remove("logp_recomputed").is_some() && row.remove("logp_foreign").is_some());
+    std::fs::write(dir.join("metrics.jsonl"), serde_json::to_string(&row).unwrap() + "\n").unwrap();
+
+    let out = skein(&["train", "--workers", "0", "--resume", d, "--iterations", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let lines: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(lines.len(), 3, "{csv}");
+    let width = lines[0].len();
+    assert_eq!(&lines[0][width - 2..], ["logp_recomputed", "logp_foreign"], "{csv}");
+    assert!(lines.iter().all(|l| l.len() == width), "rows of another width than the header: {csv}");
+    assert_eq!(&lines[1][width - 2..], ["nan", "nan"], "{csv}");
+    assert_eq!(&lines[2][width - 2..], ["0", "0"], "in-process collection samples in the learner's arithmetic: {csv}");
+    let rows: Vec<shared::metrics::MetricsRow> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("every row reads"))
+        .collect();
+    assert_eq!(rows.iter().map(|r| r.iteration).collect::<Vec<_>>(), [1, 2]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -63,12 +63,12 @@ fn read_column<'de, D: Deserializer<'de>, T: Column>(d: D) -> Result<T, D::Error
 
 /// Declares [`MetricsRow`] from one list of `name: type` columns (f64, u64 or String).
 macro_rules! metrics_row {
-    ($(#[$m:meta])* { $($(#[doc = $doc:literal])* $field:ident: $ty:ty),+ $(,)? }) => {
+    ($(#[$m:meta])* { $($(#[$fm:meta])* $field:ident: $ty:ty),+ $(,)? }) => {
         $(#[$m])*
         #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
         #[serde(deny_unknown_fields)]
         pub struct MetricsRow {
-            $($(#[doc = $doc])* #[serde(deserialize_with = "read_column")] pub $field: $ty,)+
+            $($(#[$fm])* #[serde(deserialize_with = "read_column")] pub $field: $ty,)+
         }
 
         impl MetricsRow {
@@ -166,6 +166,16 @@ metrics_row!(
         /// Bytes the collectors copied into them from other buffers (the sim and the
         /// policy write everything else in place; the learner reads the chunks in place).
         collector_bytes_copied: u64,
+        /// Frames sampled in another arithmetic than the learner's (a worker host whose
+        /// `bf16` fell back to f32) with the current weights, whose log π_old the learner
+        /// recomputed so the update starts exactly on-policy. 0 in rows written before
+        /// the column existed.
+        #[serde(default)]
+        logp_recomputed: u64,
+        /// Frames sampled in another arithmetic with older weights (async training):
+        /// their stored log π_old is kept (the weights they came from are gone).
+        #[serde(default)]
+        logp_foreign: u64,
     }
 );
 

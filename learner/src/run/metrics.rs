@@ -61,6 +61,8 @@ pub fn row_of(it: u64, frames: u64, ep: &EpisodeStats, s: &StepStats, ev: f64, t
         worker_frames_per_s: String::new(),
         chunk_bytes: 0,
         collector_bytes_copied: 0,
+        logp_recomputed: 0,
+        logp_foreign: 0,
     }
 }
 
@@ -111,8 +113,16 @@ impl MetricsWriter {
     pub fn resume(dir: &Path, iteration: u64) -> anyhow::Result<Self> {
         let (csv, jsonl) = (dir.join("metrics.csv"), dir.join("metrics.jsonl"));
         // Both files are checked before either is changed.
-        let (header_written, csv_body) =
+        let (header_written, csv_cut) =
             cut_back(&csv, iteration, Some("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
+        let csv_body = match csv_cut {
+            Some(body) => Some(widen_csv(&csv, &body)?.unwrap_or(body)),
+            None if header_written => widen_csv(
+                &csv,
+                &std::fs::read_to_string(&csv).with_context(|| format!("cannot read {}", csv.display()))?,
+            )?,
+            None => None,
+        };
         let (_, jsonl_body) =
             cut_back(&jsonl, iteration, None, &|l| serde_json::from_str::<MetricsRow>(l).ok().map(|r| r.iteration))?;
         for (path, body) in [(&csv, csv_body), (&jsonl, jsonl_body)] {
@@ -193,6 +203,39 @@ fn cut_back(
     Ok((has_header, (body != text).then_some(body)))
 }
 
+/// The CSV `text` of `path` with this version's header, where its header is a prefix of
+/// [`MetricsRow::COLUMNS`] (a run begun by a skein that wrote fewer columns): the new
+/// columns are added, "nan" in the rows written before them. `None` where the header is
+/// already this version's or there is none; refuses any other header.
+fn widen_csv(path: &Path, text: &str) -> anyhow::Result<Option<String>> {
+    let Some(header) = text.lines().next().filter(|l| l.starts_with("iteration,")) else { return Ok(None) };
+    let (have, want): (Vec<&str>, &[&str]) = (header.split(',').collect(), MetricsRow::COLUMNS);
+    if have == want {
+        return Ok(None);
+    }
+    if let Some(k) = (0..have.len()).find(|&k| want.get(k) != Some(&have[k])) {
+        bail!(
+            "{}: column {} is {:?} where this skein writes {:?} ({} columns against {}): \
+             the file is not a skein metrics file of this or an earlier version; resume refused (nothing was changed)",
+            path.display(),
+            k + 1,
+            have[k],
+            want.get(k).copied().unwrap_or("no column"),
+            have.len(),
+            want.len()
+        );
+    }
+    let pad = ",nan".repeat(want.len() - have.len());
+    let mut out = want.join(",");
+    out.push('\n');
+    for line in text.lines().skip(1) {
+        out.push_str(line);
+        out.push_str(&pad);
+        out.push('\n');
+    }
+    Ok(Some(out))
+}
+
 /// Replaces `path` by `body`: a temporary file, synced, renamed over it.
 fn replace_atomically(path: &Path, body: &str) -> anyhow::Result<()> {
     let tmp = path.with_extension("tmp");
@@ -214,4 +257,41 @@ fn ranges(its: &[u64]) -> String {
         k += 1;
     }
     if out.is_empty() { "none".into() } else { out.join(", ") }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A header of `n` columns of this version's and two rows.
+    fn csv_of(n: usize) -> String {
+        let row = |i: usize| (0..n).map(|k| if k == 0 { i.to_string() } else { "1".into() }).collect::<Vec<_>>();
+        format!("{}\n{}\n{}\n", MetricsRow::COLUMNS[..n].join(","), row(1).join(","), row(2).join(","))
+    }
+
+    #[test]
+    fn an_earlier_versions_csv_gets_the_new_columns_and_nan_in_its_rows() {
+        let all = MetricsRow::COLUMNS.len();
+        let widened = widen_csv(Path::new("m.csv"), &csv_of(all - 2)).unwrap().expect("widened");
+        let lines: Vec<&str> = widened.lines().collect();
+        assert_eq!(lines[0], MetricsRow::COLUMNS.join(","));
+        for line in &lines[1..] {
+            let cells: Vec<&str> = line.split(',').collect();
+            assert_eq!(cells.len(), all, "{line}");
+            assert_eq!(&cells[all - 2..], ["nan", "nan"], "{line}");
+        }
+        assert_eq!(lines[2].split(',').next(), Some("2"));
+        assert!(widen_csv(Path::new("m.csv"), &csv_of(all)).unwrap().is_none(), "this version's header is kept");
+    }
+
+    #[test]
+    fn a_csv_with_other_columns_is_refused_naming_the_column() {
+        let text = csv_of(MetricsRow::COLUMNS.len()).replacen("return_mean", "reward_mean", 1);
+        let e = widen_csv(Path::new("m.csv"), &text).unwrap_err().to_string();
+        assert!(e.contains("column 4 is \"reward_mean\" where this skein writes \"return_mean\""), "{e}");
+        assert!(e.contains("resume refused"), "{e}");
+        let longer = format!("{},extra\n", MetricsRow::COLUMNS.join(","));
+        let e = widen_csv(Path::new("m.csv"), &longer).unwrap_err().to_string();
+        assert!(e.contains("\"extra\" where this skein writes \"no column\""), "{e}");
+    }
 }

@@ -57,7 +57,10 @@ pub fn tag_of(column: &str) -> Option<String> {
         c if c.ends_with("_loss")
             || c.starts_with("entropy_")
             || c.starts_with("grad_norm_")
-            || matches!(c, "approx_kl" | "clip_fraction" | "explained_variance") =>
+            || matches!(
+                c,
+                "approx_kl" | "clip_fraction" | "explained_variance" | "logp_recomputed" | "logp_foreign"
+            ) =>
         {
             "losses"
         }

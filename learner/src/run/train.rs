@@ -130,6 +130,9 @@ struct IterationOutput {
     lag: u64,
     /// (bytes the collectors copied, chunk bytes).
     copies: (u64, u64),
+    /// Frames whose stored log π came from another arithmetic: (recomputed by the
+    /// learner, kept as sampled).
+    logp: (u64, u64),
     collect_s: f64,
     learn_s: f64,
 }
@@ -154,7 +157,8 @@ fn collect_and_learn(
             let (stats, _) = mappo.update(&batch)?;
             divergence::check_parameters(it, "policy", &mappo.actor)?;
             divergence::check_parameters(it, "critic", &mappo.critic)?;
-            Ok((batch.frames, stats, explained_variance(&batch.values, &batch.returns)))
+            let logp = (batch.logp_recomputed as u64, batch.logp_foreign as u64);
+            Ok((batch.frames, stats, explained_variance(&batch.values, &batch.returns), logp))
         })
     };
     if let Some(col) = collector {
@@ -164,7 +168,7 @@ fn collect_and_learn(
         let collect_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let view = Chunk { layout: col.chunk_layout(), data: chunk, sampled_in: mappo.precision(), lag: 0 };
-        let (frames, stats, ev) = learn(mappo, &[view])?;
+        let (frames, stats, ev, logp) = learn(mappo, &[view])?;
         let learn_s = t1.elapsed().as_secs_f64();
         return Ok(Some(IterationOutput {
             frames,
@@ -174,6 +178,7 @@ fn collect_and_learn(
             frames_by_worker: String::new(),
             lag: 0,
             copies,
+            logp,
             collect_s,
             learn_s,
         }));
@@ -186,7 +191,7 @@ fn collect_and_learn(
     for (h, _, _) in &gathered.chunks {
         episodes.merge(&EpisodeStats::from_array(&h.episodes));
     }
-    let (frames, stats, ev) = learn(mappo, &gathered.views())?;
+    let (frames, stats, ev, logp) = learn(mappo, &gathered.views())?;
     let frames_by_worker =
         gathered.frames_by_worker.iter().map(|(w, f)| format!("{w}:{f}")).collect::<Vec<_>>().join(";");
     let (lag, copies) = (gathered.max_lag, gathered.copy_counts());
@@ -201,6 +206,7 @@ fn collect_and_learn(
         frames_by_worker,
         lag,
         copies,
+        logp,
         collect_s,
         learn_s,
     }))
@@ -565,6 +571,7 @@ fn iteration_row(it: u64, frames: u64, out: &IterationOutput, throughput: &[(u32
     row.worker_frames_per_s =
         throughput.iter().map(|(w, s)| format!("{w}:{:.0}", s.frames_per_s)).collect::<Vec<_>>().join(";");
     (row.collector_bytes_copied, row.chunk_bytes) = out.copies;
+    (row.logp_recomputed, row.logp_foreign) = out.logp;
     row
 }
 
