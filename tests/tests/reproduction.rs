@@ -5,7 +5,9 @@
 //! depends on the instruction set, bf16 products need AMX or AVX512-BF16, and the `gemm`
 //! crate blocks by the cache sizes; a deterministic episode can turn on one rounding).
 //! That machine is `<scheme>/eval/ablation/host.json` where an evaluation was computed
-//! elsewhere than the others, else `host.json`. Evaluation only: seconds.
+//! elsewhere than the others, else `host.json`. An evaluation computed on a CPU without a
+//! bf16 path is evaluated again with f32 products (`SKEIN_NO_ONEDNN`) wherever the test
+//! runs. Evaluation only: seconds.
 
 mod common;
 
@@ -88,14 +90,25 @@ fn host_fingerprint() -> Value {
     })
 }
 
-/// Does this machine round like the one that computed `c`'s evaluation (its own
-/// `host.json` beside metrics.json, else the folder's)?
-fn like_the_committing_host(c: &Committed) -> bool {
+/// The machine that computed `c`'s evaluation: its own `host.json` beside metrics.json,
+/// else the folder's, without the `about` text.
+fn committing_host(c: &Committed) -> (PathBuf, Value) {
     let own = c.eval_dir.join("host.json");
     let path = if own.is_file() { own } else { paper_dir().join("host.json") };
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut committed: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     committed.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display())).remove("about");
+    (path, committed)
+}
+
+/// Whether a machine of `fingerprint` runs bf16 products (AMX or AVX512-BF16 for oneDNN).
+fn has_bf16(fingerprint: &Value) -> bool {
+    fingerprint["cpu_flags"].as_array().is_some_and(|f| f.iter().any(|x| x == "amx_bf16" || x == "avx512_bf16"))
+}
+
+/// Does this machine round like the one that computed `c`'s evaluation?
+fn like_the_committing_host(c: &Committed) -> bool {
+    let (path, committed) = committing_host(c);
     let here = host_fingerprint();
     if here != committed {
         eprintln!(
@@ -136,6 +149,11 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         let exact = like_the_committing_host(c);
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
+        // A bf16 config evaluated where the CPU had no bf16 path ran its products in f32:
+        // so does the evaluation here, whatever this CPU has.
+        if !has_bf16(&committing_host(c).1) {
+            cmd.env("SKEIN_NO_ONEDNN", "1");
+        }
         cmd.arg("eval").arg(scratch_copy(c)).arg("--json").arg("-q");
         for key in ["episodes", "steps", "seed"] {
             cmd.arg(format!("--{key}")).arg(spec[key].to_string());
