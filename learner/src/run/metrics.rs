@@ -113,18 +113,15 @@ impl MetricsWriter {
     pub fn resume(dir: &Path, iteration: u64) -> anyhow::Result<Self> {
         let (csv, jsonl) = (dir.join("metrics.csv"), dir.join("metrics.jsonl"));
         // Both files are checked before either is changed.
-        let (header_written, csv_cut) =
+        let (header_written, csv_kept, csv_cut) =
             cut_back(&csv, iteration, Some("iteration,"), &|l| l.split(',').next()?.parse().ok())?;
-        let csv_body = match csv_cut {
-            Some(body) => Some(widen_csv(&csv, &body)?.unwrap_or(body)),
-            None if header_written => widen_csv(
-                &csv,
-                &std::fs::read_to_string(&csv).with_context(|| format!("cannot read {}", csv.display()))?,
-            )?,
-            None => None,
+        let csv_body = match widen_csv(&csv, &csv_kept)? {
+            Some(widened) => Some(widened),
+            None => csv_cut.then_some(csv_kept),
         };
-        let (_, jsonl_body) =
+        let (_, jsonl_kept, jsonl_cut) =
             cut_back(&jsonl, iteration, None, &|l| serde_json::from_str::<MetricsRow>(l).ok().map(|r| r.iteration))?;
+        let jsonl_body = jsonl_cut.then_some(jsonl_kept);
         for (path, body) in [(&csv, csv_body), (&jsonl, jsonl_body)] {
             if let Some(body) = body {
                 replace_atomically(path, &body)?;
@@ -157,15 +154,15 @@ impl MetricsWriter {
 }
 
 /// A metrics file cut back to the rows of iterations 1..=`iteration`: whether it has its
-/// header line (`header`: the prefix of one, for the CSV), and its new text where that
-/// differs. Refuses a file whose rows up to the checkpoint are not exactly
+/// header line (`header`: the prefix of one, for the CSV), its kept text, and whether
+/// that differs from the file's. Refuses a file whose rows up to the checkpoint are not exactly
 /// 1..=iteration, or that holds a line that is no row. Changes nothing.
 fn cut_back(
     path: &Path,
     iteration: u64,
     header: Option<&str>,
     iter_of: &dyn Fn(&str) -> Option<u64>,
-) -> anyhow::Result<(bool, Option<String>)> {
+) -> anyhow::Result<(bool, String, bool)> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound && iteration == 0 => String::new(),
@@ -200,7 +197,8 @@ fn cut_back(
     if !body.is_empty() {
         body.push('\n');
     }
-    Ok((has_header, (body != text).then_some(body)))
+    let changed = body != text;
+    Ok((has_header, body, changed))
 }
 
 /// The CSV `text` of `path` with this version's header, where its header is a prefix of
