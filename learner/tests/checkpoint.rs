@@ -5,7 +5,7 @@ use actor::Collector;
 use learner::algo::mappo::Mappo;
 use learner::run::checkpoint;
 use shared::config::Config;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 fn cfg(sets: &[&str]) -> Config {
@@ -15,11 +15,13 @@ fn cfg(sets: &[&str]) -> Config {
     Config::resolve(Some(&path), &all).unwrap()
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skein-ckpt-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+#[path = "support/scratch.rs"]
+mod scratch;
+use scratch::Scratch;
+
+/// A fresh directory, removed when the test passes.
+fn tmp(name: &str) -> Scratch {
+    Scratch::dir("ckpt", name)
 }
 
 fn trained(c: &Config) -> (Mappo, Collector) {
@@ -136,7 +138,6 @@ fn bit_damage_in_any_file_of_a_checkpoint_is_refused_and_the_intact_one_named() 
         assert!(!dir.join("checkpoints/00000003").exists(), "{file}: a resume went on from a damaged checkpoint");
         assert_eq!(std::fs::read_to_string(dir.join("metrics.csv")).unwrap(), rows, "{file}: metrics changed");
         assert!(checkpoint::verify(&dir.join("checkpoints/00000001")).is_ok());
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
 
@@ -275,5 +276,4 @@ fn a_run_with_an_earlier_versions_metrics_resumes_with_the_new_columns() {
         .map(|l| serde_json::from_str(l).expect("every row reads"))
         .collect();
     assert_eq!(rows.iter().map(|r| r.iteration).collect::<Vec<_>>(), [1, 2]);
-    let _ = std::fs::remove_dir_all(&dir);
 }

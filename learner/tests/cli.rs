@@ -10,12 +10,17 @@ fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
-fn temp_file(name: &str, body: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("skein-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+#[path = "support/scratch.rs"]
+mod scratch;
+use scratch::Scratch;
+
+/// `body` as `config.toml` in a fresh directory (removed when the test passes): the
+/// directory and the file's path.
+fn temp_file(name: &str, body: &str) -> (Scratch, std::path::PathBuf) {
+    let dir = Scratch::dir("cli", name);
     let p = dir.join("config.toml");
     std::fs::write(&p, body).unwrap();
-    p
+    (dir, p)
 }
 
 #[test]
@@ -24,7 +29,7 @@ fn config_show_prints_the_embedded_paper_config_which_checks_valid() {
     assert!(out.status.success(), "{}", text(&out.stderr));
     let shown = text(&out.stdout);
     assert!(shown.contains("n_rays = 16") && shown.contains("scheme = \"R4\"") && shown.contains("filter = \"paper\""));
-    let f = temp_file("show", &shown);
+    let (_dir, f) = temp_file("show", &shown);
     let check = skein(&["config", "check", f.to_str().unwrap()]);
     assert!(check.status.success(), "{}", text(&check.stderr));
     assert!(text(&check.stdout).contains("valid"));
@@ -32,7 +37,7 @@ fn config_show_prints_the_embedded_paper_config_which_checks_valid() {
 
 #[test]
 fn config_check_prints_every_error_and_exits_1() {
-    let f = temp_file("bad", "[env.sensing]\nn_rays = 0\n[env.comm]\ncomm_dim = 0\n");
+    let (_dir, f) = temp_file("bad", "[env.sensing]\nn_rays = 0\n[env.comm]\ncomm_dim = 0\n");
     let out = skein(&["config", "check", f.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
@@ -49,7 +54,7 @@ fn config_check_of_a_missing_file_names_it() {
 
 #[test]
 fn config_show_of_a_partial_file_resolves_the_rest_from_the_paper() {
-    let f = temp_file("partial", "[env.safety]\nfilter = \"braking\"\n");
+    let (_dir, f) = temp_file("partial", "[env.safety]\nfilter = \"braking\"\n");
     let out = skein(&["config", "show", f.to_str().unwrap()]);
     assert!(out.status.success());
     let s = text(&out.stdout);
@@ -77,8 +82,7 @@ fn bench_sim_refuses_zero_envs() {
 
 #[test]
 fn train_writes_the_resolved_config_and_one_metrics_row_per_iteration() {
-    let dir = std::env::temp_dir().join(format!("skein-cli-{}-train", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = Scratch::path("cli", "train");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
     let out = skein(&[
         "train",
@@ -176,8 +180,7 @@ fn a_set_is_blamed_for_its_own_mistakes_and_a_config_file_has_a_size_limit() {
 /// without it the same lines reach the terminal.
 #[test]
 fn quiet_training_says_nothing_on_the_terminal_but_its_log_has_every_line() {
-    let dir = std::env::temp_dir().join(format!("skein-cli-{}-quiet", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = Scratch::path("cli", "quiet");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
     let d = dir.to_str().unwrap();
     let out = skein(&["-q", "train", "--config", config, "--workers", "0", "--iterations", "1", "--run-dir", d]);
@@ -190,15 +193,13 @@ fn quiet_training_says_nothing_on_the_terminal_but_its_log_has_every_line() {
     let loud = skein(&["train", "--config", config, "--workers", "0", "--iterations", "1", "--run-dir", d, "--force"]);
     assert!(loud.status.success(), "{}", text(&loud.stderr));
     assert!(text(&loud.stderr).contains("skein train: done"), "{}", text(&loud.stderr));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `train.precision = "bf16"` where oneDNN is not available (forced with SKEIN_NO_ONEDNN)
 /// says so once and trains exactly as f32 does: the same weights, byte for byte.
 #[test]
 fn bf16_without_onednn_falls_back_to_f32_results_with_a_notice() {
-    let dir = std::env::temp_dir().join(format!("skein-cli-{}-fallback", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = Scratch::path("cli", "fallback");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
     let train = |name: &str, precision: &str| {
         let d = dir.join(name);
@@ -218,7 +219,6 @@ fn bf16_without_onednn_falls_back_to_f32_results_with_a_notice() {
     assert_eq!(notice.matches("train.precision = \"bf16\"").count(), 1, "{notice}");
     assert!(notice.contains("SKEIN_NO_ONEDNN is set; the products run in f32"), "{notice}");
     assert!(w16 == w32, "the fallback's weights differ from f32's");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A run with worker processes tells of the bf16 fallback once, not once per process:
@@ -226,8 +226,7 @@ fn bf16_without_onednn_falls_back_to_f32_results_with_a_notice() {
 /// log it at debug level only.
 #[test]
 fn the_bf16_fallback_notice_is_shown_once_per_run_with_workers() {
-    let dir = std::env::temp_dir().join(format!("skein-cli-{}-fallback-workers", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = Scratch::path("cli", "fallback-workers");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
     let out = Command::new(env!("CARGO_BIN_EXE_skein"))
         .args(["train", "--config", config, "--set", "train.precision=\"bf16\"", "--workers", "2"])
@@ -241,5 +240,4 @@ fn the_bf16_fallback_notice_is_shown_once_per_run_with_workers() {
     let log = std::fs::read_to_string(dir.join("train.log")).unwrap();
     assert_eq!(log.matches("train.precision = \"bf16\"").count(), 1, "{log}");
     assert!(log.contains("2 worker processes"), "the run did not start its workers: {log}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

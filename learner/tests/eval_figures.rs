@@ -19,17 +19,22 @@ fn tiny() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/tiny_team.toml").display().to_string()
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skein-eval-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+#[path = "support/scratch.rs"]
+mod scratch_dir;
+use scratch_dir::Scratch;
+
+/// A fresh path (not created), removed when the test passes.
+fn scratch(name: &str) -> Scratch {
+    Scratch::path("eval", name)
 }
 
-/// One trained run of the tiny team (2 iterations), shared by the tests of this file.
+/// One trained run of the tiny team (2 iterations), shared by the tests of this file. A
+/// static is never dropped, so the run has a fixed name that the next run replaces.
 fn trained() -> &'static Path {
     static RUN: OnceLock<PathBuf> = OnceLock::new();
     RUN.get_or_init(|| {
-        let dir = scratch("run");
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("skein-eval-shared-run");
+        let _ = std::fs::remove_dir_all(&dir);
         ok(skein(&["train", "--config", &tiny(), "--workers", "0", "--run-dir", dir.to_str().unwrap()]));
         dir
     })
@@ -237,5 +242,4 @@ fn ablate_evaluates_r4_under_the_other_filters_and_an_r4_braking_run() {
     assert_eq!(under_braking["collisions_mean"].as_f64(), Some(0.0), "{under_braking}");
     assert_eq!(metrics(&out.join("R4/eval/ablation-filter-off"))["filter"], "off");
     assert_eq!(metrics(&braking.join("eval/ablation"))["filter"], "braking");
-    let _ = std::fs::remove_dir_all(&out);
 }

@@ -17,11 +17,13 @@ fn config(name: &str) -> String {
     format!("{}/../configs/tests/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
-/// A fresh path under the temp directory (not created).
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skein-run-dir-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+#[path = "support/scratch.rs"]
+mod scratch;
+use scratch::Scratch;
+
+/// A fresh path under the temp directory (not created), removed when the test passes.
+fn temp(name: &str) -> Scratch {
+    Scratch::path("run-dir", name)
 }
 
 fn read(p: &Path) -> String {
@@ -128,7 +130,6 @@ fn a_run_directory_explains_itself_refuses_a_second_run_and_resumes() {
     assert!(forced.status.success(), "{}", text(&forced.stderr));
     assert_eq!(read(&dir.join("metrics.csv")).lines().count(), 2);
     assert_eq!(checkpoints(&dir), vec![1]);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -174,8 +175,6 @@ fn rotation_keeps_the_newest_n_and_the_final_checkpoint_and_tensorboard_has_ever
     assert_eq!(files.len(), 2, "{files:?}");
     let second = learner::run::tensorboard::read_events(&files[1]).unwrap();
     assert!(second.iter().any(|e| e.session_start && e.step == 4), "{second:?}");
-    let _ = std::fs::remove_dir_all(&dir);
-    let _ = std::fs::remove_dir_all(&all);
 }
 
 /// Where Python's tensorboard package is installed, its own reader sees our scalars.
@@ -202,7 +201,6 @@ fn tensorboards_event_accumulator_reads_the_files_where_it_is_installed() {
     // NaN and left out; the losses/ and perf/ scalars are there.
     assert!(n >= 15, "{said}");
     assert!(said.contains("[1, 2] True"), "{said}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -232,7 +230,6 @@ fn eval_with_no_flags_works_on_a_run_of_every_test_config() {
         let out = skein(&["eval", run.to_str().unwrap(), "--steps", &over, "--episodes", "2"]);
         assert_eq!(out.status.code(), Some(2), "{name}: {}", text(&out.stderr));
         assert!(text(&out.stderr).contains("exceeds env.max_steps"), "{}", text(&out.stderr));
-        let _ = std::fs::remove_dir_all(&run);
     }
 }
 
@@ -288,7 +285,6 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
     }
     let help = text(&skein(&["--help"]).stdout);
     assert!(help.contains("Exit status") && help.contains("2  a usage error"), "{help}");
-    let _ = std::fs::remove_dir_all(&taken);
     let _ = std::fs::remove_file(&bad_toml);
 }
 
@@ -324,7 +320,6 @@ fn an_interrupted_run_keeps_its_real_position_and_says_how_it_ended() {
     let ckpts = checkpoints(&dir);
     assert_eq!(*ckpts.last().unwrap(), done, "{ckpts:?}");
     assert!(ckpts.len() <= 3, "{ckpts:?}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn wait_rows(dir: &Path, n: usize) {
@@ -374,7 +369,6 @@ fn a_second_start_on_a_running_runs_directory_is_refused_before_it_writes_a_byte
     // Once it has stopped, the lock is free: the run resumes.
     let out = skein(&["train", "--resume", d, "--workers", "0", "--iterations", &(rows_of(&dir) + 1).to_string()]);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn rows_of(dir: &Path) -> usize {
@@ -402,12 +396,12 @@ fn default_run_directories_of_runs_started_together_differ_and_both_finish() {
     for r in &runs {
         assert_eq!(rows_of(r), 1, "{}", r.display());
     }
-    let _ = std::fs::remove_dir_all(&cwd);
 }
 
 #[test]
 fn a_run_id_that_a_live_run_uses_is_refused_with_how_to_pick_another() {
-    let (a, b) = (temp("clash-a").join("exp").join("run1"), temp("clash-b").join("exp").join("run1"));
+    let (scratch_a, scratch_b) = (temp("clash-a"), temp("clash-b"));
+    let (a, b) = (scratch_a.join("exp").join("run1"), scratch_b.join("exp").join("run1"));
     let mut first = Command::new(env!("CARGO_BIN_EXE_skein"))
         .args(["train", "--config", &config("tiny_team.toml"), "--workers", "1", "--iterations", "100000"])
         .args(["--run-dir", a.to_str().unwrap()])
@@ -451,8 +445,6 @@ fn a_run_id_that_a_live_run_uses_is_refused_with_how_to_pick_another() {
     assert!(first.wait().unwrap().success());
     let bad = skein(&["train", "--run-id", "a/b", "--iterations", "1"]);
     assert_eq!(bad.status.code(), Some(2), "{}", text(&bad.stderr));
-    let _ = std::fs::remove_dir_all(temp("clash-a"));
-    let _ = std::fs::remove_dir_all(temp("clash-b"));
 }
 
 #[test]

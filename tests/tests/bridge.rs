@@ -6,7 +6,7 @@
 
 mod common;
 use common::*;
-use learner::bridge::netns::{VethPair, iceoryx2_host_dir};
+use learner::bridge::netns::{VethPair, iceoryx2_host_dir, iceoryx2_host_root};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -185,6 +185,9 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert!(all.matches("skein bridge: remote worker").count() >= 3, "{all}");
     assert!(all.contains("left") && all.contains("lost the learner host"), "{all}");
     assert!(!all.contains("refused a chunk"), "the learner refused relayed chunks\n{all}");
+    for name in ["learner-host", "worker-host"] {
+        let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
+    }
 }
 
 fn zenoh_peer(endpoint: &str) -> zenoh::Session {

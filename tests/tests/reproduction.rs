@@ -11,7 +11,7 @@
 
 mod common;
 
-use common::{scratch, skein};
+use common::{Scratch, scratch, skein};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -50,15 +50,17 @@ fn committed() -> Vec<Committed> {
 }
 
 /// A copy of the checkpoint in a scratch run directory (evaluating writes `eval/` into
-/// the run, and the committed tree must stay as it is).
-fn scratch_copy(c: &Committed) -> PathBuf {
-    let dst = scratch(&format!("repro-{}", c.scheme)).join("checkpoints").join(c.checkpoint.file_name().unwrap());
+/// the run, and the committed tree must stay as it is): the run directory, and the
+/// copied checkpoint's path in it.
+fn scratch_copy(c: &Committed) -> (Scratch, PathBuf) {
+    let run = scratch(&format!("repro-{}", c.scheme));
+    let dst = run.join("checkpoints").join(c.checkpoint.file_name().unwrap());
     std::fs::create_dir_all(&dst).unwrap();
     for f in std::fs::read_dir(&c.checkpoint).unwrap() {
         let f = f.unwrap().path();
         std::fs::copy(&f, dst.join(f.file_name().unwrap())).unwrap();
     }
-    dst
+    (run, dst)
 }
 
 /// What of this machine decides the products' rounding, as `host.json` writes it.
@@ -154,7 +156,8 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         if !has_bf16(&committing_host(c).1) {
             cmd.env("SKEIN_NO_ONEDNN", "1");
         }
-        cmd.arg("eval").arg(scratch_copy(c)).arg("--json").arg("-q");
+        let (_run, checkpoint) = scratch_copy(c);
+        cmd.arg("eval").arg(&checkpoint).arg("--json").arg("-q");
         for key in ["episodes", "steps", "seed"] {
             cmd.arg(format!("--{key}")).arg(spec[key].to_string());
         }

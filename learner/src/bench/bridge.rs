@@ -10,7 +10,7 @@
 
 use crate::bench::dist::column;
 use crate::bench::sim::median;
-use crate::bridge::netns::{VethPair, iceoryx2_host_dir};
+use crate::bridge::netns::{VethPair, iceoryx2_host_dir, iceoryx2_host_root};
 use crate::bridge::{Side, zenoh_config};
 use crate::commands::ConfigArgs;
 use crate::plots::report::read_rows;
@@ -190,6 +190,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         r?;
         remote = Some(timings(&run_dir)?);
         let _ = std::fs::remove_dir_all(&base);
+        let _ = std::fs::remove_dir_all(iceoryx2_host_root("bench"));
     }
     let small_rtt_ms = median(small);
     let chunk_latency_ms = median(chunk);

@@ -2,7 +2,7 @@
 //! iproute2, root). `skein bench bridge` and the two-host tests run a worker host in
 //! one, so that its traffic crosses a real network link that can be cut.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// A veth pair from side A (the current namespace, or a namespace of its own) to a
@@ -113,6 +113,14 @@ impl Drop for VethPair {
 pub fn iceoryx2_host_dir(dir: &Path, name: &str) -> std::io::Result<()> {
     std::fs::create_dir_all(dir.join("config"))?;
     let tag = format!("{name}{}", std::process::id());
-    let toml = format!("[global]\nroot-path = \"/tmp/skein-iox-{tag}/\"\nprefix = \"sk{tag}_\"\n");
+    let root = iceoryx2_host_root(name);
+    let toml = format!("[global]\nroot-path = \"{}/\"\nprefix = \"sk{tag}_\"\n", root.display());
     std::fs::write(dir.join("config/iceoryx2.toml"), toml)
+}
+
+/// The iceoryx2 root of the host directories named `name` that this process makes
+/// (outside them: iceoryx2 wants a short absolute path); remove it once their processes
+/// have ended.
+pub fn iceoryx2_host_root(name: &str) -> PathBuf {
+    PathBuf::from(format!("/tmp/skein-iox-{name}{}", std::process::id()))
 }

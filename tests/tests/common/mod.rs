@@ -16,12 +16,14 @@ pub fn small_config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tests/learn_single.toml")
 }
 
-/// A fresh directory under the system temp dir, unique to this process and `name`.
-pub fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skein-e2e-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
+#[path = "../../../learner/tests/support/scratch.rs"]
+mod scratch_dir;
+pub use scratch_dir::Scratch;
+
+/// A fresh directory under the system temp dir, unique to this process and `name`;
+/// removed when the test passes, kept when it fails.
+pub fn scratch(name: &str) -> Scratch {
+    Scratch::dir("e2e", name)
 }
 
 /// The metrics rows of a run, as JSON.
