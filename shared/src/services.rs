@@ -12,6 +12,10 @@ use std::time::Duration;
 
 /// Workers one run may have at once (publishers of `rollouts`, subscribers of the rest).
 pub const MAX_PEERS: usize = wire::MAX_WORKERS + 2;
+/// Processes that may open one run's services at once: the peers (the learner, its
+/// workers, a bridge) and the stats readers (`skein status`, `skein monitor`). iceoryx2's
+/// default is 20 per publish-subscribe service, which refused the 19th worker.
+pub const MAX_NODES: usize = MAX_PEERS + MAX_STATS_READERS;
 /// Bytes of the largest config text the `config` service carries.
 pub const MAX_CONFIG_BYTES: usize = 256 * 1024;
 /// A rollout publisher retries this long for a full subscriber, then gives the chunk up
@@ -202,6 +206,7 @@ impl RunServices {
                 node.service_builder(&name(run, $what)?)
                     .publish_subscribe::<$payload>()
                     .user_header::<$header>()
+                    .max_nodes(MAX_NODES)
                     .max_publishers($shape.max_publishers)
                     .max_subscribers($shape.max_subscribers)
                     .subscriber_max_buffer_size($shape.buffer)
@@ -222,6 +227,7 @@ impl RunServices {
         let control = node
             .service_builder(&name(run, "control")?)
             .event()
+            .max_nodes(MAX_NODES)
             .max_notifiers(peers)
             .max_listeners(peers + MAX_STATS_READERS)
             .event_id_max_value(Control::PeerDied as usize)
@@ -262,8 +268,55 @@ impl ControlPorts {
         let _ = self.notifier.notify_with_custom_event_id(what.id());
     }
 
-    /// Sleeps until any event arrives or `timeout` passes; returns whether one came.
+    /// Sleeps until any event arrives or `timeout` passes; returns whether one came. A
+    /// timeout under 1 µs only looks: iceoryx2's `timed_wait` turns it into a socket
+    /// receive timeout of zero, which the kernel reads as "wait forever", so a learner
+    /// whose membership look fell due just then slept until the next event and missed
+    /// Ctrl-C.
     pub fn wait(&self, timeout: Duration) -> bool {
+        if timeout < Duration::from_micros(1) {
+            return self.listener.try_wait(|_| {}).is_ok_and(|n| n > 0);
+        }
         self.listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_id(name: &str) -> String {
+        format!("svc-test-{}-{name}", std::process::id())
+    }
+
+    /// A zero timeout (a membership look that fell due just as the learner went to
+    /// sleep) returns at once instead of blocking until the next event.
+    #[test]
+    fn a_wait_with_no_time_left_returns_at_once() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let node = node(&run_id("wait-node")).unwrap();
+            let services = RunServices::open_or_create(&node, &run_id("wait")).unwrap();
+            let ports = ControlPorts::new(&services).unwrap();
+            for timeout in [Duration::ZERO, Duration::from_nanos(500), Duration::from_millis(5)] {
+                ports.wait(timeout);
+            }
+            let _ = tx.send(());
+        });
+        assert!(rx.recv_timeout(Duration::from_secs(10)).is_ok(), "ControlPorts::wait(0) blocked");
+    }
+
+    /// As many processes as a run may have (the learner, MAX_WORKERS workers, a bridge
+    /// and the stats readers) can open its services: iceoryx2's default of 20 nodes per
+    /// service refused the 19th worker.
+    #[test]
+    fn every_peer_a_run_allows_can_open_its_services() {
+        let run = run_id("nodes");
+        let mut all = Vec::new();
+        for i in 0..MAX_NODES {
+            let n = node(&format!("{run}-{i}")).unwrap();
+            let s = RunServices::open_or_create(&n, &run).unwrap_or_else(|e| panic!("node {i}: {e:#}"));
+            all.push((n, s));
+        }
     }
 }
