@@ -166,6 +166,9 @@ pub fn load_policy(
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
+    if let Some(name) = &args.name {
+        check_name(name)?;
+    }
     let loaded = load_policy(args.target.as_deref(), args.config.as_deref(), &args.sets, args.policy, "eval")?;
     let Loaded { located, cfg, meta, mappo } = &loaded;
     let spec = EvalSpec {
@@ -211,6 +214,18 @@ pub fn default_steps(flag: Option<usize>, cfg: &Config) -> usize {
 }
 
 /// `trained-seed1000003`, with the overrides appended (`-env.safety.filter=off`).
+/// Refuses (a usage error) an evaluation name that is not one plain folder name: it
+/// names `eval/<name>/` and the figures `figures/eval-<name>-*`, inside the run.
+fn check_name(name: &str) -> anyhow::Result<()> {
+    let plain = name.chars().all(|c| c.is_ascii_alphanumeric() || "._=-".contains(c));
+    crate::usage_ensure!(
+        plain && !name.is_empty() && !name.starts_with('.') && name.len() <= 200,
+        "--name {name:?}: one folder name of letters, digits and . _ = - (not starting with '.', at most 200 \
+         characters): the results go to <run>/eval/<name>/"
+    );
+    Ok(())
+}
+
 fn default_name(policy: &str, seed: u64, sets: &[String]) -> String {
     let mut name = format!("{policy}-seed{seed}");
     for s in sets {

@@ -176,14 +176,57 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     assert_eq!(csv(&b).lines().count(), 5, "header + 4 rows, none twice");
 }
 
+/// A run stopped before its first checkpoint: where it finished no iteration (Ctrl-C
+/// while it started), `--resume` trains it from iteration 1, as the message of the
+/// interrupted session promised; where its metrics record iterations, the resume is
+/// refused (starting over would delete them) and says how to start over.
 #[test]
-fn resuming_a_run_without_checkpoints_says_so() {
+fn resuming_a_run_without_checkpoints_starts_it_or_says_why_not() {
+    let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/tiny_team.toml");
     let d = tmp("empty");
-    std::fs::write(d.join("config.toml"), Config::paper().to_toml().unwrap()).unwrap();
+    let c = Config::resolve(Some(Path::new(tiny)), &[]).unwrap();
+    std::fs::write(d.join("config.toml"), c.to_toml().unwrap()).unwrap();
     std::fs::create_dir_all(d.join("checkpoints")).unwrap();
-    let out = skein(&["train", "--resume", d.to_str().unwrap()]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("holds no checkpoint to resume from"));
+    let dir = d.to_str().unwrap();
+    let out = skein(&["train", "--resume", dir, "--workers", "0", "--iterations", "2"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("finished no iteration: it starts at iteration 1"), "{err}");
+    assert!(d.join("checkpoints/00000002/meta.json").exists(), "{err}");
+    // Iterations recorded, no checkpoint left: refused, nothing changed.
+    for c in checkpoint::list(&d.join("checkpoints")).unwrap() {
+        std::fs::remove_dir_all(c.1).unwrap();
+    }
+    let rows = std::fs::read_to_string(d.join("metrics.csv")).unwrap();
+    let out = skein(&["train", "--resume", dir, "--workers", "0", "--iterations", "3"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("holds no checkpoint to resume from, yet the run's metrics record 2 iterations"), "{err}");
+    assert!(err.contains("--force"), "{err}");
+    assert_eq!(std::fs::read_to_string(d.join("metrics.csv")).unwrap(), rows, "a refused resume changed the metrics");
+}
+
+/// Weights that are not finite numbers (an edited file, or damage that no
+/// checksums.json caught) are refused, naming the tensor.
+#[test]
+fn a_checkpoint_with_non_finite_weights_is_refused() {
+    let c = cfg(&[]);
+    let (mappo, collector) = trained(&c);
+    let dir = tmp("nan");
+    let path = checkpoint::save(&dir, &mappo, Some(collector.snapshot()), 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let w = path.join("weights.safetensors");
+    let mut tensors = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
+    let name = "actor/gat.att".to_string();
+    let shape = tensors[&name].dims().to_vec();
+    let n: usize = shape.iter().product();
+    let mut v = vec![0.5f32; n];
+    v[n - 1] = f32::NAN;
+    tensors.insert(name, candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap());
+    candle_core::safetensors::save(&tensors, &w).unwrap();
+    std::fs::remove_file(path.join("checksums.json")).unwrap();
+    let mut m = Mappo::new(&c).unwrap();
+    let e = format!("{:#}", checkpoint::load(&path, &mut m, None).unwrap_err());
+    assert!(e.contains("actor/gat.att holds NaN") && e.contains("damaged"), "{e}");
 }
 
 /// Rows written after the newest checkpoint (a crash between the two) are cut back and

@@ -42,14 +42,14 @@ fn trained() -> &'static Path {
 
 /// A PNG that decodes to `size` and is not blank; its SVG twin parses as SVG.
 fn check_figure(stem: &Path, size: (u32, u32)) {
-    let png = stem.with_extension("png");
+    let png = PathBuf::from(format!("{}.png", stem.display()));
     let img = image::open(&png).unwrap_or_else(|e| panic!("{} does not decode: {e}", png.display())).to_rgb8();
     assert_eq!(img.dimensions(), size, "{}", png.display());
     let lum: Vec<f64> = img.pixels().map(|p| (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0).collect();
     let m = lum.iter().sum::<f64>() / lum.len() as f64;
     let var = lum.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / lum.len() as f64;
     assert!(var > 50.0, "{} looks blank (luminance variance {var})", png.display());
-    let svg = stem.with_extension("svg");
+    let svg = PathBuf::from(format!("{}.svg", stem.display()));
     let text = std::fs::read_to_string(&svg).unwrap_or_else(|e| panic!("{}: {e}", svg.display()));
     let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{} does not parse: {e}", svg.display()));
     assert_eq!(doc.root_element().tag_name().name(), "svg", "{}", svg.display());
@@ -92,6 +92,12 @@ fn training_and_evaluation_figures_exist_decode_and_are_not_blank() {
     assert_eq!(m["iteration"], 2);
     assert_eq!(m["targets_mean"].as_array().unwrap().len(), 50);
     assert_eq!(std::fs::read_to_string(e.join("episodes.csv")).unwrap().lines().count(), 21);
+    // A default name holds the --set, dots and all: four figures, none cut at a dot.
+    ok(skein(&["eval", r, "--episodes", "4", "--steps", "20", "--set", "env.safety.filter=off"]));
+    for kind in ["targets", "pmf", "discovery", "safety"] {
+        check_figure(&f.join(format!("eval-trained-seed1000003-env.safety.filter=off-{kind}")), (640, 420));
+    }
+    assert!(!f.join("eval-trained-seed1000003-env.safety.png").exists(), "a figure name was cut at a dot");
 }
 
 #[test]

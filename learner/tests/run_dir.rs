@@ -241,6 +241,7 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
     let fresh = temp("exit-fresh");
     let fresh_s = fresh.to_str().unwrap().to_string();
     let huge = "9223372036854775808";
+    let tiny = config("tiny_team.toml");
     let bad_toml = std::env::temp_dir().join(format!("skein-exit-{}.toml", std::process::id()));
     std::fs::write(&bad_toml, "[train\nn_envs = 3").unwrap();
     let usage: Vec<Vec<&str>> = vec![
@@ -256,11 +257,18 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
         vec!["train", "--workers", "2", "--envs-per-worker", huge, "--run-dir", &fresh_s],
         vec!["train", "--workers", "2", "--envs-per-worker", "0", "--run-dir", &fresh_s],
         vec!["train", "--workers", "0", "--monitor", "--run-dir", &fresh_s],
+        // (stdout is a pipe here: no terminal for the dashboard)
+        vec!["train", "--config", &tiny, "--workers", "1", "--monitor", "--run-dir", &fresh_s],
+        vec!["train", "--workers", "0", "--listen", "bogus", "--run-dir", &fresh_s],
+        vec!["train", "--resume", &fresh_s, "--envs-per-worker", "4"],
         vec!["train", "--run-dir", taken.to_str().unwrap()],
         vec!["train", "--force"],
         vec!["eval"],
         vec!["eval", "--policy", "greedy", "--episodes", "0"],
         vec!["eval", "--policy", "greedy", "--steps", "101"],
+        vec!["eval", "--policy", "greedy", "--episodes", "1", "--name", "../escape"],
+        vec!["eval", "--policy", "greedy", "--episodes", "1", "--name", "/tmp/abs"],
+        vec!["eval", "--policy", "greedy", "--episodes", "1", "--name", ""],
         vec!["render", "--policy", "random", "--out", "x.bmp"],
         vec!["bench", "sim", "--envs", "0"],
         vec!["ablate", "--schemes", "R9"],

@@ -349,7 +349,9 @@ impl Config {
         let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
             // A field a `--set` wrote is that flag's fault, not the file's.
-            let by_set = sets.iter().find(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == path));
+            // (A key under the field counts: `--set foo.bar=3` made the unknown `foo`.)
+            let wrote = |k: &str| k == path || k.strip_prefix(path.as_str()).is_some_and(|rest| rest.starts_with('.'));
+            let by_set = sets.iter().find(|s| s.split_once('=').is_some_and(|(k, _)| wrote(k.trim())));
             ConfigLoadError::Field {
                 origin: by_set.map_or_else(|| origin.to_string(), |s| format!("--set {s}")),
                 path,

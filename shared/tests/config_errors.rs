@@ -138,3 +138,22 @@ fn a_run_config_from_before_train_precision_reads_as_f32() {
         Precision::Bf16
     );
 }
+
+/// A bad field that a `--set` wrote is that flag's fault: the error names the flag, not
+/// the file, also where the flag made an unknown table (`foo` of `foo.bar`).
+#[test]
+fn a_field_a_set_wrote_is_blamed_on_the_set() {
+    let with = |set: &str| {
+        Config::from_toml_str_with("[env.reward]\nscheme = \"R2\"\n", "file.toml", &[set.to_string()])
+            .expect_err("refused")
+            .to_string()
+    };
+    for set in ["foo.bar=3", "train=3", "train.seedz=1", "env.sensing.n_rayz=3"] {
+        let e = with(set);
+        assert!(e.contains(&format!("--set {set}")) && !e.contains("file.toml"), "{set}: {e}");
+    }
+    let file = Config::from_toml_str_with("[train]\nseedz = 1\n", "file.toml", &["train.seed=1".into()])
+        .expect_err("refused")
+        .to_string();
+    assert!(file.contains("file.toml") && file.contains("seedz"), "{file}");
+}

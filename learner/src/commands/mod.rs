@@ -10,7 +10,9 @@ use std::process::ExitCode;
 
 /// Exit statuses, as `--help` states them.
 const EXIT_STATUS_HELP: &str = "Exit status:
-  0  success
+  0  success; also a training stopped by Ctrl-C, SIGTERM or SIGHUP once its final
+     checkpoint is written (run.json's session outcome says \"interrupted\"; --resume
+     continues it)
   1  a failure while running (a worker or file that failed, no such run alive, ...)
   2  a usage error: a bad flag or flag combination, a bad --set, a bad config";
 

@@ -13,7 +13,9 @@ pub struct TrainArgs {
     /// Run directory, new or empty (default: runs/run-<UTC date>-<time>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Delete what a previous run left in --run-dir first (only a skein run directory).
+    /// Delete what a previous run wrote in --run-dir first (its config, metrics,
+    /// checkpoints, logs, events, figures and evaluations; other files stay). Only in a
+    /// skein run directory.
     #[arg(long, requires = "run_dir")]
     pub force: bool,
     /// Iterations to run in all (default: train.iterations of the config; for --resume,
@@ -21,7 +23,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub iterations: Option<u64>,
     /// Continue the run in this directory from its last checkpoint (its own config).
-    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir", "force"])]
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "run_dir", "force", "envs_per_worker"])]
     pub resume: Option<PathBuf>,
     /// Worker processes on this machine (default: for a resume, as many as the run's
     /// last session had; else `workers` of configs/machines/<hostname>.toml, else the

@@ -99,6 +99,13 @@ pub fn register_font() {
     });
 }
 
+/// `path` with `suffix` appended to its file name.
+pub fn with_suffix(path: &Path, suffix: &str) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(suffix);
+    PathBuf::from(name)
+}
+
 /// Draws `panels` in a grid of `cols` columns into `stem.png` and `stem.svg`; returns the
 /// two paths.
 pub fn draw(stem: &Path, panels: &[Panel], cols: usize) -> anyhow::Result<[PathBuf; 2]> {
@@ -109,8 +116,9 @@ pub fn draw(stem: &Path, panels: &[Panel], cols: usize) -> anyhow::Result<[PathB
     if let Some(dir) = stem.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let png = stem.with_extension("png");
-    let svg = stem.with_extension("svg");
+    // Appended, not `with_extension`: a stem may hold dots (an evaluation named after
+    // its `--set env.safety.filter=off`), which must not be cut.
+    let (png, svg) = (with_suffix(stem, ".png"), with_suffix(stem, ".svg"));
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
         draw_grid(&root, panels, rows, cols).with_context(|| format!("cannot draw {}", png.display()))?;

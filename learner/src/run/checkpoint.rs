@@ -71,8 +71,34 @@ pub fn save(
     let tmp = dir.join(format!(".tmp-{name}"));
     let dst = dir.join(&name);
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    candle_core::safetensors::save(&tensors(mappo)?, tmp.join(WEIGHTS)).context("cannot write weights")?;
+    let written = write_files(&tmp, mappo, envs, iteration, frames, config_toml);
+    if written.is_err() {
+        // A full disk or an I/O error: no half-written checkpoint is left behind.
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written?;
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst).with_context(|| format!("cannot replace {}", dst.display()))?;
+    }
+    std::fs::rename(&tmp, &dst).with_context(|| format!("cannot move the checkpoint into {}", dst.display()))?;
+    sync_dir(dir)?;
+    Ok(dst)
+}
+
+/// Writes the checkpoint's files into `tmp`, each synced, then the folder.
+fn write_files(
+    tmp: &Path,
+    mappo: &Mappo,
+    envs: Option<CollectorSnapshot>,
+    iteration: u64,
+    frames: u64,
+    config_toml: &str,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let weights_path = tmp.join(WEIGHTS);
+    // candle's error already holds its source's text: `{e}` alone, not the chain.
+    candle_core::safetensors::save(&tensors(mappo)?, &weights_path)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", weights_path.display()))?;
     let meta = CheckpointMeta {
         format: FORMAT,
         iteration,
@@ -88,13 +114,7 @@ pub fn save(
     let sums =
         Checksums { weights_safetensors: crc_text(&weights), meta_json: crc_text(&std::fs::read(tmp.join(META))?) };
     write_synced(&tmp.join(CHECKSUMS), &serde_json::to_vec_pretty(&sums)?)?;
-    sync_dir(&tmp)?;
-    if dst.exists() {
-        std::fs::remove_dir_all(&dst).with_context(|| format!("cannot replace {}", dst.display()))?;
-    }
-    std::fs::rename(&tmp, &dst).with_context(|| format!("cannot move the checkpoint into {}", dst.display()))?;
-    sync_dir(dir)?;
-    Ok(dst)
+    sync_dir(tmp)
 }
 
 /// The files of a checkpoint.
@@ -137,6 +157,13 @@ pub fn verify(ckpt: &Path) -> anyhow::Result<()> {
     let sums_path = ckpt.join(CHECKSUMS);
     if !sums_path.exists() {
         if ckpt.join(META).exists() && ckpt.join(WEIGHTS).exists() {
+            // Checkpoints of skein before checksums: loaded, unverified, and said so
+            // (once per checkpoint: a load reads it more than once).
+            static WARNED: std::sync::Mutex<std::collections::BTreeSet<PathBuf>> =
+                std::sync::Mutex::new(std::collections::BTreeSet::new());
+            if WARNED.lock().is_ok_and(|mut w| w.insert(ckpt.to_path_buf())) {
+                tracing::warn!("{}: no {CHECKSUMS}, so its files are not verified", ckpt.display());
+            }
             return Ok(());
         }
         bail!("{}: incomplete checkpoint (no {META} or {WEIGHTS})", ckpt.display());
@@ -254,8 +281,18 @@ pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: Option<&mut Collector>) -
     if let Some(extra) = stored.keys().find(|k| !expected.contains_key(*k)) {
         bail!("{}: unexpected tensor {extra}: the checkpoint is of another architecture", wpath.display());
     }
+    // A checkpoint skein wrote holds finite numbers only (training stops at a NaN
+    // before it checkpoints); anything else is damage that a missing checksums.json or
+    // an edited file let through.
     let values = |name: &str| -> anyhow::Result<Vec<f32>> {
-        stored[name].flatten_all()?.to_vec1::<f32>().with_context(|| format!("{}: {name} is not f32", wpath.display()))
+        let v = stored[name]
+            .flatten_all()?
+            .to_vec1::<f32>()
+            .with_context(|| format!("{}: {name} is not f32", wpath.display()))?;
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            bail!("{}: {name} holds {} at index {i}: the checkpoint is damaged", wpath.display(), v[i]);
+        }
+        Ok(v)
     };
     for (prefix, p, opt) in
         [("actor", &mut mappo.actor, &mut mappo.actor_opt), ("critic", &mut mappo.critic, &mut mappo.critic_opt)]

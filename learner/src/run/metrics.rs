@@ -97,6 +97,16 @@ pub struct MetricsWriter {
     header_written: bool,
 }
 
+/// How many iterations a run's metrics record (rows of metrics.jsonl; 0 without one).
+pub fn recorded_iterations(dir: &Path) -> anyhow::Result<usize> {
+    let path = dir.join("metrics.jsonl");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => Ok(text.lines().filter(|l| serde_json::from_str::<MetricsRow>(l).is_ok()).count()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+    }
+}
+
 impl MetricsWriter {
     /// New, empty files in `dir`.
     pub fn create(dir: &Path) -> anyhow::Result<Self> {
@@ -127,9 +137,11 @@ impl MetricsWriter {
                 replace_atomically(path, &body)?;
             }
         }
+        // (A run stopped before its first row may lack the files: at iteration 0 only.)
         let open = |name: &str| {
             std::fs::OpenOptions::new()
                 .append(true)
+                .create(iteration == 0)
                 .open(dir.join(name))
                 .with_context(|| format!("cannot open {}", dir.join(name).display()))
         };
@@ -171,6 +183,7 @@ fn cut_back(
     let mut kept: Vec<&str> = Vec::new();
     let mut iterations = Vec::new();
     let mut has_header = false;
+    let lines = text.lines().count();
     for (n, line) in text.lines().enumerate() {
         if n == 0 && header.is_some_and(|h| line.starts_with(h)) {
             has_header = true;
@@ -178,6 +191,11 @@ fn cut_back(
             continue;
         }
         let Some(i) = iter_of(line) else {
+            if n + 1 == lines && !text.ends_with('\n') {
+                // Half a row, as a crash mid-write leaves it: no iteration is in it.
+                tracing::info!("skein train: {}: dropped a half-written last line", path.display());
+                continue;
+            }
             bail!("{} line {}: not a metrics row: the file is damaged; resume refused", path.display(), n + 1);
         };
         if i <= iteration {
@@ -291,5 +309,25 @@ mod tests {
         let longer = format!("{},extra\n", MetricsRow::COLUMNS.join(","));
         let e = widen_csv(Path::new("m.csv"), &longer).unwrap_err().to_string();
         assert!(e.contains("\"extra\" where this skein writes \"no column\""), "{e}");
+    }
+
+    /// Half a row at the end (a crash mid-write: no newline after it) is dropped; a bad
+    /// row anywhere else, or a whole bad last line, is damage and refused.
+    #[test]
+    fn a_half_written_last_line_is_dropped_and_other_bad_lines_refused() {
+        let dir = std::env::temp_dir().join(format!("skein-metrics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.jsonl");
+        let iter_of = |l: &str| l.strip_prefix("{\"iteration\":")?.split(['}', ',']).next()?.parse().ok();
+        let rows = "{\"iteration\":1}\n{\"iteration\":2}\n";
+        std::fs::write(&path, format!("{rows}{{\"itera")).unwrap();
+        let (_, kept, changed) = cut_back(&path, 2, None, &iter_of).unwrap();
+        assert_eq!((kept.as_str(), changed), (rows, true));
+        for damaged in [format!("{rows}{{\"itera\n"), format!("{{\"itera\n{rows}")] {
+            std::fs::write(&path, &damaged).unwrap();
+            let e = cut_back(&path, 2, None, &iter_of).unwrap_err().to_string();
+            assert!(e.contains("not a metrics row: the file is damaged"), "{damaged:?}: {e}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -165,6 +165,15 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
         !(opts.monitor && in_process),
         "--monitor shows the workers' stats: it needs worker processes (--workers >= 1)"
     );
+    // Checked before the run directory is taken, so a mistyped flag leaves nothing behind.
+    crate::usage_ensure!(
+        !opts.monitor || std::io::IsTerminal::is_terminal(&std::io::stdout()),
+        "--monitor draws a dashboard: it needs a terminal, and stdout is not one (watch this run from a terminal \
+         with `skein monitor --run RUN_ID` instead)"
+    );
+    if let Some(endpoint) = &opts.listen {
+        crate::bridge::check_endpoint(endpoint).context("--listen")?;
+    }
     if workers > 0 {
         shm_preflight(&cfg, workers, resume.is_some())?;
     }

@@ -27,16 +27,40 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 pub const GIT_REVISION: &str = env!("SKEIN_GIT_REVISION");
 
 /// Files a run directory's own files: what marks a directory as a skein run.
-const RUN_FILES: [&str; 6] = ["config.toml", "metrics.csv", "metrics.jsonl", "checkpoints", "run.json", "train.log"];
+const RUN_MARKERS: [&str; 4] = ["run.json", "metrics.csv", "metrics.jsonl", "checkpoints"];
+
+/// What skein writes into a run directory (`--force` deletes these and nothing else):
+/// names, and the TensorBoard files' prefix.
+const RUN_WRITES: [&str; 11] = [
+    "config.toml",
+    "config-diff.toml",
+    "command.txt",
+    "run.json",
+    ".run.json.tmp",
+    "metrics.csv",
+    "metrics.jsonl",
+    "train.log",
+    "checkpoints",
+    "figures",
+    "eval",
+];
+const TENSORBOARD_PREFIX: &str = "events.out.tfevents.";
 
 /// A time as RFC 3339 UTC, to the second.
 pub fn timestamp(t: SystemTime) -> String {
     humantime::format_rfc3339_seconds(t).to_string()
 }
 
-/// Whether `dir` holds any of a run's files.
+/// Whether `dir` holds a file only a skein run writes (a `config.toml` alone may be
+/// anyone's).
 fn looks_like_a_run(dir: &Path) -> bool {
-    RUN_FILES.iter().any(|f| dir.join(f).exists())
+    RUN_MARKERS.iter().any(|f| dir.join(f).exists())
+}
+
+/// Whether `name` is a file or folder skein writes into a run directory.
+fn written_by_a_run(name: &std::ffi::OsStr) -> bool {
+    let name = name.to_string_lossy();
+    RUN_WRITES.contains(&name.as_ref()) || name.starts_with(TENSORBOARD_PREFIX)
 }
 
 /// Takes the directory of a new run, and its lock: `dir`, which must not exist or be
@@ -68,7 +92,7 @@ pub fn claim_new(dir: Option<&Path>, force: bool) -> anyhow::Result<(PathBuf, Ru
         }
         if !looks_like_a_run(dir) {
             crate::usage_bail!(
-                "--run-dir {}: not empty and not a skein run directory (no config.toml, metrics or \
+                "--run-dir {}: not empty and not a skein run directory (no run.json, metrics or \
                  checkpoints); --force only empties run directories",
                 dir.display()
             );
@@ -81,15 +105,29 @@ pub fn claim_new(dir: Option<&Path>, force: bool) -> anyhow::Result<(PathBuf, Ru
     Ok((dir.to_path_buf(), RunLock::take(dir)?))
 }
 
-/// Deletes everything inside `dir` but its `.lock` (which this process holds).
+/// Deletes what a run wrote inside `dir` (not its `.lock`, which this process holds),
+/// and names what it leaves: files of the user's own.
 fn empty_dir(dir: &Path) -> anyhow::Result<()> {
+    let mut kept = Vec::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
         let path = entry?.path();
-        if path.file_name().is_some_and(|n| n == ".lock") {
+        let Some(name) = path.file_name() else { continue };
+        if !written_by_a_run(name) {
+            if name != ".lock" {
+                kept.push(name.to_string_lossy().into_owned());
+            }
             continue;
         }
         let r = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
         r.with_context(|| format!("--force: cannot delete {}", path.display()))?;
+    }
+    if !kept.is_empty() {
+        kept.sort();
+        tracing::info!(
+            "skein train: --force deleted the previous run in {} and kept what skein did not write: {}",
+            dir.display(),
+            kept.join(", ")
+        );
     }
     Ok(())
 }
@@ -375,8 +413,11 @@ mod tests {
         assert_eq!(claim_new(Some(&d), false).unwrap().0, d);
         assert_eq!(claim_new(Some(&d), false).unwrap().0, d, "an empty directory (a stale .lock) is fine");
         std::fs::write(d.join("config.toml"), "x").unwrap();
+        let e = claim_new(Some(&d), true).unwrap_err();
+        assert!(format!("{e:#}").contains("not a skein run directory"), "a config.toml alone is not a run: {e:#}");
+        std::fs::write(d.join("run.json"), "{}").unwrap();
         let e = claim_new(Some(&d), false).unwrap_err();
-        assert!(format!("{e:#}").contains("--resume"), "{e:#}");
+        assert!(format!("{e:#}").contains("--resume") && format!("{e:#}").contains("holds a run"), "{e:#}");
         assert!(e.is::<crate::commands::UsageError>());
         {
             let _held = RunLock::take(&d).unwrap();
@@ -384,9 +425,17 @@ mod tests {
             assert!(format!("{e:#}").contains(&format!("pid {}", std::process::id())), "{e:#}");
             assert!(d.join("config.toml").exists(), "--force left a running run alone");
         }
+        std::fs::create_dir_all(d.join("data")).unwrap();
+        std::fs::write(d.join("data/set.bin"), "mine").unwrap();
+        std::fs::write(d.join("events.out.tfevents.1.host.2"), "x").unwrap();
         let (_, lock) = claim_new(Some(&d), true).unwrap();
-        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1, "only the lock is left");
+        let mut left: Vec<String> =
+            std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        left.sort();
+        assert_eq!(left, [".lock", "data"], "--force deletes the run's files and keeps the user's");
+        assert!(d.join("data/set.bin").exists());
         drop(lock);
+        std::fs::remove_dir_all(d.join("data")).unwrap();
         std::fs::write(d.join("notes.txt"), "mine").unwrap();
         let e = claim_new(Some(&d), true).unwrap_err();
         assert!(format!("{e:#}").contains("not a skein run directory"), "{e:#}");

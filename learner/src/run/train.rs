@@ -71,6 +71,27 @@ struct Start {
     envs: Option<CollectorSnapshot>,
 }
 
+/// The start of a resumed run that has no checkpoint: where it finished no iteration
+/// (stopped while starting), iteration 1 with its own config, as the session that
+/// stopped would have; where its metrics record iterations, a refusal (starting over
+/// would delete them).
+fn start_over(run_dir: &Path, ckpt_dir: &Path) -> anyhow::Result<Start> {
+    let rows = metrics::recorded_iterations(run_dir)?;
+    if rows > 0 {
+        bail!(
+            "{} holds no checkpoint to resume from, yet the run's metrics record {rows} iterations; to train it \
+             again from the start (deleting those), run `skein train --config {d}/config.toml --run-dir {d} --force`",
+            ckpt_dir.display(),
+            d = run_dir.display()
+        );
+    }
+    tracing::info!(
+        "skein train: {} holds no checkpoint and the run finished no iteration: it starts at iteration 1",
+        ckpt_dir.display()
+    );
+    Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::resume(run_dir, 0)?, envs: None })
+}
+
 /// Loads the newest checkpoint of a resumed run (and its envs, in process) and cuts its
 /// metrics back to it; writes a new run's config files.
 fn start_run(
@@ -88,8 +109,9 @@ fn start_run(
             .context("cannot write config-diff.toml")?;
         return Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::create(run_dir)?, envs: None });
     }
-    let ckpt = checkpoint::latest(&ckpt_dir)?
-        .with_context(|| format!("{} holds no checkpoint to resume from", ckpt_dir.display()))?;
+    let Some(ckpt) = checkpoint::latest(&ckpt_dir)? else {
+        return start_over(run_dir, &ckpt_dir);
+    };
     let in_process = collector.is_some();
     let meta = checkpoint::load(&ckpt, mappo, collector)?;
     match (&meta.collector, in_process) {
