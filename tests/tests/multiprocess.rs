@@ -107,6 +107,12 @@ fn workers_exit_when_the_learner_is_killed_and_the_run_resumes() {
     assert!(cmd.status.success(), "{err}");
     assert!(err.contains("resuming"), "{err}");
     assert_eq!(metrics(&dir).len(), done + 2, "{err}");
+    // The killed session could not say how it ended; the resume records that it died.
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
+    let outcomes: Vec<&str> =
+        info["sessions"].as_array().unwrap().iter().map(|s| s["outcome"].as_str().unwrap()).collect();
+    assert_eq!(outcomes, ["died", "done"], "{info}");
 }
 
 #[test]

@@ -217,6 +217,9 @@ pub enum Outcome {
     Interrupted,
     /// Ended with an error.
     Failed,
+    /// Ended without a word (SIGKILL, a crash, the machine gone): what a session still
+    /// "running" is found to be when the run starts again, as its lock was free.
+    Died,
 }
 
 /// One start of a run (the first, or a `--resume`).

@@ -437,6 +437,10 @@ impl Session<'_> {
         });
         info.iterations = iterations;
         info.run_id = self.run_id.to_string();
+        // This process holds the run's lock, so no earlier session is still running.
+        for s in info.sessions.iter_mut().filter(|s| s.outcome == run_dir::Outcome::Running) {
+            s.outcome = run_dir::Outcome::Died;
+        }
         info.sessions.push(RunInfo::session(start, threads, if self.in_process { 0 } else { workers }));
         info.write(self.run_dir)?;
         run_dir::append_command(self.run_dir, info.sessions.last().context("the session just added")?)?;
