@@ -330,6 +330,33 @@ fn an_interrupted_run_keeps_its_real_position_and_says_how_it_ended() {
     assert!(ckpts.len() <= 3, "{ckpts:?}");
 }
 
+/// A session that fails mid-run (here a checkpoint that cannot be written: its folder
+/// was replaced by a file, as a full disk would fail it) records the iterations it
+/// finished, names what failed, and leaves no half-written checkpoint.
+#[test]
+fn a_failed_session_records_the_iterations_it_finished() {
+    let dir = temp("failed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["train", "--config", &config("tiny_team.toml"), "--workers", "0", "--iterations", "100000"])
+        .args(["--run-dir", dir.to_str().unwrap(), "--set", "train.checkpoint_every=1"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_rows(&dir, 2);
+    let blocker = dir.join("blocker");
+    std::fs::write(&blocker, "not a folder").unwrap();
+    std::fs::rename(dir.join("checkpoints"), dir.join("checkpoints.moved")).unwrap();
+    std::fs::rename(&blocker, dir.join("checkpoints")).unwrap();
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(1), "{err}");
+    assert!(err.contains("checkpoints/.tmp-"), "the error names the path: {err}");
+    let info: serde_json::Value = serde_json::from_str(&read(&dir.join("run.json"))).unwrap();
+    assert_eq!(info["sessions"][0]["outcome"], "failed", "{info}");
+    assert_eq!(info["sessions"][0]["last_iteration"].as_u64(), Some(rows_of(&dir) as u64), "{info}");
+}
+
 fn wait_rows(dir: &Path, n: usize) {
     let rows = || std::fs::read_to_string(dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
     let t = std::time::Instant::now();

@@ -95,6 +95,8 @@ pub struct MetricsWriter {
     csv: std::fs::File,
     jsonl: std::fs::File,
     header_written: bool,
+    /// The iteration of the last row written (by this writer).
+    last_written: Option<u64>,
 }
 
 /// How many iterations a run's metrics record (rows of metrics.jsonl; 0 without one).
@@ -113,7 +115,12 @@ impl MetricsWriter {
         let open = |name: &str| {
             std::fs::File::create(dir.join(name)).with_context(|| format!("cannot create {}", dir.join(name).display()))
         };
-        Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written: false })
+        Ok(MetricsWriter {
+            csv: open("metrics.csv")?,
+            jsonl: open("metrics.jsonl")?,
+            header_written: false,
+            last_written: None,
+        })
     }
 
     /// Reopens a run's files keeping only the rows up to `iteration` (the checkpoint a
@@ -145,7 +152,12 @@ impl MetricsWriter {
                 .open(dir.join(name))
                 .with_context(|| format!("cannot open {}", dir.join(name).display()))
         };
-        Ok(MetricsWriter { csv: open("metrics.csv")?, jsonl: open("metrics.jsonl")?, header_written })
+        Ok(MetricsWriter {
+            csv: open("metrics.csv")?,
+            jsonl: open("metrics.jsonl")?,
+            header_written,
+            last_written: None,
+        })
     }
 
     /// Appends `row` to both files.
@@ -157,11 +169,19 @@ impl MetricsWriter {
             self.header_written = true;
         }
         let cells: Vec<String> = obj.values().map(|x| if x.is_null() { "nan".into() } else { x.to_string() }).collect();
-        writeln!(self.csv, "{}", cells.join(","))?;
-        writeln!(self.jsonl, "{}", serde_json::to_string(row)?)?;
-        self.csv.flush()?;
-        self.jsonl.flush()?;
+        writeln!(self.csv, "{}", cells.join(","))
+            .and_then(|_| self.csv.flush())
+            .context("cannot append to metrics.csv")?;
+        writeln!(self.jsonl, "{}", serde_json::to_string(row)?)
+            .and_then(|_| self.jsonl.flush())
+            .context("cannot append to metrics.jsonl")?;
+        self.last_written = Some(row.iteration);
         Ok(())
+    }
+
+    /// The iteration of the last row this writer wrote.
+    pub fn last_written(&self) -> Option<u64> {
+        self.last_written
     }
 }
 

@@ -316,7 +316,9 @@ fn train(opts: &TrainOptions, resolved: Resolved, run_dir: &Path, run_id: &str) 
             Some(r.completed).filter(|c| *c >= start),
             if r.interrupted { Outcome::Interrupted } else { Outcome::Done },
         ),
-        Err(_) => (None, Outcome::Failed),
+        // A session that failed (a full disk at a checkpoint, say) still finished the
+        // iterations whose metrics rows it wrote.
+        Err(_) => (learning.metrics.last_written(), Outcome::Failed),
     };
     info.end_session(completed, outcome);
     info.write(run_dir)?;
