@@ -346,12 +346,20 @@ fn a_failed_session_records_the_iterations_it_finished() {
     let blocker = dir.join("blocker");
     std::fs::write(&blocker, "not a folder").unwrap();
     std::fs::rename(dir.join("checkpoints"), dir.join("checkpoints.moved")).unwrap();
-    std::fs::rename(&blocker, dir.join("checkpoints")).unwrap();
+    // The learner may make the folder again between the two renames: then once more.
+    for _ in 0..10 {
+        if std::fs::rename(&blocker, dir.join("checkpoints")).is_ok() {
+            break;
+        }
+        let _ = std::fs::remove_dir_all(dir.join("checkpoints"));
+    }
+    assert!(dir.join("checkpoints").is_file(), "the checkpoints folder could not be replaced");
     let status = child.wait().unwrap();
     let mut err = String::new();
     std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
     assert_eq!(status.code(), Some(1), "{err}");
-    assert!(err.contains("checkpoints/.tmp-"), "the error names the path: {err}");
+    // (Where the save stood when its folder went decides which file the error names.)
+    assert!(err.contains(&format!("{}/checkpoints", dir.display())), "the error names the path: {err}");
     let info: serde_json::Value = serde_json::from_str(&read(&dir.join("run.json"))).unwrap();
     assert_eq!(info["sessions"][0]["outcome"], "failed", "{info}");
     assert_eq!(info["sessions"][0]["last_iteration"].as_u64(), Some(rows_of(&dir) as u64), "{info}");

@@ -109,10 +109,12 @@ fn write_files(
         collector: envs,
     };
     write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
-    let weights = std::fs::read(tmp.join(WEIGHTS)).context("cannot read back the weights just written")?;
-    sync_file(&tmp.join(WEIGHTS))?;
-    let sums =
-        Checksums { weights_safetensors: crc_text(&weights), meta_json: crc_text(&std::fs::read(tmp.join(META))?) };
+    let read_back = |path: PathBuf| {
+        std::fs::read(&path).with_context(|| format!("cannot read back {}, just written", path.display()))
+    };
+    let weights = read_back(weights_path.clone())?;
+    sync_file(&weights_path)?;
+    let sums = Checksums { weights_safetensors: crc_text(&weights), meta_json: crc_text(&read_back(tmp.join(META))?) };
     write_synced(&tmp.join(CHECKSUMS), &serde_json::to_vec_pretty(&sums)?)?;
     sync_dir(tmp)
 }
