@@ -53,6 +53,10 @@ pub const LINK_LEASE_MS: u64 = 2000;
 const TICK: Duration = Duration::from_millis(100);
 /// A worker host asks for the newest config, plan and weights this often until it has them.
 const SYNC_PERIOD: Duration = Duration::from_millis(500);
+/// After the link comes back, a worker host keeps asking (every [`SYNC_PERIOD`]) this
+/// long: the plan that takes its workers back in, and the weights it needs, may have
+/// been sent before the link carried frames again, and the learner sends them once.
+const RESYNC_AFTER_RECONNECT: Duration = Duration::from_secs(5);
 /// The bridge lingers this long after a stop plan, so that it reaches every side.
 const STOP_LINGER: Duration = Duration::from_millis(1500);
 /// After Ctrl-C, the learner's side relays at most this long for the learner's stop.
@@ -247,6 +251,8 @@ struct WorkerSide {
     /// Values of the run's actor (from its config).
     n_params: usize,
     last_sync: Instant,
+    /// Until when the newest frames are asked for again after a reconnect.
+    resync_until: Option<Instant>,
 }
 
 impl Bridge {
@@ -585,6 +591,7 @@ impl Bridge {
                         w.learner_node = Some(node(&wire::learner_node(&self.run))?);
                     }
                     w.last_sync = Instant::now() - SYNC_PERIOD;
+                    w.resync_until = Some(Instant::now() + RESYNC_AFTER_RECONNECT);
                     tracing::info!("skein bridge: connected to the learner of run {}", self.run);
                 } else {
                     w.lost_since = Some(Instant::now());
@@ -707,7 +714,8 @@ impl Bridge {
                 w.learner_node = None;
             }
             let behind = w.config.is_none() || w.version.is_none() || w.epoch.is_none();
-            if w.learner_up && behind && w.last_sync.elapsed() >= SYNC_PERIOD {
+            let reconnected = w.resync_until.is_some_and(|t| Instant::now() < t);
+            if w.learner_up && (behind || reconnected) && w.last_sync.elapsed() >= SYNC_PERIOD {
                 w.last_sync = Instant::now();
                 self.sync()?;
             }
@@ -830,6 +838,7 @@ impl WorkerSide {
             config: None,
             n_params: 0,
             last_sync: Instant::now() - SYNC_PERIOD,
+            resync_until: None,
         })
     }
 }
