@@ -394,3 +394,43 @@ fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
     assert!(err.contains("dropped a stale chunk of worker 1 made under plan"), "{err}");
     assert!(err.contains("stale chunks dropped"), "{err}");
 }
+
+/// A worker that reports but never sends a chunk (here a peer in the node list that only
+/// sends a waiting worker's heartbeat on `stats`, as a worker that lost its plan, or
+/// whose collector wedged behind a live heartbeat, would) must not stall the run: the
+/// learner sends the plan again once, then leaves the worker out, and the real worker
+/// collects every env; nothing of the stalled plans goes into a batch.
+#[test]
+fn a_worker_that_reports_but_sends_no_rollouts_is_left_out_after_the_plan_is_sent_again() {
+    use shared::stats::WorkerStats;
+    let dir = scratch("stalled-worker");
+    let child = start_train(&dir, &["--workers", "1", "--iterations", "400", "--set", "train.worker_timeout_s=2"]);
+    let run = learner::run::options::run_id_of(&dir);
+    assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
+    let rogue = 5;
+    let node = shared::services::node(&shared::wire::worker_node(&run, rogue)).expect("a worker node");
+    let services = shared::services::RunServices::open_or_create(&node, &run).expect("the run's services");
+    let stats = services.stats.publisher_builder().create().expect("a stats publisher");
+    let joined_at = metrics(&dir).len();
+    let heartbeat = || {
+        let hb = WorkerStats { busy: 0.0, sent_unix_s: shared::stats::unix_now_s(), ..Default::default() };
+        stats.send_copy(hb.to_record(shared::wire::run_hash(&run), rogue)).expect("a heartbeat");
+    };
+    // Heartbeats every 200 ms (a worker sends one a second) while the run goes on.
+    let went_on = wait_for(Duration::from_secs(60), || {
+        heartbeat();
+        std::thread::sleep(Duration::from_millis(200));
+        metrics(&dir).len() >= joined_at + 3
+    });
+    let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(went_on, "training stalled on a worker that reports but sends no rollouts\n{err}");
+    assert!(ok, "{err}");
+    assert!(err.contains(&format!("worker {rogue} joined")), "{err}");
+    assert!(err.contains(&format!("worker {rogue} reports but sent no rollouts in")), "{err}");
+    assert!(err.contains("sending the plan again"), "{err}");
+    assert!(err.contains(&format!("worker {rogue} reports but sent no rollouts again")), "{err}");
+    for r in metrics(&dir) {
+        assert_eq!(frames_by_worker(&r), vec![(0, 2560)], "{r}");
+    }
+}

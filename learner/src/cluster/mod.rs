@@ -53,6 +53,8 @@ pub struct ClusterOptions {
 
 /// The hang timeout before any worker has reported a chunk time (start-up included).
 const FIRST_CHUNK_TIMEOUT: Duration = Duration::from_secs(60);
+/// A waiting worker's heartbeat (every second) this recent shows it idle, not collecting.
+const IDLE_EVIDENCE: Duration = Duration::from_millis(2500);
 
 /// Counters of what the learner received.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -134,6 +136,12 @@ pub struct Cluster {
     heard: BTreeMap<u32, Instant>,
     /// Workers in the node list declared hung, out of the plan until heard of again.
     hung: BTreeSet<u32>,
+    /// Workers that report (heartbeats) but delivered no chunk for a plan that assigned
+    /// them envs, and how often in a row; a chunk of theirs clears it.
+    stalls: BTreeMap<u32, u32>,
+    /// Workers stalled twice in a row: out of the plan (each also in `hung`) until a
+    /// chunk of theirs arrives, which a worker without envs never sends.
+    benched: BTreeSet<u32>,
     /// The slowest chunk a worker reported, s.
     slowest_chunk_s: f64,
     /// The arithmetic of this learner's products, and the workers whose chunks came in
@@ -250,6 +258,8 @@ impl Cluster {
             next_id: 0,
             heard: BTreeMap::new(),
             hung: BTreeSet::new(),
+            stalls: BTreeMap::new(),
+            benched: BTreeSet::new(),
             slowest_chunk_s: 0.0,
             precision: shared::model::dense::kernels::effective_precision(cfg.train.precision),
             other_precision: BTreeSet::new(),
@@ -515,16 +525,86 @@ impl Cluster {
         let changed = now != self.live;
         self.live = now;
         if changed || self.plan.epoch == 0 {
-            let ids: Vec<u32> = self.live.iter().copied().collect();
-            let split = wire::split_envs(self.n_envs, &ids);
-            self.plan.epoch += 1;
-            self.plan.n_workers = split.len() as u32;
-            self.plan.workers = [wire::Assignment::default(); wire::MAX_WORKERS];
-            self.plan.workers[..split.len()].copy_from_slice(&split);
-            self.publish_plan()?;
+            self.resplit()?;
             return Ok(true);
         }
         Ok(false)
+    }
+
+    /// Splits the envs over the live workers and publishes it as a new plan (a new
+    /// epoch, even where the split is the one before: a worker that missed the last
+    /// plan, or whose bridge forwards only newer ones, gets this one).
+    fn resplit(&mut self) -> anyhow::Result<()> {
+        let ids: Vec<u32> = self.live.iter().copied().collect();
+        let split = wire::split_envs(self.n_envs, &ids);
+        self.plan.epoch += 1;
+        self.plan.n_workers = split.len() as u32;
+        self.plan.workers = [wire::Assignment::default(); wire::MAX_WORKERS];
+        self.plan.workers[..split.len()].copy_from_slice(&split);
+        self.publish_plan()
+    }
+
+    /// The workers of the plan that have no chunk in `chunks` and, for longer than the
+    /// hang timeout since `since` (the plan or the wait began), sit idle: their newest
+    /// `stats` record is a waiting worker's heartbeat (not busy) that arrived within
+    /// `IDLE_EVIDENCE`. A collecting worker sends nothing until its chunk is done, so a
+    /// slow one is never taken for a stalled one (a silent one is hung, see
+    /// [`Self::responsive`]).
+    fn stalled(
+        &self,
+        chunks: &BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)>,
+        since: Instant,
+    ) -> Vec<u32> {
+        if since.elapsed() <= self.hang_timeout() {
+            return Vec::new();
+        }
+        let delivered: BTreeSet<u32> = chunks.values().map(|(h, _, _)| h.worker).collect();
+        self.plan.workers[..self.plan.n_workers as usize]
+            .iter()
+            .map(|a| a.worker)
+            .filter(|w| !delivered.contains(w))
+            .filter(|w| {
+                self.worker_stats
+                    .get(w)
+                    .is_some_and(|(s, at)| s.busy == 0.0 && at.elapsed() < IDLE_EVIDENCE && *at > since)
+            })
+            .collect()
+    }
+
+    /// Deals with workers that stalled (see [`Self::stalled`]): the first time, the plan
+    /// goes out again as a new epoch (a plan lost on the way, as over a bridge that
+    /// reconnected, is the likely cause); the second time in a row the
+    /// worker is out of the plan (replaced, if it is ours and `respawn`) until it sends a
+    /// chunk. Either way the envs are split again, so the iteration's chunks start over.
+    fn on_stalled(&mut self, stalled: &[u32], waited: Duration) -> anyhow::Result<()> {
+        for &w in stalled {
+            let n = self.stalls.entry(w).or_insert(0);
+            *n += 1;
+            if *n == 1 {
+                tracing::info!(
+                    "skein train: worker {w} reports but sent no rollouts in {:.1} s (timeout {:.1} s); sending the plan again",
+                    waited.as_secs_f64(),
+                    self.hang_timeout().as_secs_f64()
+                );
+                continue;
+            }
+            self.benched.insert(w);
+            self.hung.insert(w);
+            self.counters.hangs += 1;
+            tracing::info!(
+                "skein train: worker {w} reports but sent no rollouts again in {:.1} s after the plan was sent again; it is out of the plan{}",
+                waited.as_secs_f64(),
+                if self.opts.respawn && self.workers.contains(w) {
+                    ", and is replaced"
+                } else {
+                    " until it sends a chunk (restart it to bring it back)"
+                }
+            );
+        }
+        if !self.refresh()? {
+            self.resplit()?;
+        }
+        Ok(())
     }
 
     /// How long a live worker may stay silent before it counts as hung.
@@ -546,8 +626,13 @@ impl Cluster {
         let timeout = self.hang_timeout();
         self.heard.retain(|w, _| alive.contains(w));
         self.hung.retain(|w| alive.contains(w));
+        self.stalls.retain(|w, _| alive.contains(w));
+        self.benched.retain(|w| alive.contains(w));
         let mut out = BTreeSet::new();
         for &w in alive {
+            if self.benched.contains(&w) {
+                continue;
+            }
             let heard = *self.heard.entry(w).or_insert_with(Instant::now);
             let silent = heard.elapsed();
             if silent > timeout {
@@ -575,16 +660,22 @@ impl Cluster {
     pub fn gather(&mut self, version: u64) -> anyhow::Result<Option<Gathered>> {
         let mut chunks: BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)> = BTreeMap::new();
         let mut waiting_since = Instant::now();
+        // Since when the current plan's chunks of this version are awaited.
+        let mut plan_since = Instant::now();
         loop {
             if self.last_scan.elapsed() >= MEMBERSHIP_PERIOD && self.refresh()? {
                 // A new plan: chunks of the old split no longer tile the envs.
                 self.counters.stale += chunks.len() as u64;
                 chunks.clear();
+                plan_since = Instant::now();
             }
             while let Some(sample) = self.rollouts.receive().context("receive")? {
                 let h = *sample.user_header();
                 if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
                     self.heard.insert(h.worker, Instant::now());
+                }
+                if self.benched.remove(&h.worker) {
+                    tracing::info!("skein train: worker {} sends rollouts again; it rejoins with a new plan", h.worker);
                 }
                 let checked = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
                     Ok(c) => c,
@@ -632,10 +723,18 @@ impl Cluster {
                         }
                     );
                 }
+                self.stalls.remove(&h.worker);
                 chunks.insert(h.env_start, (h, checked, sample));
             }
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
                 break;
+            }
+            let stalled = self.stalled(&chunks, plan_since);
+            if !stalled.is_empty() {
+                self.on_stalled(&stalled, plan_since.elapsed())?;
+                self.counters.stale += chunks.len() as u64;
+                chunks.clear();
+                plan_since = Instant::now();
             }
             if shared::services::stop_requested() {
                 return Ok(None);
