@@ -182,3 +182,99 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         }
     }
 }
+
+// The paper's claims that held in the committed runs (README.md of the folder, "holds"),
+// asserted on the committed training metrics and evaluations, so that a change that
+// breaks learning, the metrics or the evaluation, and is committed with new results,
+// fails here. A scheme still training is checked on the iterations it has.
+
+/// The iterations of a scheme's committed training (`<scheme>/metrics.jsonl`).
+fn training_rows(scheme: &str) -> Vec<Value> {
+    let path = paper_dir().join(scheme).join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap_or_default();
+    text.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).collect()
+}
+
+/// The episode-weighted mean return of iterations `from..=to` (1-based), as the folder's
+/// README quotes it; `None` where no episode ended.
+fn mean_return(rows: &[Value], from: u64, to: u64) -> Option<f64> {
+    let (mut sum, mut n) = (0.0, 0.0);
+    for r in rows.iter().filter(|r| (from..=to).contains(&r["iteration"].as_u64().unwrap_or(0))) {
+        let (ret, eps) = (r["return_mean"].as_f64(), r["episodes"].as_f64().unwrap_or(0.0));
+        if let Some(ret) = ret {
+            sum += ret * eps;
+            n += eps;
+        }
+    }
+    (n > 0.0).then(|| sum / n)
+}
+
+/// The mean policy entropy of agent type `kind` over iterations `from..=to`.
+fn mean_entropy(rows: &[Value], kind: &str, from: u64, to: u64) -> f64 {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| (from..=to).contains(&r["iteration"].as_u64().unwrap_or(0)))
+        .filter_map(|r| r[format!("entropy_{kind}")].as_f64())
+        .collect();
+    assert!(!v.is_empty(), "no entropy of {kind} in iterations {from}..={to}");
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+/// The schemes of the paper's ablation (not the extra runs) with committed training.
+fn trained_schemes() -> Vec<(&'static str, Vec<Value>)> {
+    ["R1", "R2", "R3", "R4"].into_iter().map(|s| (s, training_rows(s))).filter(|(_, r)| !r.is_empty()).collect()
+}
+
+/// Paper: R1 stays near zero reward. Ours: beside each goal-paying scheme that trained
+/// all 834 iterations, R1's return over the last 10 is under a third of theirs (R1 1.26
+/// against R2 6.97).
+#[test]
+fn r1_ends_far_below_the_goal_paying_schemes() {
+    let all = trained_schemes();
+    let (_, r1) = all.iter().find(|(s, _)| *s == "R1").expect("R1's committed training");
+    assert_eq!(r1.len(), 834, "R1 trained 834 iterations");
+    let r1_end = mean_return(r1, 825, 834).expect("R1's last episodes");
+    let mut compared = 0;
+    for (scheme, rows) in all.iter().filter(|(s, r)| *s != "R1" && r.len() == 834) {
+        let end = mean_return(rows, 825, 834).expect("episodes at the end");
+        assert!(r1_end < end / 3.0, "{scheme} ends at {end:.2}, R1 at {r1_end:.2}");
+        compared += 1;
+    }
+    assert!(compared >= 1, "no goal-paying scheme has finished");
+}
+
+/// Paper: under R2-R4 the entropy decays quickly. Ours: by iterations 191-200 each agent
+/// type's entropy is at least 4 nats below where it started (12.0 per type; R2 6.4 /
+/// 2.8, R3 6.8 / 1.6), and it falls on to the end.
+#[test]
+fn entropy_falls_fast_under_the_goal_paying_schemes() {
+    for (scheme, rows) in trained_schemes().iter().filter(|(s, r)| *s != "R1" && r.len() >= 200) {
+        for kind in ["holonomic", "diff_drive"] {
+            let start = mean_entropy(rows, kind, 1, 10);
+            let at_200 = mean_entropy(rows, kind, 191, 200);
+            assert!(at_200 < start - 4.0, "{scheme} {kind}: entropy {start:.2} at the start, {at_200:.2} at 200");
+            let n = rows.len() as u64;
+            let end = mean_entropy(rows, kind, n - 9, n);
+            assert!(end < at_200, "{scheme} {kind}: entropy {at_200:.2} at 200, {end:.2} at {n}");
+        }
+    }
+}
+
+/// Paper (Fig. 3c): "typically one or two" of the 3 targets acquired at t = 100. Ours:
+/// in every scheme's committed evaluation, more than half of the episodes end with 1 or
+/// 2 (R1 .690, R2 .620), and the mean is between 1 and 2.5.
+#[test]
+fn evaluations_typically_acquire_one_or_two_targets() {
+    let evaluated: Vec<Committed> =
+        committed().into_iter().filter(|c| ["R1", "R2", "R3", "R4"].contains(&c.scheme.as_str())).collect();
+    assert!(evaluated.iter().any(|c| c.scheme == "R2"), "R2's committed evaluation");
+    for c in &evaluated {
+        let pmf: Vec<f64> =
+            c.metrics["final_targets_pmf"].as_array().expect("a PMF").iter().map(|p| p.as_f64().unwrap()).collect();
+        assert_eq!(pmf.len(), 4, "{}: PMF over 0..=3 targets", c.scheme);
+        assert!((pmf.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{}: {pmf:?}", c.scheme);
+        assert!(pmf[1] + pmf[2] > 0.5, "{}: one or two targets in {:.3} of episodes", c.scheme, pmf[1] + pmf[2]);
+        let mean = c.metrics["final_targets_mean"].as_f64().unwrap();
+        assert!((1.0..=2.5).contains(&mean), "{}: {mean} targets", c.scheme);
+    }
+}
