@@ -213,10 +213,15 @@ impl Worker {
         Ok(Next::Collect { v, a })
     }
 
-    /// A heartbeat on `stats` every `HEARTBEAT` (not busy).
+    /// A heartbeat on `stats` every `HEARTBEAT` (not busy), saying which plan and weights
+    /// it holds and which it last made a chunk for.
     fn heartbeat(&mut self) {
         if self.last_stats.elapsed() >= HEARTBEAT {
             self.stats.busy = 0.0;
+            self.stats.plan_epoch = self.plan.map_or(-1.0, |p| p.epoch as f64);
+            self.stats.weights_version = self.version.map_or(-1.0, |v| v as f64);
+            (self.stats.done_epoch, self.stats.done_version) =
+                self.last_done.map_or((-1.0, -1.0), |(e, v)| (e as f64, v as f64));
             self.stats.sent_unix_s = shared::stats::unix_now_s();
             let _ = self.ports.stats_pub.send_copy(self.stats.to_record(self.run_hash, self.id));
             self.last_stats = Instant::now();
@@ -390,6 +395,10 @@ impl Worker {
             episodes: episodes.episodes as f64,
             busy: 1.0,
             sent_unix_s: shared::stats::unix_now_s(),
+            plan_epoch: p.epoch as f64,
+            weights_version: self.version.map_or(-1.0, |v| v as f64),
+            done_epoch: p.epoch as f64,
+            done_version: v as f64,
         };
         let _ = self.ports.stats_pub.send_copy(self.stats.to_record(run_hash, id));
         self.last_stats = Instant::now();

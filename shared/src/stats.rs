@@ -187,6 +187,14 @@ stats_view!(
         episodes,
         /// 1 while collecting, 0 while waiting.
         busy,
+        /// Epoch of the newest plan it holds (-1: none yet).
+        plan_epoch,
+        /// Version of the newest weights it holds (-1: none yet).
+        weights_version,
+        /// Plan epoch and weights version of its last chunk (-1: none yet): a waiting
+        /// worker whose last chunk is the one the learner waits for lost it on the way.
+        done_epoch,
+        done_version,
         /// When it was sent, s since the Unix epoch (the sender's clock): how long a
         /// worker has been silent, for a reader that attaches late (`stats` history
         /// hands it the last record at once).

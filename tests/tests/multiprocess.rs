@@ -395,15 +395,16 @@ fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
     assert!(err.contains("stale chunks dropped"), "{err}");
 }
 
-/// A worker that reports but never sends a chunk (here a peer in the node list that only
-/// sends a waiting worker's heartbeat on `stats`, as a worker that lost its plan, or
-/// whose collector wedged behind a live heartbeat, would) must not stall the run: the
-/// learner sends the plan again once, then leaves the worker out, and the real worker
-/// collects every env; nothing of the stalled plans goes into a batch.
-#[test]
-fn a_worker_that_reports_but_sends_no_rollouts_is_left_out_after_the_plan_is_sent_again() {
+/// A peer in the node list of a 1-worker run that only sends a waiting worker's
+/// heartbeat on `stats`, saying it holds what `holds(newest plan epoch)` gives (plan
+/// epoch, weights version), as a worker that lost a plan or the weights on the way, or
+/// whose collector wedged behind a live heartbeat, would. The run must not stall: the
+/// learner sends what it lacks again once, then leaves it out, and the real worker
+/// collects every env; nothing of the stalled plans goes into a batch. Returns the
+/// learner's stderr.
+fn stalled_peer_drill(name: &str, holds: impl Fn(u64) -> (f64, f64)) -> String {
     use shared::stats::WorkerStats;
-    let dir = scratch("stalled-worker");
+    let dir = scratch(name);
     let child = start_train(&dir, &["--workers", "1", "--iterations", "400", "--set", "train.worker_timeout_s=2"]);
     let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
@@ -411,9 +412,23 @@ fn a_worker_that_reports_but_sends_no_rollouts_is_left_out_after_the_plan_is_sen
     let node = shared::services::node(&shared::wire::worker_node(&run, rogue)).expect("a worker node");
     let services = shared::services::RunServices::open_or_create(&node, &run).expect("the run's services");
     let stats = services.stats.publisher_builder().create().expect("a stats publisher");
+    let plans = services.plan.subscriber_builder().create().expect("a plan subscriber");
     let joined_at = metrics(&dir).len();
-    let heartbeat = || {
-        let hb = WorkerStats { busy: 0.0, sent_unix_s: shared::stats::unix_now_s(), ..Default::default() };
+    let mut epoch = 0;
+    let mut heartbeat = || {
+        while let Some(p) = plans.receive().expect("plans") {
+            epoch = p.payload().epoch;
+        }
+        let (plan_epoch, weights_version) = holds(epoch);
+        let hb = WorkerStats {
+            busy: 0.0,
+            plan_epoch,
+            weights_version,
+            done_epoch: -1.0,
+            done_version: -1.0,
+            sent_unix_s: shared::stats::unix_now_s(),
+            ..Default::default()
+        };
         stats.send_copy(hb.to_record(shared::wire::run_hash(&run), rogue)).expect("a heartbeat");
     };
     // Heartbeats every 200 ms (a worker sends one a second) while the run goes on.
@@ -428,9 +443,25 @@ fn a_worker_that_reports_but_sends_no_rollouts_is_left_out_after_the_plan_is_sen
     assert!(ok, "{err}");
     assert!(err.contains(&format!("worker {rogue} joined")), "{err}");
     assert!(err.contains(&format!("worker {rogue} reports but sent no rollouts in")), "{err}");
-    assert!(err.contains("sending the plan again"), "{err}");
     assert!(err.contains(&format!("worker {rogue} reports but sent no rollouts again")), "{err}");
+    assert!(err.contains("it is out of the plan for 30 s"), "{err}");
     for r in metrics(&dir) {
         assert_eq!(frames_by_worker(&r), vec![(0, 2560)], "{r}");
     }
+    err
+}
+
+/// A worker that holds no plan (lost on the way) is sent the plan again, as a new epoch.
+#[test]
+fn a_worker_that_lacks_the_plan_is_sent_it_again_and_then_left_out() {
+    let err = stalled_peer_drill("stalled-plan", |_| (-1.0, -1.0));
+    assert!(err.contains("it has no plan; sending the plan again"), "{err}");
+}
+
+/// A worker that holds the newest plan but no weights is sent the weights again (the
+/// plan stays: the other workers' chunks are kept).
+#[test]
+fn a_worker_that_lacks_the_weights_is_sent_them_again_and_then_left_out() {
+    let err = stalled_peer_drill("stalled-weights", |epoch| (epoch as f64, -1.0));
+    assert!(err.contains("it has no weights; sending the weights again"), "{err}");
 }

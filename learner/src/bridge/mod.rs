@@ -587,6 +587,12 @@ impl Bridge {
                 w.learner_up = put;
                 if put {
                     w.lost_since = None;
+                    // The learner may be another session of the run (resumed within the
+                    // patience): its plans start again at epoch 1 and its weights at the
+                    // checkpoint's version, which the order check would drop for good.
+                    // The newest of each comes with the catch-up below.
+                    w.epoch = None;
+                    w.version = None;
                     if w.learner_node.is_none() {
                         w.learner_node = Some(node(&wire::learner_node(&self.run))?);
                     }

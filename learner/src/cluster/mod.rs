@@ -55,6 +55,42 @@ pub struct ClusterOptions {
 const FIRST_CHUNK_TIMEOUT: Duration = Duration::from_secs(60);
 /// A waiting worker's heartbeat (every second) this recent shows it idle, not collecting.
 const IDLE_EVIDENCE: Duration = Duration::from_millis(2500);
+/// A stalled worker that holds the plan and the weights may be waiting for a resumed
+/// run's envs (a worker waits up to 10 s): it gets this much longer.
+const RESTORE_ALLOWANCE: Duration = Duration::from_secs(12);
+/// A worker benched for the first time is out of the plan this long; each later time
+/// twice as long as the time before, up to `BENCH_MAX`.
+const BENCH_FIRST: Duration = Duration::from_secs(30);
+const BENCH_MAX: Duration = Duration::from_secs(900);
+
+/// Why a worker that reports waits while the learner waits for its chunk (its
+/// heartbeat says what it holds).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Stall {
+    /// It holds an older plan (epoch; -1: none): the plan was lost on the way.
+    OldPlan(f64),
+    /// It holds older weights (version; -1: none): the weights were lost on the way.
+    OldWeights(f64),
+    /// Its last chunk is the one awaited: the chunk was lost on the way.
+    ChunkLost,
+    /// It holds the plan and weights and has not collected: waiting for something
+    /// else (a resumed run's envs), or wedged.
+    Idle,
+}
+
+impl Stall {
+    /// Its cause, for the log.
+    fn cause(self) -> String {
+        match self {
+            Stall::OldPlan(e) if e < 0.0 => "it has no plan".into(),
+            Stall::OldPlan(e) => format!("it holds plan {e}"),
+            Stall::OldWeights(v) if v < 0.0 => "it has no weights".into(),
+            Stall::OldWeights(v) => format!("it holds weights {v}"),
+            Stall::ChunkLost => "its chunk did not arrive".into(),
+            Stall::Idle => "it holds the plan and the weights but does not collect".into(),
+        }
+    }
+}
 
 /// Counters of what the learner received.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -139,9 +175,14 @@ pub struct Cluster {
     /// Workers that report (heartbeats) but delivered no chunk for a plan that assigned
     /// them envs, and how often in a row; a chunk of theirs clears it.
     stalls: BTreeMap<u32, u32>,
-    /// Workers stalled twice in a row: out of the plan (each also in `hung`) until a
-    /// chunk of theirs arrives, which a worker without envs never sends.
-    benched: BTreeSet<u32>,
+    /// Workers stalled twice in a row: out of the plan (each also in `hung`) until this
+    /// instant or until a chunk of theirs arrives.
+    benched: BTreeMap<u32, Instant>,
+    /// How often each worker was benched (each time doubles its time out).
+    benches: BTreeMap<u32, u32>,
+    /// The newest weights published, and their version (sent again to a worker that
+    /// says it lacks them).
+    last_weights: (u64, Vec<f32>),
     /// The slowest chunk a worker reported, s.
     slowest_chunk_s: f64,
     /// The arithmetic of this learner's products, and the workers whose chunks came in
@@ -259,7 +300,9 @@ impl Cluster {
             heard: BTreeMap::new(),
             hung: BTreeSet::new(),
             stalls: BTreeMap::new(),
-            benched: BTreeSet::new(),
+            benched: BTreeMap::new(),
+            benches: BTreeMap::new(),
+            last_weights: (0, Vec::new()),
             slowest_chunk_s: 0.0,
             precision: shared::model::dense::kernels::effective_precision(cfg.train.precision),
             other_precision: BTreeSet::new(),
@@ -321,7 +364,20 @@ impl Cluster {
     }
 
     /// Publishes `params` as policy `version` (workers take the newest).
-    pub fn publish_weights(&self, version: u64, params: &[f32]) -> anyhow::Result<()> {
+    pub fn publish_weights(&mut self, version: u64, params: &[f32]) -> anyhow::Result<()> {
+        self.last_weights.0 = version;
+        self.last_weights.1.clear();
+        self.last_weights.1.extend_from_slice(params);
+        self.send_weights(version, params)
+    }
+
+    /// Sends the newest weights again (to a worker that says it lacks them).
+    fn resend_weights(&self) -> anyhow::Result<()> {
+        let (version, params) = (self.last_weights.0, &self.last_weights.1);
+        self.send_weights(version, params)
+    }
+
+    fn send_weights(&self, version: u64, params: &[f32]) -> anyhow::Result<()> {
         let mut s = self.weights.loan_slice_uninit(params.len()).context("cannot loan a sample for the weights")?;
         *s.user_header_mut() = WeightsHeader {
             magic: MAGIC,
@@ -547,64 +603,93 @@ impl Cluster {
     /// The workers of the plan that have no chunk in `chunks` and, for longer than the
     /// hang timeout since `since` (the plan or the wait began), sit idle: their newest
     /// `stats` record is a waiting worker's heartbeat (not busy) that arrived within
-    /// `IDLE_EVIDENCE`. A collecting worker sends nothing until its chunk is done, so a
-    /// slow one is never taken for a stalled one (a silent one is hung, see
-    /// [`Self::responsive`]).
+    /// `IDLE_EVIDENCE`; with what it says they hold. A collecting worker sends nothing
+    /// until its chunk is done, so a slow one is never taken for a stalled one (a silent
+    /// one is hung, see [`Self::responsive`]).
     fn stalled(
         &self,
         chunks: &BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)>,
         since: Instant,
-    ) -> Vec<u32> {
-        if since.elapsed() <= self.hang_timeout() {
+        version: u64,
+    ) -> Vec<(u32, Stall)> {
+        let waited = since.elapsed();
+        let timeout = self.hang_timeout();
+        if waited <= timeout {
             return Vec::new();
         }
         let delivered: BTreeSet<u32> = chunks.values().map(|(h, _, _)| h.worker).collect();
-        self.plan.workers[..self.plan.n_workers as usize]
-            .iter()
-            .map(|a| a.worker)
-            .filter(|w| !delivered.contains(w))
-            .filter(|w| {
-                self.worker_stats
-                    .get(w)
-                    .is_some_and(|(s, at)| s.busy == 0.0 && at.elapsed() < IDLE_EVIDENCE && *at > since)
-            })
-            .collect()
+        let (epoch, version) = (self.plan.epoch as f64, version as f64);
+        let mut out = Vec::new();
+        for a in &self.plan.workers[..self.plan.n_workers as usize] {
+            let Some((hb, at)) = self.worker_stats.get(&a.worker) else { continue };
+            if delivered.contains(&a.worker) || hb.busy != 0.0 || at.elapsed() >= IDLE_EVIDENCE || *at <= since {
+                continue;
+            }
+            let why = if hb.plan_epoch < epoch {
+                Stall::OldPlan(hb.plan_epoch)
+            } else if hb.weights_version < 0.0 || (self.opts.mode == TrainMode::Sync && hb.weights_version < version) {
+                Stall::OldWeights(hb.weights_version)
+            } else if hb.done_epoch == epoch && hb.done_version == version {
+                Stall::ChunkLost
+            } else {
+                Stall::Idle
+            };
+            if why != Stall::Idle || waited > timeout + RESTORE_ALLOWANCE {
+                out.push((a.worker, why));
+            }
+        }
+        out
     }
 
-    /// Deals with workers that stalled (see [`Self::stalled`]): the first time, the plan
-    /// goes out again as a new epoch (a plan lost on the way, as over a bridge that
-    /// reconnected, is the likely cause); the second time in a row the
-    /// worker is out of the plan (replaced, if it is ours and `respawn`) until it sends a
-    /// chunk. Either way the envs are split again, so the iteration's chunks start over.
-    fn on_stalled(&mut self, stalled: &[u32], waited: Duration) -> anyhow::Result<()> {
-        for &w in stalled {
+    /// Deals with workers that stalled (see [`Self::stalled`]). The first time, what it
+    /// lacks goes out again: the weights, or the plan as a new epoch (which also makes it
+    /// collect again where its chunk was lost). The second time in a row it is out of the
+    /// plan (replaced, if it is ours and `respawn`) for `BENCH_FIRST`, doubling each
+    /// time, or until a chunk of it arrives. Returns whether the plan changed (the
+    /// iteration's chunks then start over).
+    fn on_stalled(&mut self, stalled: &[(u32, Stall)], waited: Duration) -> anyhow::Result<bool> {
+        let mut replan = false;
+        for &(w, why) in stalled {
             let n = self.stalls.entry(w).or_insert(0);
             *n += 1;
+            let cause = why.cause();
             if *n == 1 {
+                let remedy = if matches!(why, Stall::OldWeights(_)) {
+                    self.resend_weights()?;
+                    "sending the weights again"
+                } else {
+                    replan = true;
+                    "sending the plan again"
+                };
                 tracing::info!(
-                    "skein train: worker {w} reports but sent no rollouts in {:.1} s (timeout {:.1} s); sending the plan again",
+                    "skein train: worker {w} reports but sent no rollouts in {:.1} s (timeout {:.1} s): {cause}; {remedy}",
                     waited.as_secs_f64(),
                     self.hang_timeout().as_secs_f64()
                 );
                 continue;
             }
-            self.benched.insert(w);
+            let times = self.benches.entry(w).or_insert(0);
+            *times += 1;
+            let out_for = BENCH_FIRST.saturating_mul(1 << (*times - 1).min(10)).min(BENCH_MAX);
+            self.benched.insert(w, Instant::now() + out_for);
             self.hung.insert(w);
             self.counters.hangs += 1;
+            replan = true;
+            let replaced = self.opts.respawn && self.workers.contains(w);
             tracing::info!(
-                "skein train: worker {w} reports but sent no rollouts again in {:.1} s after the plan was sent again; it is out of the plan{}",
+                "skein train: worker {w} reports but sent no rollouts again in {:.1} s ({cause}); it is out of the plan{}",
                 waited.as_secs_f64(),
-                if self.opts.respawn && self.workers.contains(w) {
-                    ", and is replaced"
+                if replaced {
+                    ", and is replaced".to_string()
                 } else {
-                    " until it sends a chunk (restart it to bring it back)"
+                    format!(" for {:.0} s, or until a chunk of it arrives", out_for.as_secs_f64())
                 }
             );
         }
-        if !self.refresh()? {
+        if replan && !self.refresh()? {
             self.resplit()?;
         }
-        Ok(())
+        Ok(replan)
     }
 
     /// How long a live worker may stay silent before it counts as hung.
@@ -627,11 +712,18 @@ impl Cluster {
         self.heard.retain(|w, _| alive.contains(w));
         self.hung.retain(|w| alive.contains(w));
         self.stalls.retain(|w, _| alive.contains(w));
-        self.benched.retain(|w| alive.contains(w));
+        self.benched.retain(|w, _| alive.contains(w));
+        self.benches.retain(|w, _| alive.contains(w));
         let mut out = BTreeSet::new();
         for &w in alive {
-            if self.benched.contains(&w) {
-                continue;
+            if let Some(&until) = self.benched.get(&w) {
+                if Instant::now() < until {
+                    continue;
+                }
+                self.benched.remove(&w);
+                self.hung.remove(&w);
+                self.stalls.remove(&w);
+                tracing::info!("skein train: worker {w} is taken back into the plan, for another try");
             }
             let heard = *self.heard.entry(w).or_insert_with(Instant::now);
             let silent = heard.elapsed();
@@ -674,7 +766,7 @@ impl Cluster {
                 if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
                     self.heard.insert(h.worker, Instant::now());
                 }
-                if self.benched.remove(&h.worker) {
+                if self.benched.remove(&h.worker).is_some() {
                     tracing::info!("skein train: worker {} sends rollouts again; it rejoins with a new plan", h.worker);
                 }
                 let checked = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
@@ -729,11 +821,12 @@ impl Cluster {
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
                 break;
             }
-            let stalled = self.stalled(&chunks, plan_since);
+            let stalled = self.stalled(&chunks, plan_since, version);
             if !stalled.is_empty() {
-                self.on_stalled(&stalled, plan_since.elapsed())?;
-                self.counters.stale += chunks.len() as u64;
-                chunks.clear();
+                if self.on_stalled(&stalled, plan_since.elapsed())? {
+                    self.counters.stale += chunks.len() as u64;
+                    chunks.clear();
+                }
                 plan_since = Instant::now();
             }
             if shared::services::stop_requested() {
