@@ -190,6 +190,96 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     }
 }
 
+/// A learner that dies while a worker host waits for it (its patience: 60 s) and is
+/// resumed: the new session's plans start again at epoch 1 and its weights at the
+/// checkpoint's version, below what the worker host's bridge forwarded before, and the
+/// remote worker must still take part again. The first session re-splits several times
+/// (hand-started local workers join and are killed), so that the old epoch is well above
+/// what the new session reaches in the time allowed.
+#[test]
+fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
+    let hosts = match VethPair::create("r", true) {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
+            return;
+        }
+    };
+    let dir = scratch("bridge-learner-resumed");
+    let (side_a, side_b) = (host_dir(&dir, "learner-host-r"), host_dir(&dir, "worker-host-r"));
+    let run_dir = side_a.join("run");
+    let endpoint = format!("tcp/{}:7447", hosts.ip_a);
+    let cfg = tiny_config();
+    let (log_a, log_a2, log_b) =
+        (dir.join("learner.log"), dir.join("learner-resumed.log"), dir.join("worker-host.log"));
+    let common = ["--workers", "1", "--listen", &endpoint, "--iterations", "1000000"];
+    let mut args = vec!["train", "--config", cfg.to_str().unwrap(), "--run-dir", run_dir.to_str().unwrap()];
+    args.extend(common);
+    args.extend(["--set", "train.worker_timeout_s=3"]);
+    let train = skein_on(&hosts, true, &side_a, &args, &log_a);
+    let logs = || {
+        [("learner host", &log_a), ("learner host, resumed", &log_a2), ("worker host", &log_b)]
+            .map(|(name, log)| format!("--- {name}:\n{}", std::fs::read_to_string(log).unwrap_or_default()))
+            .join("\n")
+    };
+    assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::run::options::run_id_of(&run_dir);
+    let worker =
+        skein_on(&hosts, false, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
+    let with_remote =
+        |from: usize| metrics(&run_dir).get(from..).unwrap_or(&[]).iter().filter(|r| remote_frames(r) > 0).count();
+    assert!(wait_for(Duration::from_secs(90), || with_remote(0) >= 2), "no remote frames\n{}", logs());
+    // Six re-splits more: a local worker started by hand joins, then is killed.
+    for k in 0..3 {
+        let extra_log = dir.join(format!("extra-{k}.log"));
+        let mut extra = skein_on(&hosts, true, &side_a, &["worker", "--run", &run], &extra_log);
+        let joined = std::fs::read_to_string(&log_a).unwrap_or_default().matches("joined").count();
+        assert!(
+            wait_for(Duration::from_secs(30), || std::fs::read_to_string(&log_a)
+                .unwrap_or_default()
+                .matches("joined")
+                .count()
+                > joined),
+            "the extra worker never joined\n{}",
+            logs()
+        );
+        let _ = extra.kill();
+        let _ = extra.wait();
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    assert!(
+        wait_for(Duration::from_secs(60), || with_remote(metrics(&run_dir).len().saturating_sub(1)) >= 1
+            || with_remote(0) >= 3),
+        "no remote frames after the re-splits\n{}",
+        logs()
+    );
+    // The learner dies (no stop reaches the worker host, which waits for it).
+    kill9(train.id());
+    let _ = wait_exit(train, Duration::from_secs(10));
+    assert!(
+        wait_for(Duration::from_secs(30), || pids_with(&["bridge", "--run", &run, "--listen", &endpoint]).is_empty()),
+        "the dead learner's bridge did not leave\n{}",
+        logs()
+    );
+    let at_death = metrics(&run_dir).len();
+    let mut args = vec!["train", "--resume", run_dir.to_str().unwrap()];
+    args.extend(common);
+    let resumed = skein_on(&hosts, true, &side_a, &args, &log_a2);
+    assert!(
+        wait_for(Duration::from_secs(60), || with_remote(at_death) >= 2),
+        "the remote worker did not take part in the resumed session\n{}",
+        logs()
+    );
+    sigterm(&resumed);
+    let a = wait_exit(resumed, Duration::from_secs(60));
+    let b = wait_exit(worker, Duration::from_secs(30));
+    assert!(a.is_some_and(|s| s.success()), "learner: {a:?}\n{}", logs());
+    assert!(b.is_some_and(|s| s.success()), "worker host: {b:?}\n{}", logs());
+    for name in ["learner-host-r", "worker-host-r"] {
+        let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
+    }
+}
+
 fn zenoh_peer(endpoint: &str) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
