@@ -166,13 +166,15 @@ impl Worker {
     /// Follows the plan until the learner stops the worker or goes away.
     fn serve(mut self) -> anyhow::Result<WorkerReport> {
         loop {
-            self.heartbeat();
+            // Heartbeats only while it waits, after reading what arrived: what one says
+            // it holds is what it waits with (the learner reads stalls from it).
             match self.next()? {
                 Next::Leave(reason) => {
                     self.report.reason = reason.into();
                     return Ok(self.report);
                 }
                 Next::Wait => {
+                    self.heartbeat();
                     self.ports.control.wait(IDLE_WAIT);
                 }
                 Next::Collect { v, a } => {
@@ -180,6 +182,7 @@ impl Worker {
                     if self.prepare_collector(p, v, a)? {
                         self.collect_and_publish(p, v, a)?;
                     } else {
+                        self.heartbeat();
                         self.ports.control.wait(IDLE_WAIT);
                     }
                 }

@@ -171,8 +171,10 @@ fn send_foreign_chunk(run: &str, spoil: impl Fn(&mut shared::wire::RolloutHeader
     let mut s = publisher.loan_slice(layout.len()).unwrap();
     *s.user_header_mut() = h;
     s.send().unwrap();
-    // Keep the publisher until the learner has looked.
-    std::thread::sleep(Duration::from_secs(3));
+    // Keep the publisher until the learner has looked (a sample whose publisher is gone
+    // before the learner reads it may be lost: the learner reads only while it gathers,
+    // and an update can take seconds on a loaded machine).
+    std::thread::sleep(Duration::from_secs(10));
 }
 
 #[test]

@@ -67,10 +67,12 @@ const BENCH_MAX: Duration = Duration::from_secs(900);
 /// heartbeat says what it holds).
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Stall {
-    /// It holds an older plan (epoch; -1: none): the plan was lost on the way.
-    OldPlan(f64),
-    /// It holds older weights (version; -1: none): the weights were lost on the way.
-    OldWeights(f64),
+    /// It holds another plan than the learner's (its epoch; -1: none): the plan was lost
+    /// on the way (or it still holds one of a previous session of the learner).
+    OtherPlan(f64),
+    /// It holds weights the learner does not take chunks of (their version; -1: none):
+    /// the weights were lost on the way.
+    OtherWeights(f64),
     /// Its last chunk is the one awaited: the chunk was lost on the way.
     ChunkLost,
     /// It holds the plan and weights and has not collected: waiting for something
@@ -82,10 +84,10 @@ impl Stall {
     /// Its cause, for the log.
     fn cause(self) -> String {
         match self {
-            Stall::OldPlan(e) if e < 0.0 => "it has no plan".into(),
-            Stall::OldPlan(e) => format!("it holds plan {e}"),
-            Stall::OldWeights(v) if v < 0.0 => "it has no weights".into(),
-            Stall::OldWeights(v) => format!("it holds weights {v}"),
+            Stall::OtherPlan(e) if e < 0.0 => "it has no plan".into(),
+            Stall::OtherPlan(e) => format!("it holds plan {e}, not the learner's"),
+            Stall::OtherWeights(v) if v < 0.0 => "it has no weights".into(),
+            Stall::OtherWeights(v) => format!("it holds weights {v}, not ones the learner takes chunks of"),
             Stall::ChunkLost => "its chunk did not arrive".into(),
             Stall::Idle => "it holds the plan and the weights but does not collect".into(),
         }
@@ -557,6 +559,8 @@ impl Cluster {
         }
         let now = self.responsive(&peers.workers);
         for w in now.difference(&self.live) {
+            // Back in the plan (new, heard of again, or off the bench): stalls counted afresh.
+            self.stalls.remove(w);
             tracing::info!("skein train: worker {w} joined");
             self.counters.joins += 1;
         }
@@ -600,12 +604,14 @@ impl Cluster {
         self.publish_plan()
     }
 
-    /// The workers of the plan that have no chunk in `chunks` and, for longer than the
-    /// hang timeout since `since` (the plan or the wait began), sit idle: their newest
-    /// `stats` record is a waiting worker's heartbeat (not busy) that arrived within
-    /// `IDLE_EVIDENCE`; with what it says they hold. A collecting worker sends nothing
-    /// until its chunk is done, so a slow one is never taken for a stalled one (a silent
-    /// one is hung, see [`Self::responsive`]).
+    /// The workers of the plan that have no chunk in `chunks` after the hang timeout
+    /// since `since` (the plan or the wait began) and whose newest `stats` record, sent
+    /// after `since` and within `IDLE_EVIDENCE`, says why: it holds another plan or
+    /// weights the learner cannot use (an async worker keeps collecting with them), or
+    /// its last chunk is the awaited one, or (a waiting worker's heartbeat, 12 s more)
+    /// it holds both and does not collect. A collecting worker sends nothing until its
+    /// chunk is done, so a slow one is never taken for a stalled one (a silent one is
+    /// hung, see [`Self::responsive`]).
     fn stalled(
         &self,
         chunks: &BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)>,
@@ -622,19 +628,25 @@ impl Cluster {
         let mut out = Vec::new();
         for a in &self.plan.workers[..self.plan.n_workers as usize] {
             let Some((hb, at)) = self.worker_stats.get(&a.worker) else { continue };
-            if delivered.contains(&a.worker) || hb.busy != 0.0 || at.elapsed() >= IDLE_EVIDENCE || *at <= since {
+            if delivered.contains(&a.worker) || at.elapsed() >= IDLE_EVIDENCE || *at <= since {
                 continue;
             }
-            let why = if hb.plan_epoch < epoch {
-                Stall::OldPlan(hb.plan_epoch)
-            } else if hb.weights_version < 0.0 || (self.opts.mode == TrainMode::Sync && hb.weights_version < version) {
-                Stall::OldWeights(hb.weights_version)
+            let wv = hb.weights_version;
+            let unusable = match self.opts.mode {
+                TrainMode::Sync => wv != version,
+                TrainMode::Async => wv < 0.0 || wv > version || version - wv > self.opts.max_policy_lag as f64,
+            };
+            let why = if hb.plan_epoch != epoch {
+                Stall::OtherPlan(hb.plan_epoch)
+            } else if unusable {
+                Stall::OtherWeights(wv)
             } else if hb.done_epoch == epoch && hb.done_version == version {
                 Stall::ChunkLost
             } else {
                 Stall::Idle
             };
-            if why != Stall::Idle || waited > timeout + RESTORE_ALLOWANCE {
+            let idle = hb.busy == 0.0;
+            if why != Stall::Idle || (idle && waited > timeout + RESTORE_ALLOWANCE) {
                 out.push((a.worker, why));
             }
         }
@@ -654,7 +666,7 @@ impl Cluster {
             *n += 1;
             let cause = why.cause();
             if *n == 1 {
-                let remedy = if matches!(why, Stall::OldWeights(_)) {
+                let remedy = if matches!(why, Stall::OtherWeights(_)) {
                     self.resend_weights()?;
                     "sending the weights again"
                 } else {
@@ -786,7 +798,8 @@ impl Cluster {
                     && checked.layout.n_steps == self.plan.n_steps as usize;
                 let fresh = match self.opts.mode {
                     TrainMode::Sync => h.policy_version == version,
-                    TrainMode::Async => lag <= self.opts.max_policy_lag,
+                    // (Weights newer than the learner's: a previous session's.)
+                    TrainMode::Async => h.policy_version <= version && lag <= self.opts.max_policy_lag,
                 };
                 if !(current && fresh) {
                     self.counters.stale += 1;
@@ -815,7 +828,9 @@ impl Cluster {
                         }
                     );
                 }
+                // It works again: stalls counted afresh, a bench starts at `BENCH_FIRST`.
                 self.stalls.remove(&h.worker);
+                self.benches.remove(&h.worker);
                 chunks.insert(h.env_start, (h, checked, sample));
             }
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
