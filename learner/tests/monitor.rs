@@ -146,3 +146,33 @@ fn a_worker_silent_for_long_shows_as_hung() {
     s.set_alive(&BTreeSet::from([0]));
     assert_eq!(s.status().workers[1].state, "dead");
 }
+
+/// A worker that reports but that the learner's newest plan gives no envs (left out
+/// after stalling) is idle in the table and in `skein status`; a stop plan says nothing
+/// of who is idle.
+#[test]
+fn a_reporting_worker_left_out_of_the_plan_shows_as_idle() {
+    let run = "idle-run";
+    let hash = shared::wire::run_hash(run);
+    let mut s = MonitorState::new(run);
+    for w in [0u32, 1] {
+        let ws = WorkerStats { n_envs: 32.0, sent_unix_s: shared::stats::unix_now_s(), ..Default::default() };
+        s.ingest(&ws.to_record(hash, w), Instant::now());
+    }
+    s.set_alive(&BTreeSet::from([0, 1]));
+    let states = |s: &MonitorState| s.status().workers.iter().map(|w| w.state).collect::<Vec<_>>();
+    assert_eq!(states(&s), ["alive", "alive"], "no plan seen yet");
+    let mut plan = shared::wire::Plan { run: hash, epoch: 3, n_workers: 1, ..Default::default() };
+    plan.workers[..1].copy_from_slice(&shared::wire::split_envs(64, &[0]));
+    s.set_plan(&plan);
+    assert_eq!(states(&s), ["alive", "idle"]);
+    let text = screen(&s, 160, 48);
+    let row = text.lines().find(|l| l.contains("│1     ")).unwrap_or_default().to_string();
+    assert!(row.contains("idle"), "{text}");
+    plan.workers[..2].copy_from_slice(&shared::wire::split_envs(64, &[0, 1]));
+    plan.n_workers = 2;
+    s.set_plan(&plan);
+    assert_eq!(states(&s), ["alive", "alive"]);
+    s.set_plan(&shared::wire::Plan { run: hash, epoch: 4, stop: 1, ..Default::default() });
+    assert_eq!(states(&s), ["alive", "alive"]);
+}

@@ -7,10 +7,12 @@ use anyhow::{Context, bail};
 use shared::stats::StatsRecord;
 use std::time::{Duration, Instant};
 
-/// A reader of one run's `stats`, and the node list for liveness.
+/// A reader of one run's `stats`, its `plan` (who has envs), and the node list for
+/// liveness.
 pub struct StatsReader {
     _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     sub: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, StatsRecord, ()>,
+    plans: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, shared::wire::Plan, ()>,
     run: String,
 }
 
@@ -24,7 +26,9 @@ impl StatsReader {
         let node = shared::services::node(&format!("skein-monitor-{}-{}", std::process::id(), unique()))?;
         let services = shared::services::RunServices::open_or_create(&node, run)?;
         let sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
-        Ok(StatsReader { _node: node, sub, run: run.to_string() })
+        // History 1: the newest plan arrives at once.
+        let plans = services.plan.subscriber_builder().create().context("plan subscriber")?;
+        Ok(StatsReader { _node: node, sub, plans, run: run.to_string() })
     }
 
     /// Feeds everything that arrived into `state`; marks liveness.
@@ -32,6 +36,13 @@ impl StatsReader {
         let now = Instant::now();
         while let Some(s) = self.sub.receive().context("stats")? {
             state.ingest(s.payload(), now);
+        }
+        let run_hash = shared::wire::run_hash(&self.run);
+        while let Some(p) = self.plans.receive().context("plan")? {
+            let plan = p.payload();
+            if plan.magic == shared::wire::MAGIC && plan.run == run_hash {
+                state.set_plan(plan);
+            }
         }
         state.set_alive(&shared::wire::scan(&self.run).workers);
         Ok(())

@@ -45,8 +45,9 @@ pub struct WorkerRow {
     pub sent_unix_s: f64,
     /// In the node list.
     pub alive: bool,
-    /// `alive`, `hung` (in the node list, silent for [`HUNG_AFTER`]) or `dead`, as of
-    /// the last [`MonitorState::status`].
+    /// `alive`, `idle` (alive, but the learner's newest plan gives it no envs: left out
+    /// after stalling, or joined since the last split), `hung` (in the node list, silent
+    /// for [`HUNG_AFTER`]) or `dead`, as of the last [`MonitorState::status`].
     pub state: &'static str,
 }
 
@@ -105,6 +106,9 @@ pub struct MonitorState {
     /// [`SILENT_AFTER`] since is hung (a stopped process cannot even hand a late reader
     /// its last record).
     pub attached: Option<Instant>,
+    /// The workers the learner's newest plan gives envs to (None: no plan seen yet, or
+    /// the run is stopping).
+    pub planned: Option<BTreeSet<u32>>,
 }
 
 impl MonitorState {
@@ -171,14 +175,25 @@ impl MonitorState {
         }
     }
 
+    /// Takes the learner's newest plan: who gets envs (a stop plan gives nobody any,
+    /// and says nothing of who is idle).
+    pub fn set_plan(&mut self, plan: &shared::wire::Plan) {
+        let n = (plan.n_workers as usize).min(shared::wire::MAX_WORKERS);
+        self.planned = (plan.stop == 0).then(|| plan.workers[..n].iter().map(|a| a.worker).collect());
+    }
+
     /// The state of worker row `w` now: see [`WorkerRow::state_at`]; a worker never heard
-    /// from is hung once this reader has listened for [`SILENT_AFTER`].
+    /// from is hung once this reader has listened for [`SILENT_AFTER`]; an alive one
+    /// that the newest plan leaves out is idle.
     pub fn worker_state(&self, w: &WorkerRow) -> &'static str {
         let listened = self.attached.map_or(Duration::ZERO, |t| t.elapsed());
         if w.alive && w.last_seen.is_none() && listened >= SILENT_AFTER {
             return "hung";
         }
-        w.state_at(Instant::now(), shared::stats::unix_now_s())
+        match w.state_at(Instant::now(), shared::stats::unix_now_s()) {
+            "alive" if self.planned.as_ref().is_some_and(|p| !p.contains(&w.id)) => "idle",
+            state => state,
+        }
     }
 
     /// Shows the next worker's env.

@@ -218,6 +218,7 @@ fn worker_table(s: &MonitorState) -> Table<'static> {
             let seen = w.last_seen.map_or("-".into(), |t| format!("{:.1} s ago", now.duration_since(t).as_secs_f64()));
             let state = match s.worker_state(w) {
                 "alive" => Cell::from("alive"),
+                "idle" => Cell::from("idle").style(Style::default().fg(Color::Yellow)),
                 other => Cell::from(other).style(Style::default().fg(Color::Red)),
             };
             Row::new(vec![
