@@ -52,39 +52,42 @@ fn one_worker_and_three_workers_give_the_same_weights() {
 #[test]
 fn a_worker_killed_mid_run_is_replaced_and_the_run_completes() {
     let dir = scratch("kill-worker");
-    let child = start_train(&dir, &["--workers", "2", "--iterations", "25", "--respawn"]);
+    let child = Watched::new(start_train(&dir, &["--workers", "2", "--iterations", "1000", "--respawn"]));
     let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || metrics(&dir).len() >= 2), "training never got going");
     let victims = pids_with(&["worker", "--run", &run, "--worker-id", "0"]);
     assert_eq!(victims.len(), 1, "worker 0 of run {run}: {victims:?}");
     kill9(victims[0]);
-    let (ok, err) = finish(child);
+    let replaced = wait_for(Duration::from_secs(60), || {
+        metrics(&dir).last().is_some_and(|r| frames_by_worker(r).iter().any(|(w, _)| *w >= 2))
+    });
+    child.interrupt();
+    let (ok, err) = child.finish();
     assert!(ok, "{err}");
+    assert!(replaced, "the replacement never contributed\n{err}");
     assert!(err.contains("worker 0 left"), "{err}");
     assert!(err.contains("in place of one that left"), "{err}");
-    let rows = metrics(&dir);
-    assert_eq!(rows.len(), 25);
     // Every iteration trained on exactly one batch's frames: no partial chunk went in.
-    for r in &rows {
-        assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
+    for r in metrics(&dir) {
+        assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
     }
-    assert!(frames_by_worker(rows.last().unwrap()).iter().any(|(w, _)| *w >= 2), "the replacement never contributed");
 }
 
 #[test]
 fn a_worker_started_by_hand_joins_and_contributes() {
     let dir = scratch("join");
-    let child = start_train(&dir, &["--workers", "1", "--iterations", "30"]);
+    let child = Watched::new(start_train(&dir, &["--workers", "1", "--iterations", "1000"]));
     let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
     let mut extra = skein().args(["worker", "--run", &run]).spawn().expect("worker starts");
-    let (ok, err) = finish(child);
+    let joined =
+        wait_for(Duration::from_secs(60), || metrics(&dir).last().is_some_and(|r| frames_by_worker(r).len() == 2));
+    child.interrupt();
+    let (ok, err) = child.finish();
     let _ = extra.wait();
     assert!(ok, "{err}");
-    let rows = metrics(&dir);
-    let last = frames_by_worker(rows.last().unwrap());
-    assert_eq!(last.len(), 2, "the hand-started worker did not contribute: {last:?}\n{err}");
-    assert_eq!(frames_by_worker(&rows[0]).len(), 1);
+    assert!(joined, "the hand-started worker did not contribute\n{err}");
+    assert_eq!(frames_by_worker(&metrics(&dir)[0]).len(), 1);
 }
 
 #[test]
@@ -144,9 +147,11 @@ fn async_mode_trains_with_bounded_policy_lag() {
     assert!(rows.iter().all(|r| r["policy_lag"].as_u64().unwrap() <= 2), "{rows:?}");
 }
 
-/// Publishes one chunk into `run`'s rollouts as a foreign process would, with a header
-/// that `spoil` changes.
-fn send_foreign_chunk(run: &str, spoil: impl Fn(&mut shared::wire::RolloutHeader)) {
+/// Publishes one chunk per header change of `spoils` into `run`'s rollouts, as a foreign
+/// process would; the publisher is returned, to be kept until the learner has looked (a
+/// sample whose publisher is gone before the learner reads it may be lost: the learner
+/// reads only while it gathers).
+fn send_foreign_chunks(run: &str, spoils: &[&dyn Fn(&mut shared::wire::RolloutHeader)]) -> Box<dyn std::any::Any> {
     use shared::rollout::ChunkLayout;
     use shared::wire;
     let cfg = shared::config::Config::load(&small_config()).unwrap();
@@ -154,42 +159,50 @@ fn send_foreign_chunk(run: &str, spoil: impl Fn(&mut shared::wire::RolloutHeader
     let services = shared::services::RunServices::open_or_create(&node, run).unwrap();
     let layout = ChunkLayout::for_config(&cfg, 2, 40);
     let publisher = services.rollouts.publisher_builder().initial_max_slice_len(layout.len()).create().unwrap();
-    let mut h = wire::RolloutHeader {
-        magic: wire::MAGIC,
-        schema: wire::rollout_schema(&layout),
-        run: wire::run_hash(run),
-        worker: 4242,
-        n_steps: 40,
-        n_envs: 2,
-        n_agents: layout.n_agents as u32,
-        obs_dim: layout.obs_dim as u32,
-        act_dim: layout.act_dim as u32,
-        payload_len: layout.len() as u64,
-        ..Default::default()
-    };
-    spoil(&mut h);
-    let mut s = publisher.loan_slice(layout.len()).unwrap();
-    *s.user_header_mut() = h;
-    s.send().unwrap();
-    // Keep the publisher until the learner has looked (a sample whose publisher is gone
-    // before the learner reads it may be lost: the learner reads only while it gathers,
-    // and an update can take seconds on a loaded machine).
-    std::thread::sleep(Duration::from_secs(10));
+    for spoil in spoils {
+        let mut h = wire::RolloutHeader {
+            magic: wire::MAGIC,
+            schema: wire::rollout_schema(&layout),
+            run: wire::run_hash(run),
+            worker: 4242,
+            n_steps: 40,
+            n_envs: 2,
+            n_agents: layout.n_agents as u32,
+            obs_dim: layout.obs_dim as u32,
+            act_dim: layout.act_dim as u32,
+            payload_len: layout.len() as u64,
+            ..Default::default()
+        };
+        spoil(&mut h);
+        let mut s = publisher.loan_slice(layout.len()).unwrap();
+        *s.user_header_mut() = h;
+        s.send().unwrap();
+    }
+    Box::new((publisher, services, node))
 }
 
 #[test]
 fn chunks_with_a_wrong_schema_or_a_lying_size_are_refused() {
     let dir = scratch("foreign");
-    let child = start_train(&dir, &["--workers", "1", "--iterations", "60"]);
+    let child = Watched::new(start_train(&dir, &["--workers", "1", "--iterations", "1000"]));
     let run = learner::run::options::run_id_of(&dir);
     assert!(wait_for(Duration::from_secs(60), || !metrics(&dir).is_empty()), "training never got going");
-    send_foreign_chunk(&run, |h| h.schema ^= 0xdead);
-    send_foreign_chunk(&run, |h| h.n_envs = 1000);
-    let (ok, err) = finish(child);
+    let (schema, size) =
+        ("refused a chunk from worker 4242: schema hash", "refused a chunk from worker 4242: header says");
+    let intruder = send_foreign_chunks(&run, &[&|h| h.schema ^= 0xdead, &|h| h.n_envs = 1000]);
+    let refused = wait_for(Duration::from_secs(60), || child.said(schema) && child.said(size));
+    drop(intruder);
+    // Training goes on after the refusals.
+    let after = metrics(&dir).len();
+    let went_on = wait_for(Duration::from_secs(60), || metrics(&dir).len() >= after + 2);
+    child.interrupt();
+    let (ok, err) = child.finish();
     assert!(ok, "{err}");
-    assert!(err.contains("refused a chunk from worker 4242: schema hash"), "{err}");
-    assert!(err.contains("refused a chunk from worker 4242: header says"), "{err}");
-    assert_eq!(metrics(&dir).len(), 60);
+    assert!(refused, "{err}");
+    assert!(went_on, "no iteration after the refused chunks\n{err}");
+    for r in metrics(&dir) {
+        assert_eq!(frames_by_worker(&r), vec![(0, 2560)], "{r}");
+    }
 }
 
 #[test]
@@ -439,9 +452,33 @@ fn stalled_peer_drill(name: &str, holds: impl Fn(u64) -> (f64, f64)) -> String {
         std::thread::sleep(Duration::from_millis(200));
         metrics(&dir).len() >= joined_at + 3
     });
+    // Left out of the plan, it is idle to `skein status` (it still reports: heartbeats
+    // go on while status listens).
+    let mut state_of = |id: u32| {
+        let mut status = skein().args(["status", "--run", &run, "--json"]).stdout(std::process::Stdio::piped()).spawn();
+        let Ok(status) = status.as_mut() else { return "no status".to_string() };
+        while status.try_wait().ok().flatten().is_none() {
+            heartbeat();
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        let mut out = Vec::new();
+        let _ = std::io::Read::read_to_end(status.stdout.as_mut().unwrap(), &mut out);
+        let st: serde_json::Value = serde_json::from_slice(&out).unwrap_or_default();
+        let w = st["workers"].as_array().and_then(|ws| ws.iter().find(|w| w["id"] == id).cloned());
+        w.map_or("unseen".to_string(), |w| w["state"].as_str().unwrap_or("").to_string())
+    };
+    let mut last = String::new();
+    let idle = went_on
+        && wait_for(Duration::from_secs(30), || {
+            last = state_of(rogue);
+            last == "idle"
+        });
+    let worker0 = state_of(0);
     let _ = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status();
     let (ok, err) = finish(child);
     assert!(went_on, "training stalled on a worker that reports but sends no rollouts\n{err}");
+    assert!(idle, "skein status never said idle for the left-out worker (it said {last:?})\n{err}");
+    assert_eq!(worker0, "alive");
     assert!(ok, "{err}");
     assert!(err.contains(&format!("worker {rogue} joined")), "{err}");
     assert!(err.contains(&format!("worker {rogue} reports but sent no rollouts in")), "{err}");

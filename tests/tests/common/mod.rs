@@ -100,3 +100,49 @@ pub fn finish(child: Child) -> (bool, String) {
     let out = child.wait_with_output().expect("wait");
     (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
+
+/// A child whose stderr a thread collects as it comes, so a test can wait for a line
+/// and stop the run as soon as it has seen what it checks.
+pub struct Watched {
+    child: Child,
+    log: std::sync::Arc<std::sync::Mutex<String>>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Watched {
+    /// Watches `child` (started with stderr piped).
+    pub fn new(mut child: Child) -> Self {
+        use std::io::BufRead;
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let stderr = child.stderr.take().expect("stderr piped");
+        let sink = log.clone();
+        let reader = std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                let mut l = sink.lock().unwrap();
+                l.push_str(&line);
+                l.push('\n');
+            }
+        });
+        Watched { child, log, reader: Some(reader) }
+    }
+
+    /// Whether stderr so far holds `words`.
+    pub fn said(&self, words: &str) -> bool {
+        self.log.lock().unwrap().contains(words)
+    }
+
+    /// Sends SIGINT (Ctrl-C).
+    pub fn interrupt(&self) {
+        let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
+    }
+
+    /// Waits for the child; returns (success, all of its stderr).
+    pub fn finish(mut self) -> (bool, String) {
+        let status = self.child.wait().expect("wait");
+        if let Some(r) = self.reader.take() {
+            let _ = r.join();
+        }
+        let log = self.log.lock().unwrap().clone();
+        (status.success(), log)
+    }
+}
