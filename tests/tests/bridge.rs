@@ -60,32 +60,69 @@ fn wait_exit(mut child: Child, timeout: Duration) -> Option<std::process::ExitSt
     None
 }
 
+/// Two hosts: network namespaces joined by a veth pair, each with a directory holding
+/// its own iceoryx2 root (removed when dropped), the learner host's run directory and the
+/// endpoint its learner listens on.
+struct TwoHosts {
+    net: VethPair,
+    dir: Scratch,
+    side_a: PathBuf,
+    side_b: PathBuf,
+    run_dir: PathBuf,
+    endpoint: String,
+    names: [String; 2],
+}
+
+impl TwoHosts {
+    /// Hosts named learner-host-`tag` and worker-host-`tag` (and namespaces tagged `tag`)
+    /// in a scratch directory `name`; None, after saying SKIPPED, without root or iproute2.
+    fn new(tag: &str, name: &str) -> Option<Self> {
+        let net = match VethPair::create(tag, true) {
+            Ok(h) => h,
+            Err(e) => {
+                eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
+                return None;
+            }
+        };
+        let dir = scratch(name);
+        let names = [format!("learner-host-{tag}"), format!("worker-host-{tag}")];
+        let (side_a, side_b) = (host_dir(&dir, &names[0]), host_dir(&dir, &names[1]));
+        let run_dir = side_a.join("run");
+        let endpoint = format!("tcp/{}:7447", net.ip_a);
+        Some(TwoHosts { net, dir, side_a, side_b, run_dir, endpoint, names })
+    }
+
+    /// `skein train` of the tiny team on the learner host, 1 local worker, listening for
+    /// worker hosts, a 3 s worker timeout, stderr to `log`.
+    fn train(&self, log: &Path) -> Child {
+        let cfg = tiny_config();
+        let args = ["train", "--config", cfg.to_str().unwrap(), "--run-dir", self.run_dir.to_str().unwrap()];
+        let rest = ["--workers", "1", "--listen", &self.endpoint, "--iterations", "1000000"];
+        let args = [&args[..], &rest[..], &["--set", "train.worker_timeout_s=3"][..]].concat();
+        skein_on(&self.net, true, &self.side_a, &args, log)
+    }
+
+    /// `skein worker --remote` with 1 worker on the worker host, stderr to `log`.
+    fn remote_worker(&self, run: &str, log: &Path) -> Child {
+        let args = ["worker", "--run", run, "--remote", &self.endpoint, "--workers", "1"];
+        skein_on(&self.net, false, &self.side_b, &args, log)
+    }
+}
+
+impl Drop for TwoHosts {
+    fn drop(&mut self) {
+        for name in &self.names {
+            let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
+        }
+    }
+}
+
 #[test]
 fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
-    let hosts = match VethPair::create("c", true) {
-        Ok(h) => h,
-        Err(e) => {
-            eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
-            return;
-        }
-    };
-    let dir = scratch("bridge-two-hosts");
-    let (side_a, side_b) = (host_dir(&dir, "learner-host"), host_dir(&dir, "worker-host"));
-    let run_dir = side_a.join("run");
-    let endpoint = format!("tcp/{}:7447", hosts.ip_a);
-    let cfg = tiny_config();
+    let Some(hosts) = TwoHosts::new("c", "bridge-two-hosts") else { return };
+    let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let train = skein_on(
-        &hosts,
-        true,
-        &side_a,
-        &["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint]
-            .into_iter()
-            .chain(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
-            .chain(["--set", "train.worker_timeout_s=3"])
-            .collect::<Vec<_>>(),
-        &log_a,
-    );
+    let train = hosts.train(&log_a);
     let logs = || {
         format!(
             "--- learner host:\n{}\n--- worker host:\n{}",
@@ -93,28 +130,28 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
             std::fs::read_to_string(&log_b).unwrap_or_default()
         )
     };
-    assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
-    let run = learner::run::options::run_id_of(&run_dir);
-    let worker =
-        skein_on(&hosts, false, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
+    assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::run::options::run_id_of(run_dir);
+    let worker = hosts.remote_worker(&run, &log_b);
 
     // Three iterations with the remote worker's frames in the batch.
     let with_remote = |rows: &[serde_json::Value]| rows.iter().filter(|r| remote_frames(r) > 0).count();
     assert!(
-        wait_for(Duration::from_secs(90), || with_remote(&metrics(&run_dir)) >= 3),
+        wait_for(Duration::from_secs(90), || with_remote(&metrics(run_dir)) >= 3),
         "no 3 iterations with remote frames\n{}",
         logs()
     );
-    let rows = metrics(&run_dir);
+    let rows = metrics(run_dir);
     let r = rows.iter().rev().find(|r| remote_frames(r) > 0).unwrap();
     assert_eq!(frames_by_worker(r).len(), 2, "{r}");
     assert_eq!(frames_by_worker(r).iter().map(|(_, f)| f).sum::<u64>(), 320, "{r}");
 
     // `skein status` on the learner's host lists the remote worker, alive, with its host.
     let out = hosts
+        .net
         .command(true, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
         .args(["status", "--run", &run, "--json"])
-        .current_dir(&side_a)
+        .current_dir(&hosts.side_a)
         .output()
         .expect("skein status runs");
     let status: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
@@ -127,11 +164,11 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert_eq!(pids_with(&["worker", "--worker-id", &id]), [remote["pid"].as_u64().unwrap() as u32], "{remote}");
 
     // Cut the link for a few seconds: the batch fills from the local worker.
-    hosts.set_link(false).expect("link down");
-    let at_cut = metrics(&run_dir).len();
+    hosts.net.set_link(false).expect("link down");
+    let at_cut = metrics(run_dir).len();
     std::thread::sleep(Duration::from_secs(5));
-    let during = metrics(&run_dir);
-    hosts.set_link(true).expect("link up");
+    let during = metrics(run_dir);
+    hosts.net.set_link(true).expect("link up");
     assert!(
         during[at_cut..].iter().any(|r| remote_frames(r) == 0 && frames_by_worker(r).len() == 1),
         "training did not go on without the remote worker during the cut ({} rows before, {} after)\n{}",
@@ -140,9 +177,9 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
         logs()
     );
     // The link is back: the remote worker rejoins by itself.
-    let at_up = metrics(&run_dir).len();
+    let at_up = metrics(run_dir).len();
     assert!(
-        wait_for(Duration::from_secs(60), || metrics(&run_dir)[at_up..].iter().any(|r| remote_frames(r) > 0)),
+        wait_for(Duration::from_secs(60), || metrics(run_dir)[at_up..].iter().any(|r| remote_frames(r) > 0)),
         "the remote worker did not rejoin after the link came back\n{}",
         logs()
     );
@@ -160,16 +197,16 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
         "the stopped remote worker was never declared hung\n{}",
         logs()
     );
-    let at_hung = metrics(&run_dir).len();
+    let at_hung = metrics(run_dir).len();
     assert!(
-        wait_for(Duration::from_secs(30), || metrics(&run_dir)[at_hung..].iter().any(|r| remote_frames(r) == 0)),
+        wait_for(Duration::from_secs(30), || metrics(run_dir)[at_hung..].iter().any(|r| remote_frames(r) == 0)),
         "training did not go on without the hung remote worker\n{}",
         logs()
     );
     assert!(signal("-CONT"));
-    let at_wake = metrics(&run_dir).len();
+    let at_wake = metrics(run_dir).len();
     assert!(
-        wait_for(Duration::from_secs(60), || metrics(&run_dir)[at_wake..].iter().any(|r| remote_frames(r) > 0)),
+        wait_for(Duration::from_secs(60), || metrics(run_dir)[at_wake..].iter().any(|r| remote_frames(r) > 0)),
         "the woken remote worker never contributed again\n{}",
         logs()
     );
@@ -185,9 +222,6 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     assert!(all.matches("skein bridge: remote worker").count() >= 3, "{all}");
     assert!(all.contains("left") && all.contains("lost the learner host"), "{all}");
     assert!(!all.contains("refused a chunk"), "the learner refused relayed chunks\n{all}");
-    for name in ["learner-host", "worker-host"] {
-        let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
-    }
 }
 
 /// A learner that dies while a worker host waits for it (its patience: 60 s) and is
@@ -198,41 +232,26 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
 /// what the new session reaches in the time allowed.
 #[test]
 fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
-    let hosts = match VethPair::create("r", true) {
-        Ok(h) => h,
-        Err(e) => {
-            eprintln!("SKIPPED: two network namespaces need root and iproute2 ({e})");
-            return;
-        }
-    };
-    let dir = scratch("bridge-learner-resumed");
-    let (side_a, side_b) = (host_dir(&dir, "learner-host-r"), host_dir(&dir, "worker-host-r"));
-    let run_dir = side_a.join("run");
-    let endpoint = format!("tcp/{}:7447", hosts.ip_a);
-    let cfg = tiny_config();
+    let Some(hosts) = TwoHosts::new("r", "bridge-learner-resumed") else { return };
+    let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_a2, log_b) =
         (dir.join("learner.log"), dir.join("learner-resumed.log"), dir.join("worker-host.log"));
-    let common = ["--workers", "1", "--listen", &endpoint, "--iterations", "1000000"];
-    let mut args = vec!["train", "--config", cfg.to_str().unwrap(), "--run-dir", run_dir.to_str().unwrap()];
-    args.extend(common);
-    args.extend(["--set", "train.worker_timeout_s=3"]);
-    let train = skein_on(&hosts, true, &side_a, &args, &log_a);
+    let train = hosts.train(&log_a);
     let logs = || {
         [("learner host", &log_a), ("learner host, resumed", &log_a2), ("worker host", &log_b)]
             .map(|(name, log)| format!("--- {name}:\n{}", std::fs::read_to_string(log).unwrap_or_default()))
             .join("\n")
     };
-    assert!(wait_for(Duration::from_secs(60), || !metrics(&run_dir).is_empty()), "training never started\n{}", logs());
-    let run = learner::run::options::run_id_of(&run_dir);
-    let worker =
-        skein_on(&hosts, false, &side_b, &["worker", "--run", &run, "--remote", &endpoint, "--workers", "1"], &log_b);
+    assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::run::options::run_id_of(run_dir);
+    let worker = hosts.remote_worker(&run, &log_b);
     let with_remote =
-        |from: usize| metrics(&run_dir).get(from..).unwrap_or(&[]).iter().filter(|r| remote_frames(r) > 0).count();
+        |from: usize| metrics(run_dir).get(from..).unwrap_or(&[]).iter().filter(|r| remote_frames(r) > 0).count();
     assert!(wait_for(Duration::from_secs(90), || with_remote(0) >= 2), "no remote frames\n{}", logs());
     // Six re-splits more: a local worker started by hand joins, then is killed.
     for k in 0..3 {
         let extra_log = dir.join(format!("extra-{k}.log"));
-        let mut extra = skein_on(&hosts, true, &side_a, &["worker", "--run", &run], &extra_log);
+        let mut extra = skein_on(&hosts.net, true, &hosts.side_a, &["worker", "--run", &run], &extra_log);
         let joined = std::fs::read_to_string(&log_a).unwrap_or_default().matches("joined").count();
         assert!(
             wait_for(Duration::from_secs(30), || std::fs::read_to_string(&log_a)
@@ -248,7 +267,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
         std::thread::sleep(Duration::from_millis(500));
     }
     assert!(
-        wait_for(Duration::from_secs(60), || with_remote(metrics(&run_dir).len().saturating_sub(1)) >= 1
+        wait_for(Duration::from_secs(60), || with_remote(metrics(run_dir).len().saturating_sub(1)) >= 1
             || with_remote(0) >= 3),
         "no remote frames after the re-splits\n{}",
         logs()
@@ -257,14 +276,15 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     kill9(train.id());
     let _ = wait_exit(train, Duration::from_secs(10));
     assert!(
-        wait_for(Duration::from_secs(30), || pids_with(&["bridge", "--run", &run, "--listen", &endpoint]).is_empty()),
+        wait_for(Duration::from_secs(30), || pids_with(&["bridge", "--run", &run, "--listen", &hosts.endpoint])
+            .is_empty()),
         "the dead learner's bridge did not leave\n{}",
         logs()
     );
-    let at_death = metrics(&run_dir).len();
-    let mut args = vec!["train", "--resume", run_dir.to_str().unwrap()];
-    args.extend(common);
-    let resumed = skein_on(&hosts, true, &side_a, &args, &log_a2);
+    let at_death = metrics(run_dir).len();
+    let args = ["train", "--resume", run_dir.to_str().unwrap(), "--workers", "1", "--listen", &hosts.endpoint];
+    let resumed =
+        skein_on(&hosts.net, true, &hosts.side_a, &[&args[..], &["--iterations", "1000000"]].concat(), &log_a2);
     assert!(
         wait_for(Duration::from_secs(60), || with_remote(at_death) >= 2),
         "the remote worker did not take part in the resumed session\n{}",
@@ -275,9 +295,6 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     let b = wait_exit(worker, Duration::from_secs(30));
     assert!(a.is_some_and(|s| s.success()), "learner: {a:?}\n{}", logs());
     assert!(b.is_some_and(|s| s.success()), "worker host: {b:?}\n{}", logs());
-    for name in ["learner-host-r", "worker-host-r"] {
-        let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
-    }
 }
 
 fn zenoh_peer(endpoint: &str) -> zenoh::Session {
