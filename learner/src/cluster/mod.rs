@@ -732,9 +732,9 @@ impl Cluster {
                 if Instant::now() < until {
                     continue;
                 }
+                // Its stall count starts afresh in `refresh`, as it joins the plan again.
                 self.benched.remove(&w);
                 self.hung.remove(&w);
-                self.stalls.remove(&w);
                 tracing::info!("skein train: worker {w} is taken back into the plan, for another try");
             }
             let heard = *self.heard.entry(w).or_insert_with(Instant::now);
