@@ -173,6 +173,12 @@ fn a_reporting_worker_left_out_of_the_plan_shows_as_idle() {
     plan.n_workers = 2;
     s.set_plan(&plan);
     assert_eq!(states(&s), ["alive", "alive"]);
+    // Another run's plan (or a foreign build's) is refused and counted, not taken.
+    let refused = s.refused;
+    s.set_plan(&shared::wire::Plan { run: hash ^ 1, epoch: 5, n_workers: 0, ..Default::default() });
+    s.set_plan(&shared::wire::Plan { magic: 7, run: hash, epoch: 5, n_workers: 0, ..Default::default() });
+    assert_eq!(states(&s), ["alive", "alive"]);
+    assert_eq!(s.refused, refused + 2);
     s.set_plan(&shared::wire::Plan { run: hash, epoch: 4, stop: 1, ..Default::default() });
     assert_eq!(states(&s), ["alive", "alive"]);
 }

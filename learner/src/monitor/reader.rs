@@ -37,12 +37,8 @@ impl StatsReader {
         while let Some(s) = self.sub.receive().context("stats")? {
             state.ingest(s.payload(), now);
         }
-        let run_hash = shared::wire::run_hash(&self.run);
         while let Some(p) = self.plans.receive().context("plan")? {
-            let plan = p.payload();
-            if plan.magic == shared::wire::MAGIC && plan.run == run_hash {
-                state.set_plan(plan);
-            }
+            state.set_plan(p.payload());
         }
         state.set_alive(&shared::wire::scan(&self.run).workers);
         Ok(())

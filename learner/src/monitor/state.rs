@@ -176,8 +176,13 @@ impl MonitorState {
     }
 
     /// Takes the learner's newest plan: who gets envs (a stop plan gives nobody any,
-    /// and says nothing of who is idle).
+    /// and says nothing of who is idle). A plan of another run or build is refused
+    /// and counted, as [`Self::ingest`] counts records.
     pub fn set_plan(&mut self, plan: &shared::wire::Plan) {
+        if plan.magic != shared::wire::MAGIC || plan.run != self.run_hash {
+            self.refused += 1;
+            return;
+        }
         let n = (plan.n_workers as usize).min(shared::wire::MAX_WORKERS);
         self.planned = (plan.stop == 0).then(|| plan.workers[..n].iter().map(|a| a.worker).collect());
     }
