@@ -5,8 +5,9 @@
 //! depends on the instruction set, bf16 products need AMX or AVX512-BF16, and the `gemm`
 //! crate blocks by the cache sizes; a deterministic episode can turn on one rounding).
 //! That machine is `<scheme>/eval/ablation/host.json` where an evaluation was computed
-//! elsewhere than the others, else `host.json`. An evaluation computed on a CPU without a
-//! bf16 path is evaluated again with f32 products (`SKEIN_NO_ONEDNN`) wherever the test
+//! elsewhere than the others, else `host.json`. An evaluation computed with f32 products
+//! (on a CPU without a bf16 path, or forced with `SKEIN_NO_ONEDNN` where `host.json`
+//! says `"products": "f32"`) is evaluated again with f32 products wherever the test
 //! runs. Evaluation only: seconds.
 
 mod common;
@@ -93,14 +94,39 @@ fn host_fingerprint() -> Value {
 }
 
 /// The machine that computed `c`'s evaluation: its own `host.json` beside metrics.json,
-/// else the folder's, without the `about` text.
+/// else the folder's, without the `about` text and the `products` the evaluation ran
+/// (see [`evaluated_in_f32`]).
 fn committing_host(c: &Committed) -> (PathBuf, Value) {
-    let own = c.eval_dir.join("host.json");
-    let path = if own.is_file() { own } else { paper_dir().join("host.json") };
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut committed: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    committed.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display())).remove("about");
+    let path = host_json(c);
+    let mut committed = read_host_json(&path);
+    let fields = committed.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
+    fields.remove("about");
+    fields.remove("products");
     (path, committed)
+}
+
+/// `c`'s own `host.json`, else the folder's.
+fn host_json(c: &Committed) -> PathBuf {
+    let own = c.eval_dir.join("host.json");
+    if own.is_file() { own } else { paper_dir().join("host.json") }
+}
+
+fn read_host_json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Whether `c`'s evaluation ran f32 products: its host had no bf16 path, or its
+/// `host.json` says `"products": "f32"` (an evaluation forced to f32 with
+/// `SKEIN_NO_ONEDNN` on a CPU with bf16, to keep the arithmetic of the others).
+fn evaluated_in_f32(c: &Committed) -> bool {
+    let path = host_json(c);
+    match read_host_json(&path).get("products") {
+        None => !has_bf16(&committing_host(c).1),
+        Some(p) if p == "f32" => true,
+        Some(p) if p == "bf16" => false,
+        Some(p) => panic!("{}: products {p}: expected \"f32\" or \"bf16\"", path.display()),
+    }
 }
 
 /// Whether a machine of `fingerprint` runs bf16 products (AMX or AVX512-BF16 for oneDNN).
@@ -151,9 +177,9 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         let exact = like_the_committing_host(c);
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
-        // A bf16 config evaluated where the CPU had no bf16 path ran its products in f32:
-        // so does the evaluation here, whatever this CPU has.
-        if !has_bf16(&committing_host(c).1) {
+        // A bf16 config evaluated where the CPU had no bf16 path (or forced to f32) ran its
+        // products in f32: so does the evaluation here, whatever this CPU has.
+        if evaluated_in_f32(c) {
             cmd.env("SKEIN_NO_ONEDNN", "1");
         }
         let (_run, checkpoint) = scratch_copy(c);
