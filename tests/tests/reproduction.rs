@@ -251,22 +251,23 @@ fn trained_schemes() -> Vec<(&'static str, Vec<Value>)> {
     ["R1", "R2", "R3", "R4"].into_iter().map(|s| (s, training_rows(s))).filter(|(_, r)| !r.is_empty()).collect()
 }
 
-/// Paper: R1 stays near zero reward. Ours: beside each goal-paying scheme that trained
-/// all 834 iterations, R1's return over the last 10 is under a third of theirs (R1 1.26
-/// against R2 6.97).
+/// Paper: R1 stays near zero reward. Ours: over its last 10 iterations R1's return per
+/// episode is within a quarter of one target's r_goal (10) of zero (1.26), and under a
+/// third of R2's, the goal-paying scheme without a collision penalty (6.97). R3 and R4
+/// pay r_coll too, so their returns say how often they collide as much as how well they
+/// acquire (R3 ends at -5.6, below R1: README.md, "R2 and R3 converge ...").
 #[test]
-fn r1_ends_far_below_the_goal_paying_schemes() {
+fn r1_ends_near_zero_and_far_below_r2() {
     let all = trained_schemes();
-    let (_, r1) = all.iter().find(|(s, _)| *s == "R1").expect("R1's committed training");
+    let rows = |scheme: &str| all.iter().find(|(s, _)| *s == scheme).map(|(_, r)| r);
+    let r1 = rows("R1").expect("R1's committed training");
     assert_eq!(r1.len(), 834, "R1 trained 834 iterations");
     let r1_end = mean_return(r1, 825, 834).expect("R1's last episodes");
-    let mut compared = 0;
-    for (scheme, rows) in all.iter().filter(|(s, r)| *s != "R1" && r.len() == 834) {
-        let end = mean_return(rows, 825, 834).expect("episodes at the end");
-        assert!(r1_end < end / 3.0, "{scheme} ends at {end:.2}, R1 at {r1_end:.2}");
-        compared += 1;
-    }
-    assert!(compared >= 1, "no goal-paying scheme has finished");
+    assert!(r1_end.abs() < 2.5, "R1 ends at {r1_end:.2}, not near zero");
+    let r2 = rows("R2").expect("R2's committed training");
+    assert_eq!(r2.len(), 834, "R2 trained 834 iterations");
+    let r2_end = mean_return(r2, 825, 834).expect("R2's last episodes");
+    assert!(r1_end < r2_end / 3.0, "R2 ends at {r2_end:.2}, R1 at {r1_end:.2}");
 }
 
 /// Paper: under R2-R4 the entropy decays quickly. Ours: by iterations 191-200 each agent
