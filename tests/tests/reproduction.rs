@@ -93,40 +93,35 @@ fn host_fingerprint() -> Value {
     })
 }
 
-/// The machine that computed `c`'s evaluation: its own `host.json` beside metrics.json,
-/// else the folder's, without the `about` text and the `products` the evaluation ran
-/// (see [`evaluated_in_f32`]).
-fn committing_host(c: &Committed) -> (PathBuf, Value) {
-    let path = host_json(c);
-    let mut committed = read_host_json(&path);
-    let fields = committed.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
-    fields.remove("about");
-    fields.remove("products");
-    (path, committed)
+/// The machine that computed an evaluation, as its `host.json` records it.
+struct CommittingHost {
+    /// The `host.json` read: the evaluation's own beside metrics.json, else the folder's.
+    path: PathBuf,
+    /// Its fields without the `about` text and the `products` the evaluation ran: what
+    /// [`host_fingerprint`] writes.
+    fingerprint: Value,
+    /// Whether the evaluation ran f32 products: the host had no bf16 path, or its
+    /// `host.json` says `"products": "f32"` (an evaluation forced to f32 with
+    /// `SKEIN_NO_ONEDNN` on a CPU with bf16, to keep the arithmetic of the others).
+    f32_products: bool,
 }
 
-/// `c`'s own `host.json`, else the folder's.
-fn host_json(c: &Committed) -> PathBuf {
+/// `c`'s committing host, from one read of its `host.json`.
+fn committing_host(c: &Committed) -> CommittingHost {
     let own = c.eval_dir.join("host.json");
-    if own.is_file() { own } else { paper_dir().join("host.json") }
-}
-
-fn read_host_json(path: &Path) -> Value {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-/// Whether `c`'s evaluation ran f32 products: its host had no bf16 path, or its
-/// `host.json` says `"products": "f32"` (an evaluation forced to f32 with
-/// `SKEIN_NO_ONEDNN` on a CPU with bf16, to keep the arithmetic of the others).
-fn evaluated_in_f32(c: &Committed) -> bool {
-    let path = host_json(c);
-    match read_host_json(&path).get("products") {
-        None => !has_bf16(&committing_host(c).1),
+    let path = if own.is_file() { own } else { paper_dir().join("host.json") };
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut fingerprint: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let fields = fingerprint.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
+    fields.remove("about");
+    let products = fields.remove("products");
+    let f32_products = match products {
+        None => !has_bf16(&fingerprint),
         Some(p) if p == "f32" => true,
         Some(p) if p == "bf16" => false,
         Some(p) => panic!("{}: products {p}: expected \"f32\" or \"bf16\"", path.display()),
-    }
+    };
+    CommittingHost { path, fingerprint, f32_products }
 }
 
 /// Whether a machine of `fingerprint` runs bf16 products (AMX or AVX512-BF16 for oneDNN).
@@ -134,18 +129,17 @@ fn has_bf16(fingerprint: &Value) -> bool {
     fingerprint["cpu_flags"].as_array().is_some_and(|f| f.iter().any(|x| x == "amx_bf16" || x == "avx512_bf16"))
 }
 
-/// Does this machine round like the one that computed `c`'s evaluation?
-fn like_the_committing_host(c: &Committed) -> bool {
-    let (path, committed) = committing_host(c);
+/// Does this machine round like `host`, the one that computed `scheme`'s evaluation?
+fn like_the_committing_host(scheme: &str, host: &CommittingHost) -> bool {
     let here = host_fingerprint();
-    if here != committed {
+    if here != host.fingerprint {
         eprintln!(
-            "{}: this machine is not the one of {} ({here} against {committed}): sampling error allowed",
-            c.scheme,
-            path.display()
+            "{scheme}: this machine is not the one of {} ({here} against {}): sampling error allowed",
+            host.path.display(),
+            host.fingerprint
         );
     }
-    here == committed
+    here == host.fingerprint
 }
 
 /// On another machine: the same protocol, and the headline numbers within ~3 standard
@@ -174,12 +168,13 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
     let schemes: Vec<&str> = all.iter().map(|c| c.scheme.as_str()).collect();
     assert!(schemes.contains(&"R1"), "committed evaluations: {schemes:?}");
     for c in &all {
-        let exact = like_the_committing_host(c);
+        let host = committing_host(c);
+        let exact = like_the_committing_host(&c.scheme, &host);
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
         // A bf16 config evaluated where the CPU had no bf16 path (or forced to f32) ran its
         // products in f32: so does the evaluation here, whatever this CPU has.
-        if evaluated_in_f32(c) {
+        if host.f32_products {
             cmd.env("SKEIN_NO_ONEDNN", "1");
         }
         let (_run, checkpoint) = scratch_copy(c);
