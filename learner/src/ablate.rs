@@ -74,14 +74,30 @@ fn parse_scheme(s: &str) -> Result<RewardScheme, String> {
     }
 }
 
-/// What to do with `run_dir` for `scheme` and `iterations`; refuses a directory that
-/// holds another scheme's run or a run without any checkpoint.
-pub fn plan_run(run_dir: &Path, scheme: RewardScheme, iterations: u64) -> anyhow::Result<Plan> {
+/// Config keys that set how a run computes or keeps its results, not what it learns: a
+/// run trained with other values is still the scheme's run under `base` (R1 of the
+/// committed reproduction ran f32 products, the others bf16).
+const BOOKKEEPING_KEYS: [&str; 7] = [
+    "train.iterations",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "train.learner_threads",
+    "train.inference_block",
+    "train.worker_timeout_s",
+    "train.precision",
+];
+
+/// What to do with `run_dir` for `scheme` and `iterations` under the ablation's `base`
+/// config; refuses a directory that holds another scheme's run, a run of another config
+/// (any key but the scheme and [`BOOKKEEPING_KEYS`], named with both values), or a run
+/// without any checkpoint.
+pub fn plan_run(run_dir: &Path, base: &Config, scheme: RewardScheme, iterations: u64) -> anyhow::Result<Plan> {
     if !run_dir.exists() {
         return Ok(Plan::Train);
     }
     let cfg_path = run_dir.join("config.toml");
-    let cfg = Config::load(&cfg_path).with_context(|| {
+    // As a resume reads it: a run written before `train.precision` existed ran f32.
+    let cfg = Config::load_run(&cfg_path).with_context(|| {
         format!("{} exists but is not a skein run: remove it or choose another --out", run_dir.display())
     })?;
     let have = cfg.env.reward.scheme;
@@ -90,6 +106,25 @@ pub fn plan_run(run_dir: &Path, scheme: RewardScheme, iterations: u64) -> anyhow
             "{} holds a run of scheme {have:?}, not {scheme:?}: remove it or choose another --out",
             run_dir.display()
         );
+    }
+    let mut wanted = base.clone();
+    wanted.env.reward.scheme = scheme;
+    let show = |v: &Option<toml::Value>| v.as_ref().map_or("(none)".to_string(), toml::Value::to_string);
+    let (mut differ, mut noted) = (Vec::new(), Vec::new());
+    for (key, run, ours) in crate::run::run_dir::differing_keys(&cfg, &wanted)? {
+        let line = format!("{key}: {} in the run, {} here", show(&run), show(&ours));
+        if BOOKKEEPING_KEYS.contains(&key.as_str()) { noted.push(line) } else { differ.push(line) }
+    }
+    if !differ.is_empty() {
+        bail!(
+            "{} holds a {scheme:?} run of another config than this ablation's (--config, --set):\n  {}\n\
+             use the run's config, or remove the run or choose another --out to train {scheme:?} again",
+            run_dir.display(),
+            differ.join("\n  ")
+        );
+    }
+    if !noted.is_empty() {
+        tracing::info!("skein ablate: {} differs only in how it computes: {}", run_dir.display(), noted.join("; "));
     }
     let ckpts = run_dir.join("checkpoints");
     let latest = if ckpts.is_dir() { checkpoint::latest(&ckpts)? } else { None };
@@ -112,7 +147,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     for &scheme in &args.schemes {
         let label = format!("{scheme:?}");
         let run_dir = args.out.join(&label);
-        match plan_run(&run_dir, scheme, iterations)? {
+        match plan_run(&run_dir, &base, scheme, iterations)? {
             Plan::Reuse(done) => {
                 tracing::info!("skein ablate: {label}: reusing {} (iteration {done})", run_dir.display())
             }
@@ -155,7 +190,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     entries.extend(other_evaluations(args)?);
     let figs = draw_figures(&args.out.join("figures"), &entries)?;
     let summary = summary_md(&entries, iterations);
-    eval::write_atomic(&args.out.join("summary.md"), &summary)?;
+    crate::run::run_dir::write_atomic(&args.out.join("summary.md"), &summary)?;
     print!("{summary}");
     tracing::info!(
         "skein ablate: {} figure files in {}, summary in {}",
@@ -281,18 +316,21 @@ fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
             .map(|(k, e)| (e.label.clone(), scheme_color(&e.label, *k), e.report.summary.final_targets_pmf.clone()))
             .collect(),
     });
+    let over_time = Panel::Line(LinePanel {
+        title: "(b) Targets acquired over time (mean ± std)".into(),
+        x_label: "step".into(),
+        y_label: "targets acquired".into(),
+        series: targets,
+    });
     let fig3 = [
         line("(a) Entropy: holonomic agents", "entropy (nats)", curves(|r| r.entropy_holonomic)),
         line("(a) Entropy: diff-drive agent", "entropy (nats)", curves(|r| r.entropy_diff_drive)),
-        Panel::Line(LinePanel {
-            title: "(b) Targets acquired over time (mean ± std)".into(),
-            x_label: "step".into(),
-            y_label: "targets acquired".into(),
-            series: targets,
-        }),
+        over_time.clone(),
         pmf,
     ];
     out.extend(figures::draw(&dir.join("fig3-entropy-targets-pmf"), &fig3, 2)?);
+    // Fig. 3b alone, the headline figure (the top-level README shows it).
+    out.extend(figures::draw(&dir.join("fig3b-targets-over-time"), &[over_time], 1)?);
     let fig4: Vec<Panel> = schemes
         .iter()
         .map(|(_, e)| {
@@ -313,9 +351,15 @@ fn summary_md(entries: &[Entry], iterations: u64) -> String {
     let mut t = String::new();
     let first = &entries[0].report.summary;
     let _ = writeln!(t, "# Reward ablation\n");
+    // A reused run may have trained further than asked: then the iteration column says.
+    let trained = if entries.iter().filter(|e| e.run_dir.is_some()).all(|e| e.iterations == Some(iterations)) {
+        format!("{iterations} training iterations per scheme")
+    } else {
+        "training iterations per scheme: the iteration column".to_string()
+    };
     let _ = writeln!(
         t,
-        "{iterations} training iterations per scheme; evaluation: {} fresh envs x {} steps, seed {}, deterministic \
+        "{trained}; evaluation: {} fresh envs x {} steps, seed {}, deterministic \
          policy (a = tanh(mu)), filter {}. Intervals: 95% normal confidence intervals of the mean over episodes.\n",
         first.spec.episodes, first.spec.steps, first.spec.seed, entries[0].report.filter
     );
@@ -347,7 +391,7 @@ fn summary_md(entries: &[Entry], iterations: u64) -> String {
     }
     let _ = writeln!(
         t,
-        "\nFigures: figures/fig2-episode-reward, figures/fig3-entropy-targets-pmf, figures/fig4-agent-discovery (.png, .svg)."
+        "\nFigures: figures/fig2-episode-reward, figures/fig3-entropy-targets-pmf (Fig. 3b alone: figures/fig3b-targets-over-time), figures/fig4-agent-discovery (.png, .svg)."
     );
     t
 }

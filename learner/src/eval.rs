@@ -5,6 +5,7 @@
 use crate::algo::mappo::Mappo;
 use crate::plots::figures;
 use crate::run::checkpoint;
+use crate::run::run_dir::write_atomic;
 use actor::eval::{EvalPolicy, EvalSpec, EvalSummary, Evaluation, evaluate};
 use anyhow::{Context, bail};
 use serde::Serialize;
@@ -30,7 +31,7 @@ pub struct EvalArgs {
     /// `--policy random|greedy` (then the envs of --config, or of the paper).
     pub target: Option<PathBuf>,
     /// Fresh envs, one episode each.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = DEFAULT_EPISODES)]
     pub episodes: usize,
     /// Steps per episode at most (default: the paper's 100, or the run's env.max_steps
     /// where that is shorter; an explicit value above env.max_steps is refused).
@@ -178,7 +179,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
     };
     let policy = loaded.policy(args.policy);
     let evaluation = evaluate(cfg, policy, spec)?;
-    let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), spec.seed, &args.sets));
+    let iteration = meta.as_ref().filter(|_| mappo.is_some()).map(|m| m.iteration);
+    let protocol = EvalSpec { episodes: DEFAULT_EPISODES, steps: default_steps(None, cfg), seed: spec.seed };
+    let name = args.name.clone().unwrap_or_else(|| default_name(policy.name(), iteration, spec, protocol, &args.sets));
     let root = match (&located, &args.out) {
         (_, Some(o)) => o.clone(),
         (Some(l), None) => l.run_dir.clone(),
@@ -187,7 +190,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
     let dir = root.join("eval").join(&name);
     let report = EvalReport {
         checkpoint: located.as_ref().filter(|_| mappo.is_some()).map(|l| l.checkpoint.display().to_string()),
-        iteration: meta.as_ref().filter(|_| mappo.is_some()).map(|m| m.iteration),
+        iteration,
         filter: format!("{:?}", cfg.env.safety.filter).to_lowercase(),
         scheme: format!("{:?}", cfg.env.reward.scheme),
         sets: args.sets.clone(),
@@ -213,7 +216,9 @@ pub fn default_steps(flag: Option<usize>, cfg: &Config) -> usize {
     flag.unwrap_or_else(|| PAPER_EVAL_STEPS.min(cfg.env.max_steps as usize))
 }
 
-/// `trained-seed1000003`, with the overrides appended (`-env.safety.filter=off`).
+/// Episodes of an evaluation unless told (the paper's protocol).
+pub const DEFAULT_EPISODES: usize = 200;
+
 /// Refuses (a usage error) an evaluation name that is not one plain folder name: it
 /// names `eval/<name>/` and the figures `figures/eval-<name>-*`, inside the run.
 fn check_name(name: &str) -> anyhow::Result<()> {
@@ -226,8 +231,20 @@ fn check_name(name: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn default_name(policy: &str, seed: u64, sets: &[String]) -> String {
-    let mut name = format!("{policy}-seed{seed}");
+/// The evaluation's folder unless `--name` gives one, so that evaluations of other
+/// checkpoints, protocols or overrides do not overwrite each other:
+/// `trained-it00000050-seed1000003` (the checkpoint's iteration; `random-seed...` for a
+/// baseline), `-20x40` where episodes x steps are not `protocol`'s, then the overrides
+/// (`-env.safety.filter=off`).
+fn default_name(policy: &str, iteration: Option<u64>, spec: EvalSpec, protocol: EvalSpec, sets: &[String]) -> String {
+    let mut name = policy.to_string();
+    if let Some(i) = iteration {
+        name.push_str(&format!("-it{i:08}"));
+    }
+    name.push_str(&format!("-seed{}", spec.seed));
+    if (spec.episodes, spec.steps) != (protocol.episodes, protocol.steps) {
+        name.push_str(&format!("-{}x{}", spec.episodes, spec.steps));
+    }
     for s in sets {
         name.push('-');
         name.extend(s.chars().map(|c| if c.is_ascii_alphanumeric() || "._=-".contains(c) { c } else { '_' }));
@@ -235,9 +252,35 @@ fn default_name(policy: &str, seed: u64, sets: &[String]) -> String {
     name
 }
 
-/// Writes metrics.json and the CSVs, each through a temporary file.
+/// Writes metrics.json and the CSVs into `dir` as one set: into a sibling folder first,
+/// which then takes `dir`'s place, so a failure part-way (a full disk) leaves the
+/// previous evaluation there whole, never a mix of two.
 pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
+        anyhow::bail!("{}: not a folder to write an evaluation into", dir.display());
+    };
+    let name = name.to_string_lossy();
+    let pid = std::process::id();
+    let (fresh, old) = (parent.join(format!(".{name}.new-{pid}")), parent.join(format!(".{name}.old-{pid}")));
+    let _ = std::fs::remove_dir_all(&fresh);
+    std::fs::create_dir_all(&fresh).with_context(|| format!("cannot create {}", fresh.display()))?;
+    if let Err(e) = write_files(&fresh, ev, report) {
+        let _ = std::fs::remove_dir_all(&fresh);
+        return Err(e);
+    }
+    let replacing = dir.exists();
+    if replacing {
+        std::fs::rename(dir, &old).with_context(|| format!("cannot move the previous {} aside", dir.display()))?;
+    }
+    std::fs::rename(&fresh, dir).with_context(|| format!("cannot write {}", dir.display()))?;
+    if replacing {
+        std::fs::remove_dir_all(&old).with_context(|| format!("cannot remove {}", old.display()))?;
+    }
+    Ok(())
+}
+
+/// metrics.json and the CSVs of an evaluation, each through a temporary file.
+fn write_files(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow::Result<()> {
     let s = &report.summary;
     write_atomic(&dir.join("metrics.json"), &serde_json::to_string_pretty(report)?)?;
     let mut t = String::from("step,mean,std\n");
@@ -303,13 +346,6 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow
     }
     write_atomic(&dir.join("episodes.csv"), &e)?;
     Ok(())
-}
-
-/// Writes `text` to `path` through a temporary file and a rename.
-pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// The short table `skein eval` prints.

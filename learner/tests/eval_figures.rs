@@ -92,12 +92,27 @@ fn training_and_evaluation_figures_exist_decode_and_are_not_blank() {
     assert_eq!(m["iteration"], 2);
     assert_eq!(m["targets_mean"].as_array().unwrap().len(), 50);
     assert_eq!(std::fs::read_to_string(e.join("episodes.csv")).unwrap().lines().count(), 21);
-    // A default name holds the --set, dots and all: four figures, none cut at a dot.
+    // The same name again replaces the set whole, leaving nothing beside it.
+    ok(skein(&["eval", r, "--episodes", "5", "--steps", "50", "--name", "figs"]));
+    assert_eq!(std::fs::read_to_string(e.join("episodes.csv")).unwrap().lines().count(), 6);
+    let mut evals: Vec<String> = std::fs::read_dir(run.join("eval"))
+        .unwrap()
+        .map(|d| d.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    evals.sort();
+    assert!(evals.iter().all(|n| !n.starts_with('.')), "left beside the evaluations: {evals:?}");
+    // A default name holds the checkpoint's iteration, a protocol other than 200 x 100
+    // and the --set, dots and all: four figures, none cut at a dot.
     ok(skein(&["eval", r, "--episodes", "4", "--steps", "20", "--set", "env.safety.filter=off"]));
+    let name = "trained-it00000002-seed1000003-4x20-env.safety.filter=off";
+    assert!(run.join("eval").join(name).join("metrics.json").is_file(), "no eval/{name}");
     for kind in ["targets", "pmf", "discovery", "safety"] {
-        check_figure(&f.join(format!("eval-trained-seed1000003-env.safety.filter=off-{kind}")), (640, 420));
+        check_figure(&f.join(format!("eval-{name}-{kind}")), (640, 420));
     }
-    assert!(!f.join("eval-trained-seed1000003-env.safety.png").exists(), "a figure name was cut at a dot");
+    assert!(
+        !f.join("eval-trained-it00000002-seed1000003-4x20-env.safety.png").exists(),
+        "a figure name was cut at a dot"
+    );
 }
 
 #[test]
@@ -155,6 +170,7 @@ fn ablate_produces_every_output_and_reuses_its_runs() {
     }
     check_figure(&out.join("figures/fig2-episode-reward"), (1920, 420));
     check_figure(&out.join("figures/fig3-entropy-targets-pmf"), (1280, 840));
+    check_figure(&out.join("figures/fig3b-targets-over-time"), (640, 420));
     check_figure(&out.join("figures/fig4-agent-discovery"), (1280, 420));
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     for row in ["| R1 |", "| R2 |", "| random |", "| greedy |"] {
@@ -164,6 +180,15 @@ fn ablate_produces_every_output_and_reuses_its_runs() {
     let second = ok(skein(&args));
     assert!(second.contains("R1: reusing") && second.contains("R2: reusing"), "{second}");
     assert!(!second.contains("skein train"), "the second call trained again: {second}");
+    assert_eq!(std::fs::read_to_string(out.join("R1/metrics.csv")).unwrap(), metrics);
+    // Runs of another config are refused, naming the key; a key of how a run computes is
+    // not another experiment.
+    let with = |set: &'static str| [&args[..], &["--set", set]].concat();
+    let other = skein(&with("train.seed=7"));
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && err.contains("train.seed: 0 in the run, 7 here"), "{err}");
+    let threads = ok(skein(&with("train.learner_threads=1")));
+    assert!(threads.contains("R1: reusing") && threads.contains("train.learner_threads"), "{threads}");
     assert_eq!(std::fs::read_to_string(out.join("R1/metrics.csv")).unwrap(), metrics);
     // A directory of another scheme is refused, not overwritten.
     let bad =

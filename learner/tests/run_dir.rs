@@ -257,6 +257,10 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
         vec!["train", "--workers", "2", "--envs-per-worker", huge, "--run-dir", &fresh_s],
         vec!["train", "--workers", "2", "--envs-per-worker", "0", "--run-dir", &fresh_s],
         vec!["train", "--workers", "0", "--monitor", "--run-dir", &fresh_s],
+        // tiny_team has 16 envs: a 17th worker would have none.
+        vec!["train", "--config", &tiny, "--workers", "17", "--run-dir", &fresh_s],
+        vec!["train", "--workers", "0", "--envs-per-worker", "4", "--run-dir", &fresh_s],
+        vec!["train", "--set", "train.worker_timeout_s=1e30", "--run-dir", &fresh_s],
         // (stdout is a pipe here: no terminal for the dashboard)
         vec!["train", "--config", &tiny, "--workers", "1", "--monitor", "--run-dir", &fresh_s],
         vec!["train", "--workers", "0", "--listen", "bogus", "--run-dir", &fresh_s],
@@ -273,6 +277,7 @@ fn exit_statuses_are_2_for_usage_errors_and_1_for_failures_while_running() {
         vec!["bench", "sim", "--envs", "0"],
         vec!["ablate", "--schemes", "R9"],
         vec!["bridge", "--run", "r", "--listen", "localhost:7447"],
+        vec!["bridge", "--run", "r", "--listen", "tcp/127.0.0.1:0", "--timeout", "1e30"],
     ];
     for args in &usage {
         let out = skein(args);
@@ -484,6 +489,11 @@ fn a_run_id_that_a_live_run_uses_is_refused_with_how_to_pick_another() {
     assert!(own.status.success(), "{}", text(&own.stderr));
     let info: serde_json::Value = serde_json::from_str(&read(&b.join("run.json"))).unwrap();
     assert_eq!(info["run_id"], format!("clash-b-{}", std::process::id()));
+    // --force on it without an id of its own is refused before it deletes anything.
+    let args = ["train", "--config", &config("tiny_team.toml"), "--workers", "1", "--iterations", "1"];
+    let forced = skein(&[&args[..], &["--run-dir", b.to_str().unwrap(), "--force"]].concat());
+    assert_eq!(forced.status.code(), Some(2), "{}", text(&forced.stderr));
+    assert!(b.join("run.json").is_file() && b.join("metrics.csv").is_file(), "--force deleted the run it refused");
     signal(&first, "-INT");
     assert!(first.wait().unwrap().success());
     let bad = skein(&["train", "--run-id", "a/b", "--iterations", "1"]);
@@ -503,11 +513,14 @@ fn a_run_whose_shared_memory_does_not_fit_is_refused_before_any_process_starts()
     assert!(err.contains("500000 of train.n_envs = 1000000 envs x 1000 steps"), "{err}");
     assert!(!err.contains("panicked") && !err.contains("UnableToCreateDataSegment"), "{err}");
     assert!(!run.exists(), "the refused run created its directory");
-    // So large that the bytes overflow: refused the same way, never wrapped.
+    // Past what an iteration's frames are counted in (u32): refused by the config, never
+    // wrapped, whether workers or the learner's process collect.
     let absurd = ["--set", "train.n_envs=1000000", "--set", "train.frames_per_batch=9000000000000000000"];
-    let out = skein(&[&["train", "--workers", "1", "--run-dir", run_s][..], &absurd[..]].concat());
-    let err = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("more shared memory than can be counted"), "{err}");
-    assert!(!run.exists());
+    for workers in ["1", "0"] {
+        let out = skein(&[&["train", "--workers", workers, "--run-dir", run_s][..], &absurd[..]].concat());
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains("train.frames_per_batch = 9000000000000000000: must be <= 4294967295"), "{err}");
+        assert!(!run.exists());
+    }
 }

@@ -225,7 +225,8 @@ pub fn read_frame(
     let Some(kind) = kind else {
         return Err(Refused::Kind { got: fh.kind, expected: expected.name() });
     };
-    let want = size_of::<FrameHeader>() as u64 + fh.header_len as u64 + fh.payload_len;
+    // Saturating: the lengths come from the other host (a corrupt frame is refused).
+    let want = (size_of::<FrameHeader>() as u64 + fh.header_len as u64).saturating_add(fh.payload_len);
     let elem = kind.element();
     let payload_ok = if elem == 0 { fh.payload_len == 0 } else { fh.payload_len % elem == 0 };
     if fh.header_len as usize != kind.header_len()

@@ -170,6 +170,10 @@ impl Default for MappoConfig {
     }
 }
 
+/// The longest `train.worker_timeout_s`, s (~116 days): past it a deadline overflows the
+/// clock.
+pub const MAX_WORKER_TIMEOUT_S: f64 = 1e7;
+
 impl TrainConfig {
     /// Checks every value, paths under `train.`.
     pub fn validate(&self, mappo: &MappoConfig) -> Vec<ConfigError> {
@@ -195,6 +199,15 @@ impl TrainConfig {
         c.count("learner_threads", self.learner_threads, 0, 1024);
         c.count("inference_block", self.inference_block, 1, 1 << 20);
         c.non_negative("worker_timeout_s", self.worker_timeout_s);
+        if self.worker_timeout_s > MAX_WORKER_TIMEOUT_S {
+            c.fail(
+                "worker_timeout_s",
+                self.worker_timeout_s,
+                format!("must be at most {MAX_WORKER_TIMEOUT_S:e} s (0 derives it from the workers' chunk times)"),
+            );
+        }
+        // The plan and the update count an iteration's frames and steps in u32.
+        c.count("frames_per_batch", self.frames_per_batch, 0, u32::MAX as usize);
         c.into_errors()
     }
 }

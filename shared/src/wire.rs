@@ -403,7 +403,8 @@ pub fn check_rollout(
         });
     }
     let layout = ChunkLayout { n_steps: h.n_steps as usize, n_envs: h.n_envs as usize, ..*expected };
-    let want = layout.len() as u64;
+    // Counts from another process: a size past usize (a corrupt header) is refused too.
+    let want = layout.checked_len().map_or(u64::MAX, |n| n as u64);
     if h.payload_len != want || payload_len as u64 != want || h.n_envs == 0 || h.n_steps == 0 {
         return Err(Rejected::Size {
             declared: h.payload_len,

@@ -973,10 +973,11 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
         _ => crate::usage_bail!("give exactly one of --listen (learner's host) and --connect (a worker host)"),
     };
     let secs = |s: f64, what: &str| {
-        if s.is_finite() && s > 0.0 {
+        let max = shared::config::MAX_WORKER_TIMEOUT_S;
+        if s.is_finite() && s > 0.0 && s <= max {
             Ok(Duration::from_secs_f64(s))
         } else {
-            crate::usage_bail!("--{what} {s}: must be > 0 seconds")
+            crate::usage_bail!("--{what} {s}: must be > 0 and at most {max:e} seconds")
         }
     };
     let mut b =

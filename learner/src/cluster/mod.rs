@@ -595,7 +595,20 @@ impl Cluster {
     /// epoch, even where the split is the one before: a worker that missed the last
     /// plan, or whose bridge forwards only newer ones, gets this one).
     fn resplit(&mut self) -> anyhow::Result<()> {
-        let ids: Vec<u32> = self.live.iter().copied().collect();
+        let mut ids: Vec<u32> = self.live.iter().copied().collect();
+        if ids.len() > self.n_envs {
+            // More workers (remote ones joining) than envs: the surplus waits, with no
+            // envs, until a worker of the plan leaves.
+            let idle = &ids[self.n_envs..];
+            tracing::info!(
+                "skein train: {} workers for {} envs: worker{} {idle:?} wait{} without envs",
+                ids.len(),
+                self.n_envs,
+                if idle.len() == 1 { "" } else { "s" },
+                if idle.len() == 1 { "s" } else { "" }
+            );
+            ids.truncate(self.n_envs);
+        }
         let split = wire::split_envs(self.n_envs, &ids);
         self.plan.epoch += 1;
         self.plan.n_workers = split.len() as u32;

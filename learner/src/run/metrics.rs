@@ -141,7 +141,7 @@ impl MetricsWriter {
         let jsonl_body = jsonl_cut.then_some(jsonl_kept);
         for (path, body) in [(&csv, csv_body), (&jsonl, jsonl_body)] {
             if let Some(body) = body {
-                replace_atomically(path, &body)?;
+                crate::run::run_dir::write_atomic(path, &body)?;
             }
         }
         // (A run stopped before its first row may lack the files: at iteration 0 only.)
@@ -270,14 +270,6 @@ fn widen_csv(path: &Path, text: &str) -> anyhow::Result<Option<String>> {
         out.push('\n');
     }
     Ok(Some(out))
-}
-
-/// Replaces `path` by `body`: a temporary file, synced, renamed over it.
-fn replace_atomically(path: &Path, body: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, body).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).with_context(|| format!("cannot sync {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))
 }
 
 /// `1-3, 6-8` for [1, 2, 3, 6, 7, 8]; `none` for [].

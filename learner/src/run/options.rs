@@ -71,10 +71,14 @@ struct MachineFile {
     envs_per_worker: Option<usize>,
 }
 
+/// Where this machine's file would be: `configs/machines/<hostname>.toml`.
+fn machine_file_path() -> PathBuf {
+    PathBuf::from("configs/machines").join(format!("{}.toml", shared::stats::host_name()))
+}
+
 /// This machine's `configs/machines/<hostname>.toml`, if it has one.
 fn machine_file() -> anyhow::Result<Option<MachineFile>> {
-    let h = shared::stats::host_name();
-    let path = PathBuf::from("configs/machines").join(format!("{h}.toml"));
+    let path = machine_file_path();
     if !path.exists() {
         return Ok(None);
     }
@@ -138,12 +142,33 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
             (cfg, None, None)
         }
     };
-    let (workers, envs_per_worker) = machine_plan(opts, info.as_ref())?;
-    crate::usage_ensure!(
-        workers <= shared::wire::MAX_WORKERS,
-        "--workers {workers}: at most {} workers per run",
-        shared::wire::MAX_WORKERS
-    );
+    let (mut workers, envs_per_worker) = machine_plan(opts, info.as_ref())?;
+    let max = shared::wire::MAX_WORKERS;
+    if opts.workers.is_some() {
+        crate::usage_ensure!(workers <= max, "--workers {workers}: at most {max} workers per run");
+    } else if workers > max {
+        // One per core (or the machine file's, or the last session's) on a large host.
+        tracing::info!(
+            "skein train: {max} worker processes, the most a run takes (not {workers}; --workers N to change)"
+        );
+        workers = max;
+    }
+    if let Some(e) = opts.envs_per_worker {
+        crate::usage_ensure!(
+            workers > 0,
+            "--envs-per-worker {e}: there are no worker processes (--workers 0); set the envs with --set train.n_envs=N"
+        );
+        crate::usage_ensure!(
+            resume.is_none(),
+            "--envs-per-worker {e}: a resumed run keeps its envs (train.n_envs = {})",
+            cfg.train.n_envs
+        );
+    } else if let (Some(e), true, None) = (envs_per_worker, workers > 0, &resume) {
+        tracing::info!(
+            "skein train: {e} envs per worker from {} (train.n_envs becomes {workers} x {e}; --envs-per-worker to change)",
+            machine_file_path().display()
+        );
+    }
     if let (Some(e), true, None) = (envs_per_worker, workers > 0, &resume) {
         crate::usage_ensure!(e >= 1, "--envs-per-worker must be >= 1");
         let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
@@ -156,6 +181,18 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
             origin: format!("--workers {workers} --envs-per-worker {e} (train.n_envs = {n_envs})"),
             errors,
         })?;
+    }
+    // Each worker needs an env of its own: a worker the plan gives none would only wait.
+    let n_envs = cfg.train.n_envs;
+    if workers > n_envs {
+        crate::usage_ensure!(
+            opts.workers.is_none(),
+            "--workers {workers}: more workers than the run's {n_envs} envs (train.n_envs); each worker needs at least one"
+        );
+        tracing::info!(
+            "skein train: {n_envs} worker processes, one per env (train.n_envs = {n_envs}; not {workers}; --workers N to change)"
+        );
+        workers = n_envs;
     }
     // A resume continues to the iterations the run was started for, unless told.
     let iterations = opts.iterations.or(info.as_ref().map(|i| i.iterations)).unwrap_or(cfg.train.iterations);
@@ -257,7 +294,14 @@ pub(crate) fn check_run_id(id: &str) -> anyhow::Result<()> {
 /// [A-Za-z0-9_-], its last 40 characters.
 pub fn run_id_of(dir: &Path) -> String {
     // "<parent>-<name>": an ablation's DIR/R1 and another's OTHER/R1 do not meet.
-    let path = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    // A directory not made yet names the same id as once it exists (its parent resolved).
+    let path = dir.canonicalize().unwrap_or_else(|_| {
+        let abs = std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf());
+        match (abs.parent().and_then(|p| p.canonicalize().ok()), abs.file_name()) {
+            (Some(parent), Some(name)) => parent.join(name),
+            _ => abs,
+        }
+    });
     let part = |p: Option<&std::ffi::OsStr>| p.map(|n| n.to_string_lossy().into_owned());
     let name = part(path.file_name()).unwrap_or_else(|| "run".into());
     let full = match part(path.parent().and_then(Path::file_name)) {

@@ -117,7 +117,8 @@ impl IterationClock {
 
     /// Time for `left` more iterations at the recent mean.
     pub fn eta(&self, left: u64) -> Option<Duration> {
-        self.mean_s().map(|m| Duration::from_secs_f64(m * left as f64))
+        // `None` past what a Duration holds (a run of ~u64::MAX iterations).
+        self.mean_s().and_then(|m| Duration::try_from_secs_f64(m * left as f64).ok())
     }
 }
 

@@ -29,14 +29,14 @@ pub const GIT_REVISION: &str = env!("SKEIN_GIT_REVISION");
 /// Files a run directory's own files: what marks a directory as a skein run.
 const RUN_MARKERS: [&str; 4] = ["run.json", "metrics.csv", "metrics.jsonl", "checkpoints"];
 
-/// What skein writes into a run directory (`--force` deletes these and nothing else):
-/// names, and the TensorBoard files' prefix.
-const RUN_WRITES: [&str; 11] = [
+/// What skein writes into a run directory (`--force` deletes these, their temporary
+/// files `.<name>.tmp` of [`write_atomic`], and nothing else): names, and the
+/// TensorBoard files' prefix.
+const RUN_WRITES: [&str; 10] = [
     "config.toml",
     "config-diff.toml",
     "command.txt",
     "run.json",
-    ".run.json.tmp",
     "metrics.csv",
     "metrics.jsonl",
     "train.log",
@@ -60,7 +60,8 @@ fn looks_like_a_run(dir: &Path) -> bool {
 /// Whether `name` is a file or folder skein writes into a run directory.
 fn written_by_a_run(name: &std::ffi::OsStr) -> bool {
     let name = name.to_string_lossy();
-    RUN_WRITES.contains(&name.as_ref()) || name.starts_with(TENSORBOARD_PREFIX)
+    let written = name.strip_prefix('.').and_then(|n| n.strip_suffix(".tmp")).unwrap_or(&name);
+    RUN_WRITES.contains(&written) || name.starts_with(TENSORBOARD_PREFIX)
 }
 
 /// Takes the directory of a new run, and its lock: `dir`, which must not exist or be
@@ -176,33 +177,66 @@ fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, toml::Value
     }
 }
 
-/// The keys of `cfg` that differ from the embedded paper config, as TOML with dotted keys
-/// (a valid config fragment), each with the paper's value in a comment.
-pub fn config_diff(cfg: &Config) -> anyhow::Result<String> {
+/// A config key whose value differs between two configs: its dotted name and the value
+/// in each (`None`: not in that one).
+pub type KeyDiff = (String, Option<toml::Value>, Option<toml::Value>);
+
+/// The dotted keys whose values differ between `a` and `b`, in `a`'s key order (then
+/// those only `b` has).
+pub fn differing_keys(a: &Config, b: &Config) -> anyhow::Result<Vec<KeyDiff>> {
     let as_value = |c: &Config| -> anyhow::Result<toml::Value> {
         toml::Value::try_from(c).context("cannot write the config as TOML")
     };
-    let (mut ours, mut paper) = (Vec::new(), Vec::new());
-    flatten("", &as_value(cfg)?, &mut ours);
-    flatten("", &as_value(&Config::paper())?, &mut paper);
-    let paper: std::collections::BTreeMap<String, toml::Value> = paper.into_iter().collect();
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    flatten("", &as_value(a)?, &mut ours);
+    flatten("", &as_value(b)?, &mut theirs);
+    let mut theirs: std::collections::BTreeMap<String, toml::Value> = theirs.into_iter().collect();
+    let mut out = Vec::new();
+    for (key, value) in ours {
+        let other = theirs.remove(&key);
+        if other.as_ref() != Some(&value) {
+            out.push((key, Some(value), other));
+        }
+    }
+    out.extend(theirs.into_iter().map(|(k, v)| (k, None, Some(v))));
+    Ok(out)
+}
+
+/// The keys of `cfg` that differ from the embedded paper config, as TOML with dotted keys
+/// (a valid config fragment), each with the paper's value in a comment.
+pub fn config_diff(cfg: &Config) -> anyhow::Result<String> {
     let mut text = String::from(
         "# The keys of this run's config.toml that differ from the embedded paper config\n\
          # (configs/paper.toml); every other key has the paper's value.\n",
     );
     let mut changed = 0;
-    for (key, value) in &ours {
-        let before = paper.get(key);
-        if before != Some(value) {
-            changed += 1;
-            let was = before.map_or("(not in the paper config)".to_string(), |v| format!("paper: {v}"));
-            text.push_str(&format!("{key} = {value}  # {was}\n"));
-        }
+    for (key, value, paper) in differing_keys(cfg, &Config::paper())? {
+        let Some(value) = value else { continue };
+        let was = paper.map_or("(not in the paper config)".to_string(), |v| format!("paper: {v}"));
+        text.push_str(&format!("{key} = {value}  # {was}\n"));
+        changed += 1;
     }
     if changed == 0 {
         text.push_str("# (none: this is the paper config)\n");
     }
     Ok(text)
+}
+
+/// Writes `text` to `path` through a temporary file, synced to disk, and a rename: a
+/// reader sees the old file or the whole new one.
+pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let name = path.file_name().map_or("file".into(), |n| n.to_string_lossy());
+    let tmp = path.with_file_name(format!(".{name}.tmp"));
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(text.as_bytes())?;
+        f.sync_all()
+    });
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e).with_context(|| format!("cannot write {}", tmp.display()));
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// How a session of a run ended.
@@ -277,14 +311,10 @@ impl RunInfo {
         Ok(Some(info))
     }
 
-    /// Writes `run_dir/run.json` (a temporary file renamed over it).
+    /// Writes `run_dir/run.json` (a temporary file, synced, renamed over it).
     pub fn write(&self, run_dir: &Path) -> anyhow::Result<()> {
         let path = Self::path(run_dir);
-        let tmp = run_dir.join(".run.json.tmp");
-        let text = serde_json::to_string_pretty(self)? + "\n";
-        std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
-        Ok(())
+        write_atomic(&path, &(serde_json::to_string_pretty(self)? + "\n"))
     }
 
     /// The session now starting in this process.

@@ -25,6 +25,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// Runs `skein train`: resolves and validates everything, takes the run directory, then
+/// A usage error where a live training on this host has the run id `id` (its services
+/// would meet ours).
+fn refuse_taken_run_id(id: &str) -> anyhow::Result<()> {
+    crate::usage_ensure!(
+        !shared::wire::scan(id).learner,
+        "run id {id} is taken: a live training on this host uses it (another run directory ending in the same \
+         parent and name). Pick another with --run-id ID, or another directory name"
+    );
+    Ok(())
+}
+
 /// trains, logging to its `train.log`.
 pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     let resolved = resolve(opts)?;
@@ -32,6 +43,12 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     // by claim_new (not empty), a resume by the lock.
     if let Some(id) = &opts.run_id {
         check_run_id(id)?;
+    }
+    let in_process = resolved.workers == 0 && opts.listen.is_none();
+    // A taken run id is refused before `--force` empties the directory.
+    if let (RunStart::New { run_dir: Some(dir), .. }, false) = (&opts.start, in_process) {
+        let id = opts.run_id.clone().unwrap_or_else(|| run_id_of(dir));
+        refuse_taken_run_id(&id)?;
     }
     let (run_dir, _lock) = match &opts.start {
         RunStart::Resume(dir) => (dir.clone(), run_dir::RunLock::take(dir)?),
@@ -42,16 +59,12 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
         (None, Some(info)) => info.run_id.clone(),
         (None, None) => run_id_of(&run_dir),
     };
-    let in_process = resolved.workers == 0 && opts.listen.is_none();
-    if !in_process && shared::wire::scan(&run_id).learner {
+    if !in_process && let Err(e) = refuse_taken_run_id(&run_id) {
         // Nothing of ours is in the directory yet but the lock of a new one.
         if resolved.resume.is_none() && std::fs::read_dir(&run_dir).is_ok_and(|d| d.count() == 1) {
             let _ = std::fs::remove_dir_all(&run_dir);
         }
-        crate::usage_bail!(
-            "run id {run_id} is taken: a live training on this host uses it (another run directory ending in the \
-             same parent and name). Pick another with --run-id ID, or another directory name"
-        );
+        return Err(e);
     }
     log::open(&run_dir.join("train.log"))?;
     let result = train(opts, resolved, &run_dir, &run_id);
@@ -104,8 +117,10 @@ fn start_run(
 ) -> anyhow::Result<Start> {
     let ckpt_dir = run_dir.join("checkpoints");
     if !resumed {
-        std::fs::write(run_dir.join("config.toml"), config_toml).context("cannot write the resolved config")?;
-        std::fs::write(run_dir.join("config-diff.toml"), run_dir::config_diff(cfg)?)
+        // Synced before the first iteration: a resume trusts it (every key has a default,
+        // so a truncated file would still parse).
+        run_dir::write_atomic(&run_dir.join("config.toml"), config_toml).context("cannot write the resolved config")?;
+        run_dir::write_atomic(&run_dir.join("config-diff.toml"), &run_dir::config_diff(cfg)?)
             .context("cannot write config-diff.toml")?;
         return Ok(Start { iteration: 1, frames: 0, metrics: MetricsWriter::create(run_dir)?, envs: None });
     }
