@@ -1,5 +1,5 @@
 //! `skein eval`: the paper's evaluation protocol on a trained run, or on the random and
-//! greedy baselines; writes `eval/<name>/` (metrics.json and CSVs), draws the evaluation
+//! greedy baselines; writes `eval/<name>/` (metrics.json, host.json and CSVs), draws the evaluation
 //! figures into the run's `figures/`, and prints a summary table.
 
 use crate::algo::mappo::Mappo;
@@ -196,7 +196,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<(PathBuf, EvalReport)> {
         sets: args.sets.clone(),
         summary: evaluation.summary(),
     };
-    write_results(&dir, &evaluation, &report)?;
+    // The arithmetic of the policy's products on this machine (a baseline has none).
+    let products = mappo.as_ref().map(|_| shared::model::dense::kernels::effective_precision(cfg.train.precision));
+    write_results(&dir, &evaluation, &report, &crate::host::host_json(products))?;
     figures::eval_figures(&root.join("figures"), &name, &report.summary)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -252,10 +254,10 @@ fn default_name(policy: &str, iteration: Option<u64>, spec: EvalSpec, protocol: 
     name
 }
 
-/// Writes metrics.json and the CSVs into `dir` as one set: into a sibling folder first,
+/// Writes metrics.json, the CSVs and `host` (host.json) into `dir` as one set: into a sibling folder first,
 /// which then takes `dir`'s place, so a failure part-way (a full disk) leaves the
 /// previous evaluation there whole, never a mix of two.
-pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow::Result<()> {
+pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport, host: &serde_json::Value) -> anyhow::Result<()> {
     let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
         anyhow::bail!("{}: not a folder to write an evaluation into", dir.display());
     };
@@ -264,7 +266,7 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow
     let (fresh, old) = (parent.join(format!(".{name}.new-{pid}")), parent.join(format!(".{name}.old-{pid}")));
     let _ = std::fs::remove_dir_all(&fresh);
     std::fs::create_dir_all(&fresh).with_context(|| format!("cannot create {}", fresh.display()))?;
-    if let Err(e) = write_files(&fresh, ev, report) {
+    if let Err(e) = write_files(&fresh, ev, report, host) {
         let _ = std::fs::remove_dir_all(&fresh);
         return Err(e);
     }
@@ -279,10 +281,11 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow
     Ok(())
 }
 
-/// metrics.json and the CSVs of an evaluation, each through a temporary file.
-fn write_files(dir: &Path, ev: &Evaluation, report: &EvalReport) -> anyhow::Result<()> {
+/// metrics.json, host.json and the CSVs of an evaluation.
+fn write_files(dir: &Path, ev: &Evaluation, report: &EvalReport, host: &serde_json::Value) -> anyhow::Result<()> {
     let s = &report.summary;
     write_atomic(&dir.join("metrics.json"), &serde_json::to_string_pretty(report)?)?;
+    write_atomic(&dir.join("host.json"), &serde_json::to_string_pretty(host)?)?;
     let mut t = String::from("step,mean,std\n");
     for (k, (m, d)) in s.targets_mean.iter().zip(&s.targets_std).enumerate() {
         let _ = writeln!(t, "{},{m},{d}", k + 1);

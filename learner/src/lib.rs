@@ -8,6 +8,7 @@
 //! - [`bridge`]: workers of other hosts over Zenoh;
 //! - [`monitor`]: `skein monitor` / `skein status`;
 //! - [`eval`], [`ablate`]: the paper's evaluation protocol and the R1-R4 ablation;
+//!   [`host`]: the machine an evaluation ran on (`host.json`);
 //! - [`plots`]: figures, the training figures, rendered episodes;
 //! - [`bench`]: `skein bench ...`.
 
@@ -18,6 +19,7 @@ pub mod bridge;
 pub mod cluster;
 pub mod commands;
 pub mod eval;
+pub mod host;
 pub mod log;
 pub mod monitor;
 pub mod plots;

@@ -132,6 +132,31 @@ fn train_refuses_a_malformed_set_and_a_bad_value() {
     assert!(text(&out.stderr).contains("mappo.epochs = 0: must be >= 1"), "{}", text(&out.stderr));
 }
 
+/// A batch far larger than the machine's memory (26 TB of learner memory here) is
+/// refused before anything is allocated or written, naming the sizes: without the check
+/// the kernel kills the run mid-iteration or an allocation aborts it, saying nothing.
+#[test]
+fn train_refuses_a_batch_larger_than_the_memory_up_front() {
+    let dir = Scratch::dir("cli", "ram-preflight");
+    let run = dir.join("run");
+    let out = skein(&[
+        "train",
+        "--workers",
+        "0",
+        "--set",
+        "train.n_envs=1000000",
+        "--set",
+        "train.frames_per_batch=4000000000",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("the learner needs about") && err.contains("available"), "{err}");
+    assert!(err.contains("train.n_envs = 1000000 envs x 4000 steps"), "{err}");
+    assert!(!run.exists(), "the refused run left {}", run.display());
+}
+
 #[test]
 fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there() {
     let out = skein(&["bridge", "--run", "r", "--listen", "localhost:7447"]);

@@ -2,7 +2,7 @@
 //! train`'s flags) and what that resolves to before anything is written ([`resolve`]):
 //! the config with every option applied and validated, the worker count (flags, this
 //! machine's `configs/machines/<hostname>.toml`, the cores), the iterations, and the
-//! checks that refuse a run up front (shared memory, run ids).
+//! checks that refuse a run up front (shared memory, the learner's memory, run ids).
 
 use crate::run::run_dir::RunInfo;
 use actor::Collector;
@@ -214,6 +214,7 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
     if workers > 0 {
         shm_preflight(&cfg, workers, resume.is_some())?;
     }
+    ram_preflight(&cfg, in_process)?;
     Ok(Resolved { cfg, resume, info, workers, iterations })
 }
 
@@ -268,6 +269,63 @@ fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result
         human_bytes(need.learner)
     );
     Ok(())
+}
+
+/// The learner's memory per byte of the iteration's rollout chunk (all `train.n_envs`
+/// envs): the chunk, the batch and advantages built from it, and the envs where they run
+/// in the learner's process. Measured with `/usr/bin/time -v skein train --workers 0
+/// --iterations 1 --set mappo.epochs=1` at 12,000, 60,000 and 120,000 frames of the
+/// paper team (20 steps per env): 5.6 kB per frame, 4.35 chunk bytes; rounded up.
+const RAM_PER_CHUNK_BYTE: u64 = 5;
+/// The learner's memory that does not grow with the batch (networks, Adam, the
+/// minibatch's activations, the binary): ~100 MiB measured, rounded up.
+const RAM_FIXED: u64 = 128 << 20;
+
+/// Refuses (a usage error) a run whose learner would need more memory than this machine
+/// has available: past it the kernel kills the process mid-run, or an allocation aborts
+/// it, with nothing saying why. The need is an estimate ([`RAM_PER_CHUNK_BYTE`],
+/// [`RAM_FIXED`]); where the available memory cannot be read, nothing is checked.
+fn ram_preflight(cfg: &Config, in_process: bool) -> anyhow::Result<()> {
+    use shared::shm::human_bytes;
+    let Some(free) = available_ram() else {
+        return Ok(());
+    };
+    let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
+    let chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps).checked_len();
+    let need = chunk.and_then(|values| (values as u64).checked_mul(4 * RAM_PER_CHUNK_BYTE)?.checked_add(RAM_FIXED));
+    let what = format!(
+        "{} frames per iteration (train.n_envs = {} envs x {steps} steps){}",
+        cfg.train.frames_per_batch,
+        cfg.train.n_envs,
+        if in_process { ", collected in the learner's process (--workers 0)" } else { "" }
+    );
+    let change = "lower train.n_envs or train.frames_per_batch";
+    let Some(need) = need else {
+        crate::usage_bail!("{what}: more memory than can be counted; {change}");
+    };
+    crate::usage_ensure!(
+        need <= free,
+        "the learner needs about {} of memory for {what}, and this machine has {} available \
+         (MemAvailable in /proc/meminfo, or the cgroup's memory.max): {change}",
+        human_bytes(need),
+        human_bytes(free)
+    );
+    Ok(())
+}
+
+/// Bytes of memory this process may still take: `MemAvailable` of /proc/meminfo, and
+/// below it the room left under a cgroup v2 limit (`memory.max - memory.current` of
+/// /sys/fs/cgroup, where a container sets one). `None` where /proc/meminfo cannot be
+/// read.
+fn available_ram() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib = meminfo.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?.trim().strip_suffix("kB")?;
+    let free = kib.trim().parse::<u64>().ok()?.saturating_mul(1024);
+    let read = |f: &str| std::fs::read_to_string(Path::new("/sys/fs/cgroup").join(f)).ok()?.trim().parse::<u64>().ok();
+    Some(match (read("memory.max"), read("memory.current")) {
+        (Some(max), Some(current)) => free.min(max.saturating_sub(current)),
+        _ => free,
+    })
 }
 
 /// The bytes a worker of `envs` envs writes when a checkpoint asks for its envs: the
