@@ -4,8 +4,8 @@
 //! that computed them, and within sampling error on another (the products' rounding
 //! depends on the instruction set, bf16 products need AMX or AVX512-BF16, and the `gemm`
 //! crate blocks by the cache sizes; a deterministic episode can turn on one rounding).
-//! That machine is `<scheme>/eval/ablation/host.json` where an evaluation was computed
-//! elsewhere than the others, else `host.json`. An evaluation computed with f32 products
+//! That machine is the `host.json` skein eval writes beside each evaluation's
+//! metrics.json, and this one is the `host.json` of the evaluation run here. An evaluation computed with f32 products
 //! (on a CPU without a bf16 path, or forced with `SKEIN_NO_ONEDNN` where `host.json`
 //! says `"products": "f32"`) is evaluated again with f32 products wherever the test
 //! runs. Evaluation only: seconds.
@@ -64,41 +64,35 @@ fn scratch_copy(c: &Committed) -> (Scratch, PathBuf) {
     (run, dst)
 }
 
-/// What of this machine decides the products' rounding, as `host.json` writes it.
-fn host_fingerprint() -> Value {
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |name: &str| {
-        cpuinfo
-            .lines()
-            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-            .unwrap_or_default()
-    };
-    let flags = field("flags");
-    let have: Vec<&str> = flags.split_whitespace().collect();
-    let wanted = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"];
-    let mut caches = serde_json::Map::new();
-    for i in 0..8 {
-        let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
-        let read = |f: &str| std::fs::read_to_string(format!("{dir}/{f}")).map(|s| s.trim().to_string());
-        if let (Ok(level), Ok(kind), Ok(size)) = (read("level"), read("type"), read("size")) {
-            caches.insert(format!("L{level} {kind}"), Value::String(size));
-        }
-    }
-    serde_json::json!({
-        "cpu_model": field("model name"),
-        "cpu_flags": wanted.iter().filter(|f| have.contains(f)).collect::<Vec<_>>(),
-        "caches": caches,
-    })
+/// The `host.json` of the one evaluation `skein eval` wrote into the scratch run `run`:
+/// this machine's fingerprint, as skein records it.
+fn scratch_host_json(run: &Path) -> Value {
+    let evals: Vec<PathBuf> = std::fs::read_dir(run.join("eval"))
+        .expect("skein eval wrote eval/")
+        .map(|e| e.expect("dir entry").path())
+        .filter(|p| p.is_dir())
+        .collect();
+    assert_eq!(evals.len(), 1, "one evaluation in {}: {evals:?}", run.display());
+    let path = evals[0].join("host.json");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// A `host.json` without its `about` text and the `products` the evaluation ran: the
+/// machine alone, and the products.
+fn split_host(mut host: Value, path: &Path) -> (Value, Option<Value>) {
+    let fields = host.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
+    fields.remove("about");
+    let products = fields.remove("products");
+    (host, products)
 }
 
 /// The machine that computed an evaluation, as its `host.json` records it.
 struct CommittingHost {
-    /// The `host.json` read: the evaluation's own beside metrics.json, else the folder's.
+    /// The `host.json` read, beside the evaluation's metrics.json.
     path: PathBuf,
     /// Its fields without the `about` text and the `products` the evaluation ran: what
-    /// [`host_fingerprint`] writes.
+    /// skein eval writes for this machine.
     fingerprint: Value,
     /// Whether the evaluation ran f32 products: the host had no bf16 path, or its
     /// `host.json` says `"products": "f32"` (an evaluation forced to f32 with
@@ -106,15 +100,12 @@ struct CommittingHost {
     f32_products: bool,
 }
 
-/// `c`'s committing host, from one read of its `host.json`.
+/// `c`'s committing host, from one read of the `host.json` beside its metrics.json.
 fn committing_host(c: &Committed) -> CommittingHost {
-    let own = c.eval_dir.join("host.json");
-    let path = if own.is_file() { own } else { paper_dir().join("host.json") };
+    let path = c.eval_dir.join("host.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut fingerprint: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let fields = fingerprint.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
-    fields.remove("about");
-    let products = fields.remove("products");
+    let host: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let (fingerprint, products) = split_host(host, &path);
     let f32_products = match products {
         None => !has_bf16(&fingerprint),
         Some(p) if p == "f32" => true,
@@ -129,17 +120,17 @@ fn has_bf16(fingerprint: &Value) -> bool {
     fingerprint["cpu_flags"].as_array().is_some_and(|f| f.iter().any(|x| x == "amx_bf16" || x == "avx512_bf16"))
 }
 
-/// Does this machine round like `host`, the one that computed `scheme`'s evaluation?
-fn like_the_committing_host(scheme: &str, host: &CommittingHost) -> bool {
-    let here = host_fingerprint();
-    if here != host.fingerprint {
+/// Does this machine (`here`, the fingerprint of the evaluation just run) round like
+/// `host`, the one that computed `scheme`'s evaluation?
+fn like_the_committing_host(scheme: &str, here: &Value, host: &CommittingHost) -> bool {
+    if *here != host.fingerprint {
         eprintln!(
             "{scheme}: this machine is not the one of {} ({here} against {}): sampling error allowed",
             host.path.display(),
             host.fingerprint
         );
     }
-    here == host.fingerprint
+    *here == host.fingerprint
 }
 
 /// On another machine: the same protocol, and the headline numbers within ~3 standard
@@ -169,7 +160,6 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
     assert!(schemes.contains(&"R1"), "committed evaluations: {schemes:?}");
     for c in &all {
         let host = committing_host(c);
-        let exact = like_the_committing_host(&c.scheme, &host);
         let spec = &c.metrics["spec"];
         let mut cmd = skein();
         // A bf16 config evaluated where the CPU had no bf16 path (or forced to f32) ran its
@@ -177,7 +167,7 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         if host.f32_products {
             cmd.env("SKEIN_NO_ONEDNN", "1");
         }
-        let (_run, checkpoint) = scratch_copy(c);
+        let (run, checkpoint) = scratch_copy(c);
         cmd.arg("eval").arg(&checkpoint).arg("--json").arg("-q");
         for key in ["episodes", "steps", "seed"] {
             cmd.arg(format!("--{key}")).arg(spec[key].to_string());
@@ -188,6 +178,13 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         let out = cmd.output().expect("skein eval");
         assert!(out.status.success(), "{}: skein eval failed: {}", c.scheme, String::from_utf8_lossy(&out.stderr));
         let again: Value = serde_json::from_slice(&out.stdout).expect("--json prints metrics.json");
+        let (here, products) = split_host(scratch_host_json(&run), &run);
+        let expected = if host.f32_products { "f32" } else { "bf16" };
+        let exact = like_the_committing_host(&c.scheme, &here, &host);
+        // Where this machine has the committing host's bf16 path, it ran the same products.
+        if exact || host.f32_products {
+            assert_eq!(products, Some(Value::from(expected)), "{}: the products of the evaluation here", c.scheme);
+        }
         let (again, committed) = (comparable(again), comparable(c.metrics.clone()));
         if !exact {
             assert_close(&c.scheme, &again, &committed);
@@ -216,18 +213,24 @@ fn training_rows(scheme: &str) -> Vec<Value> {
     text.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).collect()
 }
 
-/// The episode-weighted mean return of iterations `from..=to` (1-based), as the folder's
-/// README quotes it; `None` where no episode ended.
-fn mean_return(rows: &[Value], from: u64, to: u64) -> Option<f64> {
+/// The episode-weighted mean of `key` (a per-episode column: `return_mean`,
+/// `return_comm`, ...) over iterations `from..=to` (1-based), as the folder's README
+/// quotes it; `None` where no episode ended.
+fn per_episode(rows: &[Value], key: &str, from: u64, to: u64) -> Option<f64> {
     let (mut sum, mut n) = (0.0, 0.0);
     for r in rows.iter().filter(|r| (from..=to).contains(&r["iteration"].as_u64().unwrap_or(0))) {
-        let (ret, eps) = (r["return_mean"].as_f64(), r["episodes"].as_f64().unwrap_or(0.0));
-        if let Some(ret) = ret {
-            sum += ret * eps;
+        let (v, eps) = (r[key].as_f64(), r["episodes"].as_f64().unwrap_or(0.0));
+        if let Some(v) = v {
+            sum += v * eps;
             n += eps;
         }
     }
     (n > 0.0).then(|| sum / n)
+}
+
+/// The episode-weighted mean return of iterations `from..=to`.
+fn mean_return(rows: &[Value], from: u64, to: u64) -> Option<f64> {
+    per_episode(rows, "return_mean", from, to)
 }
 
 /// The mean policy entropy of agent type `kind` over iterations `from..=to`.
@@ -298,5 +301,55 @@ fn evaluations_typically_acquire_one_or_two_targets() {
         assert!(pmf[1] + pmf[2] > 0.5, "{}: one or two targets in {:.3} of episodes", c.scheme, pmf[1] + pmf[2]);
         let mean = c.metrics["final_targets_mean"].as_f64().unwrap();
         assert!((1.0..=2.5).contains(&mean), "{}: {mean} targets", c.scheme);
+    }
+}
+
+/// Paper: R4 reaches the highest episode reward. Ours: over its last 10 iterations R4's
+/// return per episode (16.8) is above every other scheme's (R2 6.97), but by r_comm, the
+/// term only R4 pays (17.0 of it, at most 20 per episode: w_comm x 2 neighbours x 100
+/// steps): without it R4 earns less than R2 (-0.1), and in evaluation a random policy
+/// earns more under R4's reward than R4's trained one (19.73 against 9.34), since random
+/// 16-dimensional messages are close to orthogonal (README.md, "R4 reaches the highest").
+#[test]
+fn r4_earns_the_highest_training_return_through_its_communication_term() {
+    let all = trained_schemes();
+    let end = |scheme: &str, key: &str| {
+        let rows = &all.iter().find(|(s, _)| *s == scheme).unwrap_or_else(|| panic!("{scheme}'s training")).1;
+        assert_eq!(rows.len(), 834, "{scheme} trained 834 iterations");
+        per_episode(rows, key, 825, 834).unwrap_or_else(|| panic!("{scheme}'s last episodes"))
+    };
+    let r4 = end("R4", "return_mean");
+    for other in ["R1", "R2", "R3"] {
+        let theirs = end(other, "return_mean");
+        assert!(r4 > theirs, "R4 ends at {r4:.2}, {other} at {theirs:.2}");
+    }
+    let comm = end("R4", "return_comm");
+    assert!((0.0..=20.0).contains(&comm), "R4's r_comm per episode {comm:.2}: outside 0..=20");
+    assert!(r4 - comm < end("R2", "return_mean"), "R4 without r_comm {:.2}", r4 - comm);
+    let eval_return = |folder: &str| {
+        let path = paper_dir().join("R4/eval").join(folder).join("metrics.json");
+        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let m: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        m["return_mean"].as_f64().unwrap_or_else(|| panic!("{}: return_mean", path.display()))
+    };
+    let (trained, random) = (eval_return("ablation"), eval_return("ablation-random"));
+    assert!(random > trained, "under R4's reward: random {random:.2}, trained {trained:.2}");
+}
+
+/// Paper: the holonomic and diff-drive rewards are closely aligned. Ours: under R4, over
+/// its last 10 iterations, the two types' returns per episode are within 10% of each other
+/// (16.7 and 17.2), r_comm paying every agent alike; under R1-R3 they are not (R2 8.6
+/// against 3.7: the UAVs acquire about twice the UGV's targets).
+#[test]
+fn holonomic_and_diff_drive_returns_align_under_r4_only() {
+    for (scheme, rows) in trained_schemes().iter().filter(|(_, r)| r.len() == 834) {
+        let hol = per_episode(rows, "return_holonomic", 825, 834).expect("holonomic returns");
+        let dd = per_episode(rows, "return_diff_drive", 825, 834).expect("diff-drive returns");
+        let gap = (hol - dd).abs() / hol.abs().max(dd.abs());
+        if *scheme == "R4" {
+            assert!(gap < 0.1, "R4: holonomic {hol:.2}, diff-drive {dd:.2}");
+        } else if *scheme == "R2" {
+            assert!(hol > 2.0 * dd, "R2: holonomic {hol:.2}, diff-drive {dd:.2}");
+        }
     }
 }
