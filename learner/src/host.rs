@@ -64,8 +64,8 @@ mod tests {
         assert_eq!(h["products"], "f32");
         assert!(h["cpu_flags"].as_array().unwrap().iter().all(|f| DISPATCH_FLAGS.contains(&f.as_str().unwrap())));
         assert!(host_json(None).get("products").is_none());
-        // On Linux the CPU's model and at least one cache level are there.
-        if std::path::Path::new("/proc/cpuinfo").exists() {
+        // On x86-64 Linux /proc/cpuinfo names the CPU's model.
+        if cfg!(target_arch = "x86_64") && std::path::Path::new("/proc/cpuinfo").exists() {
             assert!(!h["cpu_model"].as_str().unwrap().is_empty(), "{h}");
         }
     }

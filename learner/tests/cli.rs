@@ -152,7 +152,7 @@ fn train_refuses_a_batch_larger_than_the_memory_up_front() {
     ]);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("the learner needs about") && err.contains("available"), "{err}");
+    assert!(err.contains("the run needs about") && err.contains("available ("), "{err}");
     assert!(err.contains("train.n_envs = 1000000 envs x 4000 steps"), "{err}");
     assert!(!run.exists(), "the refused run left {}", run.display());
 }

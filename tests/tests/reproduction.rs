@@ -166,6 +166,8 @@ fn committed_checkpoints_evaluate_to_their_committed_numbers() {
         // products in f32: so does the evaluation here, whatever this CPU has.
         if host.f32_products {
             cmd.env("SKEIN_NO_ONEDNN", "1");
+        } else {
+            cmd.env_remove("SKEIN_NO_ONEDNN");
         }
         let (run, checkpoint) = scratch_copy(c);
         cmd.arg("eval").arg(&checkpoint).arg("--json").arg("-q");
@@ -338,18 +340,23 @@ fn r4_earns_the_highest_training_return_through_its_communication_term() {
 
 /// Paper: the holonomic and diff-drive rewards are closely aligned. Ours: under R4, over
 /// its last 10 iterations, the two types' returns per episode are within 10% of each other
-/// (16.7 and 17.2), r_comm paying every agent alike; under R1-R3 they are not (R2 8.6
-/// against 3.7: the UAVs acquire about twice the UGV's targets).
+/// (16.7 and 17.2), r_comm paying every agent alike; under R1-R3 they are more than 30%
+/// apart (R2 8.6 against 3.7: the UAVs acquire about twice the UGV's targets).
 #[test]
 fn holonomic_and_diff_drive_returns_align_under_r4_only() {
-    for (scheme, rows) in trained_schemes().iter().filter(|(_, r)| r.len() == 834) {
+    let all = trained_schemes();
+    let schemes: Vec<&str> = all.iter().map(|(s, _)| *s).collect();
+    assert_eq!(schemes, ["R1", "R2", "R3", "R4"], "committed trainings");
+    for (scheme, rows) in &all {
+        assert_eq!(rows.len(), 834, "{scheme} trained 834 iterations");
         let hol = per_episode(rows, "return_holonomic", 825, 834).expect("holonomic returns");
         let dd = per_episode(rows, "return_diff_drive", 825, 834).expect("diff-drive returns");
         let gap = (hol - dd).abs() / hol.abs().max(dd.abs());
         if *scheme == "R4" {
             assert!(gap < 0.1, "R4: holonomic {hol:.2}, diff-drive {dd:.2}");
-        } else if *scheme == "R2" {
-            assert!(hol > 2.0 * dd, "R2: holonomic {hol:.2}, diff-drive {dd:.2}");
+        } else {
+            // R1 68%, R2 57%, R3 43% apart.
+            assert!(gap > 0.3, "{scheme}: holonomic {hol:.2}, diff-drive {dd:.2}: aligned");
         }
     }
 }

@@ -211,18 +211,16 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
     if let Some(endpoint) = &opts.listen {
         crate::bridge::check_endpoint(endpoint).context("--listen")?;
     }
-    if workers > 0 {
-        shm_preflight(&cfg, workers, resume.is_some())?;
-    }
-    ram_preflight(&cfg, in_process)?;
+    let shm_bytes = if workers > 0 { shm_preflight(&cfg, workers, resume.is_some())? } else { 0 };
+    ram_preflight(&cfg, in_process, shm_bytes)?;
     Ok(Resolved { cfg, resume, info, workers, iterations })
 }
 
 /// Refuses (a usage error) a run whose workers would write more into shared memory
 /// than `/dev/shm` has free (see `shared::shm::ShmNeed`: past it a worker dies of
 /// SIGBUS mid-run), with the numbers and what to change. Where `/dev/shm` cannot be
-/// read, nothing is checked.
-fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result<()> {
+/// read, nothing is checked. Returns the bytes the run writes there (tmpfs: memory).
+fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result<u64> {
     use shared::shm::{self, human_bytes};
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let share = cfg.train.n_envs.div_ceil(workers);
@@ -232,9 +230,6 @@ fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result
     let snapshot = snapshot_bytes(cfg, share, steps)?;
     // A resumed run's learner publishes every env once (`restore`).
     let restore = if resuming { snapshot_bytes(cfg, cfg.train.n_envs, steps)? } else { Some(0) };
-    let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
-        return Ok(());
-    };
     let change =
         "lower train.n_envs or train.frames_per_batch, or enlarge /dev/shm (mount -o remount,size=SIZE /dev/shm)";
     let need = chunk.and_then(|c| {
@@ -249,6 +244,9 @@ fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result
              counted; {change}",
             cfg.train.n_envs
         );
+    };
+    let Ok(free) = shm::available(Path::new(shm::SHM_DIR)) else {
+        return Ok(need.total);
     };
     crate::usage_ensure!(
         need.total <= free,
@@ -268,7 +266,7 @@ fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result
         },
         human_bytes(need.learner)
     );
-    Ok(())
+    Ok(need.total)
 }
 
 /// The learner's memory per byte of the iteration's rollout chunk (all `train.n_envs`
@@ -278,21 +276,25 @@ fn shm_preflight(cfg: &Config, workers: usize, resuming: bool) -> anyhow::Result
 /// paper team (20 steps per env): 5.6 kB per frame, 4.35 chunk bytes; rounded up.
 const RAM_PER_CHUNK_BYTE: u64 = 5;
 /// The learner's memory that does not grow with the batch (networks, Adam, the
-/// minibatch's activations, the binary): ~100 MiB measured, rounded up.
+/// minibatch's activations, the binary): ~100 MiB measured at the paper's networks and
+/// minibatch, rounded up.
 const RAM_FIXED: u64 = 128 << 20;
 
-/// Refuses (a usage error) a run whose learner would need more memory than this machine
-/// has available: past it the kernel kills the process mid-run, or an allocation aborts
-/// it, with nothing saying why. The need is an estimate ([`RAM_PER_CHUNK_BYTE`],
-/// [`RAM_FIXED`]); where the available memory cannot be read, nothing is checked.
-fn ram_preflight(cfg: &Config, in_process: bool) -> anyhow::Result<()> {
+/// Refuses (a usage error) a run that would need more memory than this machine has
+/// available: past it the kernel kills the process mid-run, or an allocation aborts it,
+/// with nothing saying why. The need is an estimate: the learner's
+/// ([`RAM_PER_CHUNK_BYTE`], [`RAM_FIXED`]) and `shm_bytes`, what the workers write into
+/// /dev/shm (tmpfs, so memory too); it leaves out the workers' own envs (a few MB), the
+/// chunks async mode holds beyond one, and activations of minibatches or networks much
+/// larger than the paper's. Where the available memory cannot be read, nothing is checked.
+fn ram_preflight(cfg: &Config, in_process: bool, shm_bytes: u64) -> anyhow::Result<()> {
     use shared::shm::human_bytes;
-    let Some(free) = available_ram() else {
+    let Some((free, source)) = available_ram() else {
         return Ok(());
     };
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps).checked_len();
-    let need = chunk.and_then(|values| (values as u64).checked_mul(4 * RAM_PER_CHUNK_BYTE)?.checked_add(RAM_FIXED));
+    let learner = chunk.and_then(|values| (values as u64).checked_mul(4 * RAM_PER_CHUNK_BYTE)?.checked_add(RAM_FIXED));
     let what = format!(
         "{} frames per iteration (train.n_envs = {} envs x {steps} steps){}",
         cfg.train.frames_per_batch,
@@ -300,32 +302,87 @@ fn ram_preflight(cfg: &Config, in_process: bool) -> anyhow::Result<()> {
         if in_process { ", collected in the learner's process (--workers 0)" } else { "" }
     );
     let change = "lower train.n_envs or train.frames_per_batch";
-    let Some(need) = need else {
+    let Some(need) = learner.and_then(|l| l.checked_add(shm_bytes)) else {
         crate::usage_bail!("{what}: more memory than can be counted; {change}");
+    };
+    let shm = if shm_bytes > 0 {
+        format!(" (with {} the workers write into /dev/shm)", human_bytes(shm_bytes))
+    } else {
+        String::new()
     };
     crate::usage_ensure!(
         need <= free,
-        "the learner needs about {} of memory for {what}, and this machine has {} available \
-         (MemAvailable in /proc/meminfo, or the cgroup's memory.max): {change}",
+        "the run needs about {} of memory{shm} for {what}, and this machine has {} available ({source}): {change}",
         human_bytes(need),
         human_bytes(free)
     );
     Ok(())
 }
 
-/// Bytes of memory this process may still take: `MemAvailable` of /proc/meminfo, and
-/// below it the room left under a cgroup v2 limit (`memory.max - memory.current` of
-/// /sys/fs/cgroup, where a container sets one). `None` where /proc/meminfo cannot be
-/// read.
-fn available_ram() -> Option<u64> {
-    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kib = meminfo.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?.trim().strip_suffix("kB")?;
-    let free = kib.trim().parse::<u64>().ok()?.saturating_mul(1024);
-    let read = |f: &str| std::fs::read_to_string(Path::new("/sys/fs/cgroup").join(f)).ok()?.trim().parse::<u64>().ok();
-    Some(match (read("memory.max"), read("memory.current")) {
-        (Some(max), Some(current)) => free.min(max.saturating_sub(current)),
-        _ => free,
-    })
+/// Bytes of memory this process may still take, and where the figure comes from: the
+/// host's `MemAvailable` (/proc/meminfo; `MemFree + Buffers + Cached` on a kernel
+/// without it), or the room under this process's cgroup limit where that is less
+/// ([`cgroup_room`]). `None` where neither can be read.
+fn available_ram() -> Option<(u64, String)> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+    let field = |name: &str| -> Option<u64> {
+        let kib = meminfo.lines().find_map(|l| l.strip_prefix(name)?.strip_prefix(':'))?;
+        Some(kib.trim().strip_suffix("kB")?.trim().parse::<u64>().ok()?.saturating_mul(1024))
+    };
+    let host = field("MemAvailable").map(|b| (b, "MemAvailable in /proc/meminfo".to_string())).or_else(|| {
+        let b = field("MemFree")?
+            .saturating_add(field("Buffers").unwrap_or(0))
+            .saturating_add(field("Cached").unwrap_or(0));
+        Some((b, "MemFree + Buffers + Cached in /proc/meminfo".to_string()))
+    });
+    match (host, cgroup_room()) {
+        (Some(h), Some(c)) => Some(if c.0 < h.0 { c } else { h }),
+        (h, c) => h.or(c),
+    }
+}
+
+/// The room under this process's cgroup memory limit, and how it was found: cgroup v2
+/// (`memory.max - memory.current + inactive_file` of `memory.stat`, the page cache the
+/// kernel reclaims first, in the cgroup /proc/self/cgroup's `0::` line names) or v1's
+/// memory controller (`memory.limit_in_bytes - memory.usage_in_bytes +
+/// total_inactive_file`). A cgroup's own folder, else the hierarchy's root (what a
+/// container with its own cgroup namespace sees). `None` without a limit; limits of
+/// parent cgroups are not read.
+fn cgroup_room() -> Option<(u64, String)> {
+    let own = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
+    let path_of = |controller: &str| {
+        own.lines().find_map(|l| {
+            let mut f = l.splitn(3, ':');
+            let (_, ctl, path) = (f.next()?, f.next()?, f.next()?);
+            (ctl == controller).then(|| path.trim_start_matches('/').to_string())
+        })
+    };
+    let read = |dir: &Path, file: &str| std::fs::read_to_string(dir.join(file)).ok();
+    let number = |dir: &Path, file: &str| read(dir, file)?.trim().parse::<u64>().ok();
+    let stat = |dir: &Path, key: &str| {
+        read(dir, "memory.stat")?
+            .lines()
+            .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse::<u64>().ok())
+    };
+    let folder = |root: &str, rel: Option<String>| {
+        let root = Path::new(root);
+        rel.map(|r| root.join(r)).filter(|d| d.is_dir()).unwrap_or_else(|| root.to_path_buf())
+    };
+    let room = |limit: u64, used: u64, cache: Option<u64>, what: &str| {
+        // v1 writes "no limit" as a number near 2^63.
+        (limit < 1 << 62).then(|| {
+            let room = limit.saturating_sub(used).saturating_add(cache.unwrap_or(0)).min(limit);
+            let h = shared::shm::human_bytes;
+            (room, format!("the cgroup's {what}: {}, {} in use", h(limit), h(used)))
+        })
+    };
+    let v2 = folder("/sys/fs/cgroup", path_of(""));
+    if let (Some(max), Some(current)) = (number(&v2, "memory.max"), number(&v2, "memory.current")) {
+        return room(max, current, stat(&v2, "inactive_file"), "memory.max");
+    }
+    let v1 = folder("/sys/fs/cgroup/memory", path_of("memory"));
+    let (limit, usage) = (number(&v1, "memory.limit_in_bytes")?, number(&v1, "memory.usage_in_bytes")?);
+    room(limit, usage, stat(&v1, "total_inactive_file"), "memory.limit_in_bytes")
 }
 
 /// The bytes a worker of `envs` envs writes when a checkpoint asks for its envs: the
@@ -371,4 +428,23 @@ pub fn run_id_of(dir: &Path) -> String {
     // The last 40 characters: the run's own name is the part that tells runs apart.
     let id: String = id[id.len().saturating_sub(40)..].iter().collect();
     if id.is_empty() { "run".into() } else { id }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// On Linux the available memory is read, is positive and no more than the host has.
+    #[test]
+    fn available_memory_is_read_and_at_most_the_hosts() {
+        let Ok(meminfo) = std::fs::read_to_string("/proc/meminfo") else { return };
+        let total: u64 = meminfo
+            .lines()
+            .find_map(|l| l.strip_prefix("MemTotal:"))
+            .and_then(|v| v.trim().strip_suffix("kB")?.trim().parse().ok())
+            .expect("MemTotal");
+        let (free, source) = available_ram().expect("available memory on Linux");
+        assert!(free > 0 && free <= total * 1024, "{free} bytes of {total} kB ({source})");
+        assert!(source.contains("/proc/meminfo") || source.contains("cgroup"), "{source}");
+    }
 }

@@ -24,7 +24,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// Runs `skein train`: resolves and validates everything, takes the run directory, then
 /// A usage error where a live training on this host has the run id `id` (its services
 /// would meet ours).
 fn refuse_taken_run_id(id: &str) -> anyhow::Result<()> {
@@ -36,6 +35,7 @@ fn refuse_taken_run_id(id: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Runs `skein train`: resolves and validates everything, takes the run directory, then
 /// trains, logging to its `train.log`.
 pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     let resolved = resolve(opts)?;
