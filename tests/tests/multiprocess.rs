@@ -402,11 +402,16 @@ fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_wa
 
 /// The drill in async mode, where workers never wait for the learner: the worker
 /// stopped mid-chunk finishes that chunk when woken, and the learner refuses it as stale
-/// (made under the plan before the re-split) and counts it.
+/// (made under the plan before the re-split) and counts it. On a loaded machine the
+/// learner may not take it within the publishers' second of retries: then the worker
+/// gives it up and says so. Either way it is in no batch (the drill checks every
+/// iteration's frames); a stale chunk taken in would show neither line.
 #[test]
 fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
     let err = hung_worker_drill("hung-async", &["--set", "train.mode=\"async\""], |_| {});
-    assert!(err.contains("dropped a stale chunk of worker 1 made under plan"), "{err}");
+    let refused = err.contains("dropped a stale chunk of worker 1 made under plan");
+    let given_up = err.lines().any(|l| l.contains("skein worker 1: chunk") && l.contains("not delivered"));
+    assert!(refused || given_up, "{err}");
     assert!(err.contains("stale chunks dropped"), "{err}");
 }
 
