@@ -289,12 +289,14 @@ const RAM_FIXED: u64 = 128 << 20;
 /// larger than the paper's. Where the available memory cannot be read, nothing is checked.
 fn ram_preflight(cfg: &Config, in_process: bool, shm_bytes: u64) -> anyhow::Result<()> {
     use shared::shm::human_bytes;
-    let Some((free, source)) = available_ram() else {
+    let Some((free, source)) = crate::host::available_ram() else {
         return Ok(());
     };
     let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
     let chunk = ChunkLayout::for_config(cfg, cfg.train.n_envs, steps).checked_len();
-    let learner = chunk.and_then(|values| (values as u64).checked_mul(4 * RAM_PER_CHUNK_BYTE)?.checked_add(RAM_FIXED));
+    let learner = chunk.and_then(|values| {
+        (values as u64).checked_mul(std::mem::size_of::<f32>() as u64 * RAM_PER_CHUNK_BYTE)?.checked_add(RAM_FIXED)
+    });
     let what = format!(
         "{} frames per iteration (train.n_envs = {} envs x {steps} steps){}",
         cfg.train.frames_per_batch,
@@ -317,72 +319,6 @@ fn ram_preflight(cfg: &Config, in_process: bool, shm_bytes: u64) -> anyhow::Resu
         human_bytes(free)
     );
     Ok(())
-}
-
-/// Bytes of memory this process may still take, and where the figure comes from: the
-/// host's `MemAvailable` (/proc/meminfo; `MemFree + Buffers + Cached` on a kernel
-/// without it), or the room under this process's cgroup limit where that is less
-/// ([`cgroup_room`]). `None` where neither can be read.
-fn available_ram() -> Option<(u64, String)> {
-    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
-    let field = |name: &str| -> Option<u64> {
-        let kib = meminfo.lines().find_map(|l| l.strip_prefix(name)?.strip_prefix(':'))?;
-        Some(kib.trim().strip_suffix("kB")?.trim().parse::<u64>().ok()?.saturating_mul(1024))
-    };
-    let host = field("MemAvailable").map(|b| (b, "MemAvailable in /proc/meminfo".to_string())).or_else(|| {
-        let b = field("MemFree")?
-            .saturating_add(field("Buffers").unwrap_or(0))
-            .saturating_add(field("Cached").unwrap_or(0));
-        Some((b, "MemFree + Buffers + Cached in /proc/meminfo".to_string()))
-    });
-    match (host, cgroup_room()) {
-        (Some(h), Some(c)) => Some(if c.0 < h.0 { c } else { h }),
-        (h, c) => h.or(c),
-    }
-}
-
-/// The room under this process's cgroup memory limit, and how it was found: cgroup v2
-/// (`memory.max - memory.current + inactive_file` of `memory.stat`, the page cache the
-/// kernel reclaims first, in the cgroup /proc/self/cgroup's `0::` line names) or v1's
-/// memory controller (`memory.limit_in_bytes - memory.usage_in_bytes +
-/// total_inactive_file`). A cgroup's own folder, else the hierarchy's root (what a
-/// container with its own cgroup namespace sees). `None` without a limit; limits of
-/// parent cgroups are not read.
-fn cgroup_room() -> Option<(u64, String)> {
-    let own = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
-    let path_of = |controller: &str| {
-        own.lines().find_map(|l| {
-            let mut f = l.splitn(3, ':');
-            let (_, ctl, path) = (f.next()?, f.next()?, f.next()?);
-            (ctl == controller).then(|| path.trim_start_matches('/').to_string())
-        })
-    };
-    let read = |dir: &Path, file: &str| std::fs::read_to_string(dir.join(file)).ok();
-    let number = |dir: &Path, file: &str| read(dir, file)?.trim().parse::<u64>().ok();
-    let stat = |dir: &Path, key: &str| {
-        read(dir, "memory.stat")?
-            .lines()
-            .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse::<u64>().ok())
-    };
-    let folder = |root: &str, rel: Option<String>| {
-        let root = Path::new(root);
-        rel.map(|r| root.join(r)).filter(|d| d.is_dir()).unwrap_or_else(|| root.to_path_buf())
-    };
-    let room = |limit: u64, used: u64, cache: Option<u64>, what: &str| {
-        // v1 writes "no limit" as a number near 2^63.
-        (limit < 1 << 62).then(|| {
-            let room = limit.saturating_sub(used).saturating_add(cache.unwrap_or(0)).min(limit);
-            let h = shared::shm::human_bytes;
-            (room, format!("the cgroup's {what}: {}, {} in use", h(limit), h(used)))
-        })
-    };
-    let v2 = folder("/sys/fs/cgroup", path_of(""));
-    if let (Some(max), Some(current)) = (number(&v2, "memory.max"), number(&v2, "memory.current")) {
-        return room(max, current, stat(&v2, "inactive_file"), "memory.max");
-    }
-    let v1 = folder("/sys/fs/cgroup/memory", path_of("memory"));
-    let (limit, usage) = (number(&v1, "memory.limit_in_bytes")?, number(&v1, "memory.usage_in_bytes")?);
-    room(limit, usage, stat(&v1, "total_inactive_file"), "memory.limit_in_bytes")
 }
 
 /// The bytes a worker of `envs` envs writes when a checkpoint asks for its envs: the
@@ -428,23 +364,4 @@ pub fn run_id_of(dir: &Path) -> String {
     // The last 40 characters: the run's own name is the part that tells runs apart.
     let id: String = id[id.len().saturating_sub(40)..].iter().collect();
     if id.is_empty() { "run".into() } else { id }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// On Linux the available memory is read, is positive and no more than the host has.
-    #[test]
-    fn available_memory_is_read_and_at_most_the_hosts() {
-        let Ok(meminfo) = std::fs::read_to_string("/proc/meminfo") else { return };
-        let total: u64 = meminfo
-            .lines()
-            .find_map(|l| l.strip_prefix("MemTotal:"))
-            .and_then(|v| v.trim().strip_suffix("kB")?.trim().parse().ok())
-            .expect("MemTotal");
-        let (free, source) = available_ram().expect("available memory on Linux");
-        assert!(free > 0 && free <= total * 1024, "{free} bytes of {total} kB ({source})");
-        assert!(source.contains("/proc/meminfo") || source.contains("cgroup"), "{source}");
-    }
 }
