@@ -6,6 +6,7 @@
 //! step.
 
 use crate::episode_stats::EpisodeStats;
+use crate::policy_entropy::{EntropyMeter, KindEntropy};
 use serde::Serialize;
 use shared::config::Config;
 use shared::model::Features;
@@ -86,6 +87,9 @@ pub struct Evaluation {
     pub discovery: Vec<u32>,
     /// Each env's episode, cut at `spec.steps`.
     pub episodes: Vec<EpisodeMetrics>,
+    /// The trained policy's entropy at the states visited, in parts (None for the
+    /// baselines).
+    pub entropy: Option<Vec<KindEntropy>>,
     /// Wall-clock seconds of the rollout.
     pub seconds: f64,
 }
@@ -126,6 +130,10 @@ pub fn evaluate_with(
     let mut targets_by_step = vec![0u32; e * steps];
     let mut discovery = vec![0u32; e * steps * n];
     let mut finished: Vec<Option<EpisodeMetrics>> = vec![None; e];
+    let mut entropy = matches!(policy, EvalPolicy::Trained(_)).then(|| {
+        let type_index = kinds.iter().map(|&k| usize::from(k == AgentKind::DiffDrive)).collect();
+        EntropyMeter::new(spec.seed, e, type_index, lay.act_dim)
+    });
     for t in 0..steps {
         match policy {
             EvalPolicy::Trained(p) => {
@@ -134,6 +142,9 @@ pub fn evaluate_with(
                 p.net.forward_blocked(p.params, &input, cfg.train.inference_block, &mut work);
                 for (a, &m) in actions.iter_mut().zip(&work.loc) {
                     *a = tanh(m);
+                }
+                if let Some(meter) = entropy.as_mut() {
+                    meter.add_step(&work.loc, &work.scale, |env| finished[env].is_none());
                 }
             }
             EvalPolicy::Random => random.act(&mut actions),
@@ -160,6 +171,7 @@ pub fn evaluate_with(
         targets_by_step,
         discovery,
         episodes,
+        entropy: entropy.map(|m| m.parts()),
         seconds: t0.elapsed().as_secs_f64(),
     })
 }

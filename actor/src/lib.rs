@@ -6,6 +6,7 @@ pub mod collector;
 pub mod env_transfer;
 pub mod episode_stats;
 pub mod eval;
+pub mod policy_entropy;
 pub mod sampler;
 pub mod worker;
 

@@ -1,6 +1,7 @@
 //! `skein eval`: the paper's evaluation protocol on a trained run, or on the random and
-//! greedy baselines; writes `eval/<name>/` (metrics.json, host.json and CSVs), draws the evaluation
-//! figures into the run's `figures/`, and prints a summary table.
+//! greedy baselines; writes `eval/<name>/` (metrics.json, host.json, CSVs and a trained
+//! policy's entropy.json), draws the evaluation figures into the run's `figures/`, and
+//! prints a summary table.
 
 use crate::algo::mappo::Mappo;
 use crate::plots::figures;
@@ -281,11 +282,15 @@ pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport, host: &se
     Ok(())
 }
 
-/// metrics.json, host.json and the CSVs of an evaluation.
+/// metrics.json, host.json, the CSVs and, for a trained policy, entropy.json (its entropy at
+/// the visited states in parts, `actor::policy_entropy`) of an evaluation.
 fn write_files(dir: &Path, ev: &Evaluation, report: &EvalReport, host: &serde_json::Value) -> anyhow::Result<()> {
     let s = &report.summary;
     write_atomic(&dir.join("metrics.json"), &serde_json::to_string_pretty(report)?)?;
     write_atomic(&dir.join("host.json"), &serde_json::to_string_pretty(host)?)?;
+    if let Some(parts) = &ev.entropy {
+        write_atomic(&dir.join("entropy.json"), &serde_json::to_string_pretty(parts)?)?;
+    }
     let mut t = String::from("step,mean,std\n");
     for (k, (m, d)) in s.targets_mean.iter().zip(&s.targets_std).enumerate() {
         let _ = writeln!(t, "{},{m},{d}", k + 1);

@@ -116,6 +116,46 @@ fn training_and_evaluation_figures_exist_decode_and_are_not_blank() {
 }
 
 #[test]
+fn a_trained_evaluation_splits_its_entropy_into_parts_that_match_the_training_log() {
+    let run = trained();
+    let r = run.to_str().unwrap();
+    ok(skein(&["eval", r, "--episodes", "20", "--steps", "50", "--name", "entropy"]));
+    let dir = run.join("eval/entropy");
+    let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+    let (parts, metrics) = (read(&dir.join("entropy.json")), read(&dir.join("metrics.json")));
+    let last = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let logged: serde_json::Value = serde_json::from_str(last.lines().last().unwrap()).unwrap();
+    // Every agent-step of a running episode counts once per agent of the type (the tiny
+    // team: 2 holonomic, 1 diff drive).
+    let agent_steps = (metrics["episode_length_mean"].as_f64().unwrap() * 20.0).round() as u64;
+    let parts = parts.as_array().expect("one entry per agent type");
+    assert_eq!(parts.len(), 2);
+    for (p, (kind, agents)) in parts.iter().zip([("holonomic", 2), ("diff_drive", 1)]) {
+        assert_eq!(p["kind"], kind);
+        let f = |group: &str, key: &str| p[group][key].as_f64().unwrap_or_else(|| panic!("{kind} {group}.{key}"));
+        assert_eq!(p["all"]["samples"].as_u64(), Some(agent_steps * agents), "{kind}");
+        assert_eq!((p["movement"]["dims"].as_u64(), p["message"]["dims"].as_u64()), (Some(2), Some(16)));
+        for group in ["movement", "message", "all"] {
+            assert!(f(group, "tanh_jacobian") <= 0.0, "{kind} {group}: the Jacobian's term is never positive");
+            assert!((f(group, "total") - f(group, "gaussian") - f(group, "tanh_jacobian")).abs() < 1e-9);
+        }
+        assert!((f("movement", "total") + f("message", "total") - f("all", "total")).abs() < 1e-6, "{kind}");
+        // Two iterations in, the policy is still its initial one, whose entropy training
+        // logged (a Monte-Carlo estimate on its own states): the parts add up to it.
+        let trained = logged[format!("entropy_{kind}")].as_f64().unwrap();
+        assert!(
+            (f("all", "total") - trained).abs() < 0.5,
+            "{kind}: {} against the logged {trained}",
+            f("all", "total")
+        );
+    }
+    // A baseline has no distribution to split.
+    ok(skein(&["eval", r, "--policy", "greedy", "--episodes", "4", "--steps", "20", "--name", "greedy"]));
+    assert!(run.join("eval/greedy/metrics.json").is_file());
+    assert!(!run.join("eval/greedy/entropy.json").exists(), "a greedy evaluation wrote entropy.json");
+}
+
+#[test]
 fn without_a_filter_the_policy_collides_with_braking_never_and_paper_is_reported() {
     let run = trained().to_str().unwrap();
     let eval = |filter: &str| -> serde_json::Value {
