@@ -5,11 +5,12 @@
 //! H = E[-ln π(a)] = Σ_d (ln σ_d + ln(2πe)/2) + E[Σ_d ln(1 - tanh(z_d)²)],
 //!
 //! the Gaussian's entropy (it falls only as σ shrinks) plus the tanh Jacobian's term
-//! (≤ 0; about -2|μ_d| + 2 ln 2 per entry once μ_d saturates tanh, whatever σ is). Each is
-//! given per agent type for the movement entries (2), the message entries (comm_dim) and
-//! all of them. The Jacobian term is a Monte-Carlo mean over one fresh z per agent-step,
-//! as the training log's estimate is, from its own seeded stream: the evaluation stays
-//! deterministic and its rollout does not depend on it.
+//! (≤ 0; about -2|μ_d| + 2 ln 2 per entry once μ_d saturates tanh, for σ_d ≪ |μ_d|; a
+//! wide σ_d lowers it too). Each is given per agent type for the movement entries (2), the
+//! message entries (comm_dim) and all of them. The Jacobian term is a Monte-Carlo mean
+//! over one fresh z per agent-step, as the training log's estimate is, drawn by a
+//! generator of its own on the evaluation seed's policy streams: the rollout does not
+//! use it, and the evaluation stays deterministic.
 
 use crate::sampler::Sampler;
 use serde::Serialize;
@@ -211,6 +212,21 @@ mod tests {
         // The groups add up to the whole.
         let sum = edge.movement.total + edge.message.total;
         assert!((sum - edge.all.total).abs() < 1e-6, "{sum} against {}", edge.all.total);
+    }
+
+    #[test]
+    fn the_first_two_entries_are_the_movement_and_the_rest_the_message() {
+        // Saturated movement (μ = 5), centred message (μ = 0), per agent of one env.
+        let mut meter = EntropyMeter::new(3, 1, vec![0], 4);
+        let (l, s) = ([5.0, -5.0, 0.0, 0.0], [0.1; 4]);
+        for _ in 0..200 {
+            meter.add_step(&l, &s, |_| true);
+        }
+        let p = meter.parts().remove(0);
+        assert_eq!((p.movement.dims, p.message.dims), (2, 2));
+        assert_eq!((p.movement.saturated_fraction, p.message.saturated_fraction), (1.0, 0.0));
+        assert!((p.movement.loc_abs_mean - 5.0).abs() < 1e-9 && p.message.loc_abs_mean == 0.0);
+        assert!(p.movement.tanh_jacobian < -17.0 && p.message.tanh_jacobian > -0.1, "{p:?}");
     }
 
     #[test]

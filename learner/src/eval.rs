@@ -255,9 +255,10 @@ fn default_name(policy: &str, iteration: Option<u64>, spec: EvalSpec, protocol: 
     name
 }
 
-/// Writes metrics.json, the CSVs and `host` (host.json) into `dir` as one set: into a sibling folder first,
-/// which then takes `dir`'s place, so a failure part-way (a full disk) leaves the
-/// previous evaluation there whole, never a mix of two.
+/// Writes metrics.json, the CSVs, `host` (host.json) and a trained policy's entropy.json
+/// into `dir` as one set: into a sibling folder first, which then takes `dir`'s place, so
+/// a failure part-way (a full disk) leaves the previous evaluation there whole, never a
+/// mix of two.
 pub fn write_results(dir: &Path, ev: &Evaluation, report: &EvalReport, host: &serde_json::Value) -> anyhow::Result<()> {
     let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
         anyhow::bail!("{}: not a folder to write an evaluation into", dir.display());

@@ -78,13 +78,12 @@ pub fn available_ram() -> Option<(u64, String)> {
     }
 }
 
-/// The room under this process's cgroup memory limit, and how it was found: cgroup v2
-/// (`memory.max - memory.current + inactive_file` of `memory.stat`, the page cache the
-/// kernel reclaims first, in the cgroup /proc/self/cgroup's `0::` line names) or v1's
-/// memory controller (`memory.limit_in_bytes - memory.usage_in_bytes +
-/// total_inactive_file`). A cgroup's own folder, else the hierarchy's root (what a
-/// container with its own cgroup namespace sees). `None` without a limit; limits of
-/// parent cgroups are not read.
+/// The room under this process's cgroup memory limits, and how it was found: the least
+/// room under the limits of its cgroup (the one /proc/self/cgroup names) and of every
+/// cgroup above it, under cgroup v2 (`memory.max`) or else v1's memory controller
+/// (`memory.limit_in_bytes`), see [`least_room`]. Only the levels visible in this
+/// process's cgroup namespace are read: a limit above a container's namespace root is
+/// not seen. `None` without a limit.
 fn cgroup_room() -> Option<(u64, String)> {
     let own = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
     let path_of = |controller: &str| {
@@ -94,32 +93,74 @@ fn cgroup_room() -> Option<(u64, String)> {
             (ctl == controller).then(|| path.trim_start_matches('/').to_string())
         })
     };
-    let read = |dir: &Path, file: &str| std::fs::read_to_string(dir.join(file)).ok();
-    let number = |dir: &Path, file: &str| read(dir, file)?.trim().parse::<u64>().ok();
-    let stat = |dir: &Path, key: &str| {
-        read(dir, "memory.stat")?
-            .lines()
-            .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse::<u64>().ok())
-    };
-    let folder = |root: &str, rel: Option<String>| {
-        let root = Path::new(root);
-        rel.map(|r| root.join(r)).filter(|d| d.is_dir()).unwrap_or_else(|| root.to_path_buf())
-    };
-    let room = |limit: u64, used: u64, cache: Option<u64>, what: &str| {
-        // v1 writes "no limit" as a number near 2^63.
-        (limit < 1 << 62).then(|| {
-            let room = limit.saturating_sub(used).saturating_add(cache.unwrap_or(0)).min(limit);
-            let h = shared::shm::human_bytes;
-            (room, format!("the cgroup's {what}: {}, {} in use", h(limit), h(used)))
-        })
-    };
-    let v2 = folder("/sys/fs/cgroup", path_of(""));
-    if let (Some(max), Some(current)) = (number(&v2, "memory.max"), number(&v2, "memory.current")) {
-        return room(max, current, stat(&v2, "inactive_file"), "memory.max");
+    let v2 = CgroupFiles { limit: "memory.max", usage: "memory.current", cache: "inactive_file" };
+    let v1 =
+        CgroupFiles { limit: "memory.limit_in_bytes", usage: "memory.usage_in_bytes", cache: "total_inactive_file" };
+    least_room(Path::new("/sys/fs/cgroup"), &path_of("").unwrap_or_default(), &v2)
+        .or_else(|| least_room(Path::new("/sys/fs/cgroup/memory"), &path_of("memory").unwrap_or_default(), &v1))
+}
+
+/// Where a cgroup hierarchy keeps a level's limit, its usage, and (a memory.stat key) the
+/// page cache the kernel reclaims first.
+struct CgroupFiles {
+    limit: &'static str,
+    usage: &'static str,
+    cache: &'static str,
+}
+
+/// The least room under the limits of `rel` (a cgroup's path below the hierarchy's
+/// `root`) and of each cgroup above it up to `root`: limit - usage + cache. A parent's
+/// limit binds its children, and its usage counts theirs, so a child with a looser limit
+/// or none has only what its parents leave. `rel` is read from `root` where its folder
+/// does not exist (a container with its own cgroup namespace sees its cgroup as the
+/// root), and not at all where it climbs out of the namespace (`..`: the process is not
+/// below the root it sees). `None` where no level has a limit.
+fn least_room(root: &Path, rel: &str, files: &CgroupFiles) -> Option<(u64, String)> {
+    if Path::new(rel).components().any(|c| c == std::path::Component::ParentDir) {
+        return None;
     }
-    let v1 = folder("/sys/fs/cgroup/memory", path_of("memory"));
-    let (limit, usage) = (number(&v1, "memory.limit_in_bytes")?, number(&v1, "memory.usage_in_bytes")?);
-    room(limit, usage, stat(&v1, "total_inactive_file"), "memory.limit_in_bytes")
+    let mut dir = Some(root.join(rel)).filter(|d| !rel.is_empty() && d.is_dir()).unwrap_or_else(|| root.to_path_buf());
+    let mut least: Option<(u64, String)> = None;
+    loop {
+        if let (Some(limit), Some(usage)) = (cgroup_number(&dir, files.limit), cgroup_number(&dir, files.usage)) {
+            let what = match dir.strip_prefix(root) {
+                Ok(r) if !r.as_os_str().is_empty() => format!("{} of {}", files.limit, r.display()),
+                _ => files.limit.to_string(),
+            };
+            let here = room_under(limit, usage, cgroup_stat(&dir, files.cache), &what);
+            if let Some(h) = here.filter(|h| least.as_ref().is_none_or(|l| h.0 < l.0)) {
+                least = Some(h);
+            }
+        }
+        match dir.parent() {
+            Some(up) if dir != root && up.starts_with(root) => dir = up.to_path_buf(),
+            _ => return least,
+        }
+    }
+}
+
+/// A cgroup file holding one number (`None` for v2's "max", i.e. no limit).
+fn cgroup_number(dir: &Path, file: &str) -> Option<u64> {
+    std::fs::read_to_string(dir.join(file)).ok()?.trim().parse().ok()
+}
+
+/// The value of `key` in the cgroup's memory.stat.
+fn cgroup_stat(dir: &Path, key: &str) -> Option<u64> {
+    std::fs::read_to_string(dir.join("memory.stat"))
+        .ok()?
+        .lines()
+        .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// The room under `limit` with `used` bytes in use, of which `cache` the kernel can
+/// reclaim, named after the file `what` the limit came from. `None` for no limit (v1
+/// writes "no limit" as a number near 2^63).
+fn room_under(limit: u64, used: u64, cache: Option<u64>, what: &str) -> Option<(u64, String)> {
+    (limit < 1 << 62).then(|| {
+        let room = limit.saturating_sub(used).saturating_add(cache.unwrap_or(0)).min(limit);
+        let h = shared::shm::human_bytes;
+        (room, format!("the cgroup's {what}: {}, {} in use", h(limit), h(used)))
+    })
 }
 
 #[cfg(test)]
@@ -136,6 +177,48 @@ mod tests {
         if cfg!(target_arch = "x86_64") && std::path::Path::new("/proc/cpuinfo").exists() {
             assert!(!h["cpu_model"].as_str().unwrap().is_empty(), "{h}");
         }
+    }
+
+    /// A parent's tighter limit binds a child with a looser one or none; the least room
+    /// over the levels, the root's included, is the answer, named after its level.
+    #[test]
+    fn a_parents_cgroup_limit_binds_its_children() {
+        let root = std::env::temp_dir().join(format!("skein-cgroup-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let v2 = CgroupFiles { limit: "memory.max", usage: "memory.current", cache: "inactive_file" };
+        let write = |rel: &str, max: &str, current: u64, inactive: u64| {
+            let d = root.join(rel);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("memory.max"), format!("{max}\n")).unwrap();
+            std::fs::write(d.join("memory.current"), format!("{current}\n")).unwrap();
+            let stat = format!("anon 1\ninactive_file {inactive}\nactive_file 3\ntotal_inactive_file 7\n");
+            std::fs::write(d.join("memory.stat"), stat).unwrap();
+        };
+        let gib = 1u64 << 30;
+        let job = "user.slice/session/job";
+        write("user.slice", &(2 * gib).to_string(), gib, gib / 4);
+        write("user.slice/session", "max", gib / 2, 0);
+        write(job, &(8 * gib).to_string(), gib / 2, 0);
+        let (room, source) = least_room(&root, job, &v2).expect("a limit above");
+        assert_eq!(room, 2 * gib - gib + gib / 4, "{source}");
+        assert!(source.contains("memory.max of user.slice:"), "{source}");
+        // A child's own tighter limit wins.
+        write(job, &(gib / 2 + gib / 8).to_string(), gib / 2, 0);
+        assert_eq!(least_room(&root, job, &v2).unwrap().0, gib / 8);
+        // The root's own limit counts, and an unknown path (a cgroup namespace) reads it.
+        write("", &(4 * gib).to_string(), 3 * gib + gib / 2, 0);
+        let (room, source) = least_room(&root, "no/such/cgroup", &v2).expect("the root's limit");
+        assert_eq!(room, gib / 2);
+        assert!(source.contains("memory.max: ") && !source.contains(" of "), "{source}");
+        assert_eq!(least_room(&root, job, &v2).unwrap().0, gib / 8, "the tightest level");
+        // No limit anywhere: none; a path out of the namespace reads nothing.
+        for rel in ["", "user.slice", job] {
+            write(rel, "max", gib / 2, 0);
+        }
+        assert_eq!(least_room(&root, job, &v2), None);
+        write("", &(4 * gib).to_string(), gib, 0);
+        assert_eq!(least_room(&root, "../..", &v2), None);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     /// On Linux the available memory is read, is positive and no more than the host has.

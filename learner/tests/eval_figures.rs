@@ -140,8 +140,9 @@ fn a_trained_evaluation_splits_its_entropy_into_parts_that_match_the_training_lo
             assert!((f(group, "total") - f(group, "gaussian") - f(group, "tanh_jacobian")).abs() < 1e-9);
         }
         assert!((f("movement", "total") + f("message", "total") - f("all", "total")).abs() < 1e-6, "{kind}");
-        // Two iterations in, the policy is still its initial one, whose entropy training
-        // logged (a Monte-Carlo estimate on its own states): the parts add up to it.
+        // Two iterations (8 Adam steps) in, the policy is nearly its initial one, whose
+        // entropy training logged (a Monte-Carlo estimate on its own states): the parts
+        // add up to it.
         let trained = logged[format!("entropy_{kind}")].as_f64().unwrap();
         assert!(
             (f("all", "total") - trained).abs() < 0.5,
@@ -149,6 +150,15 @@ fn a_trained_evaluation_splits_its_entropy_into_parts_that_match_the_training_lo
             f("all", "total")
         );
     }
+    // Episodes that end early (one target in a small arena) count their steps only.
+    let early = ["--set", "env.arena_size=6.0", "--set", "env.targets.n_targets=1"];
+    ok(skein(&[&["eval", r, "--episodes", "20", "--steps", "50", "--name", "early"][..], &early[..]].concat()));
+    let (parts, metrics) = (read(&run.join("eval/early/entropy.json")), read(&run.join("eval/early/metrics.json")));
+    assert!(metrics["terminated_fraction"].as_f64().unwrap() > 0.0, "no episode ended early: {metrics}");
+    let agent_steps = (metrics["episode_length_mean"].as_f64().unwrap() * 20.0).round() as u64;
+    assert!(agent_steps < 20 * 50);
+    assert_eq!(parts[0]["all"]["samples"].as_u64(), Some(2 * agent_steps), "{parts}");
+    assert_eq!(parts[1]["all"]["samples"].as_u64(), Some(agent_steps), "{parts}");
     // A baseline has no distribution to split.
     ok(skein(&["eval", r, "--policy", "greedy", "--episodes", "4", "--steps", "20", "--name", "greedy"]));
     assert!(run.join("eval/greedy/metrics.json").is_file());
