@@ -130,10 +130,8 @@ pub fn evaluate_with(
     let mut targets_by_step = vec![0u32; e * steps];
     let mut discovery = vec![0u32; e * steps * n];
     let mut finished: Vec<Option<EpisodeMetrics>> = vec![None; e];
-    let mut entropy = matches!(policy, EvalPolicy::Trained(_)).then(|| {
-        let type_index = kinds.iter().map(|&k| usize::from(k == AgentKind::DiffDrive)).collect();
-        EntropyMeter::new(spec.seed, e, type_index, lay.act_dim)
-    });
+    let mut entropy =
+        matches!(policy, EvalPolicy::Trained(_)).then(|| EntropyMeter::new(spec.seed, e, kinds.clone(), lay.act_dim));
     for t in 0..steps {
         match policy {
             EvalPolicy::Trained(p) => {

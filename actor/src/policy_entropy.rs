@@ -12,9 +12,11 @@
 //! generator of its own on the evaluation seed's policy streams: the rollout does not
 //! use it, and the evaluation stays deterministic.
 
+use crate::eval::kind_name;
 use crate::sampler::Sampler;
 use serde::Serialize;
 use shared::model::dense::tanh_normal::log_jacobian_sum;
+use sim::AgentKind;
 
 /// ln(2πe) / 2: the entropy of N(0, 1), nats.
 const HALF_LN_2PI_E: f64 = 1.418_938_533_204_672_7;
@@ -85,6 +87,18 @@ impl Sums {
         self.jacobian += f64::from(log_jacobian_sum(z));
     }
 
+    /// Two groups of the same agent-steps as one: every entry of both.
+    fn joined(&self, other: &Sums) -> Sums {
+        Sums {
+            samples: self.samples,
+            gaussian: self.gaussian + other.gaussian,
+            jacobian: self.jacobian + other.jacobian,
+            loc_abs: self.loc_abs + other.loc_abs,
+            log_scale: self.log_scale + other.log_scale,
+            saturated: self.saturated + other.saturated,
+        }
+    }
+
     fn part(&self, dims: usize) -> EntropyPart {
         let per = |x: f64| if self.samples == 0 { f64::NAN } else { x / self.samples as f64 };
         let per_entry = |x: f64| per(x) / dims.max(1) as f64;
@@ -104,20 +118,20 @@ impl Sums {
 /// Accumulates the parts over an evaluation's steps.
 #[derive(Debug, Clone)]
 pub struct EntropyMeter {
-    /// Agent type index (0 holonomic, 1 diff drive) per agent.
-    kinds: Vec<usize>,
+    /// Each agent's type.
+    kinds: Vec<AgentKind>,
     act_dim: usize,
-    /// [type][movement, message, all].
-    sums: [[Sums; 3]; 2],
+    /// [type][movement, message].
+    sums: [[Sums; 2]; 2],
     sampler: Sampler,
     eps: Vec<f32>,
     z: Vec<f32>,
 }
 
 impl EntropyMeter {
-    /// For `envs` envs of agents of `kinds` (type index per agent) acting `act_dim`
-    /// entries each; the fresh samples come from the policy streams of `seed`.
-    pub fn new(seed: u64, envs: usize, kinds: Vec<usize>, act_dim: usize) -> Self {
+    /// For `envs` envs of agents of `kinds` acting `act_dim` entries each; the fresh
+    /// samples come from the policy streams of `seed`.
+    pub fn new(seed: u64, envs: usize, kinds: Vec<AgentKind>, act_dim: usize) -> Self {
         EntropyMeter {
             kinds,
             act_dim,
@@ -143,10 +157,9 @@ impl EntropyMeter {
                     *z = m + s * e;
                 }
                 let cut = MOVEMENT_DIMS.min(a);
-                let [movement, message, all] = &mut self.sums[k];
+                let [movement, message] = &mut self.sums[k.index()];
                 movement.add(&m[..cut], &s[..cut], &self.z[..cut]);
                 message.add(&m[cut..], &s[cut..], &self.z[cut..]);
-                all.add(m, s, &self.z);
             }
         }
     }
@@ -154,16 +167,16 @@ impl EntropyMeter {
     /// The parts per agent type present.
     pub fn parts(&self) -> Vec<KindEntropy> {
         let cut = MOVEMENT_DIMS.min(self.act_dim);
-        let names = ["holonomic", "diff_drive"];
-        (0..2)
+        AgentKind::ALL
+            .into_iter()
             .filter(|k| self.kinds.contains(k))
             .map(|k| {
-                let [movement, message, all] = &self.sums[k];
+                let [movement, message] = &self.sums[k.index()];
                 KindEntropy {
-                    kind: names[k],
+                    kind: kind_name(k),
                     movement: movement.part(cut),
                     message: message.part(self.act_dim - cut),
-                    all: all.part(self.act_dim),
+                    all: movement.joined(message).part(self.act_dim),
                 }
             })
             .collect()
@@ -178,7 +191,7 @@ mod tests {
     /// of 64 envs.
     fn meter_for(loc: f32, scale: f32, steps: usize) -> KindEntropy {
         let (envs, a) = (64, 3);
-        let mut meter = EntropyMeter::new(7, envs, vec![0], a);
+        let mut meter = EntropyMeter::new(7, envs, vec![AgentKind::Holonomic], a);
         let (l, s) = (vec![loc; envs * a], vec![scale; envs * a]);
         for _ in 0..steps {
             meter.add_step(&l, &s, |_| true);
@@ -217,7 +230,7 @@ mod tests {
     #[test]
     fn the_first_two_entries_are_the_movement_and_the_rest_the_message() {
         // Saturated movement (μ = 5), centred message (μ = 0), per agent of one env.
-        let mut meter = EntropyMeter::new(3, 1, vec![0], 4);
+        let mut meter = EntropyMeter::new(3, 1, vec![AgentKind::Holonomic], 4);
         let (l, s) = ([5.0, -5.0, 0.0, 0.0], [0.1; 4]);
         for _ in 0..200 {
             meter.add_step(&l, &s, |_| true);
@@ -232,7 +245,7 @@ mod tests {
     #[test]
     fn finished_episodes_and_absent_types_are_left_out() {
         let (envs, a) = (4, 2);
-        let mut meter = EntropyMeter::new(1, envs, vec![1, 1], a);
+        let mut meter = EntropyMeter::new(1, envs, vec![AgentKind::DiffDrive; 2], a);
         let (l, s) = (vec![0.0; envs * 2 * a], vec![1.0; envs * 2 * a]);
         meter.add_step(&l, &s, |env| env < 3);
         let parts = meter.parts();
