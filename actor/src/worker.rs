@@ -82,6 +82,8 @@ struct Worker {
     collector: Option<(wire::Assignment, u32, Collector)>,
     /// (plan epoch, weights version) of the last chunk published.
     last_done: Option<(u64, u64)>,
+    /// Async: its chunks the learner has not yet taken out of its queue.
+    in_flight: wire::ChunksInFlight,
     report: WorkerReport,
     liveness: Liveness,
     seq: u64,
@@ -151,6 +153,7 @@ impl Worker {
             version: None,
             collector: None,
             last_done: None,
+            in_flight: wire::ChunksInFlight::default(),
             report: WorkerReport::default(),
             liveness: Liveness {
                 last_check: Instant::now() - LIVENESS_PERIOD,
@@ -208,8 +211,17 @@ impl Worker {
         if p.mode() == TrainMode::Sync && p.snapshot != 0 && self.keep.answered != p.snapshot {
             self.answer_snapshot(p, a)?;
         }
-        // Sync: one chunk per (plan, weights version). Async: never wait.
-        if p.mode() == TrainMode::Sync && self.last_done == Some((p.epoch, v)) {
+        // Sync: one chunk per (plan, weights version). Async: whatever the weights (within
+        // the lag limit the learner applies), while the learner's queue from it holds
+        // fewer than it takes before it trains again; a chunk beyond would replace one
+        // unused, or wait out the queue's full second and be given up.
+        let waits = match p.mode() {
+            TrainMode::Sync => self.last_done == Some((p.epoch, v)),
+            TrainMode::Async => {
+                self.in_flight.queued(p.epoch) >= wire::ChunksInFlight::limit(self.cfg.train.max_policy_lag)
+            }
+        };
+        if waits {
             // Waiting for the learner to train: asleep until it publishes weights.
             return Ok(Next::Wait);
         }
@@ -256,6 +268,7 @@ impl Worker {
             let p = *s.payload();
             if p.magic == MAGIC && p.run == run_hash {
                 self.plan = Some(p);
+                self.in_flight.forget();
             } else {
                 tracing::warn!("skein worker {id}: refused a plan of another run or version");
             }
@@ -273,6 +286,9 @@ impl Worker {
             if ok {
                 self.params.data.copy_from_slice(w);
                 self.version = Some(h.version);
+                if let Some(p) = &self.plan {
+                    self.in_flight.taken(&h, p, id);
+                }
             } else {
                 tracing::warn!("skein worker {id}: refused weights (header {h:?}, {} values)", w.len());
             }
@@ -379,8 +395,11 @@ impl Worker {
             episodes: episodes.to_array(),
         };
         let collect_s = t_collect.elapsed().as_secs_f64();
-        if let Err(e) = sample.send() {
-            tracing::warn!("skein worker {id}: chunk {} not delivered ({e})", self.seq);
+        match sample.send() {
+            // (Queued with no one: nothing to wait for.)
+            Ok(0) => {}
+            Ok(_) => self.in_flight.sent(p.epoch, self.seq),
+            Err(e) => tracing::warn!("skein worker {id}: chunk {} not delivered ({e})", self.seq),
         }
         self.ports.control.notify(Control::Rollout);
         self.seq += 1;

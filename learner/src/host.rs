@@ -93,11 +93,9 @@ fn cgroup_room() -> Option<(u64, String)> {
             (ctl == controller).then(|| path.trim_start_matches('/').to_string())
         })
     };
-    let v2 = CgroupFiles { limit: "memory.max", usage: "memory.current", cache: "inactive_file" };
-    let v1 =
-        CgroupFiles { limit: "memory.limit_in_bytes", usage: "memory.usage_in_bytes", cache: "total_inactive_file" };
-    least_room(Path::new("/sys/fs/cgroup"), &path_of("").unwrap_or_default(), &v2)
-        .or_else(|| least_room(Path::new("/sys/fs/cgroup/memory"), &path_of("memory").unwrap_or_default(), &v1))
+    least_room(Path::new("/sys/fs/cgroup"), &path_of("").unwrap_or_default(), &CgroupFiles::V2).or_else(|| {
+        least_room(Path::new("/sys/fs/cgroup/memory"), &path_of("memory").unwrap_or_default(), &CgroupFiles::V1)
+    })
 }
 
 /// Where a cgroup hierarchy keeps a level's limit, its usage, and (a memory.stat key) the
@@ -106,6 +104,14 @@ struct CgroupFiles {
     limit: &'static str,
     usage: &'static str,
     cache: &'static str,
+}
+
+impl CgroupFiles {
+    /// cgroup v2's unified hierarchy.
+    const V2: CgroupFiles = CgroupFiles { limit: "memory.max", usage: "memory.current", cache: "inactive_file" };
+    /// cgroup v1's memory controller (its memory.stat counts the subtree as `total_*`).
+    const V1: CgroupFiles =
+        CgroupFiles { limit: "memory.limit_in_bytes", usage: "memory.usage_in_bytes", cache: "total_inactive_file" };
 }
 
 /// The least room under the limits of `rel` (a cgroup's path below the hierarchy's
@@ -185,7 +191,7 @@ mod tests {
     fn a_parents_cgroup_limit_binds_its_children() {
         let root = std::env::temp_dir().join(format!("skein-cgroup-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
-        let v2 = CgroupFiles { limit: "memory.max", usage: "memory.current", cache: "inactive_file" };
+        let v2 = CgroupFiles::V2;
         let write = |rel: &str, max: &str, current: u64, inactive: u64| {
             let d = root.join(rel);
             std::fs::create_dir_all(&d).unwrap();

@@ -54,8 +54,9 @@ pub struct TrainConfig {
     /// `skein bench collect` 11.2-11.6 us per frame against 12.2-13.6 with 50.
     pub inference_block: usize,
     /// `sync` (default): every chunk of an iteration is collected with the newest
-    /// weights, exactly on-policy. `async`: workers never wait for weights; chunks whose
-    /// policy lag exceeds `max_policy_lag` are dropped.
+    /// weights, exactly on-policy. `async`: workers never wait for weights (they collect
+    /// one chunk ahead of the learner, with the weights they hold); chunks whose policy
+    /// lag exceeds `max_policy_lag` are dropped.
     pub mode: TrainMode,
     /// Most policy versions a chunk may lag behind in `async` mode. Default 1.
     pub max_policy_lag: u64,
@@ -101,7 +102,8 @@ impl Precision {
 pub enum TrainMode {
     /// Workers collect with weights version k; the learner trains on exactly those.
     Sync,
-    /// Workers keep collecting; the learner takes chunks up to `max_policy_lag` old.
+    /// Workers collect while the learner trains (one chunk ahead of it); the learner
+    /// takes chunks up to `max_policy_lag` old.
     Async,
 }
 

@@ -22,9 +22,10 @@ use crate::config::{Precision, TrainMode};
 use crate::rollout::ChunkLayout;
 use iceoryx2::prelude::ZeroCopySend;
 
-/// First 8 bytes of every header: "SKEINv03" (v02: plans carry snapshot requests; v03:
-/// rollout headers carry the precision of their log π).
-pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv03");
+/// First 8 bytes of every header: "SKEINv04" (v02: plans carry snapshot requests; v03:
+/// rollout headers carry the precision of their log π; v04: weights headers carry the
+/// learner's receipts of chunks).
+pub const MAGIC: u64 = u64::from_le_bytes(*b"SKEINv04");
 /// Most workers one plan can name.
 pub const MAX_WORKERS: usize = 64;
 /// Worker ids from here up belong to workers on other hosts (`skein worker --remote`);
@@ -139,7 +140,7 @@ pub struct RolloutHeader {
 }
 
 /// The header of a weights message.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct WeightsHeader {
     /// [`MAGIC`].
@@ -154,6 +155,80 @@ pub struct WeightsHeader {
     pub n_params: u64,
     /// [`checksum`] of the payload.
     pub checksum: u64,
+    /// The plan epoch `received` counts under.
+    pub plan_epoch: u64,
+    /// Per assignment of that plan, in its order ([`Plan::workers`]): 1 + the `seq` of the
+    /// newest chunk of that plan the learner had taken out of that worker's queue before
+    /// it sent these weights, 0 for none. An async worker counts its chunks still queued
+    /// from it ([`ChunksInFlight`]).
+    pub received: [u64; MAX_WORKERS],
+}
+
+impl Default for WeightsHeader {
+    fn default() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+/// An async worker's chunks of the current plan that the learner has not yet taken out of
+/// its queue, as the newest weights' [`WeightsHeader::received`] tells. The learner takes
+/// one chunk per worker per iteration, so a chunk more than one ahead of it would be
+/// replaced unused (or, with the queue full, blocked and given up): the worker collects
+/// only while fewer than [`ChunksInFlight::limit`] are queued.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct ChunksInFlight {
+    /// The plan epoch of `seqs`.
+    epoch: u64,
+    /// The seqs sent under it and not yet known to be taken, oldest first.
+    seqs: Vec<u64>,
+}
+
+impl ChunksInFlight {
+    /// Queued chunks an async worker may have with a lag limit of `max_policy_lag`: one
+    /// for the learner's next batch and one made while it trains (that one is a version
+    /// old when taken); with no lag allowed, only the one.
+    pub fn limit(max_policy_lag: u64) -> usize {
+        1 + max_policy_lag.min(1) as usize
+    }
+
+    /// Forgets every chunk: a plan arrived (a new epoch's, or a new learner's whose epochs
+    /// start again at 1), under which the learner drops the older ones as stale.
+    pub fn forget(&mut self) {
+        self.seqs.clear();
+    }
+
+    /// Chunk `seq` was sent under plan `epoch` (a new epoch forgets the old one's: the
+    /// learner drops those as stale).
+    pub fn sent(&mut self, epoch: u64, seq: u64) {
+        self.follow(epoch);
+        self.seqs.push(seq);
+    }
+
+    /// Weights arrived with header `h`; this worker is `worker` of `plan`.
+    pub fn taken(&mut self, h: &WeightsHeader, plan: &Plan, worker: u32) {
+        self.follow(plan.epoch);
+        if h.plan_epoch != plan.epoch {
+            return;
+        }
+        let n = (plan.n_workers as usize).min(MAX_WORKERS);
+        if let Some(i) = plan.workers[..n].iter().position(|a| a.worker == worker) {
+            let received = h.received[i];
+            self.seqs.retain(|&s| s >= received);
+        }
+    }
+
+    /// The chunks of plan `epoch` still queued.
+    pub fn queued(&mut self, epoch: u64) -> usize {
+        self.follow(epoch);
+        self.seqs.len()
+    }
+
+    fn follow(&mut self, epoch: u64) {
+        if epoch != self.epoch {
+            self.epoch = epoch;
+            self.seqs.clear();
+        }
+    }
 }
 
 /// The header of a message of envs (a JSON `CollectorSnapshot`): a worker's answer to a
@@ -244,7 +319,8 @@ pub struct Plan {
     /// 1: every worker exits.
     pub stop: u32,
     /// [`Plan::MODE_SYNC`] (one chunk per weights version) or [`Plan::MODE_ASYNC`]
-    /// (workers never wait); read it with [`Plan::mode`].
+    /// (workers collect with whatever weights they hold, one chunk ahead of the learner,
+    /// see [`ChunksInFlight`]); read it with [`Plan::mode`].
     pub mode: u32,
     /// Valid entries of `workers`.
     pub n_workers: u32,
@@ -442,6 +518,38 @@ mod tests {
             payload_len: l.len() as u64,
             ..Default::default()
         }
+    }
+
+    /// The queue count an async worker collects by: chunks leave it when the weights say
+    /// the learner took them (by this worker's place in the plan, not another's), and a
+    /// new plan starts it afresh.
+    #[test]
+    fn chunks_in_flight_follow_the_learners_receipts_of_this_worker() {
+        let mut plan = Plan { epoch: 3, n_workers: 2, ..Default::default() };
+        plan.workers[..2].copy_from_slice(&split_envs(10, &[7, 4]));
+        let receipt = |epoch: u64, of_7: u64, of_4: u64| {
+            let mut h = WeightsHeader { plan_epoch: epoch, ..Default::default() };
+            (h.received[0], h.received[1]) = (of_7, of_4);
+            h
+        };
+        let mut f = ChunksInFlight::default();
+        assert_eq!(f.queued(3), 0);
+        for seq in 10..13 {
+            f.sent(3, seq);
+        }
+        assert_eq!(f.queued(3), 3);
+        // Worker 4's receipts say nothing of worker 7's chunks.
+        f.taken(&receipt(3, 0, 50), &plan, 7);
+        assert_eq!(f.queued(3), 3);
+        // Taken up to seq 11: 12 is still queued.
+        f.taken(&receipt(3, 12, 0), &plan, 7);
+        assert_eq!(f.queued(3), 1);
+        // Receipts of an older plan count nothing; a newer plan forgets the old chunks.
+        f.sent(3, 13);
+        f.taken(&receipt(2, 99, 99), &plan, 7);
+        assert_eq!(f.queued(3), 2);
+        assert_eq!(f.queued(4), 0);
+        assert_eq!((ChunksInFlight::limit(0), ChunksInFlight::limit(1), ChunksInFlight::limit(5)), (1, 2, 2));
     }
 
     #[test]

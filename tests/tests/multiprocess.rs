@@ -147,6 +147,51 @@ fn async_mode_trains_with_bounded_policy_lag() {
     assert!(rows.iter().all(|r| r["policy_lag"].as_u64().unwrap() <= 2), "{rows:?}");
 }
 
+/// Async workers collect while the learner trains, but no further ahead than it takes:
+/// with updates far longer than a chunk, each worker makes about one chunk per
+/// iteration (its first two, then one for each batch it fed), none blocks on a full
+/// queue or is given up, and batches are taken a version old (the overlap).
+#[test]
+fn async_workers_collect_one_chunk_ahead_of_a_slow_learner() {
+    let dir = scratch("async-paced");
+    let iterations = 6;
+    let (ok, err) = finish(start_train(
+        &dir,
+        &[
+            "--workers",
+            "2",
+            "--iterations",
+            &iterations.to_string(),
+            "--set",
+            "train.mode=\"async\"",
+            // Updates of 20 passes over the batch: many chunks' time.
+            "--set",
+            "mappo.epochs=20",
+            "--set",
+            "mappo.minibatch_size=160",
+        ],
+    ));
+    assert!(ok, "{err}");
+    assert!(!err.contains("not delivered"), "{err}");
+    // Each worker's last line: "skein worker <id>: <n> chunks; <why it stopped>".
+    let made: Vec<u64> = err
+        .lines()
+        .filter(|l| l.contains(" chunks; "))
+        .filter_map(|l| l.split("skein worker ").nth(1)?.split(": ").nth(1)?.split(' ').next()?.parse().ok())
+        .collect();
+    assert_eq!(made.len(), 2, "each worker's last line names its chunks: {err}");
+    // At most two unreceipted chunks, and each weights version receipts at most two (a
+    // gather that waits for the other worker takes both of a worker's queued chunks):
+    // iterations + 2 as a rule, 2 x iterations + 2 at most. Unpaced, ~60 each.
+    assert!(made.iter().all(|&n| n <= 2 * iterations + 2), "chunks made {made:?} for {iterations} iterations: {err}");
+    let rows = metrics(&dir);
+    assert_eq!(rows.len() as u64, iterations);
+    assert!(
+        rows.iter().skip(1).any(|r| r["policy_lag"].as_u64() == Some(1)),
+        "no batch collected while training: {rows:?}"
+    );
+}
+
 /// Publishes one chunk per header change of `spoils` into `run`'s rollouts, as a foreign
 /// process would; the publisher is returned, to be kept until the learner has looked (a
 /// sample whose publisher is gone before the learner reads it may be lost: the learner
@@ -400,7 +445,7 @@ fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_wa
     }
 }
 
-/// The drill in async mode, where workers never wait for the learner: the worker
+/// The drill in async mode, where workers collect while the learner trains: the worker
 /// stopped mid-chunk finishes that chunk when woken, and the learner refuses it as stale
 /// (made under the plan before the re-split) and counts it. On a loaded machine the
 /// learner may not take it within the publishers' second of retries: then the worker

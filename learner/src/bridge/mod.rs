@@ -246,6 +246,10 @@ struct WorkerSide {
     patience: Duration,
     tokens: BTreeMap<u32, zenoh::liveliness::LivelinessToken>,
     version: Option<u64>,
+    /// The plan epoch and receipts of the weights last published here: weights of the
+    /// same version go out again only with other receipts (a learner that resends its
+    /// weights to a stalled async worker sends newer receipts with them).
+    receipts: Option<Box<(u64, [u64; wire::MAX_WORKERS])>>,
     epoch: Option<u64>,
     config: Option<String>,
     /// Values of the run's actor (from its config).
@@ -537,9 +541,9 @@ impl Bridge {
         if h.magic != MAGIC || h.run != self.run_hash || h.n_params * 4 != n as u64 {
             return Err(Refused::Content("weights whose header does not match the frame".into()));
         }
-        if w.config.is_none() || w.version.is_some_and(|v| h.version <= v) {
+        if w.config.is_none() || !forwards(w.version, w.receipts.as_deref(), &h) {
             // Before the config (the catch-up query brings both in order), or
-            // not newer than what the workers have.
+            // older than what the workers have, or the same weights and receipts.
             return Ok(());
         }
         if h.n_params as usize != w.n_params {
@@ -573,6 +577,7 @@ impl Bridge {
         let _ = s.send();
         let _ = p.update_connections();
         w.version = Some(h.version);
+        w.receipts = Some(Box::new((h.plan_epoch, h.received)));
         self.control.notify(Control::Weights);
         Ok(())
     }
@@ -593,6 +598,7 @@ impl Bridge {
                     // The newest of each comes with the catch-up below.
                     w.epoch = None;
                     w.version = None;
+                    w.receipts = None;
                     if w.learner_node.is_none() {
                         w.learner_node = Some(node(&wire::learner_node(&self.run))?);
                     }
@@ -840,6 +846,7 @@ impl WorkerSide {
             patience,
             tokens: BTreeMap::new(),
             version: None,
+            receipts: None,
             epoch: None,
             config: None,
             n_params: 0,
@@ -947,6 +954,17 @@ fn wake_on_control(
 }
 
 /// A frame of `kind` that this end of the link does not take.
+/// Whether weights with header `h` go out to a worker host's workers after weights of
+/// `version` with `receipts` (plan epoch, [`WeightsHeader::received`]) went out: newer
+/// ones, or the same version with other receipts (sent again by the learner for a
+/// stalled async worker); never older ones.
+fn forwards(version: Option<u64>, receipts: Option<&(u64, [u64; wire::MAX_WORKERS])>, h: &WeightsHeader) -> bool {
+    match version {
+        None => true,
+        Some(v) => h.version > v || (h.version == v && receipts != Some(&(h.plan_epoch, h.received))),
+    }
+}
+
 fn wrong_end(kind: FrameKind) -> Refused {
     Refused::Kind { got: kind as u32, expected: "this direction" }
 }
@@ -1068,4 +1086,28 @@ pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<Bri
     let c = b.counters.clone();
     tracing::info!("skein worker: {reason}; relayed {} chunks, refused {} frames", c.chunks, c.refused);
     Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Weights reach a worker host in version order; the same version again only with
+    /// other receipts (what an async worker waits for), never an older one.
+    #[test]
+    fn weights_forward_when_newer_or_with_new_receipts() {
+        let h = |version: u64, epoch: u64, first: u64| {
+            let mut h = WeightsHeader { version, plan_epoch: epoch, ..Default::default() };
+            h.received[0] = first;
+            h
+        };
+        let sent = h(5, 2, 3);
+        let held = Some((sent.plan_epoch, sent.received));
+        assert!(forwards(None, None, &sent));
+        assert!(!forwards(Some(5), held.as_ref(), &sent), "the same weights twice");
+        assert!(forwards(Some(5), held.as_ref(), &h(5, 2, 4)), "the same version with newer receipts");
+        assert!(forwards(Some(5), held.as_ref(), &h(5, 3, 0)), "the same version under a new plan");
+        assert!(forwards(Some(5), held.as_ref(), &h(6, 2, 3)));
+        assert!(!forwards(Some(5), held.as_ref(), &h(4, 2, 9)), "older weights");
+    }
 }

@@ -185,6 +185,9 @@ pub struct Cluster {
     /// The newest weights published, and their version (sent again to a worker that
     /// says it lacks them).
     last_weights: (u64, Vec<f32>),
+    /// Per worker: the plan epoch and 1 + seq of the newest chunk of that plan taken out
+    /// of its queue (the weights header's `received`: async workers pace by it).
+    received: BTreeMap<u32, (u64, u64)>,
     /// The slowest chunk a worker reported, s.
     slowest_chunk_s: f64,
     /// The arithmetic of this learner's products, and the workers whose chunks came in
@@ -300,6 +303,7 @@ impl Cluster {
             bridge: None,
             next_id: 0,
             heard: BTreeMap::new(),
+            received: BTreeMap::new(),
             hung: BTreeSet::new(),
             stalls: BTreeMap::new(),
             benched: BTreeMap::new(),
@@ -388,11 +392,23 @@ impl Cluster {
             version,
             n_params: params.len() as u64,
             checksum: wire::checksum(params),
+            plan_epoch: self.plan.epoch,
+            received: self.received_of_plan(),
         };
         let s = s.write_from_slice(params);
         s.send().context("cannot publish weights")?;
         self.control.notify(Control::Weights);
         Ok(())
+    }
+
+    /// The weights header's `received`: per assignment of the plan, 1 + seq of the newest
+    /// chunk of this plan taken from that worker (0: none yet).
+    fn received_of_plan(&self) -> [u64; wire::MAX_WORKERS] {
+        let mut out = [0; wire::MAX_WORKERS];
+        for (o, a) in out.iter_mut().zip(&self.plan.workers[..self.plan.n_workers as usize]) {
+            *o = self.received.get(&a.worker).filter(|(e, _)| *e == self.plan.epoch).map_or(0, |&(_, n)| n);
+        }
+        out
     }
 
     /// The envs of every worker as they stand before the chunk of weights `version`
@@ -611,6 +627,7 @@ impl Cluster {
         }
         let split = wire::split_envs(self.n_envs, &ids);
         self.plan.epoch += 1;
+        self.received.clear();
         self.plan.n_workers = split.len() as u32;
         self.plan.workers = [wire::Assignment::default(); wire::MAX_WORKERS];
         self.plan.workers[..split.len()].copy_from_slice(&split);
@@ -620,7 +637,7 @@ impl Cluster {
     /// The workers of the plan that have no chunk in `chunks` after the hang timeout
     /// since `since` (the plan or the wait began) and whose newest `stats` record, sent
     /// after `since` and within `IDLE_EVIDENCE`, says why: it holds another plan or
-    /// weights the learner cannot use (an async worker keeps collecting with them), or
+    /// weights the learner cannot use (an async worker collects with them), or
     /// its last chunk is the awaited one, or (a waiting worker's heartbeat, 12 s more)
     /// it holds both and does not collect. A collecting worker sends nothing until its
     /// chunk is done, so a slow one is never taken for a stalled one (a silent one is
@@ -788,6 +805,16 @@ impl Cluster {
             }
             while let Some(sample) = self.rollouts.receive().context("receive")? {
                 let h = *sample.user_header();
+                // Taken out of its queue, whatever the checks below say (a queue is FIFO:
+                // the newest is the last one taken, also for a restarted worker whose
+                // seqs start again at 0).
+                if h.magic == MAGIC
+                    && h.run == self.run_hash
+                    && h.plan_epoch == self.plan.epoch
+                    && self.plan.assignment(h.worker).is_some()
+                {
+                    self.received.insert(h.worker, (h.plan_epoch, h.seq.saturating_add(1)));
+                }
                 if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
                     self.heard.insert(h.worker, Instant::now());
                 }
