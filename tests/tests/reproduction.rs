@@ -364,8 +364,8 @@ fn holonomic_and_diff_drive_returns_align_under_r4_only() {
 /// skein's claim beyond the paper: the `braking` filter removes collisions. R4's policy
 /// evaluated under it collides in none of the 200 episodes (minimum pair distance 1.07
 /// m; under the paper's filter 16% of episodes collide), and R4-braking, trained under
-/// it, collides in no training episode (checked on the iterations it has) and, once
-/// evaluated, in no evaluation episode.
+/// it for the paper's 834 iterations, collides in no training episode and in no
+/// evaluation episode.
 #[test]
 fn the_braking_filter_never_collides_in_training_or_evaluation() {
     let metrics = |folder: &str| -> Option<Value> {
@@ -375,14 +375,15 @@ fn the_braking_filter_never_collides_in_training_or_evaluation() {
     };
     let mut evaluated =
         vec![("R4 under braking", metrics("R4/eval/ablation-filter-braking").expect("R4 under braking"))];
-    evaluated.extend(metrics("R4-braking/eval/ablation").map(|m| ("R4-braking", m)));
+    evaluated.push(("R4-braking", metrics("R4-braking/eval/ablation").expect("R4-braking's evaluation")));
+    assert_eq!(evaluated[1].1["iteration"], 834, "R4-braking evaluated at its last iteration");
     for (name, m) in &evaluated {
         assert_eq!(m["filter"], "braking", "{name}");
         assert_eq!(m["collision_episode_fraction"], 0.0, "{name}");
         assert_eq!(m["collisions_mean"], 0.0, "{name}");
     }
     let rows = training_rows("R4-braking");
-    assert!(!rows.is_empty(), "R4-braking's committed training");
+    assert_eq!(rows.len(), 834, "R4-braking's committed training: one row per iteration");
     // `collisions` is null in an iteration where no episode ended.
     let with_episodes: Vec<&Value> = rows.iter().filter(|r| !r["collisions"].is_null()).collect();
     assert!(!with_episodes.is_empty(), "R4-braking: no iteration with a finished episode");
