@@ -156,6 +156,12 @@ pub struct CommConfig {
     pub comm_dim: u32,
     /// `r_c`, communication radius: edge (i, j) when |p_i - p_j| <= r_c, m. Default 4.5.
     pub comm_radius: f64,
+    /// Whether an agent's last message c^{t-1} enters its observation (and through the
+    /// GNN's node features its neighbours'). Default true (the paper). false keeps those
+    /// observation entries at zero: the messages are still actions and still count in
+    /// r_comm, but carry nothing, the ablation that tells what the channel is used for
+    /// (tests/reproduction/paper/LOG.md, "R1 without the message channel").
+    pub messages_in_observation: bool,
 }
 
 /// Which safety filter acts on the movement part of the action.
@@ -299,7 +305,7 @@ impl Default for SensingConfig {
 
 impl Default for CommConfig {
     fn default() -> Self {
-        CommConfig { comm_dim: 16, comm_radius: 4.5 }
+        CommConfig { comm_dim: 16, comm_radius: 4.5, messages_in_observation: true }
     }
 }
 

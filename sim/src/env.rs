@@ -443,7 +443,11 @@ impl Env {
             } else {
                 params.fan.cast(a.pos, frame, range, targets, &mut o[..nl]);
             }
-            o[nl..nl + dc].copy_from_slice(&self.messages[i * dc..(i + 1) * dc]);
+            if cfg.comm.messages_in_observation {
+                o[nl..nl + dc].copy_from_slice(&self.messages[i * dc..(i + 1) * dc]);
+            } else {
+                o[nl..nl + dc].fill(0.0);
+            }
             let rest = &mut o[nl + dc..];
             rest[0] = (a.vel.x / v_scale) as f32;
             rest[1] = (a.vel.y / v_scale) as f32;

@@ -132,3 +132,31 @@ fn the_dynamics_and_the_filter_take_a_non_finite_movement_as_zero() {
     );
     assert_eq!(o.u, sim::Vec2::zeros(), "filter off passes no NaN through");
 }
+
+/// With `comm.messages_in_observation = false` the messages are still sent (and paid by
+/// r_comm under R4), but no observation carries them: the channel is cut, nothing else.
+#[test]
+fn a_cut_message_channel_sends_and_pays_messages_but_observes_none() {
+    let run = |observed: bool| {
+        let mut cfg = open_cfg(2, 0, 1);
+        cfg.reward.scheme = sim::RewardScheme::R4;
+        cfg.comm.messages_in_observation = observed;
+        let mut one = One::new(&cfg);
+        one.scene(&[holo(0.0, 0.0), holo(2.0, 0.0)], &[target(30.0, 30.0)]);
+        let lay = one.params.layout;
+        let mut a = vec![0.0f32; lay.actions_len()];
+        a[2] = 0.5; // agent 0's first message entry
+        a[lay.act_dim + 3] = -0.25; // agent 1's second: orthogonal to agent 0's
+        one.step(&a);
+        let (nl, dc) = (lay.n_rays, lay.comm_dim);
+        let seen: Vec<Vec<f32>> = (0..2).map(|i| one.obs(i)[nl..nl + dc].to_vec()).collect();
+        (seen, one.env.messages().to_vec(), one.terms(0)[3], one.terms(1)[3], dc)
+    };
+    let (seen, sent, comm0, comm1, dc) = run(false);
+    assert!(seen.iter().flatten().all(|m| *m == 0.0), "cut: no observation carries a message, {seen:?}");
+    assert_eq!((sent[0], sent[dc + 1]), (0.5, -0.25), "the messages are still sent");
+    assert!(comm0 > 0.0 && comm1 > 0.0, "r_comm still pays orthogonal messages: {comm0}, {comm1}");
+    let (seen, _, open0, open1, _) = run(true);
+    assert_eq!((seen[0][0], seen[1][1]), (0.5, -0.25), "by default each agent observes its last message");
+    assert_eq!((open0, open1), (comm0, comm1), "the reward does not depend on the channel");
+}
