@@ -326,16 +326,23 @@ impl LinearSlot {
             #[inline(always)]
             || {
                 for row in y.chunks_exact_mut(o) {
-                    if let Some(b) = b {
-                        for (v, bv) in row.iter_mut().zip(b) {
-                            *v += bv;
+                    match (b, elu) {
+                        (Some(b), true) => {
+                            for (v, bv) in row.iter_mut().zip(b) {
+                                *v = elu_of(*v + bv);
+                            }
                         }
-                    }
-                    if elu {
-                        for v in row.iter_mut() {
-                            let e = exp_nonpositive(*v) - 1.0;
-                            *v = if *v > 0.0 { *v } else { e };
+                        (Some(b), false) => {
+                            for (v, bv) in row.iter_mut().zip(b) {
+                                *v += bv;
+                            }
                         }
+                        (None, true) => {
+                            for v in row.iter_mut() {
+                                *v = elu_of(*v);
+                            }
+                        }
+                        (None, false) => {}
                     }
                 }
             },
@@ -472,14 +479,28 @@ pub fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 { r } else { e * r }
 }
 
+/// ELU (α = 1): x for x > 0, e^x - 1 otherwise, as max(x, 0) + (e^min(x, 0) - 1): for
+/// x > 0 the second term is exactly 0 (`exp_nonpositive(0) = 1`), for x <= 0 the first
+/// is, so the values are the select's, bit for bit (NaN stays NaN).
+///
+/// Written as the select `if x > 0 { x } else { e }`, a loop that stores the result
+/// over its input (`*v = elu_of(*v)`) keeps the positive lanes as they are, and LLVM
+/// vectorises that on AVX2 to a masked store of the negative lanes (`vmaskmovps`),
+/// microcoded and slow on AMD's cores; the sum is a new value in every lane, a plain
+/// store.
+#[inline(always)]
+pub fn elu_of(x: f32) -> f32 {
+    let e = exp_nonpositive(x) - 1.0;
+    (if x > 0.0 { x } else { 0.0 }) + e
+}
+
 /// ELU (α = 1) in place: x for x > 0, e^x - 1 otherwise.
 pub fn elu_inplace(v: &mut [f32]) {
     simd(
         #[inline(always)]
         || {
             for x in v {
-                let e = exp_nonpositive(*x) - 1.0;
-                *x = if *x > 0.0 { *x } else { e };
+                *x = elu_of(*x);
             }
         },
     )
@@ -536,6 +557,22 @@ pub fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn elu_as_a_sum_is_the_select_bit_for_bit() {
+        let select = |x: f32| if x > 0.0 { x } else { exp_nonpositive(x) - 1.0 };
+        let mut xs = vec![0.0, -0.0, f32::MIN_POSITIVE, -f32::MIN_POSITIVE, 1e-40, -1e-40, f32::INFINITY];
+        xs.extend([f32::NEG_INFINITY, f32::MAX, f32::MIN, -87.0, -88.0, -1000.0, 1.0, -1.0]);
+        xs.extend((-20_000..20_000).map(|i| i as f32 * 1e-3));
+        for x in xs {
+            assert_eq!(elu_of(x).to_bits(), select(x).to_bits(), "elu({x:e})");
+        }
+        assert!(elu_of(f32::NAN).is_nan());
+        let mut v: Vec<f32> = (-300..300).map(|i| i as f32 * 0.01).collect();
+        let want: Vec<u32> = v.iter().map(|&x| select(x).to_bits()).collect();
+        elu_inplace(&mut v);
+        assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), want);
+    }
 
     #[test]
     fn exp_matches_libm_over_the_negative_range() {

@@ -473,6 +473,9 @@ impl DensePolicy {
                 }
                 // e = a · LeakyReLU(s), s = src_j + tgt_i + W_e e_ji.
                 let att = &params[self.att.clone()];
+                // A local: read through `self` inside the loop, LLVM reloads it after every
+                // store and the loop below stays scalar.
+                let slope = self.slope;
                 let d_pair = sized(&mut work.d_pair, pairs * kh);
                 for p in 0..pairs {
                     let dp = &mut d_pair[p * kh..(p + 1) * kh];
@@ -489,7 +492,7 @@ impl DensePolicy {
                         for (((dav, dpv), lv), av) in da.iter_mut().zip(dp.iter_mut()).zip(l).zip(att) {
                             *dav += dl * lv;
                             let d = dl * av;
-                            *dpv = if *lv > 0.0 { d } else { d * self.slope };
+                            *dpv = if *lv > 0.0 { d } else { d * slope };
                         }
                     }
                     let (fi, j) = (p / n, p % n);
