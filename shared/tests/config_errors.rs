@@ -83,7 +83,7 @@ fn unknown_enum_values_are_refused_naming_the_choices() {
         &["env.safety.filter", "unknown variant `cbf`", "paper", "braking", "off"],
     );
     assert_err("[env.reward]\nscheme = \"R5\"\n", &["env.reward.scheme", "unknown variant `R5`", "R4"]);
-    assert_err("[env]\nholonomic_integrator = \"rk4\"\n", &["env.holonomic_integrator", "unknown variant"]);
+    assert_err("[env]\ndynamics = \"rk4\"\n", &["env.dynamics", "unknown variant"]);
     assert_err("[env.safety]\ninfeasible_fallback = \"stop\"\n", &["env.safety.infeasible_fallback", "brake", "zero"]);
 }
 

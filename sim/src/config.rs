@@ -51,9 +51,16 @@ pub struct EnvConfig {
     pub dt: f64,
     /// Steps per episode before truncation. Default 100 (10 s).
     pub max_steps: u32,
-    /// Holonomic integration rule: `"paper"` (eq:holo_dynamics, explicit Euler) or
-    /// `"vmas"` (VMAS's drag-then-force rule, for cross-checks). Default `"paper"`.
-    pub holonomic_integrator: HolonomicIntegrator,
+    /// The equations of motion of both agent types and the walls: `"paper"` (the printed
+    /// eq:holo_dynamics, the kinematic unicycle, walls at the disc's edge) or `"vmas"`
+    /// (VMAS 1.5.2's `World.step`: drag once per step, `vmas.substeps` of semi-implicit
+    /// Euler, `DiffDrive`'s force rule, contact forces, the centre clamped at d/2; see
+    /// ENVIRONMENT.md, "VMAS semantics"). Default `"paper"`. Also read under its former
+    /// name `holonomic_integrator`, whose `"vmas"` covered holonomic agents only.
+    #[serde(alias = "holonomic_integrator")]
+    pub dynamics: Dynamics,
+    /// VMAS's world constants, used under `dynamics = "vmas"` only.
+    pub vmas: VmasConfig,
     /// The agents.
     pub agents: AgentsConfig,
     /// The targets.
@@ -70,14 +77,52 @@ pub struct EnvConfig {
     pub reward: RewardConfig,
 }
 
-/// Integration rule of holonomic agents.
+/// The equations of motion (`env.dynamics`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum HolonomicIntegrator {
-    /// p' = p + v Δt; v' = v + (u/m - c_d v) Δt.
+pub enum Dynamics {
+    /// As printed: holonomic p' = p + v Δt, v' = v + (u/m - c_d v) Δt; differential drive
+    /// the kinematic unicycle under RK4 (`agents.rk4_substeps`); the centre kept within
+    /// [-d/2 + r, d/2 - r], the outward velocity zeroed.
     Paper,
-    /// v <- v (1 - c_d); v <- v + u/m Δt; p <- p + v Δt.
+    /// VMAS's `World.step` (`sim::vmas_world`): forces from the actions (holonomic F = u;
+    /// `DiffDrive` F = m (Δ - v Δt) / Δt^2 from one RK4 step Δ), drag v <- v (1 - c_d)
+    /// once per step, then `vmas.substeps` of v <- v + F/m Δt/S, p <- p + v Δt/S with
+    /// contact forces, the centre clamped per axis to [-d/2, d/2], the velocity kept.
     Vmas,
+}
+
+/// `[env.vmas]`: the constants of VMAS's `World` that the paper's Table 1 does not give
+/// (used under `dynamics = "vmas"`; the defaults are VMAS's `discovery` scenario's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VmasConfig {
+    /// `substeps` S of `World.step` per env step. Default 2 (`discovery`).
+    pub substeps: u32,
+    /// `collision_force`: contact stiffness, N per m of (softened) penetration. Default
+    /// 500 (`discovery`; VMAS's `World` default is 100).
+    pub collision_force: f64,
+    /// `contact_margin` k: width of the softplus penetration k ln(1 + e^((d_min - d)/k)),
+    /// m. Default 1e-3 (VMAS's `World` default).
+    pub contact_margin: f64,
+    /// Whether agents push each other apart on contact. Default true (`discovery`).
+    pub agents_collide: bool,
+    /// Whether unacquired targets push agents away on contact (targets never move).
+    /// Default true (`discovery`). With ρ_cov > r_i + r_target an agent acquires a target
+    /// before it can touch it, so this then changes nothing.
+    pub targets_collide: bool,
+}
+
+impl Default for VmasConfig {
+    fn default() -> Self {
+        VmasConfig {
+            substeps: 2,
+            collision_force: 500.0,
+            contact_margin: 1e-3,
+            agents_collide: true,
+            targets_collide: true,
+        }
+    }
 }
 
 /// `[env.agents]`: `n_h` holonomic agents (ids 0..n_h), then `n_d` differential-drive ones.
@@ -92,9 +137,13 @@ pub struct AgentsConfig {
     pub radius_holonomic: f64,
     /// `r_d`, radius of a differential-drive agent, m. Default 0.5.
     pub radius_diff_drive: f64,
-    /// `m`, mass of a holonomic agent, kg. Default 1.
+    /// `m`, mass of a holonomic agent, kg (under `dynamics = "vmas"` of every agent; a
+    /// differential-drive agent's moment of inertia is then m r_d^2 / 2, VMAS's sphere).
+    /// Default 1.
     pub mass: f64,
-    /// `c_d`, linear drag coefficient of holonomic agents, 1/s. Default 0.25.
+    /// `c_d`, linear drag coefficient, 1/s under `dynamics = "paper"` (holonomic agents
+    /// only); under `"vmas"` the fraction of velocity (and angular velocity) lost once per
+    /// step, by every agent, as VMAS's `World.drag`. Default 0.25.
     pub drag: f64,
     /// `u_max`: bound on each action component (force N, or v m/s and ω rad/s). Default 1.
     pub u_max: f64,
@@ -256,7 +305,8 @@ impl Default for EnvConfig {
             arena_size: 10.0,
             dt: 0.1,
             max_steps: 100,
-            holonomic_integrator: HolonomicIntegrator::Paper,
+            dynamics: Dynamics::Paper,
+            vmas: VmasConfig::default(),
             agents: AgentsConfig::default(),
             targets: TargetsConfig::default(),
             spawn: SpawnConfig::default(),
@@ -427,7 +477,21 @@ impl EnvConfig {
         c.count("agents.rk4_substeps", a.rk4_substeps, 1, 1000);
         c.positive("agents.v_scale_holonomic", a.v_scale_holonomic);
         c.positive("agents.v_scale_diff_drive", a.v_scale_diff_drive);
-        if a.drag.is_finite() && self.dt.is_finite() && a.drag * self.dt >= 1.0 {
+        let v = &self.vmas;
+        c.count("vmas.substeps", v.substeps, 1, 1000);
+        c.non_negative("vmas.collision_force", v.collision_force);
+        c.positive("vmas.contact_margin", v.contact_margin);
+        if self.dynamics == Dynamics::Vmas && a.drag.is_finite() && a.drag >= 1.0 {
+            c.fail(
+                "agents.drag",
+                a.drag,
+                "must be < 1 under dynamics = \"vmas\" (the fraction of velocity lost per step)",
+            );
+        } else if self.dynamics == Dynamics::Paper
+            && a.drag.is_finite()
+            && self.dt.is_finite()
+            && a.drag * self.dt >= 1.0
+        {
             c.fail(
                 "agents.drag",
                 a.drag,
@@ -542,16 +606,43 @@ impl EnvConfig {
             );
             return;
         }
-        let step = self.agents.u_max * self.dt;
-        if self.agents.n_diff_drive > 0 && step > room / 2.0 {
+        let filter = crate::env::Params::new(self).filter;
+        let reach = crate::safety_filter::diff_drive_reach(&filter);
+        if self.agents.n_diff_drive > 0 && reach > room / 2.0 {
+            let what = match self.dynamics {
+                Dynamics::Paper => "step u_max dt",
+                Dynamics::Vmas => "step plus stopping distance at its top speed u_max / (1 - c_d)",
+            };
             c.fail(
                 "agents.u_max",
                 self.agents.u_max,
                 format!(
-                    "the braking filter needs a diff-drive step u_max dt <= (r_c - (r_i + r_j) - d_safe) / 2 = {}",
+                    "the braking filter needs a diff-drive {what} = {reach} <= (r_c - (r_i + r_j) - d_safe) / 2 = {}",
                     room / 2.0
                 ),
             );
+        }
+        // Contact forces are what no filter predicts: under "vmas" a target must be
+        // acquired before an agent can touch it (one step moves a centre at most
+        // max(v*, u_max / (1 - c_d)) Δt).
+        if self.dynamics == Dynamics::Vmas && self.vmas.targets_collide {
+            let a = &self.agents;
+            let radius = [(a.n_holonomic > 0, a.radius_holonomic), (a.n_diff_drive > 0, a.radius_diff_drive)]
+                .into_iter()
+                .filter(|(present, _)| *present)
+                .map(|(_, r)| r)
+                .fold(0.0, f64::max);
+            let speed = filter.speed_bound.max(filter.world.diff_drive_max_speed(a.u_max));
+            let need = radius + self.targets.radius + speed * self.dt;
+            if self.targets.rho_cov < need {
+                c.fail(
+                    "targets.rho_cov",
+                    self.targets.rho_cov,
+                    format!(
+                        "the braking filter under dynamics = \"vmas\" with vmas.targets_collide needs rho_cov >= r + r_target + one step's reach = {need} (a target touched before it is acquired pushes the agent where no filter predicts); or set vmas.targets_collide = false"
+                    ),
+                );
+            }
         }
         if self.spawn.min_agent_gap < pair + f.d_safe {
             c.fail(

@@ -1,8 +1,9 @@
-//! Equations of motion: the holonomic point mass (eq:holo_dynamics), the unicycle under
-//! RK4, and the walls.
+//! Equations of motion under `dynamics = "paper"`: the holonomic point mass
+//! (eq:holo_dynamics), the unicycle under RK4, and the walls; the brake of both rules
+//! (`dynamics = "vmas"` steps through `crate::vmas_world`).
 
 use crate::agent::Vec2;
-use crate::config::HolonomicIntegrator;
+use crate::config::Dynamics;
 use std::f64::consts::PI;
 
 /// Constants of the holonomic model.
@@ -14,26 +15,19 @@ pub struct HolonomicModel {
     pub drag: f64,
     /// Step `Δt`, s.
     pub dt: f64,
-    /// Which update rule.
-    pub integrator: HolonomicIntegrator,
+    /// Which equations of motion (the brake's gain depends on them).
+    pub dynamics: Dynamics,
 }
 
 impl HolonomicModel {
-    /// One step under force `u` (N): returns (p', v').
-    /// "paper": p' = p + v Δt; v' = v + (u/m - c_d v) Δt.
-    /// "vmas": v <- v (1 - c_d); v <- v + u/m Δt; p <- p + v Δt.
+    /// One step of eq:holo_dynamics under force `u` (N): returns (p', v') with
+    /// p' = p + v Δt; v' = v + (u/m - c_d v) Δt (before the walls).
     /// A non-finite force (NaN, infinity) is taken as zero, as the env takes a non-finite
     /// action (and counts it); a finite `u` is used as given (the env clips it to u_max).
     #[inline]
     pub fn step(&self, p: Vec2, v: Vec2, u: Vec2) -> (Vec2, Vec2) {
         let u = if u.x.is_finite() && u.y.is_finite() { u } else { Vec2::zeros() };
-        match self.integrator {
-            HolonomicIntegrator::Paper => (p + v * self.dt, v + (u / self.mass - v * self.drag) * self.dt),
-            HolonomicIntegrator::Vmas => {
-                let v1 = v * (1.0 - self.drag) + u / self.mass * self.dt;
-                (p + v1 * self.dt, v1)
-            }
-        }
+        (p + v * self.dt, v + (u / self.mass - v * self.drag) * self.dt)
     }
 
     /// The force within [-u_max, u_max] per axis that cancels velocity fastest: exactly
@@ -42,9 +36,10 @@ impl HolonomicModel {
     /// not saturated stops the agent exactly.)
     #[inline]
     pub fn brake(&self, v: Vec2, u_max: f64) -> Vec2 {
-        let gain = match self.integrator {
-            HolonomicIntegrator::Paper => self.mass * (1.0 / self.dt - self.drag),
-            HolonomicIntegrator::Vmas => self.mass * (1.0 - self.drag) / self.dt,
+        // "vmas": v' = v (1 - c_d) + u/m Δt over the S sub-steps together.
+        let gain = match self.dynamics {
+            Dynamics::Paper => self.mass * (1.0 / self.dt - self.drag),
+            Dynamics::Vmas => self.mass * (1.0 - self.drag) / self.dt,
         };
         (-v * gain).map(|x| x.clamp(-u_max, u_max))
     }

@@ -2,13 +2,15 @@
 //! observe, reset), writing into one env's slice of the batched buffers.
 
 use crate::agent::{AgentKind, AgentState, Vec2};
+use crate::config::Dynamics;
 use crate::config::EnvConfig;
 use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
 use crate::layout::{Layout, N_TERMS, RewardTerm, StepBuffers};
 use crate::lidar::RayFan;
 use crate::metrics::EpisodeMetrics;
-use crate::safety_filter::{FilterOutcome, FilterParams, bits, braking_speed_bound, filter_action};
+use crate::safety_filter::{FilterOutcome, FilterParams, bits, braking_speed_bound, filter_action, path_len};
 use crate::spawn::{SpawnError, Target, agent_roster, spawn};
+use crate::vmas_world::{VmasWorld, Wrench};
 use rand_pcg::Pcg64;
 
 /// What every env of a batch shares: the config and what is derived from it once.
@@ -46,8 +48,9 @@ impl Params {
                     mass: cfg.agents.mass,
                     drag: cfg.agents.drag,
                     dt: cfg.dt,
-                    integrator: cfg.holonomic_integrator,
+                    dynamics: cfg.dynamics,
                 },
+                world: VmasWorld::new(cfg),
                 substeps: cfg.agents.rk4_substeps,
                 wall_half: cfg.arena_size / 2.0,
                 speed_bound: match cfg.safety.filter {
@@ -64,7 +67,7 @@ impl Params {
                     _ => f64::INFINITY,
                 },
             },
-            fan: RayFan::new(cfg.sensing.n_rays as usize),
+            fan: RayFan::new(cfg.sensing.n_rays as usize).vmas(cfg.dynamics == Dynamics::Vmas),
             term_weights: std::array::from_fn(|k| if mask[k] { w[k] } else { 0.0 }),
         }
     }
@@ -73,8 +76,11 @@ impl Params {
 /// Space a step reuses, sized at construction so that stepping never allocates.
 #[derive(Debug, Clone)]
 struct Scratch {
-    /// Differential-drive substep positions of one prediction.
+    /// Substep positions of one prediction.
     path: Vec<Vec2>,
+    /// Under "vmas": each agent's action wrench, and the sub-step's totals.
+    action_wrench: Vec<Wrench>,
+    total_wrench: Vec<Wrench>,
     /// Neighbours within r_c of each agent at the start of the step (bit j = agent j).
     neighbours: Vec<u64>,
     /// The filter's decision per agent.
@@ -140,7 +146,9 @@ impl Env {
             last_episode: EpisodeMetrics::new(n, n_t),
             episodes_done: 0,
             scratch: Scratch {
-                path: vec![Vec2::zeros(); cfg.agents.rk4_substeps as usize],
+                path: vec![Vec2::zeros(); path_len(&params.filter)],
+                action_wrench: vec![Wrench::default(); n],
+                total_wrench: vec![Wrench::default(); n],
                 neighbours: vec![0; n],
                 outcome: vec![FilterOutcome { u: Vec2::zeros(), alpha: 1.0, infeasible: false }; n],
                 d_prev: vec![0.0; n],
@@ -248,8 +256,12 @@ impl Env {
         }
     }
 
-    /// Moves every agent under its filtered action, then clamps it to the walls.
+    /// Moves every agent under its filtered action: under "paper" each on its own, then
+    /// clamped to the walls; under "vmas" all together through VMAS's world step.
     fn integrate(&mut self, params: &Params) {
+        if params.cfg.dynamics == Dynamics::Vmas {
+            return self.integrate_vmas(params);
+        }
         let cfg = &params.cfg;
         let half = cfg.arena_size / 2.0;
         for (a, o) in self.agents.iter_mut().zip(&self.scratch.outcome) {
@@ -272,6 +284,26 @@ impl Env {
             }
             clamp_to_walls(&mut a.pos, &mut a.vel, half, a.radius);
         }
+    }
+
+    /// VMAS's step ([`VmasWorld`]): forces from the filtered actions, then the sub-steps
+    /// with contacts. A differential-drive agent's `speed` records its commanded v; its
+    /// `vel` and `omega` are VMAS's state.
+    fn integrate_vmas(&mut self, params: &Params) {
+        let world = &params.filter.world;
+        for ((a, o), w) in self.agents.iter_mut().zip(&self.scratch.outcome).zip(&mut self.scratch.action_wrench) {
+            *w = world.action_wrench(a, o.u);
+            if a.kind == AgentKind::DiffDrive {
+                a.speed = o.u.x;
+            }
+        }
+        world.step(
+            &mut self.agents,
+            &self.scratch.action_wrench,
+            &mut self.scratch.total_wrench,
+            &self.targets,
+            params.cfg.targets.radius,
+        );
     }
 
     /// Messages c^t pass through the filter untouched.

@@ -35,6 +35,7 @@ pub mod scripted;
 pub mod seeding;
 pub mod spawn;
 pub mod vec_env;
+pub mod vmas_world;
 
 pub use agent::{AgentKind, AgentState, Vec2};
 pub use config::{ConfigError, ConfigErrors, EnvConfig, FilterKind, RewardScheme};

@@ -7,13 +7,29 @@ use crate::agent::Vec2;
 pub struct RayFan {
     cos: Vec<f64>,
     sin: Vec<f64>,
+    /// VMAS's rule (`World._cast_ray_to_sphere`) instead of skein's where they differ
+    /// (inside a disc, tangents): see [`RayFan::vmas`].
+    vmas: bool,
 }
 
 impl RayFan {
     /// `n_rays` rays evenly over 360°, the first at angle 0.
     pub fn new(n_rays: usize) -> Self {
         let (sin, cos) = (0..n_rays).map(|k| (2.0 * std::f64::consts::PI * k as f64 / n_rays as f64).sin_cos()).unzip();
-        RayFan { cos, sin }
+        RayFan { cos, sin, vmas: false }
+    }
+
+    /// The same fan casting as VMAS 1.5.2's `Lidar` does (`dynamics = "vmas"`). The two
+    /// differ only where a ray starts inside a disc, and at exact tangents: skein reads
+    /// 0 on every ray from inside a disc; VMAS computes b - sqrt(b^2 - (|c - o|^2 - r^2))
+    /// for every ray whose direction has b = (c - o) · d > 0, which is negative inside
+    /// (the line meets the disc behind the origin), and ignores the disc on the others;
+    /// a ray that only touches a disc (perpendicular distance = r) hits it in skein and
+    /// misses it in VMAS. With the lidar seeing targets only and ρ_cov > r_target, no
+    /// agent is ever inside one.
+    pub fn vmas(mut self, on: bool) -> Self {
+        self.vmas = on;
+        self
     }
 
     /// Number of rays.
@@ -28,7 +44,8 @@ impl RayFan {
 
     /// Distance along each ray from `origin` to the nearest disc, or `range` when none is
     /// hit within it; the fan is turned by `frame` = (cos θ, sin θ) (world frame: (1, 0)).
-    /// A ray starting inside a disc reads 0. `out[k]` receives reading k / `range`, in [0, 1].
+    /// A ray starting inside a disc reads 0 (under [`RayFan::vmas`], VMAS's reading, which
+    /// can be negative). `out[k]` receives reading k / `range`, in [0, 1].
     pub fn cast(
         &self,
         origin: Vec2,
@@ -51,7 +68,7 @@ impl RayFan {
                 continue;
             }
             let c2 = dist2 - radius * radius;
-            if c2 <= 0.0 {
+            if c2 <= 0.0 && !self.vmas {
                 best.iter_mut().for_each(|b| *b = 0.0);
                 continue;
             }
@@ -65,7 +82,7 @@ impl RayFan {
                     continue;
                 }
                 let h = b * b - c2;
-                if h < 0.0 {
+                if h < 0.0 || (self.vmas && h <= 0.0) {
                     continue;
                 }
                 let t = (b - h.sqrt()) as f32;

@@ -10,15 +10,18 @@
 //!   agents that enter each other's range r_c can still both stop (the filter sees no
 //!   agent beyond r_c).
 //!
-//! Predictions clamp positions to the walls exactly as the step does. A non-finite
-//! nominal movement is treated as zero (the env counts it as an invalid action).
+//! Predictions follow the configured dynamics (`env.dynamics`): under `"vmas"` an agent's
+//! own step is VMAS's without contact forces ([`VmasWorld::predict`]), its path the
+//! sub-step centres. They clamp positions to the walls exactly as the step does. A
+//! non-finite nominal movement is treated as zero (the env counts it as an invalid action).
 //!
 //! Both share the escape rule (a trajectory that starts in violation is feasible iff it
 //! does not deepen it) and the fallback when no alpha is feasible.
 
 use crate::agent::{AgentKind, AgentState, Vec2};
-use crate::config::{FilterKind, InfeasibleFallback};
+use crate::config::{Dynamics, FilterKind, InfeasibleFallback};
 use crate::dynamics::{HolonomicModel, clamp_to_walls, unicycle_rk4};
+use crate::vmas_world::VmasWorld;
 
 /// Everything a filter needs to know besides the agents.
 #[derive(Debug, Clone)]
@@ -35,9 +38,11 @@ pub struct FilterParams {
     pub u_max: f64,
     /// Fallback when no alpha is feasible.
     pub fallback: InfeasibleFallback,
-    /// Holonomic equations of motion (Δt, m, c_d, integrator).
+    /// Holonomic equations of motion (Δt, m, c_d, which dynamics).
     pub holo: HolonomicModel,
-    /// RK4 substeps of the differential-drive pose.
+    /// VMAS's world, what both agent types follow under `holo.dynamics = Vmas`.
+    pub world: VmasWorld,
+    /// RK4 substeps of the differential-drive pose (under "paper").
     pub substeps: u32,
     /// Half the arena side d/2, m: predictions clamp centres to [-d/2 + r, d/2 - r] as
     /// the step does.
@@ -155,11 +160,13 @@ pub fn stopping_distance(p: &FilterParams, s: f64) -> f64 {
 ///
 /// Why (ENVIRONMENT.md, "braking"): the filter sees neighbours within r_c only. Two
 /// agents out of range are more than r_c apart at the start of a step; each travels at
-/// most s* Δt in it (|v| Δt under "paper", |v'| Δt under "vmas", both bounded by s*), so
+/// most s* Δt in it (|v| Δt under "paper", at most max(|v|, |v'|) Δt under "vmas", whose
+/// sub-step velocities lie between v (1 - c_d) and v'; both bounded by s*), so
 /// when they enter range the braking margin d - (r_i + r_j) - d_safe - S(|v_i|) - S(|v_j|)
 /// is at least D - 2 (s* Δt + S(s*)) = 0, and from a state with a non-negative margin the
-/// filter keeps it non-negative. A differential-drive agent stops at once and travels at
-/// most u_max Δt <= D / 2 (checked by the config). Drag only shortens stopping distances,
+/// filter keeps it non-negative. A differential-drive agent travels at most its step
+/// reach plus its stopping distance ([`diff_drive_reach`]) <= D / 2 (checked by the
+/// config). Drag only shortens stopping distances,
 /// so it is left out; where u_max / (m c_d) is below s*, the bound never binds.
 /// Returns 0 when D <= 0 (the config refuses that).
 pub fn braking_speed_bound(comm_radius: f64, max_pair_radius: f64, d_safe: f64, u_max: f64, mass: f64, dt: f64) -> f64 {
@@ -173,25 +180,61 @@ pub fn braking_speed_bound(comm_radius: f64, max_pair_radius: f64, d_safe: f64, 
 
 /// The braking filter's condition on a state, for the pair (i, j), left side minus right
 /// side (>= 0: satisfied): |p_i - p_j| - (r_i + r_j) - S(|v_i|) - S(|v_j|) - d_safe,
-/// where a differential-drive agent contributes no stopping distance (it stops at once).
+/// where a differential-drive agent's stopping distance is [`diff_drive_stopping_distance`]
+/// (0 under "paper": it stops at once).
 /// This is the invariant the braking filter keeps for every pair (in range or not).
 pub fn braking_state_margin(p: &FilterParams, a: &AgentState, b: &AgentState) -> f64 {
-    let stop = |x: &AgentState| match x.kind {
+    (a.pos - b.pos).norm()
+        - (a.radius + b.radius)
+        - agent_stopping_distance(p, a)
+        - agent_stopping_distance(p, b)
+        - p.d_safe
+}
+
+/// The stopping distance of agent `x` at its current speed, m.
+fn agent_stopping_distance(p: &FilterParams, x: &AgentState) -> f64 {
+    match x.kind {
         AgentKind::Holonomic => stopping_distance(p, x.vel.norm()),
-        AgentKind::DiffDrive => 0.0,
-    };
-    (a.pos - b.pos).norm() - (a.radius + b.radius) - stop(a) - stop(b) - p.d_safe
+        AgentKind::DiffDrive => diff_drive_stopping_distance(p, x.vel.norm()),
+    }
+}
+
+/// How far a differential-drive agent at `speed` still travels once it commands
+/// (v, ω) = 0, m: 0 under "paper" (the kinematic unicycle stops at once); under "vmas",
+/// [`VmasWorld::diff_drive_stopping_distance`] (drag acts on a velocity that the force
+/// rule only cancels a step later).
+#[inline]
+pub fn diff_drive_stopping_distance(p: &FilterParams, speed: f64) -> f64 {
+    match p.holo.dynamics {
+        Dynamics::Paper => 0.0,
+        Dynamics::Vmas => p.world.diff_drive_stopping_distance(speed),
+    }
+}
+
+/// The most a differential-drive agent moves in one step plus what it needs to stop
+/// after it, m (what the braking speed bound's argument needs <= D / 2 of a diff-drive
+/// agent): u_max Δt under "paper"; under "vmas" s Δt + its stopping distance at
+/// s = u_max / (1 - c_d), the highest speed the force rule reaches.
+pub fn diff_drive_reach(p: &FilterParams) -> f64 {
+    match p.holo.dynamics {
+        Dynamics::Paper => p.u_max * p.holo.dt,
+        Dynamics::Vmas => {
+            let s = p.world.diff_drive_max_speed(p.u_max);
+            s * p.holo.dt + p.world.diff_drive_stopping_distance(s)
+        }
+    }
 }
 
 /// What the braking filter assumes of a neighbour over the step.
 #[derive(Debug, Clone, Copy)]
 struct NeighbourForecast {
     /// Predicted position after the step (holonomic: zero-action prediction; diff
-    /// drive: its current position).
+    /// drive: its current position under "paper", its zero-command prediction under "vmas").
     pos: Vec2,
-    /// Position uncertainty: e_j for holonomic neighbours, u_max Δt for diff drive.
+    /// Position uncertainty: e_j for holonomic neighbours, u_max Δt for diff drive under
+    /// "paper" (the command's reach under "vmas").
     spread: f64,
-    /// S(s_j), the stopping distance at the worst next speed (0 for diff drive).
+    /// S(s_j), the stopping distance at the worst next speed (0 for diff drive under "paper").
     stop: f64,
 }
 
@@ -204,30 +247,53 @@ fn forecast(p: &FilterParams, nb: &AgentState) -> NeighbourForecast {
             // also carries the drag of this step, so the prediction uses the integrator
             // with zero force, and e_j covers the force's effect. The wall clamp is a
             // projection, so the clamped truth stays within e_j of the clamped forecast.
+            // Under "vmas" the force acts over the S sub-steps: it moves the centre by
+            // a (S + 1) / (2 S) Δt^2 at most.
             let (pos, _) = predict_holonomic(p, nb, Vec2::zeros());
             let a_max = std::f64::consts::SQRT_2 * p.u_max / p.holo.mass;
-            let spread = match p.holo.integrator {
-                crate::config::HolonomicIntegrator::Paper => 0.0,
-                crate::config::HolonomicIntegrator::Vmas => a_max * dt * dt,
+            let spread = match p.holo.dynamics {
+                Dynamics::Paper => 0.0,
+                Dynamics::Vmas => p.world.holonomic_force_reach(a_max),
             };
             // Every agent runs this filter: its next speed is at most the bound (or its
             // current speed, where that is higher and falling).
             let s_j = (nb.vel.norm() + a_max * dt).min(p.speed_bound.max(nb.vel.norm()));
             NeighbourForecast { pos, spread, stop: stopping_distance(p, s_j) }
         }
-        AgentKind::DiffDrive => NeighbourForecast { pos: nb.pos, spread: p.u_max * dt, stop: 0.0 },
+        AgentKind::DiffDrive => match p.holo.dynamics {
+            Dynamics::Paper => NeighbourForecast { pos: nb.pos, spread: p.u_max * dt, stop: 0.0 },
+            Dynamics::Vmas => {
+                // The step ends at Δ/Δt - c_d v, |Δ/Δt| <= u_max.
+                let w = p.world.action_wrench(nb, Vec2::zeros());
+                let pos = p.world.predict(nb, w, |_, _| {}).pos;
+                let s_j = p.u_max + p.world.drag * nb.vel.norm();
+                NeighbourForecast {
+                    pos,
+                    spread: p.world.diff_drive_command_reach(p.u_max),
+                    stop: p.world.diff_drive_stopping_distance(s_j),
+                }
+            }
+        },
     }
 }
 
 /// The position and velocity of holonomic agent `me` after one step under force `u`,
-/// as the step computes them: the configured integrator, then the wall clamp.
+/// as the step computes them without contacts: the configured dynamics, then the walls.
 pub fn predict_holonomic(p: &FilterParams, me: &AgentState, u: Vec2) -> (Vec2, Vec2) {
-    let (pos, vel) = p.holo.step(me.pos, me.vel, u);
-    clamp_prediction(p, pos, vel, me.radius)
+    match p.holo.dynamics {
+        Dynamics::Paper => {
+            let (pos, vel) = p.holo.step(me.pos, me.vel, u);
+            clamp_prediction(p, pos, vel, me.radius)
+        }
+        Dynamics::Vmas => {
+            let next = p.world.predict(me, p.world.action_wrench(me, u), |_, _| {});
+            (next.pos, next.vel)
+        }
+    }
 }
 
 /// A predicted centre and velocity after the wall clamp of the step
-/// (`dynamics::clamp_to_walls`).
+/// (`dynamics::clamp_to_walls`, "paper").
 #[inline]
 fn clamp_prediction(p: &FilterParams, mut pos: Vec2, mut vel: Vec2, radius: f64) -> (Vec2, Vec2) {
     clamp_to_walls(&mut pos, &mut vel, p.wall_half, radius);
@@ -244,7 +310,7 @@ fn within_speed_bound(p: &FilterParams, now: f64, next: f64) -> bool {
 /// Filters agent `ego`'s nominal movement `u` (already scaled to [-u_max, u_max]; a
 /// non-finite `u` is taken as zero) with respect to the agents whose bits are set in
 /// `neighbours`. `scratch` must hold at least
-/// `substeps` entries (the differential-drive substep positions).
+/// [`path_len`] entries (the predicted substep positions).
 pub fn filter_action(
     p: &FilterParams,
     agents: &[AgentState],
@@ -304,19 +370,8 @@ pub fn is_feasible(
     let me = &agents[ego];
     match (p.kind, me.kind) {
         (FilterKind::Off, _) => true,
-        (FilterKind::Paper, AgentKind::Holonomic) => {
-            let end = paper_segment_end(p, me, u_a);
-            bits(neighbours).all(|j| {
-                let set = CollisionSet::paper(p, me, &agents[j]);
-                if set.contains(me.pos) {
-                    set.depth_metric(end) >= set.depth_metric(me.pos)
-                } else {
-                    !set.meets_segment(me.pos, end)
-                }
-            })
-        }
-        (FilterKind::Paper, AgentKind::DiffDrive) => {
-            let n = predict_unicycle(p, me, u_a, scratch);
+        (FilterKind::Paper, _) => {
+            let n = paper_ego_path(p, me, u_a, scratch);
             let path = &scratch[..n];
             bits(neighbours).all(|j| {
                 let set = CollisionSet::paper(p, me, &agents[j]);
@@ -346,13 +401,14 @@ pub fn is_feasible(
             })
         }
         (FilterKind::Braking, AgentKind::DiffDrive) => {
-            let n = predict_unicycle(p, me, u_a, scratch);
+            let (n, speed) = predict_unicycle(p, me, u_a, scratch);
             let path = &scratch[..n];
+            let own_stop = diff_drive_stopping_distance(p, speed);
             bits(neighbours).all(|j| {
                 let nb = &agents[j];
                 let f = forecast(p, nb);
                 let closest = path.iter().map(|q| (q - f.pos).norm()).fold(f64::INFINITY, f64::min);
-                let after = closest - (me.radius + nb.radius) - f.spread - f.stop - p.d_safe;
+                let after = closest - (me.radius + nb.radius) - f.spread - own_stop - f.stop - p.d_safe;
                 after >= 0.0 || escapes(p, me, nb, after)
             })
         }
@@ -376,14 +432,48 @@ fn escapes(p: &FilterParams, me: &AgentState, nb: &AgentState, after: f64) -> bo
     before < 0.0 && after >= before
 }
 
-/// Writes the RK4 substep positions of a differential-drive agent under (v, ω) = `u`
-/// into `out`; returns how many (the configured substeps).
-/// Under "braking" each position is clamped to the walls as the step clamps the end
-/// pose (the paper's filter predicts as the paper does).
-pub fn predict_unicycle(p: &FilterParams, me: &AgentState, u: Vec2, out: &mut [Vec2]) -> usize {
-    let clamp = p.kind == FilterKind::Braking;
-    unicycle_rk4(me.pos, me.heading, u.x, u.y, p.holo.dt, p.substeps, |k, q| {
-        out[k as usize - 1] = if clamp { clamp_prediction(p, q, Vec2::zeros(), me.radius).0 } else { q };
-    });
-    p.substeps as usize
+/// Writes the substep positions of a differential-drive agent under (v, ω) = `u` into
+/// `out`; returns how many ([`path_len`]) and its speed after the step (m/s).
+/// "paper": the RK4 substeps; under "braking" each position is clamped to the walls as
+/// the step clamps the end pose (the paper's filter predicts as the paper does).
+/// "vmas": the centre after each of VMAS's sub-steps, clamped as the step clamps it.
+pub fn predict_unicycle(p: &FilterParams, me: &AgentState, u: Vec2, out: &mut [Vec2]) -> (usize, f64) {
+    match p.holo.dynamics {
+        Dynamics::Paper => {
+            let clamp = p.kind == FilterKind::Braking;
+            unicycle_rk4(me.pos, me.heading, u.x, u.y, p.holo.dt, p.substeps, |k, q| {
+                out[k as usize - 1] = if clamp { clamp_prediction(p, q, Vec2::zeros(), me.radius).0 } else { q };
+            });
+            (p.substeps as usize, u.x.abs())
+        }
+        Dynamics::Vmas => vmas_path(p, me, u, out),
+    }
+}
+
+/// The centres after each of VMAS's sub-steps under movement `u` (no contacts) into
+/// `out`; returns how many and the speed after the step.
+fn vmas_path(p: &FilterParams, me: &AgentState, u: Vec2, out: &mut [Vec2]) -> (usize, f64) {
+    let next = p.world.predict(me, p.world.action_wrench(me, u), |k, q| out[k as usize - 1] = q);
+    (p.world.substeps as usize, next.vel.norm())
+}
+
+/// The points of the ego's predicted trajectory under the paper's filter into `out`
+/// (straight pieces join the current centre and them, in order); returns how many.
+/// Holonomic under "paper": the end of the paper's segment (eq:ego_traj); under "vmas"
+/// the sub-step centres (the executed path, a polyline); differential drive: as
+/// [`predict_unicycle`].
+fn paper_ego_path(p: &FilterParams, me: &AgentState, u: Vec2, out: &mut [Vec2]) -> usize {
+    match (me.kind, p.holo.dynamics) {
+        (AgentKind::Holonomic, Dynamics::Paper) => {
+            out[0] = paper_segment_end(p, me, u);
+            1
+        }
+        (AgentKind::Holonomic, Dynamics::Vmas) => vmas_path(p, me, u, out).0,
+        (AgentKind::DiffDrive, _) => predict_unicycle(p, me, u, out).0,
+    }
+}
+
+/// How many path points a prediction writes at most (the scratch `filter_action` needs).
+pub fn path_len(p: &FilterParams) -> usize {
+    (p.substeps.max(p.world.substeps) as usize).max(1)
 }

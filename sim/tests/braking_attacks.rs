@@ -10,7 +10,7 @@
 //! speeds at the largest the dynamics allow from beyond r_c, and drives agents along the
 //! walls when the target is behind one.
 
-use sim::config::HolonomicIntegrator;
+use sim::config::Dynamics;
 use sim::dynamics::wrap_angle;
 use sim::scripted::{RandomPolicy, adversarial_actions};
 use sim::{AgentKind, AgentState, EnvConfig, FilterKind, StepOutput, Vec2, VecEnv};
@@ -206,5 +206,5 @@ fn four_holonomic_and_two_diff_drive_in_7_m() {
 
 #[test]
 fn the_vmas_integrator() {
-    check("vmas integrator", |c| c.holonomic_integrator = HolonomicIntegrator::Vmas, 14);
+    check("vmas integrator", |c| c.dynamics = Dynamics::Vmas, 14);
 }

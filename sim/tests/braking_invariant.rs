@@ -8,7 +8,7 @@ mod common;
 use common::*;
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
-use sim::config::HolonomicIntegrator;
+use sim::config::Dynamics;
 use sim::env::Params;
 use sim::safety_filter::{braking_speed_bound, braking_state_margin};
 use sim::{AgentKind, AgentState, EnvConfig, FilterKind, Vec2};
@@ -16,12 +16,12 @@ use sim::{AgentKind, AgentState, EnvConfig, FilterKind, Vec2};
 const TOL: f64 = 1e-9;
 
 /// The paper config under "braking" with `n_h` + `n_d` agents in an arena of side `d`.
-fn braking_cfg(n_h: u32, n_d: u32, d: f64, integrator: HolonomicIntegrator) -> EnvConfig {
+fn braking_cfg(n_h: u32, n_d: u32, d: f64, dynamics: Dynamics) -> EnvConfig {
     let mut c = EnvConfig::default();
     c.agents.n_holonomic = n_h;
     c.agents.n_diff_drive = n_d;
     c.arena_size = d;
-    c.holonomic_integrator = integrator;
+    c.dynamics = dynamics;
     c.safety.filter = FilterKind::Braking;
     c.spawn.min_agent_gap = 1.2;
     c.targets.n_targets = 1;
@@ -105,6 +105,11 @@ fn one_step_keeps_the_invariant(cfg: &EnvConfig, draws: &[Draw]) -> Result<bool,
     if invariant_slack(&one.params, &agents) < 0.0 {
         return Ok(false);
     }
+    // An agent within ρ_cov of the target would have acquired it (under "vmas" it could
+    // otherwise start in contact with it, which no run reaches).
+    if agents.iter().any(|a| a.pos.norm() <= cfg.targets.rho_cov) {
+        return Ok(false);
+    }
     one.scene(&agents, &[target(0.0, 0.0)]);
     let moves: Vec<[f32; 2]> = draws.iter().map(|d| [d.4.0, d.4.1]).collect();
     one.step_moves(&moves);
@@ -126,29 +131,29 @@ proptest! {
 
     #[test]
     fn paper_team_in_the_paper_arena(d in prop::collection::vec(draw(), 3)) {
-        one_step_keeps_the_invariant(&braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper), &d)?;
+        one_step_keeps_the_invariant(&braking_cfg(2, 1, 10.0, Dynamics::Paper), &d)?;
     }
 
     #[test]
     fn six_agents_in_7_m(d in prop::collection::vec(draw(), 6)) {
-        one_step_keeps_the_invariant(&braking_cfg(4, 2, 7.0, HolonomicIntegrator::Paper), &d)?;
+        one_step_keeps_the_invariant(&braking_cfg(4, 2, 7.0, Dynamics::Paper), &d)?;
     }
 
     #[test]
     fn holonomic_pairs_in_a_6_m_arena(d in prop::collection::vec(draw(), 3)) {
-        one_step_keeps_the_invariant(&braking_cfg(3, 0, 6.0, HolonomicIntegrator::Paper), &d)?;
+        one_step_keeps_the_invariant(&braking_cfg(3, 0, 6.0, Dynamics::Paper), &d)?;
     }
 
     #[test]
     fn the_vmas_integrator(d in prop::collection::vec(draw(), 3)) {
-        one_step_keeps_the_invariant(&braking_cfg(2, 1, 10.0, HolonomicIntegrator::Vmas), &d)?;
+        one_step_keeps_the_invariant(&braking_cfg(2, 1, 10.0, Dynamics::Vmas), &d)?;
     }
 }
 
 /// Enough drawn states are reachable ones that the properties above test something.
 #[test]
 fn most_drawn_states_are_checked() {
-    let cfg = braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper);
+    let cfg = braking_cfg(2, 1, 10.0, Dynamics::Paper);
     let mut runner = proptest::test_runner::TestRunner::deterministic();
     let (mut checked, n) = (0, 500);
     for _ in 0..n {
@@ -169,20 +174,20 @@ fn the_speed_bound_follows_from_r_c_u_max_and_m() {
     assert!(braking_speed_bound(9.0, 1.0, 0.05, 1.0, 1.0, 0.1) > s);
     assert!(braking_speed_bound(4.5, 1.0, 0.05, 2.0, 1.0, 0.1) > s);
     assert_eq!(braking_speed_bound(1.0, 1.0, 0.05, 1.0, 1.0, 0.1), 0.0);
-    let params = Params::new(&braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper));
+    let params = Params::new(&braking_cfg(2, 1, 10.0, Dynamics::Paper));
     assert_eq!(params.filter.speed_bound, s);
-    let mut paper = braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper);
+    let mut paper = braking_cfg(2, 1, 10.0, Dynamics::Paper);
     paper.safety.filter = FilterKind::Paper;
     assert_eq!(Params::new(&paper).filter.speed_bound, f64::INFINITY, "the paper's filter has no bound");
 }
 
 #[test]
 fn a_config_whose_range_leaves_no_room_to_stop_is_refused_under_braking() {
-    let mut c = braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper);
+    let mut c = braking_cfg(2, 1, 10.0, Dynamics::Paper);
     c.comm.comm_radius = 1.0;
     let e = c.validate("env.").unwrap_err().to_string();
     assert!(e.contains("comm.comm_radius") && e.contains("room to stop"), "{e}");
-    let mut c = braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper);
+    let mut c = braking_cfg(2, 1, 10.0, Dynamics::Paper);
     c.spawn.min_agent_gap = 1.0;
     let e = c.validate("env.").unwrap_err().to_string();
     assert!(e.contains("spawn.min_agent_gap"), "{e}");
@@ -194,7 +199,7 @@ fn a_config_whose_range_leaves_no_room_to_stop_is_refused_under_braking() {
 /// motion slides along the wall, and the filter's predictions slide with it.
 #[test]
 fn wall_and_corner_scenes_keep_the_gap() {
-    let cfg = braking_cfg(2, 1, 10.0, HolonomicIntegrator::Paper);
+    let cfg = braking_cfg(2, 1, 10.0, Dynamics::Paper);
     let lim = 4.5 - 1e-3;
     let v = Params::new(&cfg).filter.speed_bound;
     let moving = |x: f64, y: f64, vx: f64, vy: f64| {
@@ -258,7 +263,7 @@ proptest! {
         at in (-1.0..=1.0f64, -1.0..=1.0f64),
         vel in (-2.0..=2.0f64, -2.0..=2.0f64),
         u in (-1.0..=1.0f32, -1.0..=1.0f32),
-        integrator in prop_oneof![Just(HolonomicIntegrator::Paper), Just(HolonomicIntegrator::Vmas)],
+        integrator in prop_oneof![Just(Dynamics::Paper), Just(Dynamics::Vmas)],
     ) {
         let mut cfg = braking_cfg(2, 0, 10.0, integrator);
         cfg.safety.filter = FilterKind::Off;

@@ -3,7 +3,7 @@
 mod common;
 use common::*;
 use sim::Vec2;
-use sim::config::HolonomicIntegrator;
+use sim::config::Dynamics;
 use sim::dynamics::unicycle_rk4;
 
 #[test]
@@ -39,21 +39,107 @@ fn holonomic_integration_follows_eq_holo_dynamics_over_many_steps() {
 }
 
 #[test]
-fn vmas_integrator_follows_its_rule() {
-    let mut cfg = open_cfg(1, 0, 1);
-    cfg.holonomic_integrator = HolonomicIntegrator::Vmas;
-    let mut one = One::new(&cfg);
-    one.scene(&[holo(0.0, 0.0)], &[target(40.0, 40.0)]);
-    let (mut p, mut v) = (Vec2::zeros(), Vec2::new(0.0, 0.0));
-    for k in 0..60 {
-        let u = [0.9 * ((k as f32) * 0.2).cos(), -0.5];
-        one.step_moves(&[u]);
-        v *= 1.0 - 0.25;
-        v += Vec2::new(u[0] as f64, u[1] as f64) * 0.1;
-        p += v * 0.1;
-        let a = &one.env.agents()[0];
-        assert!((a.pos - p).norm() < 1e-9 && (a.vel - v).norm() < 1e-9, "step {k}");
+fn vmas_holonomic_rule_drags_once_then_integrates_each_substep() {
+    for substeps in [1u32, 2, 4] {
+        let mut cfg = open_cfg(1, 0, 1);
+        cfg.dynamics = Dynamics::Vmas;
+        cfg.vmas.substeps = substeps;
+        let mut one = One::new(&cfg);
+        one.scene(&[holo(0.0, 0.0)], &[target(40.0, 40.0)]);
+        let (mut p, mut v) = (Vec2::zeros(), Vec2::new(0.0, 0.0));
+        let h = 0.1 / substeps as f64;
+        for k in 0..60 {
+            let u = [0.9 * ((k as f32) * 0.2).cos(), -0.5];
+            one.step_moves(&[u]);
+            v *= 1.0 - 0.25;
+            for _ in 0..substeps {
+                v += Vec2::new(u[0] as f64, u[1] as f64) * h;
+                p += v * h;
+            }
+            let a = &one.env.agents()[0];
+            assert!((a.pos - p).norm() < 1e-12 && (a.vel - v).norm() < 1e-12, "S = {substeps}, step {k}");
+        }
     }
+    // Terminal speed u_max Δt / (m c_d) = 0.4 m/s per axis, whatever S.
+    let mut cfg = open_cfg(1, 0, 1);
+    cfg.dynamics = Dynamics::Vmas;
+    let mut one = One::new(&cfg);
+    one.scene(&[holo(-40.0, 0.0)], &[target(40.0, 40.0)]);
+    for _ in 0..99 {
+        one.step_moves(&[[1.0, 1.0]]);
+    }
+    let v = one.env.agents()[0].vel;
+    assert!((v.x - 0.4).abs() < 1e-9 && (v.y - 0.4).abs() < 1e-9, "{v:?}");
+}
+
+#[test]
+fn vmas_diff_drive_is_a_force_under_drag_and_reaches_0_8_m_per_s() {
+    let mut cfg = open_cfg(0, 1, 1);
+    cfg.dynamics = Dynamics::Vmas;
+    let mut one = One::new(&cfg);
+    one.scene(&[diff(-40.0, 0.0, 0.0)], &[target(40.0, 40.0)]);
+    for _ in 0..99 {
+        one.step_moves(&[[1.0, 0.0]]);
+    }
+    // v_new = Δ/Δt - c_d v_cur: the fixed point is 1 / (1 + c_d) = 0.8 m/s.
+    let a = &one.env.agents()[0];
+    assert!((a.vel.x - 0.8).abs() < 1e-9 && a.vel.y.abs() < 1e-12, "{:?}", a.vel);
+    // A turn: θ follows the angular velocity the torque rule gives (ω_new = ω_cmd - c_d ω).
+    let mut one = One::new(&cfg);
+    one.scene(&[diff(0.0, 0.0, 0.0)], &[target(40.0, 40.0)]);
+    let (mut theta, mut w) = (0.0_f64, 0.0_f64);
+    for _ in 0..20 {
+        one.step_moves(&[[0.0, 0.5]]);
+        // Two sub-steps: ω <- ω (1 - c_d); then twice ω += (0.5 Δt - ω_cur Δt) / Δt^2 Δt / 2.
+        let w0 = w;
+        w *= 0.75;
+        for _ in 0..2 {
+            w += (0.5 - w0) / 2.0;
+            theta += w * 0.05;
+        }
+    }
+    let a = &one.env.agents()[0];
+    assert!((a.heading - theta).abs() < 1e-12 && (a.omega - w).abs() < 1e-12, "{} {}", a.heading, theta);
+    assert!(a.pos.norm() < 1e-12, "no forward command, no motion");
+}
+
+#[test]
+fn vmas_walls_clamp_the_centre_at_half_the_side_and_keep_the_velocity() {
+    let mut cfg = open_cfg(1, 0, 1);
+    cfg.arena_size = 10.0;
+    cfg.dynamics = Dynamics::Vmas;
+    let mut one = One::new(&cfg);
+    one.scene(&[holo(4.0, 0.0)], &[target(-3.0, -3.0)]);
+    for _ in 0..60 {
+        one.step_moves(&[[1.0, 0.0]]);
+    }
+    let a = &one.env.agents()[0];
+    assert_eq!(a.pos.x, 5.0, "VMAS clamps the centre to x_semidim, not the disc's edge");
+    assert!(a.vel.x > 0.39, "and keeps the velocity: {}", a.vel.x);
+}
+
+#[test]
+fn vmas_contacts_push_a_holonomic_agent_back_from_a_diff_drive_one() {
+    // ENVIRONMENT.md, as tried against VMAS in float64 at substeps = 2: a holonomic agent
+    // driving +x into a diff-drive agent driving -x is pushed back; both end at x < 0.
+    let mut cfg = open_cfg(1, 1, 1);
+    cfg.dynamics = Dynamics::Vmas;
+    let mut one = One::new(&cfg);
+    one.scene(&[holo(-0.6, 0.0), diff(0.6, 0.0, std::f64::consts::PI)], &[target(40.0, 40.0)]);
+    for _ in 0..50 {
+        one.step_moves(&[[1.0, 0.0], [1.0, 0.0]]);
+    }
+    let (h, d) = (&one.env.agents()[0], &one.env.agents()[1]);
+    assert!(h.pos.x < 0.0 && d.pos.x < 0.0, "{:?} {:?}", h.pos, d.pos);
+    assert!(d.pos.x - h.pos.x > 0.9, "contact keeps the discs from passing through: {:?} {:?}", h.pos, d.pos);
+    // Without contacts they pass through each other.
+    cfg.vmas.agents_collide = false;
+    let mut one = One::new(&cfg);
+    one.scene(&[holo(-0.6, 0.0), diff(0.6, 0.0, std::f64::consts::PI)], &[target(40.0, 40.0)]);
+    for _ in 0..50 {
+        one.step_moves(&[[1.0, 0.0], [1.0, 0.0]]);
+    }
+    assert!(one.env.agents()[0].pos.x > one.env.agents()[1].pos.x);
 }
 
 #[test]

@@ -1,7 +1,9 @@
 //! Checkpoints: `checkpoints/<iteration>/weights.safetensors` (actor and critic
 //! parameters and both Adam moments), `meta.json` (iteration, frames, the config, Adam
-//! step counts, every random stream and the envs' state) and `checksums.json` (the
-//! CRC-32C of each of the two files), written into a temporary directory, each file
+//! step counts, the learner's random stream), `envs.bin` (every env and sampling stream,
+//! postcard-encoded: 3-4x smaller than the JSON that checkpoints before it carried in
+//! `meta.json`'s `collector`, which still loads) and `checksums.json` (the CRC-32C of
+//! each file), written into a temporary directory, each file
 //! synced, renamed into place and the directory synced, so a crash never leaves half a
 //! checkpoint. Every load verifies the checksums first: silent bit damage is refused with
 //! the damaged file named and the newest intact checkpoint pointed out. (CRC-32C, from
@@ -40,8 +42,9 @@ pub struct CheckpointMeta {
     /// Every env and sampling stream, as they stand before the next iteration's chunk:
     /// the learner's own (`--workers 0`) or gathered from the workers (sync mode, all
     /// on this host); absent where they could not be had, and a resume then starts the
-    /// envs afresh.
-    #[serde(default)]
+    /// envs afresh. Written to `envs.bin` (and left out of `meta.json`); read from there,
+    /// or from `meta.json` in checkpoints written before `envs.bin`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collector: Option<CollectorSnapshot>,
 }
 
@@ -106,15 +109,27 @@ fn write_files(
         config_toml: config_toml.to_string(),
         adam_steps: [mappo.actor_opt.t, mappo.critic_opt.t],
         learner_rng: mappo.rng.clone(),
-        collector: envs,
+        collector: None,
     };
     write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
+    let envs_sum = match envs {
+        Some(envs) => {
+            let bytes = postcard::to_stdvec(&envs).context("cannot encode the envs")?;
+            write_synced(&tmp.join(ENVS), &bytes)?;
+            Some(crc_text(&bytes))
+        }
+        None => None,
+    };
     let read_back = |path: PathBuf| {
         std::fs::read(&path).with_context(|| format!("cannot read back {}, just written", path.display()))
     };
     let weights = read_back(weights_path.clone())?;
     sync_file(&weights_path)?;
-    let sums = Checksums { weights_safetensors: crc_text(&weights), meta_json: crc_text(&read_back(tmp.join(META))?) };
+    let sums = Checksums {
+        weights_safetensors: crc_text(&weights),
+        meta_json: crc_text(&read_back(tmp.join(META))?),
+        envs_bin: envs_sum,
+    };
     write_synced(&tmp.join(CHECKSUMS), &serde_json::to_vec_pretty(&sums)?)?;
     sync_dir(tmp)
 }
@@ -123,6 +138,7 @@ fn write_files(
 const WEIGHTS: &str = "weights.safetensors";
 const META: &str = "meta.json";
 const CHECKSUMS: &str = "checksums.json";
+const ENVS: &str = "envs.bin";
 
 /// `checksums.json`: the CRC-32C of each file, as `crc32c:xxxxxxxx`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -132,6 +148,9 @@ struct Checksums {
     weights_safetensors: String,
     #[serde(rename = "meta.json")]
     meta_json: String,
+    /// Absent in checkpoints without envs, and in those before `envs.bin`.
+    #[serde(rename = "envs.bin", default, skip_serializing_if = "Option::is_none")]
+    envs_bin: Option<String>,
 }
 
 fn crc_text(bytes: &[u8]) -> String {
@@ -173,7 +192,15 @@ pub fn verify(ckpt: &Path) -> anyhow::Result<()> {
     let text = std::fs::read(&sums_path).with_context(|| format!("cannot read {}", sums_path.display()))?;
     let sums: Checksums = serde_json::from_slice(&text)
         .with_context(|| format!("{} is damaged: not the checksums skein writes", sums_path.display()))?;
-    for (file, want) in [(WEIGHTS, &sums.weights_safetensors), (META, &sums.meta_json)] {
+    if sums.envs_bin.is_none() && ckpt.join(ENVS).exists() {
+        bail!(
+            "{}: {ENVS} is there but {CHECKSUMS} records no checksum of it: the checkpoint is damaged",
+            ckpt.display()
+        );
+    }
+    let files =
+        [(WEIGHTS, Some(&sums.weights_safetensors)), (META, Some(&sums.meta_json)), (ENVS, sums.envs_bin.as_ref())];
+    for (file, want) in files.into_iter().filter_map(|(f, w)| Some((f, w?))) {
         let path = ckpt.join(file);
         let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
         let got = crc_text(&bytes);
@@ -249,10 +276,17 @@ pub fn read_meta(ckpt: &Path) -> anyhow::Result<CheckpointMeta> {
     verify_or_point_elsewhere(ckpt)?;
     let path = ckpt.join(META);
     let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    let meta: CheckpointMeta = serde_json::from_slice(&bytes)
+    let mut meta: CheckpointMeta = serde_json::from_slice(&bytes)
         .with_context(|| format!("{} is truncated or not a skein checkpoint sidecar", path.display()))?;
     if meta.format != FORMAT {
         bail!("{}: checkpoint format {} (this skein reads format {FORMAT})", path.display(), meta.format);
+    }
+    let envs = ckpt.join(ENVS);
+    if envs.exists() {
+        let bytes = std::fs::read(&envs).with_context(|| format!("cannot read {}", envs.display()))?;
+        let snap: CollectorSnapshot = postcard::from_bytes(&bytes)
+            .with_context(|| format!("{} is truncated or not the envs of a skein checkpoint", envs.display()))?;
+        meta.collector = Some(snap);
     }
     Ok(meta)
 }
