@@ -37,6 +37,32 @@ fn trained(c: &Config) -> (Mappo, Collector) {
     (mappo, collector)
 }
 
+/// The envs go to `envs.bin`, not into `meta.json`; a checkpoint written before
+/// `envs.bin` (its envs as JSON inside `meta.json`, no checksums) loads the same envs.
+#[test]
+fn envs_are_binary_and_checkpoints_with_json_envs_still_load() {
+    let c = cfg(&[]);
+    let (mappo, collector) = trained(&c);
+    let dir = tmp("envs-bin");
+    let path = checkpoint::save(&dir, &mappo, Some(collector.snapshot()), 1, 2560, &c.to_toml().unwrap()).unwrap();
+    let meta_text = std::fs::read_to_string(path.join("meta.json")).unwrap();
+    assert!(!meta_text.contains("\"collector\""), "envs stay out of meta.json");
+    let bin = std::fs::metadata(path.join("envs.bin")).unwrap().len() as usize;
+    let json = serde_json::to_vec(&collector.snapshot()).unwrap().len();
+    assert!(bin * 2 < json, "envs.bin {bin} bytes against {json} as JSON");
+    // The old layout: the envs inside meta.json, no envs.bin.
+    // (Spliced as text: the random streams' u128 state does not fit a serde_json::Value.)
+    let envs = serde_json::to_string(&collector.snapshot()).unwrap();
+    let old = format!("{},\"collector\":{envs}}}", meta_text.trim_end().strip_suffix('}').unwrap());
+    std::fs::write(path.join("meta.json"), old).unwrap();
+    std::fs::remove_file(path.join("envs.bin")).unwrap();
+    std::fs::remove_file(path.join("checksums.json")).unwrap();
+    let mut fresh = Mappo::new(&c).unwrap();
+    let mut fresh_collector = Collector::new(&c, 0..64, 40).unwrap();
+    checkpoint::load(&path, &mut fresh, Some(&mut fresh_collector)).unwrap();
+    assert_eq!(fresh_collector.snapshot(), collector.snapshot());
+}
+
 #[test]
 fn checkpoint_round_trip_is_exact() {
     let c = cfg(&[]);
@@ -93,12 +119,12 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
 }
 
 /// 64 bytes XOR-flipped in the middle of the weights (parameters and Adam moments), of
-/// the sidecar (random streams, envs) or of the checksums: eval and resume refuse,
+/// the sidecar (random streams), of the envs or of the checksums: eval and resume refuse,
 /// naming the damaged file and the newest intact checkpoint, and write nothing.
 #[test]
 fn bit_damage_in_any_file_of_a_checkpoint_is_refused_and_the_intact_one_named() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
-    for file in ["weights.safetensors", "meta.json", "checksums.json"] {
+    for file in ["weights.safetensors", "meta.json", "envs.bin", "checksums.json"] {
         let dir = tmp(&format!("damaged-{file}"));
         let out = skein(&[
             "train",

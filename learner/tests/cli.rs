@@ -61,6 +61,33 @@ fn config_show_of_a_partial_file_resolves_the_rest_from_the_paper() {
     assert!(s.contains("filter = \"braking\"") && s.contains("comm_radius = 4.5"), "{s}");
 }
 
+/// `config show FILE` says, before the TOML, which keys differ from the paper config,
+/// with the paper's value and the file's comment on each; the output stays valid TOML.
+#[test]
+fn config_show_explains_every_key_that_differs_from_the_paper() {
+    let vmas = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-vmas.toml");
+    let out = skein(&["config", "show", vmas]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let s = text(&out.stdout);
+    for (key, paper) in [
+        ("env.dynamics = \"vmas\"", "(paper: \"paper\"): VMAS 1.5.2's World.step"),
+        ("env.agents.v_scale_holonomic = 0.4", "(paper: 4.0): the UAV's terminal speed"),
+        ("env.agents.v_scale_diff_drive = 0.8", "(paper: 1.0)"),
+        ("model.critic_output = \"shared\"", "(paper: \"per_agent\"): BenchMARL's MAPPO critic"),
+        ("train.precision = \"f32\"", "(paper: \"bf16\")"),
+    ] {
+        assert!(s.contains(&format!("#   {key} {paper}")), "{key}: {s}");
+    }
+    assert!(s.contains("5 keys differ"), "{s}");
+    // A key without a comment says so; the whole output reads back as the same config.
+    let (_dir, f) = temp_file("uncommented", "[env.comm]\ncomm_radius = 6.0\n");
+    let out = skein(&["config", "show", f.to_str().unwrap()]);
+    let s = text(&out.stdout);
+    assert!(s.contains("#   env.comm.comm_radius = 6.0 (paper: 4.5): (no comment in the file)"), "{s}");
+    let (_dir2, g) = temp_file("shown", &s);
+    assert!(skein(&["config", "check", g.to_str().unwrap()]).status.success());
+}
+
 #[test]
 fn bench_sim_prints_one_json_object_with_the_promised_fields() {
     let out = skein(&["bench", "sim", "--envs", "16", "--steps", "20", "--repeats", "1", "--threads", "2", "--json"]);
