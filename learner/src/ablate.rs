@@ -273,6 +273,12 @@ fn eval_base(args: &AblateArgs) -> EvalArgs {
 }
 
 /// Figs. 2, 3 and 4 of the paper for the trained schemes.
+/// The letter of panel `k` of a figure: a, b, ..., z, then aa, ab, ...
+fn panel_letter(k: usize) -> String {
+    let letter = |i: usize| char::from(b'a' + (i % 26) as u8);
+    if k < 26 { letter(k).to_string() } else { format!("{}{}", letter(k / 26 - 1), letter(k)) }
+}
+
 fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
     let schemes: Vec<(usize, &Entry)> = entries.iter().filter(|e| e.run_dir.is_some()).enumerate().collect();
     let rows: Vec<Vec<MetricsRow>> = schemes
@@ -307,7 +313,7 @@ fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
         .collect();
     let n_t = schemes.first().map_or(0, |(_, e)| e.report.summary.n_targets);
     let pmf = Panel::Bar(BarPanel {
-        title: "(c) Targets acquired at the final step".into(),
+        title: "(d) Targets acquired at the final step".into(),
         x_label: "targets".into(),
         y_label: "probability".into(),
         categories: (0..=n_t).map(|k| k.to_string()).collect(),
@@ -316,26 +322,35 @@ fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
             .map(|(k, e)| (e.label.clone(), scheme_color(&e.label, *k), e.report.summary.final_targets_pmf.clone()))
             .collect(),
     });
-    let over_time = Panel::Line(LinePanel {
-        title: "(b) Targets acquired over time (mean ± std)".into(),
-        x_label: "step".into(),
-        y_label: "targets acquired".into(),
-        series: targets,
-    });
+    let over_time = |title: &str| {
+        Panel::Line(LinePanel {
+            title: title.into(),
+            x_label: "step".into(),
+            y_label: "targets acquired".into(),
+            series: targets.clone(),
+        })
+    };
+    // Every panel its own letter (the paper's Fig. 3 has (a) entropy, (b) over time,
+    // (c) PMF; its entropy panel is two here, one per agent type).
     let fig3 = [
         line("(a) Entropy: holonomic agents", "entropy (nats)", curves(|r| r.entropy_holonomic)),
-        line("(a) Entropy: diff-drive agent", "entropy (nats)", curves(|r| r.entropy_diff_drive)),
-        over_time.clone(),
+        line("(b) Entropy: diff-drive agent", "entropy (nats)", curves(|r| r.entropy_diff_drive)),
+        over_time("(c) Targets acquired over time (mean ± std)"),
         pmf,
     ];
     out.extend(figures::draw(&dir.join("fig3-entropy-targets-pmf"), &fig3, 2)?);
     // Fig. 3b alone, the headline figure (the top-level README shows it).
-    out.extend(figures::draw(&dir.join("fig3b-targets-over-time"), &[over_time], 1)?);
+    out.extend(figures::draw(
+        &dir.join("fig3b-targets-over-time"),
+        &[over_time("Targets acquired over time (mean ± std)")],
+        1,
+    )?);
     let fig4: Vec<Panel> = schemes
         .iter()
-        .map(|(_, e)| {
+        .enumerate()
+        .map(|(k, (_, e))| {
             Panel::Line(LinePanel {
-                title: format!("{}: per-agent target discovery", e.label),
+                title: format!("({}) {}: per-agent target discovery", panel_letter(k), e.label),
                 x_label: "step".into(),
                 y_label: "targets acquired (mean)".into(),
                 series: figures::discovery_series(&e.report.summary),

@@ -159,7 +159,7 @@ pub fn load_policy(
     let mappo = match (&located, choice) {
         (Some(l), PolicyChoice::Trained) => {
             let mut m = Mappo::new(&cfg)?;
-            checkpoint::load(&l.checkpoint, &mut m, None)?;
+            checkpoint::load_policy(&l.checkpoint, &mut m)?;
             Some(m)
         }
         _ => None,

@@ -346,3 +346,59 @@ fn a_run_with_an_earlier_versions_metrics_resumes_with_the_new_columns() {
         .collect();
     assert_eq!(rows.iter().map(|r| r.iteration).collect::<Vec<_>>(), [1, 2]);
 }
+
+/// `skein slim`: the newest checkpoint becomes policy-only, older ones go; evaluation
+/// gives the same numbers from it, a resume is refused, saying why.
+#[test]
+fn a_slimmed_run_evaluates_the_same_and_refuses_a_resume() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    let dir = tmp("slim");
+    let d = dir.to_str().unwrap();
+    let train = [
+        "train",
+        "--workers",
+        "0",
+        "--config",
+        config,
+        "--set",
+        "mappo.epochs=1",
+        "--set",
+        "train.checkpoint_every=1",
+        "--iterations",
+        "3",
+        "--run-dir",
+        d,
+        "--force",
+    ];
+    assert!(skein(&train).status.success());
+    let eval = |name: &str| {
+        let out = skein(&["eval", d, "--episodes", "8", "--name", name]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(format!("eval/{name}/metrics.json"))).unwrap())
+                .unwrap();
+        v["summary"].clone()
+    };
+    let before = eval("full");
+    let out = skein(&["slim", d]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("is policy-only"));
+    let left = checkpoint::list(&dir.join("checkpoints")).unwrap();
+    assert_eq!(left.iter().map(|(i, _)| *i).collect::<Vec<_>>(), [3], "only the newest is kept");
+    let ckpt = &left[0].1;
+    assert!(!ckpt.join("envs.bin").exists());
+    assert!(checkpoint::verify(ckpt).is_ok() && checkpoint::read_meta(ckpt).unwrap().policy_only);
+    let after = eval("slim");
+    assert_eq!(before, after, "the policy-only checkpoint evaluates to the same numbers");
+    let resume = skein(&["train", "--resume", d, "--workers", "0", "--iterations", "4"]);
+    let err = String::from_utf8_lossy(&resume.stderr);
+    assert_eq!(resume.status.code(), Some(1), "{err}");
+    assert!(err.contains("policy-only checkpoint"), "{err}");
+    // A second slim keeps it as it is; one with no checkpoint says so.
+    assert!(skein(&["slim", d]).status.success());
+    assert!(checkpoint::read_meta(ckpt).unwrap().policy_only);
+    let empty = tmp("slim-empty");
+    std::fs::create_dir_all(empty.join("checkpoints")).unwrap();
+    let none = skein(&["slim", empty.to_str().unwrap()]);
+    assert!(!none.status.success() && String::from_utf8_lossy(&none.stderr).contains("holds no checkpoint"));
+}

@@ -222,6 +222,19 @@ fn ablate_produces_every_output_and_reuses_its_runs() {
     check_figure(&out.join("figures/fig3-entropy-targets-pmf"), (1280, 840));
     check_figure(&out.join("figures/fig3b-targets-over-time"), (640, 420));
     check_figure(&out.join("figures/fig4-agent-discovery"), (1280, 420));
+    // Every panel its own letter; the iteration and step axes take integer ticks.
+    for (fig, letters) in
+        [("fig2-episode-reward", "abc"), ("fig3-entropy-targets-pmf", "abcd"), ("fig4-agent-discovery", "ab")]
+    {
+        let svg = std::fs::read_to_string(out.join(format!("figures/{fig}.svg"))).unwrap();
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let texts: Vec<&str> =
+            doc.descendants().filter(|n| n.is_text()).filter_map(|n| n.text()).map(str::trim).collect();
+        for l in letters.chars() {
+            let n = texts.iter().filter(|t| t.starts_with(&format!("({l})"))).count();
+            assert_eq!(n, 1, "{fig}: {n} panels titled ({l}): {texts:?}");
+        }
+    }
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     for row in ["| R1 |", "| R2 |", "| random |", "| greedy |"] {
         assert!(summary.contains(row), "summary.md lacks {row}:\n{summary}");
@@ -323,4 +336,27 @@ fn ablate_evaluates_r4_under_the_other_filters_and_an_r4_braking_run() {
     assert_eq!(under_braking["collisions_mean"].as_f64(), Some(0.0), "{under_braking}");
     assert_eq!(metrics(&out.join("R4/eval/ablation-filter-off"))["filter"], "off");
     assert_eq!(metrics(&braking.join("eval/ablation"))["filter"], "braking");
+}
+
+/// An axis of counts (iterations, steps) takes integer tick labels ("100", not "100.0");
+/// a fractional axis keeps its decimals.
+#[test]
+fn count_axes_take_integer_ticks() {
+    use learner::plots::figures::{LinePanel, Panel, Series, draw};
+    let dir = scratch("ticks");
+    std::fs::create_dir_all(&*dir).unwrap();
+    let points: Vec<(f64, f64)> = (0..=834).map(|i| (i as f64, (i as f64 / 834.0).sqrt())).collect();
+    let series = vec![Series { name: "R1".into(), color: plotters::style::RGBColor(0, 0, 200), points, band: None }];
+    let panel =
+        Panel::Line(LinePanel { title: "(a) t".into(), x_label: "iteration".into(), y_label: "v".into(), series });
+    draw(&dir.join("ticks"), &[panel], 1).unwrap();
+    let svg = std::fs::read_to_string(dir.join("ticks.svg")).unwrap();
+    let doc = roxmltree::Document::parse(&svg).unwrap();
+    let texts: Vec<&str> = doc.descendants().filter(|n| n.is_text()).filter_map(|n| n.text()).map(str::trim).collect();
+    assert!(
+        texts.contains(&"800")
+            && !texts.iter().any(|t| t.ends_with(".0") && t.parse::<f64>().is_ok_and(|v| v >= 100.0)),
+        "{texts:?}"
+    );
+    assert!(texts.iter().any(|t| *t == "0.5" || *t == "0.50"), "the fractional axis keeps decimals: {texts:?}");
 }

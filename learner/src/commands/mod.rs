@@ -146,6 +146,14 @@ pub enum Command {
         /// The run directory.
         run_dir: PathBuf,
     },
+    /// Keep only what evaluation needs of a finished run: its newest checkpoint becomes
+    /// policy-only (the actor's parameters, ~0.9 MB for the paper's networks) and the
+    /// older ones are deleted. `skein eval`, `render` and `report` read it; the run can
+    /// no longer be resumed.
+    Slim {
+        /// The run directory.
+        run_dir: PathBuf,
+    },
     /// Benchmarks that print machine-readable results.
     Bench {
         #[command(subcommand)]
@@ -220,6 +228,18 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Report { run_dir } => {
             let files = crate::plots::report::training_figures(&run_dir)?;
             tracing::info!("skein report: {} files in {}", files.len(), run_dir.join("figures").display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Slim { run_dir } => {
+            // Held for the rewrite: a training of the run (or a second slim) is refused.
+            let _lock = crate::run::run_dir::RunLock::take(&run_dir)?;
+            let (ckpt, before, after) = crate::run::checkpoint::slim(&run_dir)?;
+            println!(
+                "skein slim: {} is policy-only; checkpoints {:.2} MB -> {:.2} MB",
+                ckpt.display(),
+                before as f64 / 1e6,
+                after as f64 / 1e6
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim::run(&args).map(|_| ExitCode::SUCCESS),

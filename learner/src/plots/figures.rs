@@ -152,6 +152,13 @@ fn draw_grid<DB: DrawingBackend>(
 
 type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
+/// A tick label on an axis of counts: the integer at an integral tick, nothing between
+/// (plotters puts ticks at 0.2 steps on a short range).
+pub fn count_label(x: &f64) -> String {
+    let k = x.round();
+    if (x - k).abs() < 1e-9 { format!("{}", k as i64) } else { String::new() }
+}
+
 /// The range of `vals`, widened by 5% (a flat or empty range gets a unit width).
 fn padded(vals: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     let (lo, hi) =
@@ -176,7 +183,14 @@ fn draw_lines<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &LinePanel) 
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(xr, yr)?;
-    chart.configure_mesh().x_desc(&p.x_label).y_desc(&p.y_label).label_style(("sans-serif", 13)).draw()?;
+    // Counts along x (iterations, steps) take integer ticks only: "100", not "100.0".
+    let counts = p.series.iter().flat_map(|s| s.points.iter()).all(|q| !q.0.is_finite() || q.0.fract() == 0.0);
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc(&p.x_label).y_desc(&p.y_label).label_style(("sans-serif", 13));
+    if counts {
+        mesh.x_label_formatter(&count_label);
+    }
+    mesh.draw()?;
     for s in &p.series {
         if let Some(band) = &s.band {
             let band: Vec<_> = band.iter().filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite()).collect();

@@ -46,6 +46,11 @@ pub struct CheckpointMeta {
     /// or from `meta.json` in checkpoints written before `envs.bin`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collector: Option<CollectorSnapshot>,
+    /// A policy-only checkpoint ([`slim`]): `weights.safetensors` holds the actor's
+    /// parameters alone (no critic, no Adam moments) and there are no envs. Evaluation,
+    /// rendering and reports read it ([`load_policy`]); training cannot resume from it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub policy_only: bool,
 }
 
 /// The tensors a checkpoint holds, by name.
@@ -110,6 +115,7 @@ fn write_files(
         adam_steps: [mappo.actor_opt.t, mappo.critic_opt.t],
         learner_rng: mappo.rng.clone(),
         collector: None,
+        policy_only: false,
     };
     write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
     let envs_sum = match envs {
@@ -291,13 +297,61 @@ pub fn read_meta(ckpt: &Path) -> anyhow::Result<CheckpointMeta> {
     Ok(meta)
 }
 
-/// Loads a checkpoint into networks, optimisers and collector built from its config.
+/// Loads a checkpoint into networks, optimisers and collector built from its config:
+/// what a resume needs. A policy-only checkpoint ([`slim`]) is refused.
 pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: Option<&mut Collector>) -> anyhow::Result<CheckpointMeta> {
     let meta = read_meta(ckpt)?;
-    let wpath = ckpt.join(WEIGHTS);
-    let stored = candle_core::safetensors::load(&wpath, &Device::Cpu)
-        .with_context(|| format!("{} is truncated or not a safetensors file", wpath.display()))?;
+    if meta.policy_only {
+        bail!(
+            "{} is a policy-only checkpoint (skein slim): it holds the trained policy for evaluation, not the critic, Adam moments and envs a resume needs",
+            ckpt.display()
+        );
+    }
+    let stored = stored_tensors(ckpt)?;
     let expected = tensors(mappo)?;
+    load_tensors(ckpt, &stored, &expected, mappo, &["actor", "critic"])?;
+    mappo.actor_opt.t = meta.adam_steps[0];
+    mappo.critic_opt.t = meta.adam_steps[1];
+    mappo.rng = meta.learner_rng.clone();
+    if let (Some(c), Some(snap)) = (collector, meta.collector.clone()) {
+        c.restore(snap).context("checkpoint does not fit the envs of its config")?;
+    }
+    Ok(meta)
+}
+
+/// Loads the trained policy of a checkpoint, full or policy-only, into `mappo`'s actor
+/// (evaluation, rendering); the critic and optimisers keep what they were built with.
+pub fn load_policy(ckpt: &Path, mappo: &mut Mappo) -> anyhow::Result<CheckpointMeta> {
+    let meta = read_meta(ckpt)?;
+    let stored = stored_tensors(ckpt)?;
+    let mut expected = tensors(mappo)?;
+    if meta.policy_only {
+        expected.retain(|name, _| name.starts_with("actor/"));
+        load_tensors(ckpt, &stored, &expected, mappo, &["actor"])?;
+    } else {
+        load_tensors(ckpt, &stored, &expected, mappo, &["actor", "critic"])?;
+    }
+    Ok(meta)
+}
+
+/// A checkpoint's tensors, by name.
+fn stored_tensors(ckpt: &Path) -> anyhow::Result<HashMap<String, Tensor>> {
+    let wpath = ckpt.join(WEIGHTS);
+    candle_core::safetensors::load(&wpath, &Device::Cpu)
+        .with_context(|| format!("{} is truncated or not a safetensors file", wpath.display()))
+}
+
+/// Checks `stored` against the `expected` names and shapes (every one there, no other),
+/// then copies the networks named in `nets` ("actor", "critic": parameters and, where
+/// `expected` holds them, Adam moments) into `mappo`; every value must be finite.
+fn load_tensors(
+    ckpt: &Path,
+    stored: &HashMap<String, Tensor>,
+    expected: &HashMap<String, Tensor>,
+    mappo: &mut Mappo,
+    nets: &[&str],
+) -> anyhow::Result<()> {
+    let wpath = ckpt.join(WEIGHTS);
     let mut names: Vec<&String> = expected.keys().collect();
     names.sort();
     for name in names {
@@ -333,19 +387,80 @@ pub fn load(ckpt: &Path, mappo: &mut Mappo, collector: Option<&mut Collector>) -
     for (prefix, p, opt) in
         [("actor", &mut mappo.actor, &mut mappo.actor_opt), ("critic", &mut mappo.critic, &mut mappo.critic_opt)]
     {
+        if !nets.contains(&prefix) {
+            continue;
+        }
         for k in 0..p.names().len() {
             let name = p.names()[k].clone();
             let r = p.range_of(k);
             p.data[r.clone()].copy_from_slice(&values(&format!("{prefix}/{name}"))?);
-            opt.m[r.clone()].copy_from_slice(&values(&format!("{prefix}_adam_m/{name}"))?);
-            opt.v[r].copy_from_slice(&values(&format!("{prefix}_adam_v/{name}"))?);
+            if expected.contains_key(&format!("{prefix}_adam_m/{name}")) {
+                opt.m[r.clone()].copy_from_slice(&values(&format!("{prefix}_adam_m/{name}"))?);
+                opt.v[r].copy_from_slice(&values(&format!("{prefix}_adam_v/{name}"))?);
+            }
         }
     }
-    mappo.actor_opt.t = meta.adam_steps[0];
-    mappo.critic_opt.t = meta.adam_steps[1];
-    mappo.rng = meta.learner_rng.clone();
-    if let (Some(c), Some(snap)) = (collector, meta.collector.clone()) {
-        c.restore(snap).context("checkpoint does not fit the envs of its config")?;
+    Ok(())
+}
+
+/// Makes the newest checkpoint of the run at `run_dir` policy-only and deletes the
+/// older ones: what evaluation needs of a finished run (the actor, 0.9 MB for the paper
+/// networks), against 5.6 MB with critic, Adam moments and envs. The new files are
+/// written and checksummed beside the old ones and swapped in by renames; the run
+/// cannot be resumed afterwards. Returns (checkpoint, bytes before, bytes after).
+pub fn slim(run_dir: &Path) -> anyhow::Result<(PathBuf, u64, u64)> {
+    let dir = run_dir.join("checkpoints");
+    let all = list(&dir)?;
+    let Some((iteration, ckpt)) = all.last().cloned() else {
+        bail!("{} holds no checkpoint", dir.display());
+    };
+    let size = |paths: &[PathBuf]| -> u64 {
+        paths
+            .iter()
+            .flat_map(|p| std::fs::read_dir(p).into_iter().flatten().flatten())
+            .filter_map(|e| e.metadata().ok())
+            .map(|m| m.len())
+            .sum()
+    };
+    let before = size(&all.iter().map(|(_, p)| p.clone()).collect::<Vec<_>>());
+    let mut meta = read_meta(&ckpt)?;
+    let stored = stored_tensors(&ckpt)?;
+    let actor: HashMap<String, Tensor> = stored.into_iter().filter(|(k, _)| k.starts_with("actor/")).collect();
+    if actor.is_empty() {
+        bail!("{}: no actor tensors in {WEIGHTS}", ckpt.display());
     }
-    Ok(meta)
+    meta.collector = None;
+    meta.policy_only = true;
+    let tmp = dir.join(format!(".slim-{iteration:08}"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let written = (|| -> anyhow::Result<()> {
+        std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        let wpath = tmp.join(WEIGHTS);
+        candle_core::safetensors::save(&actor, &wpath)
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", wpath.display()))?;
+        sync_file(&wpath)?;
+        write_synced(&tmp.join(META), &serde_json::to_vec(&meta)?)?;
+        let read = |f: &str| std::fs::read(tmp.join(f)).with_context(|| format!("cannot read back {f}"));
+        let sums = Checksums {
+            weights_safetensors: crc_text(&read(WEIGHTS)?),
+            meta_json: crc_text(&read(META)?),
+            envs_bin: None,
+        };
+        write_synced(&tmp.join(CHECKSUMS), &serde_json::to_vec_pretty(&sums)?)?;
+        sync_dir(&tmp)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written?;
+    let old = dir.join(format!(".old-{iteration:08}"));
+    std::fs::rename(&ckpt, &old).with_context(|| format!("cannot move {} aside", ckpt.display()))?;
+    std::fs::rename(&tmp, &ckpt)
+        .with_context(|| format!("cannot move the policy-only checkpoint into {}", ckpt.display()))?;
+    sync_dir(&dir)?;
+    std::fs::remove_dir_all(&old).with_context(|| format!("cannot remove {}", old.display()))?;
+    for (_, p) in &all[..all.len() - 1] {
+        std::fs::remove_dir_all(p).with_context(|| format!("cannot remove the older checkpoint {}", p.display()))?;
+    }
+    Ok((ckpt.clone(), before, size(std::slice::from_ref(&ckpt))))
 }
