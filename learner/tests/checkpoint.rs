@@ -171,6 +171,29 @@ fn skein(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_skein")).args(args).output().unwrap()
 }
 
+/// `skein train` of the one-agent test config into `run_dir` (one epoch per iteration,
+/// a checkpoint every iteration), `iterations` of them.
+fn train_quick(run_dir: &str, iterations: u32) -> std::process::Output {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
+    let n = iterations.to_string();
+    skein(&[
+        "train",
+        "--workers",
+        "0",
+        "--config",
+        config,
+        "--set",
+        "mappo.epochs=1",
+        "--set",
+        "train.checkpoint_every=1",
+        "--iterations",
+        &n,
+        "--run-dir",
+        run_dir,
+        "--force",
+    ])
+}
+
 #[test]
 fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
@@ -260,24 +283,9 @@ fn a_checkpoint_with_non_finite_weights_is_refused() {
 /// the checkpoint (rows missing) are refused and left as they were.
 #[test]
 fn resume_cuts_rows_past_the_checkpoint_and_refuses_metrics_that_do_not_fit_it() {
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
     let dir = tmp("cut-back");
     let d = dir.to_str().unwrap();
-    let out = skein(&[
-        "train",
-        "--workers",
-        "0",
-        "--config",
-        config,
-        "--set",
-        "mappo.epochs=1",
-        "--set",
-        "train.checkpoint_every=1",
-        "--iterations",
-        "3",
-        "--run-dir",
-        d,
-    ]);
+    let out = train_quick(d, 3);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // As if the process died after writing row 3 but before its checkpoint.
     std::fs::remove_dir_all(dir.join("checkpoints/00000003")).unwrap();
@@ -351,26 +359,9 @@ fn a_run_with_an_earlier_versions_metrics_resumes_with_the_new_columns() {
 /// gives the same numbers from it, a resume is refused, saying why.
 #[test]
 fn a_slimmed_run_evaluates_the_same_and_refuses_a_resume() {
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
     let dir = tmp("slim");
     let d = dir.to_str().unwrap();
-    let train = [
-        "train",
-        "--workers",
-        "0",
-        "--config",
-        config,
-        "--set",
-        "mappo.epochs=1",
-        "--set",
-        "train.checkpoint_every=1",
-        "--iterations",
-        "3",
-        "--run-dir",
-        d,
-        "--force",
-    ];
-    assert!(skein(&train).status.success());
+    assert!(train_quick(d, 3).status.success());
     let eval = |name: &str| {
         let out = skein(&["eval", d, "--episodes", "8", "--name", name]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
