@@ -123,25 +123,9 @@ fn another_architecture_or_a_truncated_file_is_refused_clearly() {
 /// naming the damaged file and the newest intact checkpoint, and write nothing.
 #[test]
 fn bit_damage_in_any_file_of_a_checkpoint_is_refused_and_the_intact_one_named() {
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tests/learn_single.toml");
     for file in ["weights.safetensors", "meta.json", "envs.bin", "checksums.json"] {
         let dir = tmp(&format!("damaged-{file}"));
-        let out = skein(&[
-            "train",
-            "--workers",
-            "0",
-            "--config",
-            config,
-            "--set",
-            "mappo.epochs=1",
-            "--set",
-            "train.checkpoint_every=1",
-            "--iterations",
-            "2",
-            "--run-dir",
-            dir.to_str().unwrap(),
-            "--force",
-        ]);
+        let out = train_quick(dir.to_str().unwrap(), 2);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let damaged = dir.join("checkpoints/00000002").join(file);
         let mut bytes = std::fs::read(&damaged).unwrap();

@@ -20,7 +20,8 @@ velocity between the two runs: how much VMAS's own arithmetic amplifies a differ
 of that size (contacts are stiff), the bound the Rust test derives its tolerance from.
 
 VMAS runs in float64; its states, lidar readings and gaps are stored rounded to
-float32 (at most 3e-7 m off at |x| <= 5 m, against the test's 1e-5), the initial states
+float32 (VMAS_TRACES_F64=1 stores them in float64 instead, to see skein's differences
+below float32's rounding; twice the size, not committed) (at most 3e-7 m off at |x| <= 5 m, against the test's 1e-5), the initial states
 in float64 and the actions as the float32 values both simulators are given.
 
 File format: one JSON line (the header: case, VMAS version, world, agents, and the
