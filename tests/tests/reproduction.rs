@@ -1,151 +1,245 @@
-//! The committed reproduction of the paper (`tests/reproduction/paper/`, issue 18): every
-//! scheme's committed checkpoint, evaluated again with the protocol and seed its committed
-//! evaluation names, gives the committed numbers back exactly on a machine like the one
-//! that computed them, and within sampling error on another (the products' rounding
-//! depends on the instruction set, bf16 products need AMX or AVX512-BF16, and the `gemm`
-//! crate blocks by the cache sizes; a deterministic episode can turn on one rounding).
-//! That machine is the `host.json` skein eval writes beside each evaluation's
-//! metrics.json, and this one is the `host.json` of the evaluation run here. An evaluation computed with f32 products
-//! (on a CPU without a bf16 path, or forced with `SKEIN_NO_ONEDNN` where `host.json`
-//! says `"products": "f32"`) is evaluated again with f32 products wherever the test
-//! runs. Evaluation only: seconds.
+//! The committed reproductions of the paper (`tests/reproduction/paper/`, issue 18, and
+//! `tests/reproduction/paper-vmas/`, issue 35), checked by running skein's code again.
+//!
+//! **Every committed evaluation is evaluated again**, whole: each `<scheme>/eval/<name>/`
+//! (a trained policy under its own filter or another, and the random and greedy
+//! baselines under a scheme's reward) is run again by `skein eval` from the scheme's
+//! committed checkpoint, with the protocol, seed, policy and `--set` overrides its
+//! metrics.json names. Everything it writes must come back bit for bit: metrics.json
+//! (but for the checkpoint's path and the seconds), every per-episode row of episodes.csv,
+//! the CSVs, and a trained policy's entropy.json. So a change to the sim, the filters,
+//! the rewards, the networks' forward, the deterministic action, a baseline's script or
+//! the evaluation's seeding fails here, whatever the machine.
+//!
+//! **Exact on every machine.** Every committed evaluation ran f32 products (its
+//! host.json says `"products": "f32"`, or names none for a baseline), and so does the
+//! evaluation here (`SKEIN_NO_ONEDNN=1`). The f32 path is the same arithmetic on every
+//! CPU measured: the committed evaluations were re-run bit-identical on an Intel Xeon with
+//! AMX and AVX-512, an AMD Zen 4 with AVX-512 and two AMD Zen 3 machines with AVX2
+//! (`paper/LOG.md`, sessions 12-14 and "The entropy in parts"; and this test, run on each
+//! session's machine since): at these layer sizes the `gemm` crate's f32 kernels and our
+//! element-wise loops give the same bits at the AVX2 and AVX-512 widths. bf16 products are the one arithmetic that differs between CPUs (AMX and
+//! AVX512-BF16 round differently; R4's policy on the Zen 4 acquires 1.76 targets in bf16
+//! against 1.74 in f32), so no committed evaluation may use them: a bf16 host.json fails
+//! here, naming the command that re-evaluates it in f32. No tolerance is needed, and none
+//! is allowed: the safety claims (0 collisions under `braking`) are exact too.
+//!
+//! **The headlines, asserted on the evaluations run here**, including those where ours
+//! differs from the paper, so that a change that turns a "differs" into a "holds" (or
+//! back) fails until README.md says so. Then the training claims, on the committed
+//! training metrics.
+//!
+//! Cost: 13 evaluations of 200 envs x 100 steps, two at a time, ~20 s in CI.
 
 mod common;
 
-use common::{Scratch, scratch, skein};
+use common::{scratch, skein};
 use serde_json::Value;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// `tests/reproduction/paper` of this checkout.
-fn paper_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("reproduction/paper")
+/// `tests/reproduction/<name>` of this checkout.
+fn reproduction_dir(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("reproduction").join(name)
 }
 
-/// A scheme's committed evaluation: the checkpoint it evaluated and the metrics.json
-/// `skein ablate` wrote for it.
-struct Committed {
+/// The reproductions whose committed evaluations are run again.
+const REPRODUCTIONS: [&str; 2] = ["paper", "paper-vmas"];
+
+/// One committed evaluation: `<reproduction>/<scheme>/eval/<name>/`.
+struct CommittedEval {
+    /// `paper` or `paper-vmas`.
+    reproduction: &'static str,
+    /// The scheme's folder name (`R4`, `R4-braking`, ...).
     scheme: String,
-    /// The evaluation's folder (`<scheme>/eval/ablation`).
-    eval_dir: PathBuf,
+    /// The evaluation's name (`ablation`, `ablation-random`, ...).
+    name: String,
+    /// The evaluation's folder.
+    dir: PathBuf,
+    /// The scheme's committed checkpoint: the one the evaluation names, or, for a
+    /// baseline (which names none), the one whose config it ran.
     checkpoint: PathBuf,
+    /// Its metrics.json.
     metrics: Value,
 }
 
-/// The schemes with a committed checkpoint and evaluation (`eval/ablation`).
-fn committed() -> Vec<Committed> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(paper_dir()).expect("tests/reproduction/paper") {
-        let dir = entry.expect("dir entry").path();
-        let path = dir.join("eval/ablation/metrics.json");
-        let Ok(text) = std::fs::read_to_string(&path) else { continue };
-        let metrics: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        // The checkpoint the evaluation names (a run's folder keeps one when committed).
-        let named = metrics["checkpoint"].as_str().unwrap_or_else(|| panic!("{}: no checkpoint", path.display()));
-        let checkpoint = dir.join("checkpoints").join(Path::new(named).file_name().expect("a checkpoint path"));
-        assert!(checkpoint.join("meta.json").is_file(), "{}: {named} is not committed", dir.display());
-        let scheme = dir.file_name().unwrap().to_string_lossy().into_owned();
-        out.push(Committed { scheme, eval_dir: dir.join("eval/ablation"), checkpoint, metrics });
+impl CommittedEval {
+    /// `paper/R4/ablation-random`, as messages name it.
+    fn label(&self) -> String {
+        format!("{}/{}/{}", self.reproduction, self.scheme, self.name)
     }
-    out.sort_by(|a, b| a.scheme.cmp(&b.scheme));
+}
+
+/// Reads and parses a JSON file, panicking with its path.
+fn read_json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The folders directly under `dir`, sorted (none if `dir` does not exist).
+fn subdirs(dir: &Path) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .map(|e| e.expect("dir entry").path())
+        .filter(|p| p.is_dir())
+        .collect();
+    out.sort();
     out
 }
 
-/// A copy of the checkpoint in a scratch run directory (evaluating writes `eval/` into
-/// the run, and the committed tree must stay as it is): the run directory, and the
-/// copied checkpoint's path in it.
-fn scratch_copy(c: &Committed) -> (Scratch, PathBuf) {
-    let run = scratch(&format!("repro-{}", c.scheme));
+/// Every committed evaluation of every reproduction, in a fixed order.
+fn committed_evals() -> Vec<CommittedEval> {
+    let mut out = Vec::new();
+    for reproduction in REPRODUCTIONS {
+        for scheme_dir in subdirs(&reproduction_dir(reproduction)) {
+            let scheme = scheme_dir.file_name().unwrap().to_string_lossy().into_owned();
+            let checkpoints = subdirs(&scheme_dir.join("checkpoints"));
+            for dir in subdirs(&scheme_dir.join("eval")) {
+                let metrics = read_json(&dir.join("metrics.json"));
+                let name = dir.file_name().unwrap().to_string_lossy().into_owned();
+                let checkpoint = match metrics["checkpoint"].as_str() {
+                    Some(named) => scheme_dir.join("checkpoints").join(Path::new(named).file_name().expect("a path")),
+                    None => match checkpoints.as_slice() {
+                        [one] => one.clone(),
+                        other => {
+                            panic!("{}: a baseline's config is its run's one checkpoint: {other:?}", dir.display())
+                        }
+                    },
+                };
+                assert!(
+                    checkpoint.join("meta.json").is_file(),
+                    "{}: {} is not committed",
+                    dir.display(),
+                    checkpoint.display()
+                );
+                out.push(CommittedEval { reproduction, scheme: scheme.clone(), name, dir, checkpoint, metrics });
+            }
+        }
+    }
+    out
+}
+
+/// A committed evaluation run again: what `skein eval` wrote, read back.
+struct Rerun {
+    committed: CommittedEval,
+    /// metrics.json as `--json` printed it.
+    metrics: Value,
+    /// The products the evaluation here ran (host.json's `products`).
+    products: Option<Value>,
+    /// This machine, as host.json names it.
+    host: Value,
+    /// Every other file of the evaluation's folder (CSVs, entropy.json), by name.
+    files: BTreeMap<String, Vec<u8>>,
+}
+
+/// The files of an evaluation folder but metrics.json and host.json, by name.
+fn result_files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.expect("dir entry").path())
+        .filter(|p| p.is_file())
+        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), p))
+        .filter(|(n, _)| n != "metrics.json" && n != "host.json")
+        .map(|(n, p)| (n, std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))))
+        .collect()
+}
+
+/// Runs `c` again with skein eval in a scratch copy of its checkpoint (evaluating writes
+/// `eval/` into the run, and the committed tree stays as it is).
+fn rerun(c: CommittedEval) -> Result<Rerun, String> {
+    let host = read_json(&c.dir.join("host.json"));
+    match host.get("products") {
+        None if c.metrics["policy"] != "trained" => {}
+        Some(p) if p == "f32" => {}
+        other => {
+            return Err(format!(
+                "{}: committed with products {other:?}; committed evaluations run f32 products, exact on every \
+                 machine: evaluate again with `SKEIN_NO_ONEDNN=1 skein eval ...` (or `skein ablate` under it)",
+                c.label()
+            ));
+        }
+    }
+    let run = scratch(&format!("repro-{}-{}-{}", c.reproduction, c.scheme, c.name));
     let dst = run.join("checkpoints").join(c.checkpoint.file_name().unwrap());
     std::fs::create_dir_all(&dst).unwrap();
     for f in std::fs::read_dir(&c.checkpoint).unwrap() {
         let f = f.unwrap().path();
         std::fs::copy(&f, dst.join(f.file_name().unwrap())).unwrap();
     }
-    (run, dst)
-}
-
-/// The `host.json` of the one evaluation `skein eval` wrote into the scratch run `run`:
-/// this machine's fingerprint, as skein records it.
-fn scratch_host_json(run: &Path) -> Value {
-    let evals: Vec<PathBuf> = std::fs::read_dir(run.join("eval"))
-        .expect("skein eval wrote eval/")
-        .map(|e| e.expect("dir entry").path())
-        .filter(|p| p.is_dir())
-        .collect();
-    assert_eq!(evals.len(), 1, "one evaluation in {}: {evals:?}", run.display());
-    let path = evals[0].join("host.json");
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-/// A `host.json` without its `about` text and the `products` the evaluation ran: the
-/// machine alone, and the products.
-fn split_host(mut host: Value, path: &Path) -> (Value, Option<Value>) {
-    let fields = host.as_object_mut().unwrap_or_else(|| panic!("{}: not an object", path.display()));
+    let spec = &c.metrics["spec"];
+    let mut cmd = skein();
+    cmd.env("SKEIN_NO_ONEDNN", "1").arg("eval").arg(&dst).args(["--json", "-q", "--name", &c.name]);
+    cmd.arg("--policy").arg(c.metrics["policy"].as_str().expect("policy"));
+    for key in ["episodes", "steps", "seed"] {
+        cmd.arg(format!("--{key}")).arg(spec[key].to_string());
+    }
+    for set in c.metrics["sets"].as_array().expect("sets") {
+        cmd.arg("--set").arg(set.as_str().expect("a --set string"));
+    }
+    let out = cmd.output().expect("skein eval starts");
+    if !out.status.success() {
+        return Err(format!("{}: skein eval failed: {}", c.label(), String::from_utf8_lossy(&out.stderr)));
+    }
+    let metrics: Value = serde_json::from_slice(&out.stdout).map_err(|e| format!("{}: --json: {e}", c.label()))?;
+    let dir = run.join("eval").join(&c.name);
+    let mut host = read_json(&dir.join("host.json"));
+    let fields = host.as_object_mut().expect("host.json is an object");
     fields.remove("about");
     let products = fields.remove("products");
-    (host, products)
+    Ok(Rerun { files: result_files(&dir), committed: c, metrics, products, host })
 }
 
-/// The machine that computed an evaluation, as its `host.json` records it.
-struct CommittingHost {
-    /// The `host.json` read, beside the evaluation's metrics.json.
-    path: PathBuf,
-    /// Its fields without the `about` text and the `products` the evaluation ran: what
-    /// skein eval writes for this machine.
-    fingerprint: Value,
-    /// Whether the evaluation ran f32 products: the host had no bf16 path, or its
-    /// `host.json` says `"products": "f32"` (an evaluation forced to f32 with
-    /// `SKEIN_NO_ONEDNN` on a CPU with bf16, to keep the arithmetic of the others).
-    f32_products: bool,
+/// Every committed evaluation, run again once for all the tests of this file, as many at
+/// a time as this machine has cores.
+fn reruns() -> &'static [Result<Rerun, String>] {
+    static RERUNS: OnceLock<Vec<Result<Rerun, String>>> = OnceLock::new();
+    RERUNS.get_or_init(|| {
+        let todo: Vec<std::sync::Mutex<Option<CommittedEval>>> =
+            committed_evals().into_iter().map(|c| std::sync::Mutex::new(Some(c))).collect();
+        let next = AtomicUsize::new(0);
+        let threads = std::thread::available_parallelism().map_or(2, |n| n.get()).min(todo.len().max(1));
+        let mut done: Vec<(usize, Result<Rerun, String>)> = std::thread::scope(|s| {
+            let workers: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut mine = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, Ordering::Relaxed);
+                            let Some(slot) = todo.get(i) else { break };
+                            let c = slot.lock().unwrap().take().expect("each evaluation taken once");
+                            let label = c.label();
+                            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| rerun(c)))
+                                .unwrap_or_else(|_| Err(format!("{label}: evaluating it again panicked")));
+                            mine.push((i, r));
+                        }
+                        mine
+                    })
+                })
+                .collect();
+            workers.into_iter().flat_map(|w| w.join().expect("a rerun thread")).collect()
+        });
+        done.sort_by_key(|(i, _)| *i);
+        done.into_iter().map(|(_, r)| r).collect()
+    })
 }
 
-/// `c`'s committing host, from one read of the `host.json` beside its metrics.json.
-fn committing_host(c: &Committed) -> CommittingHost {
-    let path = c.eval_dir.join("host.json");
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let host: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let (fingerprint, products) = split_host(host, &path);
-    let f32_products = match products {
-        None => !has_bf16(&fingerprint),
-        Some(p) if p == "f32" => true,
-        Some(p) if p == "bf16" => false,
-        Some(p) => panic!("{}: products {p}: expected \"f32\" or \"bf16\"", path.display()),
-    };
-    CommittingHost { path, fingerprint, f32_products }
+/// The evaluations run again, each checked to have run: a failed one fails the test.
+fn evaluated() -> Vec<&'static Rerun> {
+    reruns().iter().map(|r| r.as_ref().unwrap_or_else(|e| panic!("{e}"))).collect()
 }
 
-/// Whether a machine of `fingerprint` runs bf16 products (AMX or AVX512-BF16 for oneDNN).
-fn has_bf16(fingerprint: &Value) -> bool {
-    fingerprint["cpu_flags"].as_array().is_some_and(|f| f.iter().any(|x| x == "amx_bf16" || x == "avx512_bf16"))
+/// The evaluation `reproduction/scheme/name`, run again.
+fn find(reproduction: &str, scheme: &str, name: &str) -> &'static Rerun {
+    evaluated()
+        .into_iter()
+        .find(|r| r.committed.reproduction == reproduction && r.committed.scheme == scheme && r.committed.name == name)
+        .unwrap_or_else(|| panic!("no committed evaluation {reproduction}/{scheme}/eval/{name}"))
 }
 
-/// Does this machine (`here`, the fingerprint of the evaluation just run) round like
-/// `host`, the one that computed `scheme`'s evaluation?
-fn like_the_committing_host(scheme: &str, here: &Value, host: &CommittingHost) -> bool {
-    if *here != host.fingerprint {
-        eprintln!(
-            "{scheme}: this machine is not the one of {} ({here} against {}): sampling error allowed",
-            host.path.display(),
-            host.fingerprint
-        );
-    }
-    *here == host.fingerprint
-}
-
-/// On another machine: the same protocol, and the headline numbers within ~3 standard
-/// errors of 200 episodes (targets: sd ~0.9, so 0.2; fractions: 0.1).
-fn assert_close(scheme: &str, again: &Value, committed: &Value) {
-    for key in ["iteration", "filter", "scheme", "sets", "policy", "spec", "n_targets"] {
-        assert_eq!(again[key], committed[key], "{scheme}: {key}");
-    }
-    for (key, tol) in [("final_targets_mean", 0.2), ("collision_episode_fraction", 0.1), ("terminated_fraction", 0.1)] {
-        let (a, c) = (again[key].as_f64().unwrap_or(f64::NAN), committed[key].as_f64().unwrap_or(f64::NAN));
-        assert!((a - c).abs() <= tol, "{scheme}: {key} {a} here, {c} committed (allowed: ±{tol})");
-    }
-}
-
-/// The metrics without what names the place or the time of a run.
+/// The metrics without what names the place or the time of an evaluation.
 fn comparable(mut v: Value) -> Value {
     let m = v.as_object_mut().expect("metrics.json is an object");
     m.remove("checkpoint");
@@ -153,64 +247,221 @@ fn comparable(mut v: Value) -> Value {
     v
 }
 
+/// What differs between a committed evaluation and its rerun, one line per difference
+/// (empty where they are the same).
+fn differences(r: &Rerun) -> Vec<String> {
+    let c = &r.committed;
+    let mut out = Vec::new();
+    let (again, committed) = (comparable(r.metrics.clone()), comparable(c.metrics.clone()));
+    let keys: std::collections::BTreeSet<&String> =
+        committed.as_object().unwrap().keys().chain(again.as_object().unwrap().keys()).collect();
+    for k in keys {
+        let (was, now) = (committed.get(k.as_str()), again.get(k.as_str()));
+        if was != now {
+            out.push(format!("metrics.json {k}: committed {}, now {}", short(was), short(now)));
+        }
+    }
+    if c.metrics["policy"] == "trained" && r.products != Some(Value::from("f32")) {
+        out.push(format!("host.json products: {:?} here, f32 committed", r.products));
+    }
+    let committed_files = result_files(&c.dir);
+    let names: std::collections::BTreeSet<&String> = committed_files.keys().chain(r.files.keys()).collect();
+    for name in names {
+        match (committed_files.get(name), r.files.get(name)) {
+            (Some(a), Some(b)) if a == b => {}
+            (Some(a), Some(b)) => out.push(format!("{name}: {}", first_differing_line(a, b))),
+            (Some(_), None) => out.push(format!("{name}: committed, not written now")),
+            (None, _) => out.push(format!("{name}: written now, not committed")),
+        }
+    }
+    out
+}
+
+/// A JSON value in at most 120 characters.
+fn short(v: Option<&Value>) -> String {
+    let s = v.map_or("(absent)".to_string(), Value::to_string);
+    if s.len() > 120 { format!("{}...", &s[..s.floor_char_boundary(117)]) } else { s }
+}
+
+/// The first line where two texts differ, both sides.
+fn first_differing_line(committed: &[u8], now: &[u8]) -> String {
+    let (a, b) = (String::from_utf8_lossy(committed), String::from_utf8_lossy(now));
+    let (mut la, mut lb) = (a.lines(), b.lines());
+    for n in 1.. {
+        match (la.next(), lb.next()) {
+            (Some(x), Some(y)) if x == y => continue,
+            (x, y) => return format!("line {n}: committed {:?}, now {:?}", x.unwrap_or(""), y.unwrap_or("")),
+        }
+    }
+    unreachable!()
+}
+
 #[test]
-fn committed_checkpoints_evaluate_to_their_committed_numbers() {
-    let all = committed();
-    let schemes: Vec<&str> = all.iter().map(|c| c.scheme.as_str()).collect();
-    assert!(schemes.contains(&"R1"), "committed evaluations: {schemes:?}");
-    for c in &all {
-        let host = committing_host(c);
-        let spec = &c.metrics["spec"];
-        let mut cmd = skein();
-        // A bf16 config evaluated where the CPU had no bf16 path (or forced to f32) ran its
-        // products in f32: so does the evaluation here, whatever this CPU has.
-        if host.f32_products {
-            cmd.env("SKEIN_NO_ONEDNN", "1");
-        } else {
-            cmd.env_remove("SKEIN_NO_ONEDNN");
+fn every_committed_evaluation_runs_again_bit_for_bit() {
+    let all = reruns();
+    let labels: Vec<String> =
+        all.iter().map(|r| r.as_ref().map_or_else(|e| e.clone(), |r| r.committed.label())).collect();
+    // The paper reproduction's 13: 7 trained policies, R4's under two more filters, and
+    // the random and greedy baselines under R1's and R4's rewards.
+    let paper = labels.iter().filter(|l| l.starts_with("paper/")).count();
+    assert!(paper >= 13, "committed evaluations of paper/: {labels:?}");
+    let mut failures = Vec::new();
+    for r in all {
+        match r {
+            Err(e) => failures.push(e.clone()),
+            Ok(r) => {
+                let d = differences(r);
+                if !d.is_empty() {
+                    failures.push(format!(
+                        "{} evaluates differently now (this machine: {}):\n  {}",
+                        r.committed.label(),
+                        r.host,
+                        d.join("\n  ")
+                    ));
+                }
+            }
         }
-        let (run, checkpoint) = scratch_copy(c);
-        cmd.arg("eval").arg(&checkpoint).arg("--json").arg("-q");
-        for key in ["episodes", "steps", "seed"] {
-            cmd.arg(format!("--{key}")).arg(spec[key].to_string());
-        }
-        for set in c.metrics["sets"].as_array().expect("sets") {
-            cmd.arg("--set").arg(set.as_str().expect("a --set string"));
-        }
-        let out = cmd.output().expect("skein eval");
-        assert!(out.status.success(), "{}: skein eval failed: {}", c.scheme, String::from_utf8_lossy(&out.stderr));
-        let again: Value = serde_json::from_slice(&out.stdout).expect("--json prints metrics.json");
-        let (here, products) = split_host(scratch_host_json(&run), &run);
-        let expected = if host.f32_products { "f32" } else { "bf16" };
-        let exact = like_the_committing_host(&c.scheme, &here, &host);
-        // Where this machine has the committing host's bf16 path, it ran the same products.
-        if exact || host.f32_products {
-            assert_eq!(products, Some(Value::from(expected)), "{}: the products of the evaluation here", c.scheme);
-        }
-        let (again, committed) = (comparable(again), comparable(c.metrics.clone()));
-        if !exact {
-            assert_close(&c.scheme, &again, &committed);
-        } else if again != committed {
-            let diff: Vec<String> = committed
-                .as_object()
-                .unwrap()
-                .iter()
-                .filter(|(k, v)| again.get(k.as_str()) != Some(v))
-                .map(|(k, v)| format!("{k}: committed {v}, now {}", again.get(k.as_str()).unwrap_or(&Value::Null)))
-                .collect();
-            panic!("{}: the committed checkpoint evaluates differently now:\n{}", c.scheme, diff.join("\n"));
+    }
+    assert!(failures.is_empty(), "{} of {} committed evaluations:\n{}", failures.len(), all.len(), failures.join("\n"));
+}
+
+/// A number of metrics.json.
+fn num(r: &Rerun, key: &str) -> f64 {
+    r.metrics[key].as_f64().unwrap_or_else(|| panic!("{}: {key} {}", r.committed.label(), r.metrics[key]))
+}
+
+/// The standard error of a difference of two means over independent episodes.
+fn se_diff(sd_a: f64, n_a: f64, sd_b: f64, n_b: f64) -> f64 {
+    (sd_a * sd_a / n_a + sd_b * sd_b / n_b).sqrt()
+}
+
+/// Episodes of an evaluation.
+fn episodes(r: &Rerun) -> f64 {
+    r.metrics["spec"]["episodes"].as_f64().expect("spec.episodes")
+}
+
+/// Paper: "R1 fails to learn (minimal target progress)". Ours differs: R1's policy
+/// acquires 1.80 ± 0.88 targets where the random policy acquires 0.28 ± 0.52 on the same
+/// scenes, 21 standard errors apart; so do R1 under the printed r_dist sign (1.10 ± 0.80)
+/// and R1 without its message channel (1.60 ± 1.00). Asserted: more than 5 standard
+/// errors of the difference above random.
+#[test]
+fn r1_learns_far_above_random_on_the_same_scenes() {
+    let random = find("paper", "R1", "ablation-random");
+    for scheme in ["R1", "R1-printed-sign", "R1-no-channel"] {
+        let r1 = find("paper", scheme, "ablation");
+        assert_eq!(r1.metrics["spec"], random.metrics["spec"], "{scheme}: the same scenes as random's");
+        let (a, b) = (num(r1, "final_targets_mean"), num(random, "final_targets_mean"));
+        let se =
+            se_diff(num(r1, "final_targets_std"), episodes(r1), num(random, "final_targets_std"), episodes(random));
+        assert!(a - b > 5.0 * se, "{scheme}: {a:.3} targets, random {b:.3} (standard error of the difference {se:.3})");
+    }
+}
+
+/// Paper: "R1's entropy stays high". Ours differs: at the states R1's evaluation visits,
+/// its policy's entropy is far below the untrained policy's 12.06 nats (μ = 0, σ = 1),
+/// for both types (-16.35 and -16.60 at 834).
+#[test]
+fn r1_entropy_at_evaluated_states_is_far_below_the_untrained_policy() {
+    let r1 = find("paper", "R1", "ablation");
+    let parts: Value = serde_json::from_slice(&r1.files["entropy.json"]).expect("entropy.json");
+    let kinds = parts.as_array().expect("one entry per agent type");
+    assert_eq!(kinds.len(), 2, "{parts}");
+    for k in kinds {
+        let total = k["all"]["total"].as_f64().expect("all.total");
+        assert!(total < 0.0, "R1 {}: {total:.2} nats, untrained 12.06", k["kind"]);
+    }
+}
+
+/// Paper: "safe execution with the filter on". Ours differs: the paper's filter lowers
+/// collisions (R4's policy: 53.5% of episodes with no filter, 16% under it) but does not
+/// remove them, under any scheme (R1 26%, R2 24%, R3 19%). Asserted: the drop is more
+/// than 5 standard errors, and every scheme's rate is more than 3 standard errors above 0.
+#[test]
+fn the_paper_filter_lowers_collisions_but_does_not_remove_them() {
+    let p = |r: &Rerun| num(r, "collision_episode_fraction");
+    let se = |p: f64, n: f64| (p * (1.0 - p) / n).sqrt();
+    let (on, off) = (find("paper", "R4", "ablation"), find("paper", "R4", "ablation-filter-off"));
+    assert_eq!((on.metrics["filter"].as_str(), off.metrics["filter"].as_str()), (Some("paper"), Some("off")));
+    let drop_se = se(p(on), episodes(on)).hypot(se(p(off), episodes(off)));
+    assert!(p(off) - p(on) > 5.0 * drop_se, "R4: {} colliding with no filter, {} under the paper's", p(off), p(on));
+    for scheme in ["R1", "R2", "R3", "R4"] {
+        let r = find("paper", scheme, "ablation");
+        assert_eq!(r.metrics["filter"], "paper", "{scheme}");
+        let (rate, n) = (p(r), episodes(r));
+        assert!(rate > 3.0 * se(rate, n), "{scheme}: {rate} of episodes collide under the paper's filter");
+    }
+}
+
+/// Paper: "holonomic and diff-drive rewards closely aligned". Ours differs: in every
+/// scheme's evaluation the UGV acquires fewer targets than each UAV (R1 0.28 against
+/// 0.63 and 0.685, R2 0.41 against 0.81 and 0.735, R3 0.29 against 0.65 and 0.855, R4
+/// 0.31 against 0.72 and 0.705). Asserted: by more than 2 standard errors, each bounded
+/// from the counts' range alone (an agent acquires 0..=3 targets per episode, so its
+/// variance is at most μ (3 - μ), Bhatia-Davis): agents.csv keeps no per-episode sd.
+#[test]
+fn the_ugv_acquires_fewer_targets_than_each_uav() {
+    for scheme in ["R1", "R2", "R3", "R4"] {
+        let r = find("paper", scheme, "ablation");
+        let n = episodes(r);
+        let targets = |kind: &str| -> Vec<f64> {
+            let agents = r.metrics["agents"].as_array().expect("agents");
+            agents.iter().filter(|a| a["kind"] == kind).map(|a| a["targets"].as_f64().expect("targets")).collect()
+        };
+        let (uavs, ugvs) = (targets("holonomic"), targets("diff_drive"));
+        assert_eq!((uavs.len(), ugvs.len()), (2, 1), "{scheme}: the team");
+        let bound_sd = |m: f64| (m * (3.0 - m)).max(0.0).sqrt();
+        let ugv = ugvs[0];
+        for uav in uavs {
+            let se = se_diff(bound_sd(uav), n, bound_sd(ugv), n);
+            assert!(uav - ugv > 2.0 * se, "{scheme}: a UAV acquires {uav}, the UGV {ugv} (bound on the se {se:.3})");
         }
     }
 }
 
-// The paper's claims that held in the committed runs (README.md of the folder, "holds"),
-// asserted on the committed training metrics and evaluations, so that a change that
-// breaks learning, the metrics or the evaluation, and is committed with new results,
-// fails here. A scheme still training is checked on the iterations it has.
+/// Paper (Fig. 3c): "typically one or two" of the 3 targets acquired at t = 100. Holds:
+/// in every scheme's evaluation more than half of the episodes end with 1 or 2 (R1 .690,
+/// R2 .620), and the mean is between 1 and 2.5.
+#[test]
+fn evaluations_typically_acquire_one_or_two_targets() {
+    for scheme in ["R1", "R2", "R3", "R4"] {
+        let r = find("paper", scheme, "ablation");
+        let pmf: Vec<f64> =
+            r.metrics["final_targets_pmf"].as_array().expect("a PMF").iter().map(|p| p.as_f64().unwrap()).collect();
+        assert_eq!(pmf.len(), 4, "{scheme}: PMF over 0..=3 targets");
+        assert!((pmf.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{scheme}: {pmf:?}");
+        assert!(pmf[1] + pmf[2] > 0.5, "{scheme}: one or two targets in {:.3} of episodes", pmf[1] + pmf[2]);
+        let mean = num(r, "final_targets_mean");
+        assert!((1.0..=2.5).contains(&mean), "{scheme}: {mean} targets");
+    }
+}
+
+/// skein's claim beyond the paper, exact on any machine: every committed evaluation under
+/// the `braking` filter (R4's policy, R4-braking's) collides in none of its episodes.
+#[test]
+fn braking_evaluations_never_collide() {
+    let braking: Vec<&Rerun> = evaluated().into_iter().filter(|r| r.metrics["filter"] == "braking").collect();
+    let names: Vec<String> = braking.iter().map(|r| r.committed.label()).collect();
+    assert!(names.contains(&"paper/R4/ablation-filter-braking".into()), "{names:?}");
+    assert!(names.contains(&"paper/R4-braking/ablation".into()), "{names:?}");
+    for r in braking {
+        assert_eq!(num(r, "collision_episode_fraction"), 0.0, "{}", r.committed.label());
+        assert_eq!(num(r, "collisions_mean"), 0.0, "{}", r.committed.label());
+        let per_episode = String::from_utf8_lossy(&r.files["episodes.csv"]).into_owned();
+        for row in per_episode.lines().skip(1) {
+            assert_eq!(row.split(',').nth(5), Some("0"), "{}: episode {row}", r.committed.label());
+        }
+    }
+}
+
+// The training claims, on the committed training metrics. A training takes hours, so
+// these guard README.md's claims against new committed results (a change that breaks
+// learning and is committed with its runs fails here), not against a code change alone,
+// which the evaluations above catch.
 
 /// The iterations of a scheme's committed training (`<scheme>/metrics.jsonl`).
 fn training_rows(scheme: &str) -> Vec<Value> {
-    let path = paper_dir().join(scheme).join("metrics.jsonl");
+    let path = reproduction_dir("paper").join(scheme).join("metrics.jsonl");
     let text = std::fs::read_to_string(&path).unwrap_or_default();
     text.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).collect()
 }
@@ -287,22 +538,19 @@ fn entropy_falls_fast_under_the_goal_paying_schemes() {
     }
 }
 
-/// Paper (Fig. 3c): "typically one or two" of the 3 targets acquired at t = 100. Ours:
-/// in every scheme's committed evaluation, more than half of the episodes end with 1 or
-/// 2 (R1 .690, R2 .620), and the mean is between 1 and 2.5.
+/// Paper: "R1's entropy stays high". Ours differs: R1's entropy falls too, by more than 4
+/// nats per type by iterations 391-400 (12.0 at the start; 1.3 / -3.5 at 400) and on to
+/// the end (-16.1 / -19.9).
 #[test]
-fn evaluations_typically_acquire_one_or_two_targets() {
-    let evaluated: Vec<Committed> =
-        committed().into_iter().filter(|c| ["R1", "R2", "R3", "R4"].contains(&c.scheme.as_str())).collect();
-    assert!(evaluated.iter().any(|c| c.scheme == "R2"), "R2's committed evaluation");
-    for c in &evaluated {
-        let pmf: Vec<f64> =
-            c.metrics["final_targets_pmf"].as_array().expect("a PMF").iter().map(|p| p.as_f64().unwrap()).collect();
-        assert_eq!(pmf.len(), 4, "{}: PMF over 0..=3 targets", c.scheme);
-        assert!((pmf.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{}: {pmf:?}", c.scheme);
-        assert!(pmf[1] + pmf[2] > 0.5, "{}: one or two targets in {:.3} of episodes", c.scheme, pmf[1] + pmf[2]);
-        let mean = c.metrics["final_targets_mean"].as_f64().unwrap();
-        assert!((1.0..=2.5).contains(&mean), "{}: {mean} targets", c.scheme);
+fn r1_entropy_falls_in_training_too() {
+    let rows = training_rows("R1");
+    assert_eq!(rows.len(), 834, "R1 trained 834 iterations");
+    for kind in ["holonomic", "diff_drive"] {
+        let start = mean_entropy(&rows, kind, 1, 10);
+        let at_400 = mean_entropy(&rows, kind, 391, 400);
+        let end = mean_entropy(&rows, kind, 825, 834);
+        assert!(at_400 < start - 4.0, "R1 {kind}: entropy {start:.2} at the start, {at_400:.2} at 400");
+        assert!(end < at_400, "R1 {kind}: entropy {at_400:.2} at 400, {end:.2} at 834");
     }
 }
 
@@ -328,12 +576,7 @@ fn r4_earns_the_highest_training_return_through_its_communication_term() {
     let comm = end("R4", "return_comm");
     assert!((0.0..=20.0).contains(&comm), "R4's r_comm per episode {comm:.2}: outside 0..=20");
     assert!(r4 - comm < end("R2", "return_mean"), "R4 without r_comm {:.2}", r4 - comm);
-    let eval_return = |folder: &str| {
-        let path = paper_dir().join("R4/eval").join(folder).join("metrics.json");
-        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let m: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        m["return_mean"].as_f64().unwrap_or_else(|| panic!("{}: return_mean", path.display()))
-    };
+    let eval_return = |name: &str| num(find("paper", "R4", name), "return_mean");
     let (trained, random) = (eval_return("ablation"), eval_return("ablation-random"));
     assert!(random > trained, "under R4's reward: random {random:.2}, trained {trained:.2}");
 }
@@ -361,27 +604,11 @@ fn holonomic_and_diff_drive_returns_align_under_r4_only() {
     }
 }
 
-/// skein's claim beyond the paper: the `braking` filter removes collisions. R4's policy
-/// evaluated under it collides in none of the 200 episodes (minimum pair distance 1.07
-/// m; under the paper's filter 16% of episodes collide), and R4-braking, trained under
-/// it for the paper's 834 iterations, collides in no training episode and in no
-/// evaluation episode.
+/// skein's claim beyond the paper: R4-braking, trained under the `braking` filter for the
+/// paper's 834 iterations, collides in no training episode (its evaluations: above,
+/// `braking_evaluations_never_collide`).
 #[test]
-fn the_braking_filter_never_collides_in_training_or_evaluation() {
-    let metrics = |folder: &str| -> Option<Value> {
-        let path = paper_dir().join(folder).join("metrics.json");
-        let text = std::fs::read_to_string(&path).ok()?;
-        Some(serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-    };
-    let mut evaluated =
-        vec![("R4 under braking", metrics("R4/eval/ablation-filter-braking").expect("R4 under braking"))];
-    evaluated.push(("R4-braking", metrics("R4-braking/eval/ablation").expect("R4-braking's evaluation")));
-    assert_eq!(evaluated[1].1["iteration"], 834, "R4-braking evaluated at its last iteration");
-    for (name, m) in &evaluated {
-        assert_eq!(m["filter"], "braking", "{name}");
-        assert_eq!(m["collision_episode_fraction"], 0.0, "{name}");
-        assert_eq!(m["collisions_mean"], 0.0, "{name}");
-    }
+fn r4_braking_never_collides_in_training() {
     let rows = training_rows("R4-braking");
     assert_eq!(rows.len(), 834, "R4-braking's committed training: one row per iteration");
     // `collisions` is null in an iteration where no episode ended.
