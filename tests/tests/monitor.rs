@@ -80,6 +80,32 @@ fn status_names_the_runs_alive_when_asked_for_a_dead_one() {
     assert!(err.contains("no training with run id no-such-run-here is alive"), "{err}");
 }
 
+/// A run that collects in the learner's own process (`--workers 0`, the reproductions'
+/// recipe) starts no worker, and is as visible to `skein status` as any: it is listed as
+/// alive, and its iterations are reported.
+#[test]
+fn status_sees_a_run_that_collects_in_the_learner_process() {
+    let run_dir = scratch("status-in-process");
+    let run = format!("status-in-process-{}", std::process::id());
+    let child = start_train(&run_dir, &["--workers", "0", "--iterations", "100000", "--run-id", &run]);
+    assert!(wait_for(Duration::from_secs(60), || metrics(&run_dir).len() >= 2), "no iterations in {}", run_dir.display());
+    // Alone or among other tests' runs: named by its id.
+    let listed = skein().args(["status", "--run", "no-such-run-here"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&listed.stderr).contains(&run), "{}", String::from_utf8_lossy(&listed.stderr));
+    let out = skein().args(["status", "--run", &run, "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let it = st["iteration"].as_u64().unwrap_or_else(|| panic!("no iteration in {st}"));
+    assert!(it >= 2, "status says iteration {it}");
+    assert_eq!(st["workers"], serde_json::json!([]), "{st}");
+    let _ = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    // Once it has stopped, it is no longer listed.
+    let after = skein().args(["status", "--run", &run]).output().unwrap();
+    assert!(!after.status.success(), "{}", String::from_utf8_lossy(&after.stdout));
+}
+
 #[test]
 fn train_with_monitor_shows_the_dashboard_and_q_stops_the_training_with_a_checkpoint() {
     let dir = scratch("train-monitor");

@@ -6,6 +6,7 @@
 
 use actor::collector::CollectorSnapshot;
 use actor::env_transfer;
+pub mod stats_relay;
 pub mod supervisor;
 
 use anyhow::{Context, bail};
@@ -17,8 +18,9 @@ use iceoryx2::sample::Sample;
 use shared::config::{Config, Precision, TrainMode};
 use shared::rollout::{Chunk, ChunkLayout};
 use shared::services::{Control, ControlPorts, RunServices, node};
-use shared::stats::{IterationStats, StatsRecord, WorkerStats};
+use shared::stats::{StatsRecord, WorkerStats};
 use shared::wire::{self, CheckedRollout, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
+use stats_relay::StatsRelay;
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -152,9 +154,8 @@ pub struct Cluster {
     plan_pub: Publisher<ipc::Service, Plan, ()>,
     config_pub: Publisher<ipc::Service, [u8], ()>,
     rollouts: Subscriber<ipc::Service, [f32], RolloutHeader>,
-    /// Iteration records go to the stats relay thread (see [`stats_relay`]).
-    stats_relay: Option<std::sync::mpsc::Sender<StatsRecord>>,
-    stats_relay_thread: Option<std::thread::JoinHandle<()>>,
+    /// Iteration records for monitors.
+    stats_relay: StatsRelay,
     stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
     /// The workers' answers to snapshot requests.
     snapshots_sub: Subscriber<ipc::Service, [u8], EnvsHeader>,
@@ -202,22 +203,6 @@ pub struct Cluster {
     last_scan: Instant,
     /// What was received.
     pub counters: ClusterCounters,
-}
-
-/// The thread that publishes the learner's iteration records on `stats` (see
-/// [`stats_relay`]), and the channel that feeds it.
-fn spawn_stats_relay(run: &str) -> anyhow::Result<(std::sync::mpsc::Sender<StatsRecord>, std::thread::JoinHandle<()>)> {
-    let (relay_tx, relay_rx) = std::sync::mpsc::channel();
-    let relay_run = run.to_string();
-    let thread = std::thread::Builder::new()
-        .name("skein-stats".into())
-        .spawn(move || {
-            if let Err(e) = stats_relay(&relay_run, relay_rx) {
-                tracing::info!("skein train: the stats relay stopped: {e:#}");
-            }
-        })
-        .context("cannot start the stats relay thread")?;
-    Ok((relay_tx, thread))
 }
 
 /// Publishes the run's resolved config (history 1: workers that join later read it).
@@ -277,7 +262,7 @@ impl Cluster {
             .create()
             .context("config publisher")?;
         let rollouts = services.rollouts.subscriber_builder().buffer_size(2).create().context("rollout subscriber")?;
-        let (relay_tx, stats_relay_thread) = spawn_stats_relay(run)?;
+        let stats_relay = StatsRelay::start(run)?;
         let stats_sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
         let snapshots_sub = services.snapshots.subscriber_builder().create().context("snapshots subscriber")?;
         let control = ControlPorts::new(&services)?;
@@ -291,8 +276,7 @@ impl Cluster {
             plan_pub,
             config_pub,
             rollouts,
-            stats_relay: Some(relay_tx),
-            stats_relay_thread: Some(stats_relay_thread),
+            stats_relay,
             stats_sub,
             snapshots_sub,
             restore_pub: None,
@@ -521,11 +505,9 @@ impl Cluster {
         Ok(())
     }
 
-    /// Publishes the summary of an iteration on `stats` (for monitors; never blocks).
-    pub fn publish_iteration(&self, it: &IterationStats) {
-        if let Some(tx) = &self.stats_relay {
-            let _ = tx.send(it.to_record(self.run_hash, Sender::Learner.id()));
-        }
+    /// The publisher of the learner's iteration records on `stats` (for monitors).
+    pub fn stats_relay(&self) -> &StatsRelay {
+        &self.stats_relay
     }
 
     /// Reads the `stats` records that arrived; keeps each live worker's newest.
@@ -946,31 +928,6 @@ impl Drop for Cluster {
         if self.plan.stop == 0 {
             self.stop();
         }
-        self.stats_relay = None;
-        if let Some(t) = self.stats_relay_thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-/// The learner's `stats` publisher, on its own thread and node (`skein-<run>-learner-stats`;
-/// iceoryx2 ports stay on the thread that made them): it publishes the iteration
-/// records it receives and keeps its connections fresh every 100 ms, so a monitor or
-/// `skein status` that attaches while the learner trains gets the newest record at once
-/// (history 1) instead of after the iteration. Ends when the cluster drops its sender.
-fn stats_relay(run: &str, rx: std::sync::mpsc::Receiver<StatsRecord>) -> anyhow::Result<()> {
-    let node = node(&format!("{}-stats", wire::learner_node(run)))?;
-    let services = RunServices::open_or_create(&node, run)?;
-    let publisher = services.stats.publisher_builder().create().context("stats publisher")?;
-    loop {
-        match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(r) => {
-                let _ = publisher.send_copy(r);
-            }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
-        }
-        let _ = publisher.update_connections();
     }
 }
 

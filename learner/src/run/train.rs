@@ -5,6 +5,7 @@
 
 use crate::algo::divergence;
 use crate::algo::mappo::{Mappo, StepStats, explained_variance};
+use crate::cluster::stats_relay::{RunBeacon, StatsRelay};
 use crate::cluster::{Cluster, ClusterOptions};
 use crate::log;
 use crate::run::checkpoint;
@@ -520,6 +521,28 @@ impl Session<'_> {
         Ok(c)
     }
 
+    /// What makes a run that collects in this process visible to `skein status` and
+    /// `skein monitor` on this machine, as a multi-process run is; none (said once) where
+    /// a live training here holds the run id, or iceoryx2 cannot make its node: the run
+    /// trains on, unseen by them.
+    fn start_beacon(&self) -> Option<RunBeacon> {
+        if let Err(e) = refuse_taken_run_id(self.run_id) {
+            tracing::warn!("skein train: not visible to `skein status` and `skein monitor`: {e:#}");
+            return None;
+        }
+        RunBeacon::start(self.run_id)
+            .inspect(|_| {
+                tracing::info!("skein train: run id {} (watch with `skein status` or `skein monitor`)", self.run_id)
+            })
+            .inspect_err(|e| {
+                tracing::warn!(
+                    "skein train: not visible to `skein status` and `skein monitor` (run {}): {e:#}",
+                    self.run_id
+                )
+            })
+            .ok()
+    }
+
     /// The workers, the dashboard or progress bar, and the iterations from `lp.start`.
     fn iterate(&self, lp: Loop, learning: &mut Learning) -> anyhow::Result<LoopEnd> {
         let (start, iterations) = (lp.start, lp.iterations);
@@ -528,6 +551,7 @@ impl Session<'_> {
             .build()
             .context("cannot start the learner's threads")?;
         let mut cluster = if self.in_process { None } else { Some(self.start_cluster(&lp, &learning.mappo)?) };
+        let beacon = if self.in_process { self.start_beacon() } else { None };
         let mut chunk = learning.collector.as_ref().map(|c| vec![0f32; c.chunk_layout().len()]).unwrap_or_default();
         let dashboard =
             if cluster.is_some() && self.opts.monitor { Some(Dashboard::start(self.run_id)?) } else { None };
@@ -569,7 +593,8 @@ impl Session<'_> {
                 learning.metrics.write(&row)?;
                 tb.write_row(&row)?;
                 completed = it;
-                progress.report(&row, &out.episodes, t0.elapsed(), &throughput, cluster.as_ref());
+                let relay = cluster.as_ref().map(Cluster::stats_relay).or(beacon.as_ref().map(|b| &b.relay));
+                progress.report(&row, &out.episodes, t0.elapsed(), &throughput, cluster.as_ref(), relay);
                 let envs = |c: &mut Option<Cluster>| envs_now(learning.collector.as_ref(), c.as_mut(), it);
                 if it == iterations {
                     ckpts.last(&learning.mappo, envs(&mut cluster), it, learning.frames)?;
@@ -628,6 +653,7 @@ impl Progress {
         took: Duration,
         throughput: &[(u32, WorkerStats)],
         cluster: Option<&Cluster>,
+        relay: Option<&StatsRelay>,
     ) {
         let it = row.iteration;
         self.clock.push(took.as_secs_f64());
@@ -644,17 +670,10 @@ impl Progress {
             }
             None => String::new(),
         };
-        if let Some(c) = cluster {
+        if let Some(relay) = relay {
             let eta_s = eta.map_or(f64::NAN, |d| d.as_secs_f64());
-            let live = c.live_workers().len();
-            c.publish_iteration(&metrics::iteration_stats(
-                row,
-                self.iterations,
-                it,
-                live,
-                self.started.elapsed(),
-                eta_s,
-            ));
+            let live = cluster.map_or(0, |c| c.live_workers().len());
+            relay.publish(&metrics::iteration_stats(row, self.iterations, it, live, self.started.elapsed(), eta_s));
         }
         let line = IterationLine {
             iteration: it,
