@@ -88,7 +88,11 @@ fn status_sees_a_run_that_collects_in_the_learner_process() {
     let run_dir = scratch("status-in-process");
     let run = format!("status-in-process-{}", std::process::id());
     let child = start_train(&run_dir, &["--workers", "0", "--iterations", "100000", "--run-id", &run]);
-    assert!(wait_for(Duration::from_secs(60), || metrics(&run_dir).len() >= 2), "no iterations in {}", run_dir.display());
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(&run_dir).len() >= 2),
+        "no iterations in {}",
+        run_dir.display()
+    );
     // Alone or among other tests' runs: named by its id.
     let listed = skein().args(["status", "--run", "no-such-run-here"]).output().unwrap();
     assert!(String::from_utf8_lossy(&listed.stderr).contains(&run), "{}", String::from_utf8_lossy(&listed.stderr));
