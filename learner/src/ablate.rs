@@ -77,11 +77,12 @@ fn parse_scheme(s: &str) -> Result<RewardScheme, String> {
 /// Config keys that set how a run computes or keeps its results, not what it learns: a
 /// run trained with other values is still the scheme's run under `base` (R1 of the
 /// committed reproduction ran f32 products, the others bf16).
-const BOOKKEEPING_KEYS: [&str; 7] = [
+const BOOKKEEPING_KEYS: [&str; 8] = [
     "train.iterations",
     "train.checkpoint_every",
     "train.keep_checkpoints",
     "train.learner_threads",
+    "train.learner_shards",
     "train.inference_block",
     "train.worker_timeout_s",
     "train.precision",

@@ -2,7 +2,7 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use learner::algo::mappo::{Batch, Mappo};
+use learner::algo::mappo::{Batch, Mappo, ShardChain, ShardSum};
 use shared::config::{Config, Precision};
 use shared::model::dense::PolicyRef;
 use shared::rollout::Chunk;
@@ -229,4 +229,91 @@ fn a_nan_policy_is_counted_by_the_env_and_stops_the_learner_with_its_agent_type(
     assert!(e.contains("head_diff_drive") && e.contains("agent type: diff-drive"), "{e}");
     let fresh = Mappo::new(&cfg).unwrap();
     assert!(learner::algo::divergence::check_parameters(1, "policy", &fresh.actor).is_ok());
+}
+
+/// The shards of a minibatch set the result, not the threads that compute them: a
+/// learner of 4 shards updates to the same weights, bit for bit, on 1 thread and on 3
+/// (the ground a learner group of several processes stands on: each takes some of the
+/// same shards). Another shard count sums in another order, and differs.
+#[test]
+fn the_same_shards_on_any_number_of_threads_give_the_same_weights() {
+    let update = |shards: usize, threads: usize| {
+        let cfg = small_paper(&[&format!("train.learner_shards={shards}"), "mappo.epochs=2"]);
+        let (mut mappo, batch) = learner_and_batch(&cfg);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| mappo.update(&batch)).unwrap();
+        (mappo.actor.data.clone(), mappo.critic.data.clone())
+    };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let (a1, c1) = update(4, 1);
+    let (a3, c3) = update(4, 3);
+    assert!(bits(&a1) == bits(&a3), "the actor's weights differ between 1 and 3 threads");
+    assert!(bits(&c1) == bits(&c3), "the critic's weights differ between 1 and 3 threads");
+    let (a2, _) = update(2, 1);
+    assert!(bits(&a2) != bits(&a1), "2 shards sum in another order than 4: the weights must differ");
+}
+
+/// One rank of a learner group of two in this process, its neighbour reached through
+/// channels: rank 0 computes the first half of the shards and sends its sum on, rank 1
+/// folds the second half onto it and sends the total back.
+struct TwoRanks {
+    rank: usize,
+    to_other: std::sync::mpsc::Sender<ShardSum>,
+    from_other: std::sync::mpsc::Receiver<ShardSum>,
+    total: ShardSum,
+}
+
+impl ShardChain for TwoRanks {
+    fn shards(&self, n: usize) -> std::ops::Range<usize> {
+        if self.rank == 0 { 0..n / 2 } else { n / 2..n }
+    }
+
+    fn chain(&mut self, fold: &mut dyn FnMut(Option<&ShardSum>, &mut ShardSum)) -> anyhow::Result<&ShardSum> {
+        if self.rank == 0 {
+            fold(None, &mut self.total);
+            self.to_other.send(self.total.clone())?;
+            self.total = self.from_other.recv()?;
+        } else {
+            let prefix = self.from_other.recv()?;
+            fold(Some(&prefix), &mut self.total);
+            self.to_other.send(self.total.clone())?;
+        }
+        Ok(&self.total)
+    }
+}
+
+/// A learner group's arithmetic: two replicas, each computing half of the 4 shards of
+/// every minibatch and summing them in shard order through the chain, end an update with
+/// the weights and Adam moments one learner of 4 shards ends with, bit for bit.
+#[test]
+fn two_ranks_of_a_learner_group_update_as_one_learner() {
+    let cfg = small_paper(&["train.learner_shards=4", "mappo.epochs=2", "train.learner_threads=1"]);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let (mut one, batch) = learner_and_batch(&cfg);
+    let (stats_one, _) = one.update(&batch).unwrap();
+    let (tx01, rx01) = std::sync::mpsc::channel();
+    let (tx10, rx10) = std::sync::mpsc::channel();
+    let ends = [(0, tx01, rx10), (1, tx10, rx01)];
+    let ranks: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = ends
+            .into_iter()
+            .map(|(rank, to_other, from_other)| {
+                let cfg = &cfg;
+                s.spawn(move || {
+                    let (mut m, batch) = learner_and_batch(cfg);
+                    let mut chain = TwoRanks { rank, to_other, from_other, total: ShardSum::default() };
+                    let (stats, _) = m.update_in(&batch, &mut chain).unwrap();
+                    (m, stats)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (rank, (m, stats)) in ranks.iter().enumerate() {
+        assert!(bits(&m.actor.data) == bits(&one.actor.data), "rank {rank}: the actor's weights differ");
+        assert!(bits(&m.critic.data) == bits(&one.critic.data), "rank {rank}: the critic's weights differ");
+        assert!(m.actor_opt == one.actor_opt && m.critic_opt == one.critic_opt, "rank {rank}: Adam's moments differ");
+        assert_eq!(stats.policy_loss.to_bits(), stats_one.policy_loss.to_bits(), "rank {rank}: the loss differs");
+        assert_eq!(stats.value_loss.to_bits(), stats_one.value_loss.to_bits(), "rank {rank}: the value loss differs");
+    }
 }

@@ -41,11 +41,17 @@ pub struct TrainConfig {
     /// all). The final checkpoint (end of the run, or Ctrl-C) is written in addition to
     /// them and never removed by its own session. Default 5.
     pub keep_checkpoints: usize,
-    /// Threads of the MAPPO update (0: all cores). Each computes the gradients of an equal
-    /// share of every minibatch, so the result depends on this number (the gradient sum
-    /// runs in another order) but not on the machine. Default 2: `skein bench
-    /// learner-step` on 2 cores, 8-14 ms per step against 14-16 ms on one thread.
+    /// Threads of the MAPPO update (0: all cores). They compute the gradients of the
+    /// minibatch's shards (`learner_shards`), one shard at a time each. Default 2:
+    /// `skein bench learner-step` on 2 cores, 8-14 ms per step against 14-16 ms on one
+    /// thread.
     pub learner_threads: usize,
+    /// Shards of every minibatch (0: one per learner thread): contiguous, equal shares
+    /// whose gradients are computed apart and summed in shard order. The result depends
+    /// on this number (the sum runs in another order), not on the threads, or processes,
+    /// that compute the shards: the same shards on 1 thread or 4 give the same weights
+    /// bit for bit. Default 0.
+    pub learner_shards: usize,
     /// Frames per policy forward while collecting: a worker's envs go through the
     /// network in blocks of this many, the last one zero-padded, so every product has
     /// the same shape and an env's actions do not depend on how the envs are split
@@ -117,6 +123,7 @@ impl Default for TrainConfig {
             checkpoint_every: 50,
             keep_checkpoints: 5,
             learner_threads: 2,
+            learner_shards: 0,
             inference_block: 150,
             mode: TrainMode::Sync,
             max_policy_lag: 1,
@@ -199,6 +206,7 @@ impl TrainConfig {
         c.count("checkpoint_every", self.checkpoint_every, 1, u64::MAX);
         c.count("keep_checkpoints", self.keep_checkpoints, 0, 1_000_000);
         c.count("learner_threads", self.learner_threads, 0, 1024);
+        c.count("learner_shards", self.learner_shards, 0, 1024);
         c.count("inference_block", self.inference_block, 1, 1 << 20);
         c.non_negative("worker_timeout_s", self.worker_timeout_s);
         if self.worker_timeout_s > MAX_WORKER_TIMEOUT_S {

@@ -28,6 +28,7 @@ use shared::model::features::{EDGE_DIM, GraphArrays};
 use shared::rollout::{Chunk, Section};
 use sim::AgentKind;
 use sim::seeding::{Stream, env_rng, fill_normal, uniform};
+use std::ops::Range;
 
 /// The learner's networks and optimisers.
 pub struct Mappo {
@@ -46,7 +47,8 @@ pub struct Mappo {
     n_holonomic: usize,
     /// Shuffling and the entropy estimate's fresh samples.
     pub rng: Pcg64,
-    /// One per learner thread: each computes the gradients of its share of a minibatch.
+    /// `train.learner_shards` of them: each computes the gradients of its share of a
+    /// minibatch.
     shards: Vec<Shard>,
     /// ε of the entropy estimate's fresh samples [M, N, A].
     noise: Vec<f32>,
@@ -141,6 +143,41 @@ struct TypeSums {
     count: usize,
 }
 
+/// The loss sums of consecutive shards: per agent type, and the squared value error.
+#[derive(Default, Clone, Copy)]
+struct LossSums {
+    types: [TypeSums; 2],
+    value_sq: f64,
+}
+
+impl LossSums {
+    /// Adds a shard's sums.
+    fn add(&mut self, sh: &Shard) {
+        for (tt, st) in self.types.iter_mut().zip(&sh.sums) {
+            tt.add(st);
+        }
+        self.value_sq += sh.value_sq;
+    }
+
+    /// The step's stats from the sums over all `count` agent-samples of the minibatch and
+    /// the gradient norms.
+    fn stats(&self, count: usize, estimate_entropy: bool, grad_norm: [f64; 2]) -> StepStats {
+        let (t, c) = (&self.types, count as f64);
+        let entropy = |s: &TypeSums| {
+            if s.count == 0 || !estimate_entropy { f64::NAN } else { s.entropy / s.count as f64 }
+        };
+        StepStats {
+            policy_loss: -(t[0].objective + t[1].objective) / c,
+            value_loss: self.value_sq / c,
+            entropy: [entropy(&t[0]), entropy(&t[1])],
+            approx_kl: (t[0].kl + t[1].kl) / c,
+            clip_fraction: (t[0].clipped + t[1].clipped) / c,
+            ratio_mean: (t[0].ratio + t[1].ratio) / c,
+            grad_norm,
+        }
+    }
+}
+
 /// What every shard needs besides its own frames.
 struct StepContext<'a> {
     policy: &'a DensePolicy,
@@ -175,7 +212,7 @@ impl Mappo {
             features,
             n_holonomic: n_h,
             rng: env_rng(cfg.train.seed, u64::MAX - 1, Stream::Policy),
-            shards: (0..learner_threads(cfg)).map(|_| Shard::default()).collect(),
+            shards: (0..learner_shards(cfg)).map(|_| Shard::default()).collect(),
             noise: Vec::new(),
             precision: effective_precision(cfg.train.precision),
         })
@@ -353,13 +390,80 @@ impl Mappo {
     /// One gradient step on the frames `idx` of `batch`; with `estimate_entropy`, the
     /// Monte-Carlo entropy estimate too (always where the entropy bonus is on).
     pub fn minibatch_step(&mut self, batch: &Batch, idx: &[u32], estimate_entropy: bool) -> Result<StepStats> {
+        let k = self.shards.len();
+        let estimate_entropy = self.compute_shards(batch, idx, estimate_entropy, 0..k)?;
+        // Sum the shards' gradients into the first, then one Adam step per network.
+        let (first, rest) = self.shards.split_first_mut().expect("at least one shard");
+        for other in rest.iter().filter(|s| s.mb.frames > 0) {
+            add_into(&mut first.actor_grads, &other.actor_grads);
+            add_into(&mut first.critic_grads, &other.critic_grads);
+        }
+        let mut sums = LossSums::default();
+        for sh in &self.shards {
+            sums.add(sh);
+        }
+        let (ag, cg) = (&self.shards[0].actor_grads, &self.shards[0].critic_grads);
+        let norms = adam_steps(
+            &mut self.actor_opt,
+            &mut self.actor.data,
+            ag,
+            &mut self.critic_opt,
+            &mut self.critic.data,
+            cg,
+            self.cfg.mappo.max_grad_norm,
+        );
+        Ok(sums.stats(idx.len() * self.features.n_agents, estimate_entropy, norms))
+    }
+
+    /// [`Mappo::minibatch_step`] as one rank of a learner group: this learner computes
+    /// the shards `chain.shards` gives it, `chain` sums every rank's in shard order (the
+    /// order of one learner's sum), and each rank takes the same Adam step with the
+    /// whole minibatch's gradients. Every rank must call it with the same arguments.
+    pub fn minibatch_step_in(
+        &mut self,
+        batch: &Batch,
+        idx: &[u32],
+        estimate_entropy: bool,
+        chain: &mut dyn ShardChain,
+    ) -> Result<StepStats> {
+        let k = self.shards.len();
+        let mine = chain.shards(k);
+        assert!(mine.end <= k && mine.start < mine.end, "shards {mine:?} of {k}");
+        let estimate_entropy = self.compute_shards(batch, idx, estimate_entropy, mine.clone())?;
+        let shards = &self.shards[mine.clone()];
+        let total = chain
+            .chain(&mut |prefix, out| fold_shards(prefix, shards, mine.start == 0, out))
+            .map_err(|e| candle_core::Error::Msg(format!("the learner group's gradient exchange: {e:#}")))?;
+        let norms = adam_steps(
+            &mut self.actor_opt,
+            &mut self.actor.data,
+            &total.actor,
+            &mut self.critic_opt,
+            &mut self.critic.data,
+            &total.critic,
+            self.cfg.mappo.max_grad_norm,
+        );
+        Ok(total.sums.stats(idx.len() * self.features.n_agents, estimate_entropy, norms))
+    }
+
+    /// Gathers the frames of the shards `mine` of minibatch `idx` and computes their
+    /// gradients and loss sums (the other shards are left as they are); returns whether
+    /// the step estimates the entropy. The entropy's noise is drawn for the whole
+    /// minibatch, so every rank of a group draws the same.
+    fn compute_shards(
+        &mut self,
+        batch: &Batch,
+        idx: &[u32],
+        estimate_entropy: bool,
+        mine: Range<usize>,
+    ) -> Result<bool> {
         if idx.is_empty() {
             candle_core::bail!("an empty minibatch");
         }
         if let Some(&bad) = idx.iter().find(|&&i| i as usize >= batch.frames) {
             candle_core::bail!("minibatch index {bad} outside a batch of {} frames", batch.frames);
         }
-        let m = self.cfg.mappo.clone();
+        let m = &self.cfg.mappo;
         let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
         let adv_norm = if m.normalize_advantage { advantage_norm(&batch.advantages, idx, n) } else { (0.0, 1.0) };
         let estimate_entropy = estimate_entropy || self.entropy_bonus_on();
@@ -370,69 +474,43 @@ impl Mappo {
             actor: &self.actor.data,
             critic_net: &self.critic_net,
             critic: &self.critic.data,
-            m: &m,
+            m,
             count: idx.len() * n,
         };
         // Contiguous shares of the minibatch, one per shard (the last ones may be empty).
-        let k = self.shards.len();
-        let per = idx.len().div_ceil(k);
+        let per = idx.len().div_ceil(self.shards.len());
         let features = &self.features;
         let noise = &self.noise;
-        self.shards.par_iter_mut().enumerate().for_each(|(s, shard)| {
+        let first = mine.start;
+        self.shards[mine].par_iter_mut().enumerate().for_each(|(j, shard)| {
+            let s = first + j;
             let lo = (s * per).min(idx.len());
             let hi = ((s + 1) * per).min(idx.len());
             shard.gather(batch, &idx[lo..hi], features, a, adv_norm);
             let noise = estimate_entropy.then(|| &noise[lo * n * a..hi * n * a]);
             shard.step(&ctx, noise);
         });
-        // Sum the shards' gradients into the first, then one Adam step per network.
-        let (first, rest) = self.shards.split_first_mut().expect("at least one shard");
-        for other in rest.iter().filter(|s| s.mb.frames > 0) {
-            add_into(&mut first.actor_grads, &other.actor_grads);
-            add_into(&mut first.critic_grads, &other.critic_grads);
-        }
-        let (actor_opt, critic_opt) = (&mut self.actor_opt, &mut self.critic_opt);
-        let (actor, critic) = (&mut self.actor.data, &mut self.critic.data);
-        let (ag, cg) = (&first.actor_grads, &first.critic_grads);
-        let max = m.max_grad_norm;
-        let (na, nc) = rayon::join(
-            || {
-                let norm = grad_norm(ag);
-                actor_opt.step(actor, ag, clip_factor(norm, max));
-                norm
-            },
-            || {
-                let norm = grad_norm(cg);
-                critic_opt.step(critic, cg, clip_factor(norm, max));
-                norm
-            },
-        );
-        let mut t = [TypeSums::default(); 2];
-        let mut value_sq = 0.0;
-        for sh in &self.shards {
-            for (tt, st) in t.iter_mut().zip(&sh.sums) {
-                tt.add(st);
-            }
-            value_sq += sh.value_sq;
-        }
-        let c = (idx.len() * n) as f64;
-        let entropy = |s: &TypeSums| {
-            if s.count == 0 || !estimate_entropy { f64::NAN } else { s.entropy / s.count as f64 }
-        };
-        Ok(StepStats {
-            policy_loss: -(t[0].objective + t[1].objective) / c,
-            value_loss: value_sq / c,
-            entropy: [entropy(&t[0]), entropy(&t[1])],
-            approx_kl: (t[0].kl + t[1].kl) / c,
-            clip_fraction: (t[0].clipped + t[1].clipped) / c,
-            ratio_mean: (t[0].ratio + t[1].ratio) / c,
-            grad_norm: [na, nc],
-        })
+        Ok(estimate_entropy)
     }
 
     /// `epochs` passes over the batch in shuffled minibatches; returns the mean of every
     /// step's stats and the first step's stats.
     pub fn update(&mut self, batch: &Batch) -> Result<(StepStats, StepStats)> {
+        self.update_with(batch, |m, b, idx, e| m.minibatch_step(b, idx, e))
+    }
+
+    /// [`Mappo::update`] as one rank of a learner group (see [`Mappo::minibatch_step_in`]):
+    /// every rank shuffles alike, so each minibatch is the same on all of them.
+    pub fn update_in(&mut self, batch: &Batch, chain: &mut dyn ShardChain) -> Result<(StepStats, StepStats)> {
+        self.update_with(batch, |m, b, idx, e| m.minibatch_step_in(b, idx, e, chain))
+    }
+
+    /// The epochs of shuffled minibatches, each trained on by `step`.
+    fn update_with(
+        &mut self,
+        batch: &Batch,
+        mut step: impl FnMut(&mut Self, &Batch, &[u32], bool) -> Result<StepStats>,
+    ) -> Result<(StepStats, StepStats)> {
         let m = self.cfg.mappo.clone();
         let mb = m.minibatch_size.min(batch.frames);
         if mb == 0 {
@@ -449,7 +527,8 @@ impl Mappo {
             // learner's own stream.
             order.shuffle(&mut self.rng);
             for b in 0..per_epoch {
-                let s = self.minibatch_step(batch, &order[b * mb..(b + 1) * mb], self.estimates_entropy(b))?;
+                let estimate = self.estimates_entropy(b);
+                let s = step(self, batch, &order[b * mb..(b + 1) * mb], estimate)?;
                 first.get_or_insert(s);
                 sum.policy_loss += s.policy_loss;
                 sum.value_loss += s.value_loss;
@@ -477,6 +556,118 @@ impl Mappo {
         };
         Ok((mean, first.unwrap_or_default()))
     }
+}
+
+/// The shards of every minibatch: `train.learner_shards`, 0 meaning one per learner
+/// thread.
+pub fn learner_shards(cfg: &Config) -> usize {
+    match cfg.train.learner_shards {
+        0 => learner_threads(cfg),
+        s => s,
+    }
+}
+
+/// One Adam step per network with its gradients `ag` and `cg`, each clipped to a global
+/// norm of `max_norm`; returns the norms before clipping.
+fn adam_steps(
+    actor_opt: &mut Adam,
+    actor: &mut [f32],
+    ag: &[f32],
+    critic_opt: &mut Adam,
+    critic: &mut [f32],
+    cg: &[f32],
+    max_norm: f64,
+) -> [f64; 2] {
+    let (na, nc) = rayon::join(
+        || {
+            let norm = grad_norm(ag);
+            actor_opt.step(actor, ag, clip_factor(norm, max_norm));
+            norm
+        },
+        || {
+            let norm = grad_norm(cg);
+            critic_opt.step(critic, cg, clip_factor(norm, max_norm));
+            norm
+        },
+    );
+    [na, nc]
+}
+
+/// The sum of consecutive shards' gradients and loss sums in one minibatch step: what a
+/// rank of a learner group passes on to the next. It is a left fold in shard order, so
+/// any split of the shards over ranks sums in one learner's order, bit for bit.
+#[derive(Default, Clone)]
+pub struct ShardSum {
+    /// Σ of the shards' actor gradients (each a share of the minibatch's mean loss).
+    pub actor: Vec<f32>,
+    /// Σ of the shards' critic gradients.
+    pub critic: Vec<f32>,
+    sums: LossSums,
+}
+
+impl ShardSum {
+    /// The loss sums as numbers: per agent type [objective, entropy, kl, clipped, ratio,
+    /// count], then the squared value error (what crosses the wire beside the gradients).
+    pub fn loss_words(&self) -> [f64; 13] {
+        let mut w = [0.0; 13];
+        for (k, s) in self.sums.types.iter().enumerate() {
+            w[k * 6..k * 6 + 6].copy_from_slice(&[s.objective, s.entropy, s.kl, s.clipped, s.ratio, s.count as f64]);
+        }
+        w[12] = self.sums.value_sq;
+        w
+    }
+
+    /// The loss sums from [`ShardSum::loss_words`].
+    pub fn set_loss_words(&mut self, w: &[f64; 13]) {
+        for (k, s) in self.sums.types.iter_mut().enumerate() {
+            let v = &w[k * 6..k * 6 + 6];
+            *s =
+                TypeSums { objective: v[0], entropy: v[1], kl: v[2], clipped: v[3], ratio: v[4], count: v[5] as usize };
+        }
+        self.sums.value_sq = w[12];
+    }
+}
+
+/// Folds `shards` onto `prefix` (the sum of every shard before them), or starts from the
+/// first of them where they are the first of all (`from_zero`), into `out`: gradients of
+/// shards with frames only, loss sums of all, in order, as one learner sums them.
+fn fold_shards(prefix: Option<&ShardSum>, shards: &[Shard], from_zero: bool, out: &mut ShardSum) {
+    let mut rest = shards.iter();
+    match prefix {
+        Some(p) => {
+            assert!(!from_zero, "the first rank has no prefix to fold onto");
+            out.actor.clone_from(&p.actor);
+            out.critic.clone_from(&p.critic);
+            out.sums = p.sums;
+        }
+        None => {
+            assert!(from_zero, "a rank after the first folds onto its predecessor's sum");
+            let first = rest.next().expect("at least one shard");
+            out.actor.clone_from(&first.actor_grads);
+            out.critic.clone_from(&first.critic_grads);
+            out.sums = LossSums::default();
+            out.sums.add(first);
+        }
+    }
+    for sh in rest {
+        if sh.mb.frames > 0 {
+            add_into(&mut out.actor, &sh.actor_grads);
+            add_into(&mut out.critic, &sh.critic_grads);
+        }
+        out.sums.add(sh);
+    }
+}
+
+/// The exchange of a learner group: which shards this rank computes, and the chain that
+/// sums every rank's in shard order.
+pub trait ShardChain {
+    /// This rank's shards of `n`: consecutive, rank 0's starting at 0, the ranks' in
+    /// rank order covering 0..n.
+    fn shards(&self, n: usize) -> Range<usize>;
+    /// Calls `fold` once, with the previous rank's sum (none on rank 0), to fold this
+    /// rank's shards onto it; passes the result on to the next rank; returns the whole
+    /// minibatch's sum (the last rank's), the same on every rank.
+    fn chain(&mut self, fold: &mut dyn FnMut(Option<&ShardSum>, &mut ShardSum)) -> anyhow::Result<&ShardSum>;
 }
 
 /// The learner's thread count: `train.learner_threads`, 0 meaning every core.

@@ -9,7 +9,7 @@
 //!
 //! Debian's build threads with OpenMP: each product runs on the calling thread only
 //! (`omp_set_num_threads(1)` on it), because the learner already splits a minibatch into
-//! `train.learner_threads` shards, one per thread.
+//! `train.learner_shards` shards over its `train.learner_threads` threads.
 
 use std::ffi::{c_char, c_int};
 use std::sync::OnceLock;
