@@ -605,29 +605,6 @@ pub struct ShardSum {
     sums: LossSums,
 }
 
-impl ShardSum {
-    /// The loss sums as numbers: per agent type [objective, entropy, kl, clipped, ratio,
-    /// count], then the squared value error (what crosses the wire beside the gradients).
-    pub fn loss_words(&self) -> [f64; 13] {
-        let mut w = [0.0; 13];
-        for (k, s) in self.sums.types.iter().enumerate() {
-            w[k * 6..k * 6 + 6].copy_from_slice(&[s.objective, s.entropy, s.kl, s.clipped, s.ratio, s.count as f64]);
-        }
-        w[12] = self.sums.value_sq;
-        w
-    }
-
-    /// The loss sums from [`ShardSum::loss_words`].
-    pub fn set_loss_words(&mut self, w: &[f64; 13]) {
-        for (k, s) in self.sums.types.iter_mut().enumerate() {
-            let v = &w[k * 6..k * 6 + 6];
-            *s =
-                TypeSums { objective: v[0], entropy: v[1], kl: v[2], clipped: v[3], ratio: v[4], count: v[5] as usize };
-        }
-        self.sums.value_sq = w[12];
-    }
-}
-
 /// Folds `shards` onto `prefix` (the sum of every shard before them), or starts from the
 /// first of them where they are the first of all (`from_zero`), into `out`: gradients of
 /// shards with frames only, loss sums of all, in order, as one learner sums them.
