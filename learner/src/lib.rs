@@ -19,6 +19,7 @@ pub mod bridge;
 pub mod cluster;
 pub mod commands;
 pub mod eval;
+pub mod group;
 pub mod host;
 pub mod log;
 pub mod monitor;

@@ -2,7 +2,7 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use learner::algo::mappo::{Batch, Mappo, ShardChain, ShardSum};
+use learner::algo::mappo::{Batch, Mappo, ShardChain, ShardSum, SumMut, SumRef};
 use shared::config::{Config, Precision};
 use shared::model::dense::PolicyRef;
 use shared::rollout::Chunk;
@@ -268,17 +268,17 @@ impl ShardChain for TwoRanks {
         if self.rank == 0 { 0..n / 2 } else { n / 2..n }
     }
 
-    fn chain(&mut self, fold: &mut dyn FnMut(Option<&ShardSum>, &mut ShardSum)) -> anyhow::Result<&ShardSum> {
+    fn chain(&mut self, fold: &mut dyn FnMut(Option<SumRef<'_>>, SumMut<'_>)) -> anyhow::Result<Option<SumRef<'_>>> {
         if self.rank == 0 {
-            fold(None, &mut self.total);
+            fold(None, self.total.view_mut());
             self.to_other.send(self.total.clone())?;
             self.total = self.from_other.recv()?;
         } else {
             let prefix = self.from_other.recv()?;
-            fold(Some(&prefix), &mut self.total);
+            fold(Some(prefix.view()), self.total.view_mut());
             self.to_other.send(self.total.clone())?;
         }
-        Ok(&self.total)
+        Ok(Some(self.total.view()))
     }
 }
 
@@ -301,8 +301,9 @@ fn two_ranks_of_a_learner_group_update_as_one_learner() {
                 let cfg = &cfg;
                 s.spawn(move || {
                     let (mut m, batch) = learner_and_batch(cfg);
-                    let mut chain = TwoRanks { rank, to_other, from_other, total: ShardSum::default() };
-                    let (stats, _) = m.update_in(&batch, &mut chain).unwrap();
+                    let (na, nc) = m.parameter_counts();
+                    let mut chain = TwoRanks { rank, to_other, from_other, total: ShardSum::zeros(na, nc) };
+                    let (stats, _) = m.update_in(&batch.rows(), &mut chain).unwrap();
                     (m, stats)
                 })
             })

@@ -26,6 +26,8 @@ pub enum StatsKind {
     /// One env of a worker after one step, for a monitor's arena view (published only
     /// while a monitor reads the service).
     LiveEnv = 3,
+    /// A learner group's rank after an iteration (the leader publishes every rank's).
+    Rank = 4,
 }
 
 /// One record of the `stats` service.
@@ -199,6 +201,28 @@ stats_view!(
         /// worker has been silent, for a reader that attaches late (`stats` history
         /// hands it the last record at once).
         sent_unix_s,
+    }
+);
+
+stats_view!(
+    /// One rank of a learner group (`skein train --learners N`) after an iteration, as the
+    /// leader heard it: its share of each minibatch and where its time went.
+    RankStats, StatsKind::Rank, {
+        /// The rank (0: the leader).
+        rank,
+        /// Its process id.
+        pid,
+        /// The iteration.
+        iteration,
+        /// Frames of each minibatch step it computed.
+        rows_per_step,
+        /// Seconds computing its shards in the iteration.
+        compute_s,
+        /// Seconds in the gradient exchange in the iteration (waiting for sums, folding
+        /// onto them, passing them on).
+        exchange_s,
+        /// Microseconds of exchange per minibatch step.
+        exchange_us_per_step,
     }
 );
 

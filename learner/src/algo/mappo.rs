@@ -83,6 +83,51 @@ pub struct Batch {
     pub logp_foreign: usize,
 }
 
+/// The arrays of a prepared batch that an update reads, borrowed: a [`Batch`]'s own
+/// ([`Batch::rows`]), or a learner group's job read in place from shared memory. Every
+/// array has the frames first, with the widths of [`Batch`]'s.
+#[derive(Debug, Clone, Copy)]
+pub struct TrainRows<'a> {
+    /// Frames F.
+    pub frames: usize,
+    /// Node features [F, N, obs_dim + 2].
+    pub nodes: &'a [f32],
+    /// Edge features [F, N, N, 5].
+    pub edges: &'a [f32],
+    /// Communication graph [F, N, N] (1: j's message reaches i).
+    pub mask: &'a [u8],
+    /// Critic inputs [F, N, obs_dim + 2 + 4].
+    pub critic_in: &'a [f32],
+    /// Pre-tanh actions [F, N, A].
+    pub z: &'a [f32],
+    /// Σ_a ln(1 - tanh(z)²) [F, N].
+    pub log_jac: &'a [f32],
+    /// Behaviour log-probabilities [F, N].
+    pub logp_old: &'a [f32],
+    /// Advantages [F, N].
+    pub advantages: &'a [f32],
+    /// GAE returns [F, N].
+    pub returns: &'a [f32],
+}
+
+impl Batch {
+    /// The arrays an update reads.
+    pub fn rows(&self) -> TrainRows<'_> {
+        TrainRows {
+            frames: self.frames,
+            nodes: &self.graph.nodes,
+            edges: &self.graph.edges,
+            mask: &self.graph.mask,
+            critic_in: &self.graph.critic_in,
+            z: &self.z,
+            log_jac: &self.log_jac,
+            logp_old: &self.logp_old,
+            advantages: &self.advantages,
+            returns: &self.returns,
+        }
+    }
+}
+
 /// What one minibatch step measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepStats {
@@ -133,7 +178,7 @@ struct Shard {
 }
 
 /// Sums over one agent type's samples.
-#[derive(Default, Clone, Copy)]
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
 struct TypeSums {
     objective: f64,
     entropy: f64,
@@ -144,8 +189,8 @@ struct TypeSums {
 }
 
 /// The loss sums of consecutive shards: per agent type, and the squared value error.
-#[derive(Default, Clone, Copy)]
-struct LossSums {
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct LossSums {
     types: [TypeSums; 2],
     value_sq: f64,
 }
@@ -227,6 +272,16 @@ impl Mappo {
     /// The current policy, to act with.
     pub fn policy(&self) -> PolicyRef<'_> {
         PolicyRef { net: &self.policy_net, params: &self.actor.data }
+    }
+
+    /// Shards of every minibatch (`train.learner_shards`, resolved).
+    pub fn shard_count(&self) -> usize {
+        self.shards.len()
+    }
+
+    /// Frames per minibatch (`mappo.minibatch_size`).
+    pub fn minibatch_size(&self) -> usize {
+        self.cfg.mappo.minibatch_size
     }
 
     /// Parameters of the policy and of the critic.
@@ -390,9 +445,20 @@ impl Mappo {
     /// One gradient step on the frames `idx` of `batch`; with `estimate_entropy`, the
     /// Monte-Carlo entropy estimate too (always where the entropy bonus is on).
     pub fn minibatch_step(&mut self, batch: &Batch, idx: &[u32], estimate_entropy: bool) -> Result<StepStats> {
+        self.minibatch_step_alone(&batch.rows(), idx, estimate_entropy)
+    }
+
+    /// [`Mappo::minibatch_step`] on borrowed rows.
+    fn minibatch_step_alone(&mut self, rows: &TrainRows<'_>, idx: &[u32], estimate_entropy: bool) -> Result<StepStats> {
         let k = self.shards.len();
-        let estimate_entropy = self.compute_shards(batch, idx, estimate_entropy, 0..k)?;
-        // Sum the shards' gradients into the first, then one Adam step per network.
+        let (estimate_entropy, adv_norm) = self.begin_step(rows, idx, estimate_entropy)?;
+        self.compute_shards(rows, idx, adv_norm, estimate_entropy, 0..k);
+        Ok(self.sum_and_step(idx.len(), estimate_entropy))
+    }
+
+    /// Sums every shard's gradients into the first, in shard order, then takes one Adam
+    /// step per network: the end of one learner's minibatch step of `frames` frames.
+    fn sum_and_step(&mut self, frames: usize, estimate_entropy: bool) -> StepStats {
         let (first, rest) = self.shards.split_first_mut().expect("at least one shard");
         for other in rest.iter().filter(|s| s.mb.frames > 0) {
             add_into(&mut first.actor_grads, &other.actor_grads);
@@ -412,16 +478,18 @@ impl Mappo {
             cg,
             self.cfg.mappo.max_grad_norm,
         );
-        Ok(sums.stats(idx.len() * self.features.n_agents, estimate_entropy, norms))
+        sums.stats(frames * self.features.n_agents, estimate_entropy, norms)
     }
 
     /// [`Mappo::minibatch_step`] as one rank of a learner group: this learner computes
     /// the shards `chain.shards` gives it, `chain` sums every rank's in shard order (the
     /// order of one learner's sum), and each rank takes the same Adam step with the
     /// whole minibatch's gradients. Every rank must call it with the same arguments.
+    /// Where the chain reports the group lost, this learner computes the other shards
+    /// itself (with the same noise) and ends the step as one learner would.
     pub fn minibatch_step_in(
         &mut self,
-        batch: &Batch,
+        rows: &TrainRows<'_>,
         idx: &[u32],
         estimate_entropy: bool,
         chain: &mut dyn ShardChain,
@@ -429,46 +497,94 @@ impl Mappo {
         let k = self.shards.len();
         let mine = chain.shards(k);
         assert!(mine.end <= k && mine.start < mine.end, "shards {mine:?} of {k}");
-        let estimate_entropy = self.compute_shards(batch, idx, estimate_entropy, mine.clone())?;
+        let (estimate_entropy, adv_norm) = self.begin_step(rows, idx, estimate_entropy)?;
+        self.compute_shards(rows, idx, adv_norm, estimate_entropy, mine.clone());
         let shards = &self.shards[mine.clone()];
         let total = chain
             .chain(&mut |prefix, out| fold_shards(prefix, shards, mine.start == 0, out))
             .map_err(|e| candle_core::Error::Msg(format!("the learner group's gradient exchange: {e:#}")))?;
+        let Some(total) = total else {
+            self.compute_shards(rows, idx, adv_norm, estimate_entropy, 0..mine.start);
+            self.compute_shards(rows, idx, adv_norm, estimate_entropy, mine.end..k);
+            return Ok(self.sum_and_step(idx.len(), estimate_entropy));
+        };
         let norms = adam_steps(
             &mut self.actor_opt,
             &mut self.actor.data,
-            &total.actor,
+            total.actor,
             &mut self.critic_opt,
             &mut self.critic.data,
-            &total.critic,
+            total.critic,
             self.cfg.mappo.max_grad_norm,
         );
         Ok(total.sums.stats(idx.len() * self.features.n_agents, estimate_entropy, norms))
     }
 
-    /// Gathers the frames of the shards `mine` of minibatch `idx` and computes their
-    /// gradients and loss sums (the other shards are left as they are); returns whether
-    /// the step estimates the entropy. The entropy's noise is drawn for the whole
-    /// minibatch, so every rank of a group draws the same.
-    fn compute_shards(
-        &mut self,
-        batch: &Batch,
-        idx: &[u32],
-        estimate_entropy: bool,
-        mine: Range<usize>,
-    ) -> Result<bool> {
+    /// The widths of one frame's rows in each array of [`TrainRows`], in its field
+    /// order (nodes, edges, mask, critic_in, z, log_jac, logp_old, advantages, returns).
+    pub fn row_widths(&self) -> [usize; 9] {
+        let f = &self.features;
+        let (n, a) = (f.n_agents, self.policy_net.act_dim());
+        [n * f.node_dim(), n * n * EDGE_DIM, n * n, n * f.critic_dim(), n * a, n, n, n, n]
+    }
+
+    /// Refuses rows whose arrays do not each hold `rows.frames` frames of this learner's
+    /// widths ([`Mappo::row_widths`]), naming the first that does not.
+    pub fn check_rows(&self, rows: &TrainRows<'_>) -> anyhow::Result<()> {
+        let lens = [
+            rows.nodes.len(),
+            rows.edges.len(),
+            rows.mask.len(),
+            rows.critic_in.len(),
+            rows.z.len(),
+            rows.log_jac.len(),
+            rows.logp_old.len(),
+            rows.advantages.len(),
+            rows.returns.len(),
+        ];
+        let names = ["nodes", "edges", "mask", "critic_in", "z", "log_jac", "logp_old", "advantages", "returns"];
+        for ((len, w), name) in lens.iter().zip(self.row_widths()).zip(names) {
+            anyhow::ensure!(
+                *len == rows.frames * w,
+                "the batch's {name} holds {len} numbers, not {} frames x {w}",
+                rows.frames
+            );
+        }
+        Ok(())
+    }
+
+    /// Checks minibatch `idx` against `rows` and draws the entropy estimate's noise for
+    /// the whole minibatch (so every rank of a group draws the same); returns whether the
+    /// step estimates the entropy, and the advantages' normalisation (mean, 1 / std).
+    fn begin_step(&mut self, rows: &TrainRows<'_>, idx: &[u32], estimate_entropy: bool) -> Result<(bool, (f32, f32))> {
         if idx.is_empty() {
             candle_core::bail!("an empty minibatch");
         }
-        if let Some(&bad) = idx.iter().find(|&&i| i as usize >= batch.frames) {
-            candle_core::bail!("minibatch index {bad} outside a batch of {} frames", batch.frames);
+        if let Some(&bad) = idx.iter().find(|&&i| i as usize >= rows.frames) {
+            candle_core::bail!("minibatch index {bad} outside a batch of {} frames", rows.frames);
         }
         let m = &self.cfg.mappo;
         let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
-        let adv_norm = if m.normalize_advantage { advantage_norm(&batch.advantages, idx, n) } else { (0.0, 1.0) };
+        let adv_norm = if m.normalize_advantage { advantage_norm(rows.advantages, idx, n) } else { (0.0, 1.0) };
         let estimate_entropy = estimate_entropy || self.entropy_bonus_on();
         let noise = sized(&mut self.noise, if estimate_entropy { idx.len() * n * a } else { 0 });
         fill_normal(&mut self.rng, noise);
+        Ok((estimate_entropy, adv_norm))
+    }
+
+    /// Gathers the frames of the shards `mine` of minibatch `idx` and computes their
+    /// gradients and loss sums (the other shards are left as they are), with the noise
+    /// [`Mappo::begin_step`] drew.
+    fn compute_shards(
+        &mut self,
+        rows: &TrainRows<'_>,
+        idx: &[u32],
+        adv_norm: (f32, f32),
+        estimate_entropy: bool,
+        mine: Range<usize>,
+    ) {
+        let m = &self.cfg.mappo;
+        let (n, a) = (self.features.n_agents, self.policy_net.act_dim());
         let ctx = StepContext {
             policy: &self.policy_net,
             actor: &self.actor.data,
@@ -486,38 +602,37 @@ impl Mappo {
             let s = first + j;
             let lo = (s * per).min(idx.len());
             let hi = ((s + 1) * per).min(idx.len());
-            shard.gather(batch, &idx[lo..hi], features, a, adv_norm);
+            shard.gather(rows, &idx[lo..hi], features, a, adv_norm);
             let noise = estimate_entropy.then(|| &noise[lo * n * a..hi * n * a]);
             shard.step(&ctx, noise);
         });
-        Ok(estimate_entropy)
     }
 
     /// `epochs` passes over the batch in shuffled minibatches; returns the mean of every
     /// step's stats and the first step's stats.
     pub fn update(&mut self, batch: &Batch) -> Result<(StepStats, StepStats)> {
-        self.update_with(batch, |m, b, idx, e| m.minibatch_step(b, idx, e))
+        self.update_with(&batch.rows(), |m, r, idx, e| m.minibatch_step_alone(r, idx, e))
     }
 
     /// [`Mappo::update`] as one rank of a learner group (see [`Mappo::minibatch_step_in`]):
     /// every rank shuffles alike, so each minibatch is the same on all of them.
-    pub fn update_in(&mut self, batch: &Batch, chain: &mut dyn ShardChain) -> Result<(StepStats, StepStats)> {
-        self.update_with(batch, |m, b, idx, e| m.minibatch_step_in(b, idx, e, chain))
+    pub fn update_in(&mut self, rows: &TrainRows<'_>, chain: &mut dyn ShardChain) -> Result<(StepStats, StepStats)> {
+        self.update_with(rows, |m, r, idx, e| m.minibatch_step_in(r, idx, e, chain))
     }
 
     /// The epochs of shuffled minibatches, each trained on by `step`.
     fn update_with(
         &mut self,
-        batch: &Batch,
-        mut step: impl FnMut(&mut Self, &Batch, &[u32], bool) -> Result<StepStats>,
+        rows: &TrainRows<'_>,
+        mut step: impl FnMut(&mut Self, &TrainRows<'_>, &[u32], bool) -> Result<StepStats>,
     ) -> Result<(StepStats, StepStats)> {
         let m = self.cfg.mappo.clone();
-        let mb = m.minibatch_size.min(batch.frames);
+        let mb = m.minibatch_size.min(rows.frames);
         if mb == 0 {
             candle_core::bail!("an empty batch cannot be trained on");
         }
-        let per_epoch = batch.frames / mb;
-        let mut order: Vec<u32> = (0..batch.frames as u32).collect();
+        let per_epoch = rows.frames / mb;
+        let mut order: Vec<u32> = (0..rows.frames as u32).collect();
         let mut sum = StepStats::default();
         let mut first = None;
         let mut steps = 0.0;
@@ -528,7 +643,7 @@ impl Mappo {
             order.shuffle(&mut self.rng);
             for b in 0..per_epoch {
                 let estimate = self.estimates_entropy(b);
-                let s = step(self, batch, &order[b * mb..(b + 1) * mb], estimate)?;
+                let s = step(self, rows, &order[b * mb..(b + 1) * mb], estimate)?;
                 first.get_or_insert(s);
                 sum.policy_loss += s.policy_loss;
                 sum.value_loss += s.value_loss;
@@ -593,43 +708,113 @@ fn adam_steps(
     [na, nc]
 }
 
-/// The sum of consecutive shards' gradients and loss sums in one minibatch step: what a
-/// rank of a learner group passes on to the next. It is a left fold in shard order, so
-/// any split of the shards over ranks sums in one learner's order, bit for bit.
+/// A sum of consecutive shards' gradients and loss sums in one minibatch step,
+/// borrowed: what a rank of a learner group receives from the rank before it, or the
+/// whole minibatch's. It is a left fold in shard order, so any split of the shards over
+/// ranks sums in one learner's order, bit for bit.
+#[derive(Clone, Copy)]
+pub struct SumRef<'a> {
+    /// Σ of the shards' actor gradients (each a share of the minibatch's mean loss).
+    pub actor: &'a [f32],
+    /// Σ of the shards' critic gradients.
+    pub critic: &'a [f32],
+    /// Σ of the shards' loss sums.
+    pub sums: LossSums,
+}
+
+/// Where a rank folds its shards onto its predecessor's sum: the buffers it passes on
+/// (a loaned shared-memory sample, or a [`ShardSum`] of its own), each of its network's
+/// parameter count.
+pub struct SumMut<'a> {
+    /// Σ of the actor gradients.
+    pub actor: &'a mut [f32],
+    /// Σ of the critic gradients.
+    pub critic: &'a mut [f32],
+    /// Σ of the loss sums.
+    pub sums: &'a mut LossSums,
+}
+
+/// A [`SumRef`] that owns its buffers.
 #[derive(Default, Clone)]
 pub struct ShardSum {
-    /// Σ of the shards' actor gradients (each a share of the minibatch's mean loss).
+    /// Σ of the actor gradients.
     pub actor: Vec<f32>,
-    /// Σ of the shards' critic gradients.
+    /// Σ of the critic gradients.
     pub critic: Vec<f32>,
-    sums: LossSums,
+    /// Σ of the loss sums.
+    pub sums: LossSums,
+}
+
+impl ShardSum {
+    /// Zeros for networks of `actor` and `critic` parameters.
+    pub fn zeros(actor: usize, critic: usize) -> Self {
+        ShardSum { actor: vec![0.0; actor], critic: vec![0.0; critic], sums: LossSums::default() }
+    }
+
+    /// Borrowed.
+    pub fn view(&self) -> SumRef<'_> {
+        SumRef { actor: &self.actor, critic: &self.critic, sums: self.sums }
+    }
+
+    /// Borrowed to be folded into.
+    pub fn view_mut(&mut self) -> SumMut<'_> {
+        SumMut { actor: &mut self.actor, critic: &mut self.critic, sums: &mut self.sums }
+    }
+}
+
+impl LossSums {
+    /// Numbers in [`LossSums::to_words`].
+    pub const WORDS: usize = 13;
+
+    /// The sums as numbers for the wire (counts are exact in f64 below 2^53).
+    pub fn to_words(&self) -> [f64; Self::WORDS] {
+        let mut w = [0.0; Self::WORDS];
+        for (k, t) in self.types.iter().enumerate() {
+            w[6 * k..6 * k + 6].copy_from_slice(&[t.objective, t.entropy, t.kl, t.clipped, t.ratio, t.count as f64]);
+        }
+        w[12] = self.value_sq;
+        w
+    }
+
+    /// The sums [`LossSums::to_words`] wrote.
+    pub fn from_words(w: &[f64; Self::WORDS]) -> Self {
+        let t = |k: usize| TypeSums {
+            objective: w[6 * k],
+            entropy: w[6 * k + 1],
+            kl: w[6 * k + 2],
+            clipped: w[6 * k + 3],
+            ratio: w[6 * k + 4],
+            count: w[6 * k + 5] as usize,
+        };
+        LossSums { types: [t(0), t(1)], value_sq: w[12] }
+    }
 }
 
 /// Folds `shards` onto `prefix` (the sum of every shard before them), or starts from the
 /// first of them where they are the first of all (`from_zero`), into `out`: gradients of
 /// shards with frames only, loss sums of all, in order, as one learner sums them.
-fn fold_shards(prefix: Option<&ShardSum>, shards: &[Shard], from_zero: bool, out: &mut ShardSum) {
+fn fold_shards(prefix: Option<SumRef<'_>>, shards: &[Shard], from_zero: bool, out: SumMut<'_>) {
     let mut rest = shards.iter();
     match prefix {
         Some(p) => {
             assert!(!from_zero, "the first rank has no prefix to fold onto");
-            out.actor.clone_from(&p.actor);
-            out.critic.clone_from(&p.critic);
-            out.sums = p.sums;
+            out.actor.copy_from_slice(p.actor);
+            out.critic.copy_from_slice(p.critic);
+            *out.sums = p.sums;
         }
         None => {
             assert!(from_zero, "a rank after the first folds onto its predecessor's sum");
             let first = rest.next().expect("at least one shard");
-            out.actor.clone_from(&first.actor_grads);
-            out.critic.clone_from(&first.critic_grads);
-            out.sums = LossSums::default();
+            out.actor.copy_from_slice(&first.actor_grads);
+            out.critic.copy_from_slice(&first.critic_grads);
+            *out.sums = LossSums::default();
             out.sums.add(first);
         }
     }
     for sh in rest {
         if sh.mb.frames > 0 {
-            add_into(&mut out.actor, &sh.actor_grads);
-            add_into(&mut out.critic, &sh.critic_grads);
+            add_into(out.actor, &sh.actor_grads);
+            add_into(out.critic, &sh.critic_grads);
         }
         out.sums.add(sh);
     }
@@ -643,8 +828,10 @@ pub trait ShardChain {
     fn shards(&self, n: usize) -> Range<usize>;
     /// Calls `fold` once, with the previous rank's sum (none on rank 0), to fold this
     /// rank's shards onto it; passes the result on to the next rank; returns the whole
-    /// minibatch's sum (the last rank's), the same on every rank.
-    fn chain(&mut self, fold: &mut dyn FnMut(Option<&ShardSum>, &mut ShardSum)) -> anyhow::Result<&ShardSum>;
+    /// minibatch's sum (the last rank's), the same on every rank. `None`: the group was
+    /// lost in this step and this rank goes on alone (only a group's leader does; the
+    /// others fail).
+    fn chain(&mut self, fold: &mut dyn FnMut(Option<SumRef<'_>>, SumMut<'_>)) -> anyhow::Result<Option<SumRef<'_>>>;
 }
 
 /// The learner's thread count: `train.learner_threads`, 0 meaning every core.
@@ -676,8 +863,8 @@ fn advantage_norm(adv: &[f32], idx: &[u32], n: usize) -> (f32, f32) {
 }
 
 impl Shard {
-    /// Copies the frames `idx` of `batch` into this shard's buffers.
-    fn gather(&mut self, batch: &Batch, idx: &[u32], f: &Features, a: usize, adv_norm: (f32, f32)) {
+    /// Copies the frames `idx` of `rows` into this shard's buffers.
+    fn gather(&mut self, rows: &TrainRows<'_>, idx: &[u32], f: &Features, a: usize, adv_norm: (f32, f32)) {
         let n = f.n_agents;
         fn pick<T: Copy>(dst: &mut Vec<T>, src: &[T], idx: &[u32], width: usize) {
             dst.clear();
@@ -688,15 +875,15 @@ impl Shard {
         }
         let mb = &mut self.mb;
         mb.frames = idx.len();
-        pick(&mut mb.graph.nodes, &batch.graph.nodes, idx, n * f.node_dim());
-        pick(&mut mb.graph.edges, &batch.graph.edges, idx, n * n * EDGE_DIM);
-        pick(&mut mb.graph.mask, &batch.graph.mask, idx, n * n);
-        pick(&mut mb.graph.critic_in, &batch.graph.critic_in, idx, n * f.critic_dim());
-        pick(&mut mb.z, &batch.z, idx, n * a);
-        pick(&mut mb.log_jac, &batch.log_jac, idx, n);
-        pick(&mut mb.logp_old, &batch.logp_old, idx, n);
-        pick(&mut mb.adv, &batch.advantages, idx, n);
-        pick(&mut mb.ret, &batch.returns, idx, n);
+        pick(&mut mb.graph.nodes, rows.nodes, idx, n * f.node_dim());
+        pick(&mut mb.graph.edges, rows.edges, idx, n * n * EDGE_DIM);
+        pick(&mut mb.graph.mask, rows.mask, idx, n * n);
+        pick(&mut mb.graph.critic_in, rows.critic_in, idx, n * f.critic_dim());
+        pick(&mut mb.z, rows.z, idx, n * a);
+        pick(&mut mb.log_jac, rows.log_jac, idx, n);
+        pick(&mut mb.logp_old, rows.logp_old, idx, n);
+        pick(&mut mb.adv, rows.advantages, idx, n);
+        pick(&mut mb.ret, rows.returns, idx, n);
         let (mean, inv) = adv_norm;
         if (mean, inv) != (0.0, 1.0) {
             for x in &mut mb.adv {

@@ -2,5 +2,6 @@
 
 pub mod bridge;
 pub mod dist;
+pub mod group;
 pub mod learner;
 pub mod sim;

@@ -8,7 +8,7 @@ use anyhow::Context;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use shared::services::{RunServices, node};
-use shared::stats::{IterationStats, StatsRecord};
+use shared::stats::{IterationStats, RankStats, StatsRecord};
 use shared::wire::{self, Sender};
 use std::sync::mpsc;
 use std::time::Duration;
@@ -44,6 +44,13 @@ impl StatsRelay {
     pub fn publish(&self, it: &IterationStats) {
         if let Some(tx) = &self.tx {
             let _ = tx.send(it.to_record(self.run_hash, Sender::Learner.id()));
+        }
+    }
+
+    /// Publishes a learner group's rank after an iteration (never blocks).
+    pub fn publish_rank(&self, r: &RankStats) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(r.to_record(self.run_hash, r.rank as u32));
         }
     }
 }

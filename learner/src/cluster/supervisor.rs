@@ -1,7 +1,8 @@
 //! The worker processes one host starts: `skein worker --run RUN --worker-id ID` (the same
 //! binary, with this process's `-q` / `-v`), reaped when they exit, stopped within a grace
 //! time and killed after it. The learner's [`super::Cluster`] and `skein worker --remote`
-//! ([`crate::bridge::remote_workers`]) both supervise their workers through it.
+//! ([`crate::bridge::remote_workers`]) both supervise their workers through it, and a
+//! learner group's leader its local ranks (`skein learner-rank`, [`Children::Ranks`]).
 
 use anyhow::Context;
 use shared::model::dense::kernels::FALLBACK_NOTICE_SHOWN_ENV;
@@ -20,10 +21,21 @@ pub enum Attach {
     Inherit,
 }
 
+/// What the children are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Children {
+    /// Environment workers: `skein worker --run RUN --worker-id ID`.
+    Workers,
+    /// Ranks of a learner group of `ranks` with `threads` learner threads each and waits
+    /// of `timeout_ms`: `skein learner-rank --run RUN --rank ID ...`.
+    Ranks { ranks: usize, threads: usize, timeout_ms: u64 },
+}
+
 /// The worker processes of this host.
 pub struct Supervisor {
     run: String,
     attach: Attach,
+    children_are: Children,
     children: BTreeMap<u32, Child>,
     /// Whether the user has been told, by this process or a worker it started, what this
     /// host's workers would repeat at start (the bf16 fallback): later workers log it
@@ -40,6 +52,7 @@ impl Supervisor {
         Supervisor {
             run: run.to_string(),
             attach,
+            children_are: Children::Workers,
             children: BTreeMap::new(),
             notices_shown: false,
             log_threads: Vec::new(),
@@ -52,21 +65,53 @@ impl Supervisor {
         Supervisor { notices_shown: true, ..self }
     }
 
-    /// Starts worker `id`.
+    /// The same, of a learner group's ranks (their stderr piped into the log).
+    pub fn of_ranks(self, ranks: usize, threads: usize, timeout: Duration) -> Self {
+        let timeout_ms = timeout.as_millis() as u64;
+        Supervisor { children_are: Children::Ranks { ranks, threads, timeout_ms }, ..self }
+    }
+
+    /// What a child is called in messages.
+    fn child_name(&self) -> &'static str {
+        match self.children_are {
+            Children::Workers => "worker",
+            Children::Ranks { .. } => "learner rank",
+        }
+    }
+
+    /// Starts worker (or rank) `id`.
     pub fn spawn(&mut self, id: u32) -> anyhow::Result<()> {
         let exe = std::env::current_exe().context("cannot find the skein binary to start workers")?;
         let mut cmd = Command::new(exe);
-        cmd.args(["worker", "--run", &self.run, "--worker-id", &id.to_string()]).args(crate::log::child_flag());
+        match &self.children_are {
+            Children::Workers => cmd.args(["worker", "--run", &self.run, "--worker-id", &id.to_string()]),
+            Children::Ranks { ranks, threads, timeout_ms } => cmd.args([
+                "learner-rank",
+                "--run",
+                &self.run,
+                "--rank",
+                &id.to_string(),
+                "--learners",
+                &ranks.to_string(),
+                "--threads",
+                &threads.to_string(),
+                "--timeout-ms",
+                &timeout_ms.to_string(),
+            ]),
+        };
+        cmd.args(crate::log::child_flag());
         if self.notices_shown {
             cmd.env(FALLBACK_NOTICE_SHOWN_ENV, "1");
         }
         if self.attach == Attach::PipedOwnGroup {
             cmd.process_group(0).stderr(std::process::Stdio::piped());
         }
-        let mut child = cmd.spawn().with_context(|| format!("cannot start worker process {id}"))?;
+        let what = self.child_name();
+        let mut child = cmd.spawn().with_context(|| format!("cannot start {what} process {id}"))?;
         self.notices_shown = true;
         if let Some(err) = child.stderr.take() {
-            self.log_threads.push(crate::log::forward(err, &format!("worker-{id}"))?);
+            let prefix = if what == "worker" { format!("worker-{id}") } else { format!("rank-{id}") };
+            self.log_threads.push(crate::log::forward(err, &prefix)?);
         }
         self.children.insert(id, child);
         Ok(())
@@ -80,6 +125,11 @@ impl Supervisor {
             self.children.remove(id);
         }
         exited
+    }
+
+    /// The process id of child `id`, if it is ours.
+    pub fn pid(&self, id: u32) -> Option<u32> {
+        self.children.get(&id).map(|c| c.id())
     }
 
     /// Whether worker `id` is one of ours and not known to have exited.
@@ -116,8 +166,9 @@ impl Supervisor {
                 between();
             }
         }
+        let what = self.child_name();
         for (id, c) in self.children.iter_mut() {
-            tracing::warn!("{who}: worker {id} did not stop in time; killing it");
+            tracing::warn!("{who}: {what} {id} did not stop in time; killing it");
             let _ = c.kill();
             let _ = c.wait();
         }

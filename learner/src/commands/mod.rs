@@ -117,6 +117,25 @@ pub enum Command {
         #[arg(long, requires = "remote")]
         workers: Option<usize>,
     },
+    /// A rank of a learner group: started by `skein train --learners N`, not by hand.
+    #[command(hide = true)]
+    LearnerRank {
+        /// The run (its id).
+        #[arg(long)]
+        run: String,
+        /// This rank (1 to N-1; the leader is 0).
+        #[arg(long)]
+        rank: u32,
+        /// Ranks in the group (N).
+        #[arg(long)]
+        learners: usize,
+        /// Learner threads of this rank.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Milliseconds a wait of the gradient exchange may take.
+        #[arg(long, default_value_t = 10_000)]
+        timeout_ms: u64,
+    },
     /// Relay a run between hosts over Zenoh: `--listen` on the learner's host,
     /// `--connect` on a worker host (`skein worker --remote` starts one itself).
     Bridge(crate::bridge::BridgeArgs),
@@ -183,6 +202,9 @@ pub enum BenchCommand {
     /// Rollout chunks between hosts through bridge frames over Zenoh, and training with a
     /// remote worker against a local one.
     Bridge(crate::bench::bridge::BenchBridgeArgs),
+    /// One iteration's update by a learner group of 2 ranks x 1 core against 1 learner x
+    /// 1 core and x 2 threads.
+    LearnerGroup(crate::bench::group::BenchGroupArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -208,6 +230,16 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
         }
         Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::LearnerRank { run, rank, learners, threads, timeout_ms } => {
+            let opts = crate::group::rank::RankOptions {
+                run,
+                rank,
+                ranks: learners,
+                threads,
+                timeout: std::time::Duration::from_millis(timeout_ms),
+            };
+            crate::group::rank::run(&opts).map(|_| ExitCode::SUCCESS)
+        }
         Command::Worker { run, worker_id, remote: None, .. } => {
             let id = worker_id.unwrap_or_else(std::process::id);
             crate::usage_ensure!(
@@ -260,6 +292,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Bench { what: BenchCommand::Bridge(args) } => {
             crate::bench::bridge::run(&args).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Bench { what: BenchCommand::LearnerGroup(args) } => {
+            crate::bench::group::run(&args).map(|_| ExitCode::SUCCESS)
         }
         Command::Config { what: ConfigCommand::Check { file } } => crate::commands::config::check(&file),
         Command::Config { what: ConfigCommand::Show { file } } => crate::commands::config::show(file.as_deref()),

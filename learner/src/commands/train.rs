@@ -48,6 +48,16 @@ pub struct TrainArgs {
     /// --remote tcp/THIS_HOST:PORT`. With `--workers 0` every worker is remote.
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Option<String>,
+    /// Learner processes on this machine: a learner group that splits every minibatch's
+    /// shards over N processes (this one and N-1 `skein learner-rank`s) and sums their
+    /// gradients, ending each iteration with the weights one learner would. Each gets
+    /// train.learner_threads threads (0: the cores / N).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+    pub learners: u64,
+    /// How long a learner rank may keep the group waiting before it is dropped (e.g.
+    /// 10s, 500ms).
+    #[arg(long, value_name = "DURATION", default_value = "10s", value_parser = humantime::parse_duration)]
+    pub learner_timeout: std::time::Duration,
     /// Show the `skein monitor` dashboard in this terminal instead of the progress bar
     /// (`q` stops the training cleanly, as Ctrl-C does). Needs worker processes.
     #[arg(long)]
@@ -74,6 +84,8 @@ impl TrainArgs {
             respawn: self.respawn,
             listen: self.listen.clone(),
             monitor: self.monitor,
+            learners: self.learners as usize,
+            learner_timeout: self.learner_timeout,
         })
     }
 }

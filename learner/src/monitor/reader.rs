@@ -109,6 +109,13 @@ pub fn status(run: Option<&str>, json: bool, wait: Duration) -> anyhow::Result<(
                 w.id, w.pid, w.host, w.envs, w.frames_per_s, w.chunks, w.state
             );
         }
+        for r in &st.ranks {
+            println!(
+                "  learner rank {} pid {} on {}: {:.0} rows per minibatch step, compute {:.2} s, gradient exchange {:.2} s \
+                 ({:.0} us per step) in iteration {}",
+                r.rank, r.pid, r.host, r.rows_per_step, r.compute_s, r.exchange_s, r.exchange_us_per_step, r.iteration
+            );
+        }
     }
     Ok(())
 }

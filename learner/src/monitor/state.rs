@@ -3,7 +3,7 @@
 //! summary.
 
 use serde::Serialize;
-use shared::stats::{IterationStats, LiveEnv, StatsKind, StatsRecord, WorkerStats};
+use shared::stats::{IterationStats, LiveEnv, RankStats, StatsKind, StatsRecord, WorkerStats};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::{Duration, Instant};
 
@@ -21,6 +21,27 @@ pub const HUNG_AFTER: Duration = Duration::from_secs(10);
 /// long is hung (every worker sends a heartbeat each second while it waits, and a record
 /// after every chunk).
 pub const SILENT_AFTER: Duration = Duration::from_secs(3);
+
+/// A rank of a learner group, as the leader last reported it.
+#[derive(Debug, Clone, Serialize)]
+pub struct RankRow {
+    /// The rank (0: the leader).
+    pub rank: u32,
+    /// Its process id.
+    pub pid: u32,
+    /// Its host.
+    pub host: String,
+    /// The iteration it was last reported in.
+    pub iteration: u64,
+    /// Frames of each minibatch step it computed.
+    pub rows_per_step: f64,
+    /// Seconds computing its shards in that iteration.
+    pub compute_s: f64,
+    /// Seconds in the gradient exchange in that iteration.
+    pub exchange_s: f64,
+    /// Microseconds of exchange per minibatch step.
+    pub exchange_us_per_step: f64,
+}
 
 /// One row of the worker table.
 #[derive(Debug, Clone, Serialize)]
@@ -90,6 +111,8 @@ pub struct MonitorState {
     pub iterations: Vec<IterationStats>,
     /// The workers seen.
     pub workers: BTreeMap<u32, WorkerRow>,
+    /// A learner group's ranks, as of the newest iteration any was reported in.
+    pub ranks: BTreeMap<u32, RankRow>,
     /// Recent live frames per worker.
     pub live: BTreeMap<u32, VecDeque<LiveEnv>>,
     /// The worker whose env is shown.
@@ -146,6 +169,26 @@ impl MonitorState {
                 }
                 row.last_seen = Some(now);
                 row.sent_unix_s = w.sent_unix_s;
+            })
+        } else if kind == StatsKind::Rank as u32 {
+            RankStats::from_record(r, self.run_hash).map(|k| {
+                let it = k.iteration as u64;
+                // A rank the group dropped stops being reported: rows of older
+                // iterations go.
+                self.ranks.retain(|_, row| row.iteration >= it);
+                self.ranks.insert(
+                    k.rank as u32,
+                    RankRow {
+                        rank: k.rank as u32,
+                        pid: k.pid as u32,
+                        host: r.host(),
+                        iteration: it,
+                        rows_per_step: k.rows_per_step,
+                        compute_s: k.compute_s,
+                        exchange_s: k.exchange_s,
+                        exchange_us_per_step: k.exchange_us_per_step,
+                    },
+                );
             })
         } else {
             LiveEnv::from_record(r, self.run_hash).map(|l| {
@@ -259,6 +302,8 @@ pub struct Status {
     pub eta_s: Option<f64>,
     /// The workers.
     pub workers: Vec<WorkerRow>,
+    /// A learner group's ranks (empty for one learner).
+    pub ranks: Vec<RankRow>,
 }
 
 impl MonitorState {
@@ -276,6 +321,7 @@ impl MonitorState {
             elapsed_s: it.map(|i| i.elapsed_s),
             eta_s: it.and_then(eta),
             workers: self.workers.values().map(|w| WorkerRow { state: self.worker_state(w), ..w.clone() }).collect(),
+            ranks: self.ranks.values().cloned().collect(),
         }
     }
 }

@@ -66,6 +66,13 @@ fn header(s: &MonitorState) -> Paragraph<'static> {
         ),
         None => format!("run {}   waiting for the first iteration...", s.run),
     };
+    // A learner group: each rank's share of a minibatch step and its exchange time.
+    let ranks: Vec<String> = s
+        .ranks
+        .values()
+        .map(|r| format!("{}: {:.0} rows, {:.0} us/step", r.rank, r.rows_per_step, r.exchange_us_per_step))
+        .collect();
+    let line = if ranks.is_empty() { line } else { format!("{line}   learner ranks {}", ranks.join(" | ")) };
     Paragraph::new(line).block(Block::default().borders(Borders::ALL).title(" skein monitor (? for help) "))
 }
 

@@ -43,6 +43,10 @@ pub struct TrainOptions {
     pub listen: Option<String>,
     /// Show the dashboard in this terminal instead of the progress bar.
     pub monitor: bool,
+    /// Learner processes on this machine (1: no group).
+    pub learners: usize,
+    /// How long a learner rank may keep the group waiting.
+    pub learner_timeout: std::time::Duration,
 }
 
 impl TrainOptions {
@@ -57,6 +61,8 @@ impl TrainOptions {
             respawn: false,
             listen: None,
             monitor: false,
+            learners: 1,
+            learner_timeout: std::time::Duration::from_secs(10),
         }
     }
 }

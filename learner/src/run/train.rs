@@ -7,6 +7,7 @@ use crate::algo::divergence;
 use crate::algo::mappo::{Mappo, StepStats, explained_variance};
 use crate::cluster::stats_relay::{RunBeacon, StatsRelay};
 use crate::cluster::{Cluster, ClusterOptions};
+use crate::group::{GroupShape, LearnerGroup};
 use crate::log;
 use crate::run::checkpoint;
 use crate::run::metrics::{self, IterationTime, MetricsWriter};
@@ -45,9 +46,11 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     if let Some(id) = &opts.run_id {
         check_run_id(id)?;
     }
-    let in_process = resolved.workers == 0 && opts.listen.is_none();
+    // A run whose services no other process opens (collection in this process, one
+    // learner) may share its id with a live one.
+    let private = resolved.workers == 0 && opts.listen.is_none() && opts.learners == 1;
     // A taken run id is refused before `--force` empties the directory.
-    if let (RunStart::New { run_dir: Some(dir), .. }, false) = (&opts.start, in_process) {
+    if let (RunStart::New { run_dir: Some(dir), .. }, false) = (&opts.start, private) {
         let id = opts.run_id.clone().unwrap_or_else(|| run_id_of(dir));
         refuse_taken_run_id(&id)?;
     }
@@ -60,7 +63,7 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
         (None, Some(info)) => info.run_id.clone(),
         (None, None) => run_id_of(&run_dir),
     };
-    if !in_process && let Err(e) = refuse_taken_run_id(&run_id) {
+    if !private && let Err(e) = refuse_taken_run_id(&run_id) {
         // Nothing of ours is in the directory yet but the lock of a new one.
         if resolved.resume.is_none() && std::fs::read_dir(&run_dir).is_ok_and(|d| d.count() == 1) {
             let _ = std::fs::remove_dir_all(&run_dir);
@@ -182,17 +185,21 @@ fn collect_and_learn(
     collector: &mut Option<Collector>,
     chunk: &mut [f32],
     cluster: &mut Option<Cluster>,
+    group: &mut Option<LearnerGroup>,
     mappo: &mut Mappo,
     pool: &rayon::ThreadPool,
 ) -> anyhow::Result<Option<IterationOutput>> {
     let t0 = Instant::now();
     // A policy that turned non-finite stops the run (crate::algo::divergence).
-    let learn = |mappo: &mut Mappo, chunks: &[Chunk<'_>]| {
+    let mut learn = |mappo: &mut Mappo, chunks: &[Chunk<'_>]| {
         pool.install(|| -> anyhow::Result<_> {
             let batch = mappo.prepare(chunks)?;
             let (n_agents, n_holonomic) = mappo.agent_counts();
             divergence::check_batch(it, &batch, n_agents, n_holonomic)?;
-            let (stats, _) = mappo.update(&batch)?;
+            let (stats, _) = match group.as_mut() {
+                Some(g) => g.update(mappo, &batch, it)?,
+                None => mappo.update(&batch)?,
+            };
             divergence::check_parameters(it, "policy", &mappo.actor)?;
             divergence::check_parameters(it, "critic", &mappo.critic)?;
             let logp = (batch.logp_recomputed as u64, batch.logp_foreign as u64);
@@ -284,6 +291,8 @@ impl Checkpoints<'_> {
 struct Session<'a> {
     opts: &'a TrainOptions,
     cfg: &'a Config,
+    /// With `--learners N`: the config of the group's ranks (shards and threads fixed).
+    group_cfg: Option<&'a Config>,
     run_dir: &'a Path,
     config_toml: &'a str,
     run_id: &'a str,
@@ -311,7 +320,9 @@ fn train(opts: &TrainOptions, resolved: Resolved, run_dir: &Path, run_id: &str) 
     // `--workers 0` collects in this process, unless workers come from other hosts.
     let in_process = workers == 0 && opts.listen.is_none();
     let mut collector = if in_process { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
-    let mut mappo = Mappo::new(&cfg)?;
+    // A learner group's shards and threads are fixed before any rank builds its networks.
+    let group_cfg = (opts.learners > 1).then(|| crate::group::group_config(&cfg, opts.learners));
+    let mut mappo = Mappo::new(group_cfg.as_ref().unwrap_or(&cfg))?;
     let Start { iteration: start, frames, metrics, envs } =
         start_run(run_dir, resume.is_some(), &cfg, &config_toml, &mut mappo, collector.as_mut())?;
     if start > iterations {
@@ -322,7 +333,15 @@ fn train(opts: &TrainOptions, resolved: Resolved, run_dir: &Path, run_id: &str) 
             start - 1
         );
     }
-    let session = Session { opts, cfg: &cfg, run_dir, config_toml: &config_toml, run_id, in_process };
+    let session = Session {
+        opts,
+        cfg: &cfg,
+        group_cfg: group_cfg.as_ref(),
+        run_dir,
+        config_toml: &config_toml,
+        run_id,
+        in_process,
+    };
     let mut info = session.record_start(info, start, iterations, workers)?;
     session.announce(&mappo, start, iterations, workers, steps);
     let mut learning = Learning { mappo, collector, frames, metrics };
@@ -543,15 +562,32 @@ impl Session<'_> {
             .ok()
     }
 
+    /// Starts the learner group's other ranks on this host (`--learners N`) with the
+    /// group's config `gcfg`.
+    fn start_group(&self, gcfg: &Config, mappo: &Mappo) -> anyhow::Result<LearnerGroup> {
+        let shape = GroupShape {
+            ranks: self.opts.learners,
+            threads: crate::algo::mappo::learner_threads(gcfg),
+            timeout: self.opts.learner_timeout,
+        };
+        let words =
+            crate::group::job::state_words(mappo) + crate::group::job::rows_words(mappo, gcfg.train.frames_per_batch);
+        LearnerGroup::start(self.run_id, &gcfg.to_toml()?, shape, mappo, words)
+    }
+
     /// The workers, the dashboard or progress bar, and the iterations from `lp.start`.
     fn iterate(&self, lp: Loop, learning: &mut Learning) -> anyhow::Result<LoopEnd> {
         let (start, iterations) = (lp.start, lp.iterations);
         let learner_pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(crate::algo::mappo::learner_threads(self.cfg))
+            .num_threads(crate::algo::mappo::learner_threads(self.group_cfg.unwrap_or(self.cfg)))
             .build()
             .context("cannot start the learner's threads")?;
         let mut cluster = if self.in_process { None } else { Some(self.start_cluster(&lp, &learning.mappo)?) };
         let beacon = if self.in_process { self.start_beacon() } else { None };
+        let mut group = match self.group_cfg {
+            Some(gcfg) => Some(self.start_group(gcfg, &learning.mappo)?),
+            None => None,
+        };
         let mut chunk = learning.collector.as_ref().map(|c| vec![0f32; c.chunk_layout().len()]).unwrap_or_default();
         let dashboard =
             if cluster.is_some() && self.opts.monitor { Some(Dashboard::start(self.run_id)?) } else { None };
@@ -581,6 +617,7 @@ impl Session<'_> {
                     &mut learning.collector,
                     &mut chunk,
                     &mut cluster,
+                    &mut group,
                     &mut learning.mappo,
                     &learner_pool,
                 )?
@@ -595,6 +632,9 @@ impl Session<'_> {
                 completed = it;
                 let relay = cluster.as_ref().map(Cluster::stats_relay).or(beacon.as_ref().map(|b| &b.relay));
                 progress.report(&row, &out.episodes, t0.elapsed(), &throughput, cluster.as_ref(), relay);
+                if let (Some(g), Some(relay)) = (&group, relay) {
+                    publish_ranks(g, it, relay);
+                }
                 let envs = |c: &mut Option<Cluster>| envs_now(learning.collector.as_ref(), c.as_mut(), it);
                 if it == iterations {
                     ckpts.last(&learning.mappo, envs(&mut cluster), it, learning.frames)?;
@@ -613,6 +653,9 @@ impl Session<'_> {
         if let Some(mut c) = cluster {
             c.stop();
         }
+        if let Some(g) = group {
+            g.stop();
+        }
         if let Some(d) = dashboard {
             d.stop();
         }
@@ -628,6 +671,30 @@ impl Session<'_> {
         }
         Ok(LoopEnd { completed, interrupted })
     }
+}
+
+/// Tells `skein status` and the monitors where each rank of the learner group stands
+/// after iteration `it`, and train.log.
+fn publish_ranks(group: &LearnerGroup, it: u64, relay: &StatsRelay) {
+    let steps = group.steps_per_update().max(1) as f64;
+    let mut line = Vec::new();
+    for r in group.reports.values() {
+        let us = r.exchange_s / steps * 1e6;
+        relay.publish_rank(&shared::stats::RankStats {
+            rank: r.rank as f64,
+            pid: r.pid as f64,
+            iteration: it as f64,
+            rows_per_step: r.rows_per_step,
+            compute_s: r.compute_s,
+            exchange_s: r.exchange_s,
+            exchange_us_per_step: us,
+        });
+        line.push(format!(
+            "rank {} {:.0} rows/step, compute {:.2} s, exchange {:.2} s ({us:.0} us/step)",
+            r.rank, r.rows_per_step, r.compute_s, r.exchange_s
+        ));
+    }
+    log::file_only(&format!("skein train: iteration {it}: learner group {}", line.join("; ")));
 }
 
 /// The metrics row of iteration `it` (`frames` so far) with its workers' columns.

@@ -1,0 +1,176 @@
+//! Learner groups (`skein train --learners N`) as a user runs them: the same weights as
+//! one learner, byte for byte, and the group's faults (a rank killed, a rank hung).
+
+mod common;
+use common::*;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+/// A heterogeneous team on the small config (both agent types' loss sums travel), in
+/// the learner's own process, one thread per learner, `shards` shards per minibatch.
+fn group_args<'a>(shards: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut a = vec![
+        "--workers",
+        "0",
+        "--set",
+        "env.agents.n_holonomic=2",
+        "--set",
+        "env.agents.n_diff_drive=1",
+        "--set",
+        "train.learner_threads=1",
+        "--set",
+        shards,
+    ];
+    a.extend_from_slice(extra);
+    a
+}
+
+fn weights(run_dir: &Path, it: u32) -> Vec<u8> {
+    std::fs::read(run_dir.join(format!("checkpoints/{it:08}/weights.safetensors")))
+        .unwrap_or_else(|e| panic!("{}: no checkpoint {it}: {e}", run_dir.display()))
+}
+
+/// The same run by one learner.
+fn one_learner(name: &str, shards: &str, iterations: &str) -> common::Scratch {
+    let dir = scratch(name);
+    let (ok, err) = finish(start_train(&dir, &group_args(shards, &["--iterations", iterations])));
+    assert!(ok, "one learner: {err}");
+    dir
+}
+
+/// Two and three ranks end with one learner's weights and losses, byte for byte (the
+/// three split four shards unevenly: 1, 1 and 2).
+#[test]
+fn learner_groups_of_two_and_three_end_with_the_weights_of_one_learner() {
+    let one = one_learner("group-one", "train.learner_shards=4", "3");
+    for n in ["2", "3"] {
+        let dir = scratch(&format!("group-{n}"));
+        let (ok, err) =
+            finish(start_train(&dir, &group_args("train.learner_shards=4", &["--iterations", "3", "--learners", n])));
+        assert!(ok, "{n} learners: {err}");
+        assert!(err.contains(&format!("a learner group of {n} ranks")), "{err}");
+        assert!(weights(&dir, 3) == weights(&one, 3), "{n} learners trained other weights than one");
+        for (a, b) in metrics(&one).iter().zip(&metrics(&dir)) {
+            assert_eq!(a["policy_loss"], b["policy_loss"], "{n} learners");
+            assert_eq!(a["value_loss"], b["value_loss"], "{n} learners");
+        }
+        assert!(pids_with(&["learner-rank", "--run"]).iter().all(|&p| !alive(p) || !is_rank_of(p, &dir)));
+    }
+}
+
+/// Whether process `pid` is a rank of the run in `dir` (its run id is the directory's).
+fn is_rank_of(pid: u32, dir: &Path) -> bool {
+    let id = learner::run::options::run_id_of(dir);
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .is_ok_and(|c| c.split(|&b| b == 0).any(|a| a == id.as_bytes()) && c.windows(12).any(|w| w == b"learner-rank"))
+}
+
+/// The pid of rank `rank` of run `id`, once it runs.
+fn rank_pid(id: &str, rank: &str) -> u32 {
+    let mut found = None;
+    assert!(
+        wait_for(Duration::from_secs(60), || {
+            found = pids_with(&["learner-rank", "--run", id, "--rank", rank]).into_iter().find(|&p| alive(p));
+            found.is_some()
+        }),
+        "rank {rank} of {id} never ran"
+    );
+    found.unwrap()
+}
+
+/// A fault drill: a group of `learners` trains 6 iterations; after iteration 2 `fault`
+/// hits rank `rank`. The group goes on without it and ends with one learner's weights.
+fn drill(name: &str, learners: &str, rank: &str, fault: impl Fn(u32)) -> String {
+    let one = one_learner(&format!("{name}-one"), "train.learner_shards=4", "6");
+    let dir = scratch(name);
+    let child = start_train(
+        &dir,
+        &group_args(
+            "train.learner_shards=4",
+            &["--iterations", "6", "--learners", learners, "--learner-timeout", "1s"],
+        ),
+    );
+    let pid = rank_pid(&learner::run::options::run_id_of(&dir), rank);
+    assert!(wait_for(Duration::from_secs(120), || metrics(&dir).len() >= 2), "no iteration 2");
+    fault(pid);
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert_eq!(metrics(&dir).len(), 6, "{err}");
+    assert!(weights(&dir, 6) == weights(&one, 6), "after the fault the group trained other weights than one learner");
+    assert!(!alive(pid), "rank {rank} (pid {pid}) outlived the run");
+    err
+}
+
+/// SIGKILL of a rank mid-run: the leader sees it exit, drops it, re-splits the shards
+/// over the ranks left, and the run ends with one learner's weights.
+#[test]
+fn a_killed_rank_is_dropped_and_the_group_ends_with_one_learners_weights() {
+    let err = drill("group-kill", "3", "2", kill9);
+    assert!(err.contains("learner rank 2"), "{err}");
+    assert!(err.contains("the learner group is now ranks [0, 1]"), "{err}");
+}
+
+/// SIGSTOP of a rank mid-run: the group waits no longer than --learner-timeout, drops
+/// it (and kills it), and ends with one learner's weights.
+#[test]
+fn a_hung_rank_is_dropped_after_the_timeout_and_the_group_ends_with_one_learners_weights() {
+    let err = drill("group-hang", "2", "1", |pid| {
+        let _ = Command::new("kill").args(["-STOP", &pid.to_string()]).status();
+    });
+    assert!(err.contains("learner rank 1"), "{err}");
+    assert!(err.contains("the learner group is now ranks [0]"), "{err}");
+}
+
+/// A bad --learners is refused before anything runs, naming the flag.
+#[test]
+fn a_bad_learner_count_is_refused() {
+    for bad in ["0", "17", "two"] {
+        let dir = scratch(&format!("group-bad-{bad}"));
+        let out = skein()
+            .args(["train", "--run-dir", dir.to_str().unwrap(), "--learners", bad, "--iterations", "1"])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "--learners {bad}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("--learners"),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+/// `skein status` beside a learner group shows each rank: its pid, host, rows per
+/// minibatch step and gradient-exchange time.
+#[test]
+fn status_shows_each_rank_of_a_learner_group() {
+    let dir = scratch("group-status");
+    let run = format!("group-status-{}", std::process::id());
+    let child = start_train(
+        &dir,
+        &group_args("train.learner_shards=2", &["--iterations", "100000", "--learners", "2", "--run-id", &run]),
+    );
+    assert!(wait_for(Duration::from_secs(120), || metrics(&dir).len() >= 2), "no iterations in {}", dir.display());
+    let out = skein().args(["status", "--run", &run, "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ranks = st["ranks"].as_array().unwrap_or_else(|| panic!("no ranks in {st}"));
+    assert_eq!(ranks.len(), 2, "{st}");
+    let rank1 = rank_pid(&run, "1");
+    for (k, r) in ranks.iter().enumerate() {
+        assert_eq!(r["rank"], k as u64, "{st}");
+        // The minibatch of the small config (640 frames) split over 2 shards.
+        assert_eq!(r["rows_per_step"], 320.0, "{st}");
+        assert!(r["exchange_s"].as_f64().is_some_and(|x| x > 0.0), "{st}");
+        assert!(r["host"].as_str().is_some_and(|h| !h.is_empty()), "{st}");
+    }
+    assert_eq!(ranks[0]["pid"], child.id(), "{st}");
+    assert_eq!(ranks[1]["pid"], rank1, "{st}");
+    let text = skein().args(["status", "--run", &run]).output().unwrap();
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("learner rank 1 pid"), "{text}");
+    let _ = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let (ok, err) = finish(child);
+    assert!(ok, "{err}");
+    assert!(!alive(rank1), "rank 1 outlived the run");
+}
