@@ -3,13 +3,13 @@
 //! evaluates each and the random and greedy baselines with the same seeds, and draws
 //! Figs. 2-4 with the paper's colours plus `summary.md`.
 
-use crate::commands::ConfigArgs;
 use crate::eval::{self, EvalArgs, EvalReport, PolicyChoice};
 use crate::plots::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
 use crate::plots::report::{column, read_rows};
 use crate::run::checkpoint;
 use crate::run::options::{RunStart, TrainOptions};
 use crate::run::train;
+use crate::usage::ConfigArgs;
 use actor::eval::ci95;
 use anyhow::{Context, bail};
 use shared::config::Config;

@@ -9,8 +9,11 @@
 //! - [`monitor`]: `skein monitor` / `skein status`;
 //! - [`eval`], [`ablate`]: the paper's evaluation protocol and the R1-R4 ablation;
 //!   [`host`]: the machine an evaluation ran on (`host.json`);
-//! - [`plots`]: figures, the training figures, rendered episodes;
-//! - [`bench`]: `skein bench ...`.
+//! - [`plots`]: figures and the training figures; [`render`]: one episode drawn;
+//! - [`bench`]: `skein bench ...`;
+//! - [`group`]: learner groups (`--learners N`): the leader, the ranks, the exchange;
+//! - [`supervisor`]: the child processes a host starts (workers, ranks);
+//! - [`usage`]: usage errors, exit statuses and `--config`/`--set`, shared by every command.
 
 pub mod ablate;
 pub mod algo;
@@ -24,4 +27,7 @@ pub mod host;
 pub mod log;
 pub mod monitor;
 pub mod plots;
+pub mod render;
 pub mod run;
+pub mod supervisor;
+pub mod usage;

@@ -2,10 +2,10 @@
 //! `skein bench train` (whole iterations with worker processes).
 
 use crate::bench::sim::median;
-use crate::commands::ConfigArgs;
 use crate::plots::report::read_rows;
 use crate::run::options::{RunStart, TrainOptions};
 use crate::run::train::run as train_run;
+use crate::usage::ConfigArgs;
 use anyhow::Context;
 use serde::Serialize;
 use shared::metrics::MetricsRow;

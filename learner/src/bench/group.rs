@@ -7,8 +7,8 @@
 
 use crate::algo::mappo::{Batch, Mappo};
 use crate::bench::sim::median;
-use crate::commands::ConfigArgs;
 use crate::group::{GroupShape, LearnerGroup};
+use crate::usage::ConfigArgs;
 use actor::Collector;
 use anyhow::Context;
 use serde::Serialize;

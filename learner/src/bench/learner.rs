@@ -3,7 +3,7 @@
 
 use crate::algo::mappo::Mappo;
 use crate::bench::sim::median;
-use crate::commands::ConfigArgs;
+use crate::usage::ConfigArgs;
 use actor::Collector;
 use anyhow::Context;
 use serde::Serialize;

@@ -2,7 +2,7 @@
 //! random policy (as VMAS's baseline script measures its own), with the configured
 //! safety filter, on all threads and on one.
 
-use crate::commands::ConfigArgs;
+use crate::usage::ConfigArgs;
 use anyhow::Context;
 use serde::Serialize;
 use shared::config::Config;

@@ -25,7 +25,7 @@
 
 pub mod netns;
 
-use crate::cluster::supervisor::{Attach, Supervisor};
+use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;

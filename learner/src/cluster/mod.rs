@@ -7,8 +7,8 @@
 use actor::collector::CollectorSnapshot;
 use actor::env_transfer;
 pub mod stats_relay;
-pub mod supervisor;
 
+use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -24,7 +24,6 @@ use stats_relay::StatsRelay;
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
-use supervisor::{Attach, Supervisor};
 
 /// How often the node list is read while waiting for chunks.
 const MEMBERSHIP_PERIOD: Duration = Duration::from_millis(50);

@@ -3,6 +3,7 @@
 pub mod config;
 pub mod train;
 
+use crate::usage::exit_status;
 use clap::{Parser, Subcommand};
 use std::io::Write;
 use std::path::PathBuf;
@@ -15,70 +16,6 @@ const EXIT_STATUS_HELP: &str = "Exit status:
      continues it)
   1  a failure while running (a worker or file that failed, no such run alive, ...)
   2  a usage error: a bad flag or flag combination, a bad --set, a bad config";
-
-/// A mistake in how skein was called (a flag, a combination of flags, a `--set`, a
-/// config): `skein` exits with status 2 for it, and 1 for failures while running.
-#[derive(Debug)]
-pub struct UsageError(pub String);
-
-impl std::fmt::Display for UsageError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for UsageError {}
-
-/// Returns early with a [`UsageError`] (exit status 2), formatted like `anyhow::bail!`.
-#[macro_export]
-macro_rules! usage_bail {
-    ($($arg:tt)*) => {
-        return Err(anyhow::Error::new($crate::commands::UsageError(format!($($arg)*))))
-    };
-}
-
-/// Like `anyhow::ensure!`, with a [`UsageError`] (exit status 2).
-#[macro_export]
-macro_rules! usage_ensure {
-    ($cond:expr, $($arg:tt)*) => {
-        if !$cond {
-            $crate::usage_bail!($($arg)*);
-        }
-    };
-}
-
-/// The exit status for an error: 2 when its chain holds a usage error or a config that
-/// could not be used (file, TOML, field, `--set`, rule), else 1.
-pub fn exit_status(e: &anyhow::Error) -> u8 {
-    let usage = e.chain().any(|c| {
-        c.is::<UsageError>()
-            || c.is::<shared::config::ConfigLoadError>()
-            || c.is::<sim::config::ConfigErrors>()
-            || matches!(
-                c.downcast_ref::<actor::eval::EvalError>(),
-                Some(actor::eval::EvalError::Empty { .. } | actor::eval::EvalError::TooLong { .. })
-            )
-    });
-    if usage { 2 } else { 1 }
-}
-
-/// `--config FILE` and `--set KEY=VALUE`, for every command that builds a config.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct ConfigArgs {
-    /// Config file (default: the embedded paper config, reward scheme R4).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Override a config field, e.g. `--set env.safety.filter=braking` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-}
-
-impl ConfigArgs {
-    /// The config: the file (or the paper's), then every `--set`, validated.
-    pub fn resolve(&self) -> anyhow::Result<shared::config::Config> {
-        Ok(shared::config::Config::resolve(self.config.as_deref(), &self.sets)?)
-    }
-}
 
 /// skein: safe heterogeneous multi-robot teams trained with MAPPO.
 #[derive(Debug, Parser)]
@@ -144,7 +81,7 @@ pub enum Command {
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
     Ablate(crate::ablate::AblateArgs),
     /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
-    Render(crate::plots::render::RenderArgs),
+    Render(crate::render::RenderArgs),
     /// A live dashboard of a running training: curves, workers, one env's arena.
     Monitor {
         /// The run to watch (default: the only one alive here; else they are listed).
@@ -252,7 +189,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Eval(args) => crate::eval::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::Render(args) => crate::plots::render::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Render(args) => crate::render::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Monitor { run } => crate::monitor::monitor(run.as_deref()).map(|_| ExitCode::SUCCESS),
         Command::Status { run, json } => {
             crate::monitor::status(run.as_deref(), json, std::time::Duration::from_secs(5)).map(|_| ExitCode::SUCCESS)

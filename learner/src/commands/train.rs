@@ -1,8 +1,8 @@
 //! `skein train`: its flags, turned into [`TrainOptions`] for [`crate::run::train::run`].
 
-use crate::commands::ConfigArgs;
 use crate::run::options::{RunStart, TrainOptions};
 use crate::run::train::Finish;
+use crate::usage::ConfigArgs;
 use std::path::PathBuf;
 
 /// Options of `skein train`.

@@ -10,7 +10,7 @@
 
 use super::services::{GROUP_MAGIC, GroupServices, SumHeader, Svc};
 use crate::algo::mappo::{LossSums, ShardChain, ShardSum, SumMut, SumRef};
-use crate::cluster::supervisor::Supervisor;
+use crate::supervisor::Supervisor;
 use anyhow::{Context, bail};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;

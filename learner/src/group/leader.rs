@@ -14,7 +14,7 @@ use super::services::{
     Done, GROUP_MAGIC, GroupServices, JobHeader, MAX_RANKS, RNG_BYTES, Svc, group_node, rank_node_name,
 };
 use crate::algo::mappo::{Batch, Mappo, StepStats};
-use crate::cluster::supervisor::{Attach, Supervisor};
+use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;

@@ -451,7 +451,7 @@ mod tests {
         std::fs::write(d.join("run.json"), "{}").unwrap();
         let e = claim_new(Some(&d), false).unwrap_err();
         assert!(format!("{e:#}").contains("--resume") && format!("{e:#}").contains("holds a run"), "{e:#}");
-        assert!(e.is::<crate::commands::UsageError>());
+        assert!(e.is::<crate::usage::UsageError>());
         {
             let _held = RunLock::take(&d).unwrap();
             let e = claim_new(Some(&d), true).unwrap_err();

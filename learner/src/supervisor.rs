@@ -1,6 +1,6 @@
 //! The worker processes one host starts: `skein worker --run RUN --worker-id ID` (the same
 //! binary, with this process's `-q` / `-v`), reaped when they exit, stopped within a grace
-//! time and killed after it. The learner's [`super::Cluster`] and `skein worker --remote`
+//! time and killed after it. The learner's [`crate::cluster::Cluster`] and `skein worker --remote`
 //! ([`crate::bridge::remote_workers`]) both supervise their workers through it, and a
 //! learner group's leader its local ranks (`skein learner-rank`, [`Children::Ranks`]).
 
