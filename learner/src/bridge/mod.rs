@@ -23,7 +23,13 @@
 //! is read; refusals are counted by cause and logged. A chunk is published only once its
 //! whole payload has been read, so a cut link never delivers half a chunk.
 
+mod learner_end;
 pub mod netns;
+mod worker_end;
+
+use learner_end::LearnerSide;
+use worker_end::WorkerSide;
+pub use worker_end::remote_workers;
 
 use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
@@ -221,44 +227,6 @@ impl Role {
 type RolloutPublisher = Publisher<ipc::Service, [f32], RolloutHeader>;
 type WeightsPublisher = Publisher<ipc::Service, [f32], WeightsHeader>;
 
-struct LearnerSide {
-    weights_sub: Subscriber<ipc::Service, [f32], WeightsHeader>,
-    plan_sub: Subscriber<ipc::Service, Plan, ()>,
-    config_sub: Subscriber<ipc::Service, [u8], ()>,
-    /// One rollouts publisher and one stand-in node per remote worker.
-    remote: BTreeMap<u32, (Node<ipc::Service>, RolloutPublisher)>,
-    max_chunk: usize,
-    latest: Arc<Mutex<Latest>>,
-    token: Option<zenoh::liveliness::LivelinessToken>,
-    learner_seen: Option<Instant>,
-}
-
-struct WorkerSide {
-    rollouts_sub: Subscriber<ipc::Service, [f32], RolloutHeader>,
-    /// The weights publisher and the values it was sized for.
-    weights_pub: Option<(usize, WeightsPublisher)>,
-    plan_pub: Publisher<ipc::Service, Plan, ()>,
-    config_pub: Publisher<ipc::Service, [u8], ()>,
-    /// The stand-in for the learner's node, while the learner is reachable.
-    learner_node: Option<Node<ipc::Service>>,
-    learner_up: bool,
-    lost_since: Option<Instant>,
-    patience: Duration,
-    tokens: BTreeMap<u32, zenoh::liveliness::LivelinessToken>,
-    version: Option<u64>,
-    /// The plan epoch and receipts of the weights last published here: weights of the
-    /// same version go out again only with other receipts (a learner that resends its
-    /// weights to a stalled async worker sends newer receipts with them).
-    receipts: Option<Box<(u64, [u64; wire::MAX_WORKERS])>>,
-    epoch: Option<u64>,
-    config: Option<String>,
-    /// Values of the run's actor (from its config).
-    n_params: usize,
-    last_sync: Instant,
-    /// Until when the newest frames are asked for again after a reconnect.
-    resync_until: Option<Instant>,
-}
-
 impl Bridge {
     /// Joins the run's services on this host and opens the Zenoh session.
     pub fn start(run: &str, side: Side, timeout: Duration, patience: Duration) -> anyhow::Result<Self> {
@@ -450,35 +418,6 @@ impl Bridge {
         Ok(())
     }
 
-    /// Learner side: a remote worker's chunk, published on its stand-in's publisher once
-    /// the whole payload has been read.
-    fn on_rollout(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
-        let Role::Learner(l) = &mut self.role else { return Err(wrong_end(FrameKind::Rollout)) };
-        let h: RolloutHeader = head.header_as();
-        let n = head.frame.payload_len as usize;
-        if h.worker != head.frame.source || h.payload_len * 4 != n as u64 || h.magic != MAGIC {
-            return Err(Refused::Content(format!(
-                "a chunk whose header (worker {}, {} values) does not match its frame (worker {}, {n} bytes)",
-                h.worker, h.payload_len, head.frame.source
-            )));
-        }
-        let Some((_, publisher)) = l.remote.get(&h.worker) else {
-            return Err(Refused::Content(format!("a chunk of worker {}, which is not a live remote worker", h.worker)));
-        };
-        let mut s =
-            publisher.loan_slice(n / 4).map_err(|e| Refused::Content(format!("cannot loan a {n}-byte sample: {e}")))?;
-        // The whole payload first; a short read drops the sample unsent.
-        r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
-            .map_err(|e| Refused::Content(format!("a chunk whose payload ended early: {e}")))?;
-        *s.user_header_mut() = h;
-        if let Err(e) = s.send() {
-            tracing::warn!("skein bridge: chunk {} of worker {} not delivered to the learner ({e})", h.seq, h.worker);
-        }
-        self.control.notify(Control::Rollout);
-        self.counters.chunks += 1;
-        Ok(())
-    }
-
     /// Either side: a stats record of the run, published here and remembered so that it
     /// does not travel back.
     fn on_stats(&mut self, head: &frames::FrameHead) -> Result<(), Refused> {
@@ -488,97 +427,6 @@ impl Bridge {
         }
         self.remember(&rec);
         let _ = self.stats_pub.send_copy(rec);
-        Ok(())
-    }
-
-    /// Worker side: a plan newer than the last one published here.
-    fn on_plan(&mut self, head: &frames::FrameHead) -> Result<(), Refused> {
-        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Plan)) };
-        let p: Plan = head.header_as();
-        if p.magic != MAGIC || p.run != self.run_hash || p.n_workers as usize > wire::MAX_WORKERS {
-            return Err(Refused::Content("a plan of another run or with too many workers".into()));
-        }
-        if w.epoch.is_some_and(|e| p.epoch <= e) {
-            return Ok(());
-        }
-        w.epoch = Some(p.epoch);
-        let s = w.plan_pub.loan_uninit().map_err(|e| Refused::Content(format!("{e}")))?;
-        let _ = s.write_payload(p).send();
-        self.control.notify(Control::Plan);
-        if p.stop != 0 && self.stopping.is_none() {
-            self.stopping = Some(Instant::now());
-        }
-        Ok(())
-    }
-
-    /// Worker side: the run's config (the first one only), which sizes the weights.
-    fn on_config(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
-        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Config)) };
-        let mut text = vec![0u8; head.frame.payload_len as usize];
-        r.read_exact(&mut text).map_err(|e| Refused::Content(format!("truncated config: {e}")))?;
-        let text = String::from_utf8(text).map_err(|_| Refused::Content("a config that is not UTF-8".into()))?;
-        let cfg = Config::from_toml_str(&text, "the learner's config")
-            .map_err(|e| Refused::Content(format!("a config that does not parse: {e:#}")))?;
-        if w.config.is_none() {
-            // The actor's size, which every weights frame must have.
-            let (params, _) = shared::model::dense::build_policy(&cfg)
-                .map_err(|e| Refused::Content(format!("a config whose policy cannot be built: {e:#}")))?;
-            w.n_params = params.len();
-            let s = w.config_pub.loan_slice_uninit(text.len()).map_err(|e| Refused::Content(format!("{e}")))?;
-            let _ = s.write_from_fn(|i| text.as_bytes()[i]).send();
-            let _ = w.config_pub.update_connections();
-            w.config = Some(text);
-        }
-        Ok(())
-    }
-
-    /// Worker side: weights newer than the last published here, of the run's size, whose
-    /// checksum holds.
-    fn on_weights(&mut self, head: &frames::FrameHead, r: &mut impl Read) -> Result<(), Refused> {
-        let Role::Workers(w) = &mut self.role else { return Err(wrong_end(FrameKind::Weights)) };
-        let h: WeightsHeader = head.header_as();
-        let n = head.frame.payload_len as usize;
-        if h.magic != MAGIC || h.run != self.run_hash || h.n_params * 4 != n as u64 {
-            return Err(Refused::Content("weights whose header does not match the frame".into()));
-        }
-        if w.config.is_none() || !forwards(w.version, w.receipts.as_deref(), &h) {
-            // Before the config (the catch-up query brings both in order), or
-            // older than what the workers have, or the same weights and receipts.
-            return Ok(());
-        }
-        if h.n_params as usize != w.n_params {
-            return Err(Refused::Content(format!(
-                "weights of {} values, the run's policy has {}",
-                h.n_params, w.n_params
-            )));
-        }
-        let len = n / 4;
-        let publisher = match w.weights_pub.take() {
-            Some((cap, p)) if cap >= len => (cap, p),
-            _ => {
-                let p = self
-                    .services
-                    .weights
-                    .publisher_builder()
-                    .initial_max_slice_len(len)
-                    .create()
-                    .map_err(|e| Refused::Content(format!("weights publisher: {e}")))?;
-                (len, p)
-            }
-        };
-        let (_, p) = w.weights_pub.insert(publisher);
-        let mut s = p.loan_slice(len).map_err(|e| Refused::Content(format!("{e}")))?;
-        r.read_exact(bytemuck::cast_slice_mut(s.payload_mut()))
-            .map_err(|e| Refused::Content(format!("truncated weights: {e}")))?;
-        if wire::checksum(s.payload()) != h.checksum {
-            return Err(Refused::Content("weights whose checksum does not match".into()));
-        }
-        *s.user_header_mut() = h;
-        let _ = s.send();
-        let _ = p.update_connections();
-        w.version = Some(h.version);
-        w.receipts = Some(Box::new((h.plan_epoch, h.received)));
-        self.control.notify(Control::Weights);
         Ok(())
     }
 
@@ -763,99 +611,6 @@ impl Bridge {
     }
 }
 
-impl LearnerSide {
-    /// The learner host's ports; waits up to `timeout` for the run's config (the chunk
-    /// sizes come from it).
-    fn open(services: &RunServices, run: &str, timeout: Duration) -> anyhow::Result<Self> {
-        let config_sub = services.config.subscriber_builder().create().context("config subscriber")?;
-        let (text, cfg) = shared::services::receive_config(&config_sub, run, timeout)?;
-        let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
-        let latest = Latest {
-            frames: BTreeMap::from([("config", Arc::new(frames::encode_config(wire::run_hash(run), text.as_bytes())))]),
-        };
-        Ok(LearnerSide {
-            weights_sub: services.weights.subscriber_builder().create().context("weights subscriber")?,
-            plan_sub: services.plan.subscriber_builder().create().context("plan subscriber")?,
-            config_sub,
-            remote: BTreeMap::new(),
-            max_chunk: ChunkLayout::for_config(&cfg, cfg.train.n_envs, steps).len(),
-            latest: Arc::new(Mutex::new(latest)),
-            token: None,
-            learner_seen: None,
-        })
-    }
-    /// A remote worker's liveliness token came (`put`) or went: its stand-in node and
-    /// rollouts publisher on this host are made or dropped. A token with the id of a
-    /// worker of this host is refused.
-    fn on_worker_token(
-        &mut self,
-        run: &str,
-        services: &RunServices,
-        counters: &mut BridgeCounters,
-        what: &str,
-        put: bool,
-    ) -> anyhow::Result<()> {
-        let Ok(id) = what.parse::<u32>() else {
-            tracing::warn!("skein bridge: ignored a liveliness token {what:?} (not a worker id)");
-            return Ok(());
-        };
-        if put && !self.remote.contains_key(&id) {
-            if wire::scan(run).workers.contains(&id) {
-                tracing::warn!("skein bridge: remote worker {id} has the id of a worker on this host; refused");
-                return Ok(());
-            }
-            let n = node(&wire::worker_node(run, id))?;
-            let p = services
-                .rollouts
-                .publisher_builder()
-                .initial_max_slice_len(self.max_chunk)
-                .max_loaned_samples(1)
-                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                .set_backpressure_handler(rollout_backpressure)
-                .create()
-                .with_context(|| format!("rollout publisher for remote worker {id}"))?;
-            self.remote.insert(id, (n, p));
-            counters.joins += 1;
-            tracing::info!("skein bridge: remote worker {id} joined");
-        } else if !put && self.remote.remove(&id).is_some() {
-            counters.leaves += 1;
-            tracing::info!("skein bridge: remote worker {id} left");
-        }
-        Ok(())
-    }
-}
-
-impl WorkerSide {
-    /// A worker host's ports; the one rollouts subscriber of the run on this host.
-    fn open(services: &RunServices, run: &str, patience: Duration) -> anyhow::Result<Self> {
-        Ok(WorkerSide {
-            rollouts_sub: services.rollouts.subscriber_builder().buffer_size(2).create().map_err(|e| {
-                anyhow::anyhow!("rollout subscriber (another bridge of run {run} runs on this host): {e}")
-            })?,
-            weights_pub: None,
-            plan_pub: services.plan.publisher_builder().create().context("plan publisher")?,
-            config_pub: services
-                .config
-                .publisher_builder()
-                .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
-                .create()
-                .context("config publisher")?,
-            learner_node: None,
-            learner_up: false,
-            lost_since: None,
-            patience,
-            tokens: BTreeMap::new(),
-            version: None,
-            receipts: None,
-            epoch: None,
-            config: None,
-            n_params: 0,
-            last_sync: Instant::now() - SYNC_PERIOD,
-            resync_until: None,
-        })
-    }
-}
-
 /// The Zenoh subscriptions that feed `tx`: frames coming this way, the other side's
 /// liveliness tokens, and (learner side) the queryable of the newest config, plan and
 /// weights. Returns what must be kept alive.
@@ -953,18 +708,6 @@ fn wake_on_control(
     Ok((wake_stop, wake_thread))
 }
 
-/// A frame of `kind` that this end of the link does not take.
-/// Whether weights with header `h` go out to a worker host's workers after weights of
-/// `version` with `receipts` (plan epoch, [`WeightsHeader::received`]) went out: newer
-/// ones, or the same version with other receipts (sent again by the learner for a
-/// stalled async worker); never older ones.
-fn forwards(version: Option<u64>, receipts: Option<&(u64, [u64; wire::MAX_WORKERS])>, h: &WeightsHeader) -> bool {
-    match version {
-        None => true,
-        Some(v) => h.version > v || (h.version == v && receipts != Some(&(h.plan_epoch, h.received))),
-    }
-}
-
 fn wrong_end(kind: FrameKind) -> Refused {
     Refused::Kind { got: kind as u32, expected: "this direction" }
 }
@@ -1035,79 +778,4 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
         println!("{}", serde_json::to_string(&c)?);
     }
     Ok(c)
-}
-
-/// The first worker id of this host's remote workers: far above the learner host's own
-/// (0, 1, ...), and different per host and bridge process (a hash of both).
-fn remote_id_base() -> u32 {
-    let h = wire::fnv1a(format!("{}|{}", shared::stats::host_name(), std::process::id()).as_bytes());
-    wire::REMOTE_WORKER_IDS + ((h % (1 << 22)) as u32) * wire::MAX_WORKERS as u32
-}
-
-/// `skein worker --remote`: a bridge to the learner host's bridge at `endpoint`, and `n`
-/// worker processes on this host; a worker that exits while the run goes on is started
-/// again. Returns when the run stops, the learner host stays unreachable past the
-/// patience, or on Ctrl-C.
-pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<BridgeCounters> {
-    if n == 0 || n > wire::MAX_WORKERS {
-        crate::usage_bail!("--workers {n}: a host runs 1 to {} workers", wire::MAX_WORKERS);
-    }
-    let mut b = Bridge::start(
-        run,
-        Side::Workers { connect: endpoint.to_string() },
-        Duration::from_secs(30),
-        Duration::from_secs(60),
-    )?;
-    let base = remote_id_base();
-    let mut workers = Supervisor::new(run, Attach::Inherit);
-    for k in 0..n as u32 {
-        workers.spawn(base + k)?;
-    }
-    tracing::info!("skein worker: {n} workers (ids {base}..{}) for run {run} via {endpoint}", base + n as u32 - 1);
-    let reason = loop {
-        if shared::services::stop_requested() {
-            break "interrupted".to_string();
-        }
-        if let Some(r) = b.finished() {
-            break r;
-        }
-        b.step(TICK)?;
-        for (id, status) in workers.reap() {
-            if b.stopping.is_none() {
-                tracing::info!("skein worker: worker {id} exited ({status}); starting it again");
-                workers.spawn(id)?;
-            }
-        }
-    };
-    // Let the workers read the stop (or see their learner go), then make sure they did.
-    workers.stop(Duration::from_secs(5), "skein worker", || {
-        let _ = b.step(Duration::from_millis(20));
-    });
-    let c = b.counters.clone();
-    tracing::info!("skein worker: {reason}; relayed {} chunks, refused {} frames", c.chunks, c.refused);
-    Ok(c)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Weights reach a worker host in version order; the same version again only with
-    /// other receipts (what an async worker waits for), never an older one.
-    #[test]
-    fn weights_forward_when_newer_or_with_new_receipts() {
-        let h = |version: u64, epoch: u64, first: u64| {
-            let mut h = WeightsHeader { version, plan_epoch: epoch, ..Default::default() };
-            h.received[0] = first;
-            h
-        };
-        let sent = h(5, 2, 3);
-        let held = Some((sent.plan_epoch, sent.received));
-        assert!(forwards(None, None, &sent));
-        assert!(!forwards(Some(5), held.as_ref(), &sent), "the same weights twice");
-        assert!(forwards(Some(5), held.as_ref(), &h(5, 2, 4)), "the same version with newer receipts");
-        assert!(forwards(Some(5), held.as_ref(), &h(5, 3, 0)), "the same version under a new plan");
-        assert!(forwards(Some(5), held.as_ref(), &h(6, 2, 3)));
-        assert!(!forwards(Some(5), held.as_ref(), &h(4, 2, 9)), "older weights");
-    }
 }
