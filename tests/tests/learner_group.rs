@@ -174,3 +174,31 @@ fn status_shows_each_rank_of_a_learner_group() {
     assert!(ok, "{err}");
     assert!(!alive(rank1), "rank 1 outlived the run");
 }
+
+/// SIGKILL of the leader: its ranks notice within seconds and exit (none is left
+/// behind), and `--resume` with a group continues the run to the weights of one learner
+/// that was never interrupted.
+#[test]
+fn ranks_exit_when_the_leader_is_killed_and_the_run_resumes_as_a_group() {
+    let one = one_learner("group-resume-one", "train.learner_shards=2", "5");
+    let dir = scratch("group-resume");
+    let child = start_train(
+        &dir,
+        &group_args(
+            "train.learner_shards=2",
+            &["--iterations", "5", "--learners", "2", "--set", "train.checkpoint_every=1"],
+        ),
+    );
+    let rank1 = rank_pid(&learner::run::options::run_id_of(&dir), "1");
+    assert!(wait_for(Duration::from_secs(120), || metrics(&dir).len() >= 2), "no iteration 2");
+    kill9(child.id());
+    let _ = finish(child);
+    assert!(wait_for(Duration::from_secs(10), || !alive(rank1)), "rank 1 outlived its leader");
+    let resumed = skein()
+        .args(["train", "--resume", dir.to_str().unwrap(), "--learners", "2"])
+        .stdout(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(weights(&dir, 5) == weights(&one, 5), "the resumed group trained other weights than one learner");
+}

@@ -298,45 +298,36 @@ impl LearnerGroup {
                 self.exchange.sleep(Duration::from_millis(5));
             }
         }
-        for &r in members.iter().skip(1) {
-            let Some(d) = got.get(&r) else {
-                if self.members.contains(&r) {
-                    tracing::warn!(
-                        "skein train: learner rank {r} did not report iteration {it} within {:?}; the group goes on \
-                         without it",
-                        self.shape.timeout
-                    );
-                    self.drop_rank(r);
+        for (r, verdict) in judge(it, hash, members, &got)? {
+            match verdict {
+                Verdict::Silent => {
+                    if self.members.contains(&r) {
+                        tracing::warn!(
+                            "skein train: learner rank {r} did not report iteration {it} within {:?}; the group goes \
+                             on without it",
+                            self.shape.timeout
+                        );
+                        self.drop_rank(r);
+                    }
                 }
-                continue;
-            };
-            if d.ok == 0 {
-                tracing::warn!(
-                    "skein train: learner rank {r} failed iteration {it}: {}; it is synced next",
-                    d.reason()
-                );
-                self.synced[r as usize] = false;
-                continue;
+                Verdict::Failed(why) => {
+                    tracing::warn!("skein train: learner rank {r} failed iteration {it}: {why}; it is synced next");
+                    self.synced[r as usize] = false;
+                }
+                Verdict::Agrees(d) => {
+                    self.synced[r as usize] = true;
+                    self.reports.insert(
+                        r,
+                        RankReport {
+                            rank: r,
+                            pid: d.pid,
+                            rows_per_step: d.rows_per_step,
+                            compute_s: d.compute_s,
+                            exchange_s: d.exchange_s,
+                        },
+                    );
+                }
             }
-            if d.hash != hash {
-                bail!(
-                    "learner rank {r}'s state after iteration {it} differs from the leader's (hash {:016x}, the \
-                     leader's {hash:016x}): the group's replicas diverged, so the run stops; its last checkpoint \
-                     resumes it",
-                    d.hash
-                );
-            }
-            self.synced[r as usize] = true;
-            self.reports.insert(
-                r,
-                RankReport {
-                    rank: r,
-                    pid: d.pid,
-                    rows_per_step: d.rows_per_step,
-                    compute_s: d.compute_s,
-                    exchange_s: d.exchange_s,
-                },
-            );
         }
         if self.members.len() < members.len() {
             tracing::warn!(
@@ -370,6 +361,38 @@ impl LearnerGroup {
     }
 }
 
+/// What the leader makes of one rank's report of an iteration.
+#[derive(Debug, Clone, PartialEq)]
+enum Verdict {
+    /// No report in time: the rank is dropped.
+    Silent,
+    /// Its update failed part-way (the reason): it stays, and is synced next.
+    Failed(String),
+    /// Its state hash is the leader's.
+    Agrees(Done),
+}
+
+/// The verdict on each rank of the chain `members` but the leader, from the reports
+/// `got` of iteration `it`; an error where a rank's state hash is not the leader's
+/// `hash` (a replica that diverged stops the run, naming it).
+fn judge(it: u64, hash: u64, members: &[u32], got: &BTreeMap<u32, Done>) -> anyhow::Result<Vec<(u32, Verdict)>> {
+    let mut out = Vec::new();
+    for &r in members.iter().skip(1) {
+        let verdict = match got.get(&r) {
+            None => Verdict::Silent,
+            Some(d) if d.ok == 0 => Verdict::Failed(d.reason()),
+            Some(d) if d.hash != hash => bail!(
+                "learner rank {r}'s state after iteration {it} differs from the leader's (hash {:016x}, the leader's \
+                 {hash:016x}): the group's replicas diverged, so the run stops; its last checkpoint resumes it",
+                d.hash
+            ),
+            Some(d) => Verdict::Agrees(*d),
+        };
+        out.push((r, verdict));
+    }
+    Ok(out)
+}
+
 /// Removes the resources of run `run`'s dead nodes on this host (a killed rank's ports).
 fn clean_dead_nodes(run: &str) {
     let prefix = format!("skein-{run}-");
@@ -381,4 +404,28 @@ fn clean_dead_nodes(run: &str) {
         }
         CallbackProgression::Continue
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::group::rank::report;
+
+    fn done(rank: u32, hash: u64) -> Done {
+        Done { hash, ..report(7, rank, 3) }
+    }
+
+    /// A rank whose state hash differs from the leader's stops the run, naming the rank
+    /// and the iteration; the others are judged by their reports.
+    #[test]
+    fn a_replica_that_diverged_stops_the_run_naming_its_rank() {
+        let got: BTreeMap<u32, Done> = [(1, done(1, 42)), (2, done(2, 41))].into();
+        let e = judge(3, 42, &[0, 1, 2], &got).unwrap_err().to_string();
+        assert!(e.contains("learner rank 2's state after iteration 3 differs"), "{e}");
+        let got: BTreeMap<u32, Done> = [(1, done(1, 42)), (3, Done { ok: 0, ..done(3, 0) }.with_reason("why"))].into();
+        let v = judge(3, 42, &[0, 1, 2, 3], &got).unwrap();
+        assert_eq!(v[0], (1, Verdict::Agrees(done(1, 42))));
+        assert_eq!(v[1], (2, Verdict::Silent));
+        assert_eq!(v[2], (3, Verdict::Failed("why".into())));
+    }
 }

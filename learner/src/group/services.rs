@@ -81,7 +81,7 @@ pub struct SumHeader {
 }
 
 /// A rank's report after an iteration's update (iteration 0: it is ready).
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct Done {
     /// [`GROUP_MAGIC`].
