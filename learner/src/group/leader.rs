@@ -314,18 +314,9 @@ impl LearnerGroup {
                     tracing::warn!("skein train: learner rank {r} failed iteration {it}: {why}; it is synced next");
                     self.synced[r as usize] = false;
                 }
-                Verdict::Agrees(d) => {
+                Verdict::Agrees(report) => {
                     self.synced[r as usize] = true;
-                    self.reports.insert(
-                        r,
-                        RankReport {
-                            rank: r,
-                            pid: d.pid,
-                            rows_per_step: d.rows_per_step,
-                            compute_s: d.compute_s,
-                            exchange_s: d.exchange_s,
-                        },
-                    );
+                    self.reports.insert(r, report);
                 }
             }
         }
@@ -368,8 +359,8 @@ enum Verdict {
     Silent,
     /// Its update failed part-way (the reason): it stays, and is synced next.
     Failed(String),
-    /// Its state hash is the leader's.
-    Agrees(Done),
+    /// Its state hash is the leader's: what it reported.
+    Agrees(RankReport),
 }
 
 /// The verdict on each rank of the chain `members` but the leader, from the reports
@@ -386,7 +377,13 @@ fn judge(it: u64, hash: u64, members: &[u32], got: &BTreeMap<u32, Done>) -> anyh
                  {hash:016x}): the group's replicas diverged, so the run stops; its last checkpoint resumes it",
                 d.hash
             ),
-            Some(d) => Verdict::Agrees(*d),
+            Some(d) => Verdict::Agrees(RankReport {
+                rank: r,
+                pid: d.pid,
+                rows_per_step: d.rows_per_step,
+                compute_s: d.compute_s,
+                exchange_s: d.exchange_s,
+            }),
         };
         out.push((r, verdict));
     }
@@ -424,7 +421,7 @@ mod tests {
         assert!(e.contains("learner rank 2's state after iteration 3 differs"), "{e}");
         let got: BTreeMap<u32, Done> = [(1, done(1, 42)), (3, Done { ok: 0, ..done(3, 0) }.with_reason("why"))].into();
         let v = judge(3, 42, &[0, 1, 2, 3], &got).unwrap();
-        assert_eq!(v[0], (1, Verdict::Agrees(done(1, 42))));
+        assert!(matches!(v[0], (1, Verdict::Agrees(RankReport { rank: 1, .. }))), "{v:?}");
         assert_eq!(v[1], (2, Verdict::Silent));
         assert_eq!(v[2], (3, Verdict::Failed("why".into())));
     }
