@@ -2,7 +2,7 @@
 //! learning on a small problem.
 
 use actor::Collector;
-use learner::algo::mappo::{Batch, Mappo, ShardChain, ShardSum, SumMut, SumRef};
+use learner::algo::mappo::{Batch, Contribution, Mappo, ShardChain, ShardSum, SumRef};
 use shared::config::{Config, Precision};
 use shared::model::dense::PolicyRef;
 use shared::rollout::Chunk;
@@ -268,14 +268,14 @@ impl ShardChain for TwoRanks {
         if self.rank == 0 { 0..n / 2 } else { n / 2..n }
     }
 
-    fn chain(&mut self, fold: &mut dyn FnMut(Option<SumRef<'_>>, SumMut<'_>)) -> anyhow::Result<Option<SumRef<'_>>> {
+    fn chain(&mut self, mine: &Contribution<'_>) -> anyhow::Result<Option<SumRef<'_>>> {
         if self.rank == 0 {
-            fold(None, self.total.view_mut());
+            mine.fold_onto(None, &mut self.total);
             self.to_other.send(self.total.clone())?;
             self.total = self.from_other.recv()?;
         } else {
             let prefix = self.from_other.recv()?;
-            fold(Some(prefix.view()), self.total.view_mut());
+            mine.fold_onto(Some(prefix.view()), &mut self.total);
             self.to_other.send(self.total.clone())?;
         }
         Ok(Some(self.total.view()))

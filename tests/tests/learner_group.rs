@@ -50,6 +50,8 @@ fn learner_groups_of_two_and_three_end_with_the_weights_of_one_learner() {
             finish(start_train(&dir, &group_args("train.learner_shards=4", &["--iterations", "3", "--learners", n])));
         assert!(ok, "{n} learners: {err}");
         assert!(err.contains(&format!("a learner group of {n} ranks")), "{err}");
+        // Every step went through the chain: the leader never had to go on alone.
+        assert!(!err.contains("lost rank") && !err.contains("failed iteration"), "{err}");
         assert!(weights(&dir, 3) == weights(&one, 3), "{n} learners trained other weights than one");
         for (a, b) in metrics(&one).iter().zip(&metrics(&dir)) {
             assert_eq!(a["policy_loss"], b["policy_loss"], "{n} learners");

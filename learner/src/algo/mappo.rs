@@ -499,9 +499,9 @@ impl Mappo {
         assert!(mine.end <= k && mine.start < mine.end, "shards {mine:?} of {k}");
         let (estimate_entropy, adv_norm) = self.begin_step(rows, idx, estimate_entropy)?;
         self.compute_shards(rows, idx, adv_norm, estimate_entropy, mine.clone());
-        let shards = &self.shards[mine.clone()];
+        let contribution = Contribution::of(&self.shards[mine.clone()], mine.start == 0);
         let total = chain
-            .chain(&mut |prefix, out| fold_shards(prefix, shards, mine.start == 0, out))
+            .chain(&contribution)
             .map_err(|e| candle_core::Error::Msg(format!("the learner group's gradient exchange: {e:#}")))?;
         let Some(total) = total else {
             self.compute_shards(rows, idx, adv_norm, estimate_entropy, 0..mine.start);
@@ -722,18 +722,6 @@ pub struct SumRef<'a> {
     pub sums: LossSums,
 }
 
-/// Where a rank folds its shards onto its predecessor's sum: the buffers it passes on
-/// (a loaned shared-memory sample, or a [`ShardSum`] of its own), each of its network's
-/// parameter count.
-pub struct SumMut<'a> {
-    /// Σ of the actor gradients.
-    pub actor: &'a mut [f32],
-    /// Σ of the critic gradients.
-    pub critic: &'a mut [f32],
-    /// Σ of the loss sums.
-    pub sums: &'a mut LossSums,
-}
-
 /// A [`SumRef`] that owns its buffers.
 #[derive(Default, Clone)]
 pub struct ShardSum {
@@ -755,14 +743,17 @@ impl ShardSum {
     pub fn view(&self) -> SumRef<'_> {
         SumRef { actor: &self.actor, critic: &self.critic, sums: self.sums }
     }
-
-    /// Borrowed to be folded into.
-    pub fn view_mut(&mut self) -> SumMut<'_> {
-        SumMut { actor: &mut self.actor, critic: &mut self.critic, sums: &mut self.sums }
-    }
 }
 
 impl LossSums {
+    /// Adds another's sums, field by field.
+    fn add_sums(&mut self, o: &LossSums) {
+        for (t, ot) in self.types.iter_mut().zip(&o.types) {
+            t.add(ot);
+        }
+        self.value_sq += o.value_sq;
+    }
+
     /// Numbers in [`LossSums::to_words`].
     pub const WORDS: usize = 13;
 
@@ -790,33 +781,83 @@ impl LossSums {
     }
 }
 
-/// Folds `shards` onto `prefix` (the sum of every shard before them), or starts from the
-/// first of them where they are the first of all (`from_zero`), into `out`: gradients of
-/// shards with frames only, loss sums of all, in order, as one learner sums them.
-fn fold_shards(prefix: Option<SumRef<'_>>, shards: &[Shard], from_zero: bool, out: SumMut<'_>) {
-    let mut rest = shards.iter();
-    match prefix {
-        Some(p) => {
-            assert!(!from_zero, "the first rank has no prefix to fold onto");
-            out.actor.copy_from_slice(p.actor);
-            out.critic.copy_from_slice(p.critic);
-            *out.sums = p.sums;
-        }
-        None => {
-            assert!(from_zero, "a rank after the first folds onto its predecessor's sum");
-            let first = rest.next().expect("at least one shard");
-            out.actor.copy_from_slice(&first.actor_grads);
-            out.critic.copy_from_slice(&first.critic_grads);
-            *out.sums = LossSums::default();
-            out.sums.add(first);
+/// One rank's part of a minibatch step's sum, in shard order: the gradients of its
+/// shards that have frames (and of the first of all shards, where it holds it: one
+/// learner's sum starts from it), and every shard's loss sums.
+pub struct Contribution<'a> {
+    /// Its shards start the sum (it holds shard 0): no prefix comes before them.
+    pub from_zero: bool,
+    /// Actor gradients, in shard order.
+    pub actor: Vec<&'a [f32]>,
+    /// Critic gradients, in shard order.
+    pub critic: Vec<&'a [f32]>,
+    /// Each shard's loss sums, in shard order.
+    sums: Vec<LossSums>,
+}
+
+impl<'a> Contribution<'a> {
+    /// The part of `shards` (the first of all where `from_zero`).
+    fn of(shards: &'a [Shard], from_zero: bool) -> Self {
+        let with = |j: usize, sh: &Shard| (from_zero && j == 0) || sh.mb.frames > 0;
+        let picked = || shards.iter().enumerate().filter(|(j, sh)| with(*j, sh)).map(|(_, sh)| sh);
+        Contribution {
+            from_zero,
+            actor: picked().map(|sh| &sh.actor_grads[..]).collect(),
+            critic: picked().map(|sh| &sh.critic_grads[..]).collect(),
+            sums: shards.iter().map(|sh| LossSums { types: sh.sums, value_sq: sh.value_sq }).collect(),
         }
     }
-    for sh in rest {
-        if sh.mb.frames > 0 {
-            add_into(out.actor, &sh.actor_grads);
-            add_into(out.critic, &sh.critic_grads);
+
+    /// Its loss sums folded onto the prefix's (from zero without one).
+    pub fn sums_onto(&self, prefix: Option<&LossSums>) -> LossSums {
+        let mut acc = prefix.copied().unwrap_or_default();
+        for s in &self.sums {
+            acc.add_sums(s);
         }
-        out.sums.add(sh);
+        acc
+    }
+
+    /// The sum with the prefix (none where it starts the sum) into `out`.
+    pub fn fold_onto(&self, prefix: Option<SumRef<'_>>, out: &mut ShardSum) {
+        assert_eq!(prefix.is_none(), self.from_zero, "the first rank has no prefix, every other one has");
+        let into = |base: Option<&[f32]>, grads: &[&[f32]], out: &mut Vec<f32>| {
+            let (base, rest) = split_base(base, grads);
+            out.clear();
+            out.extend_from_slice(base);
+            for g in rest {
+                add_into(out, g);
+            }
+        };
+        into(prefix.map(|p| p.actor), &self.actor, &mut out.actor);
+        into(prefix.map(|p| p.critic), &self.critic, &mut out.critic);
+        out.sums = self.sums_onto(prefix.as_ref().map(|p| &p.sums));
+    }
+}
+
+/// Where a sum of gradients starts (the prefix, else the first of them) and what is
+/// added to it.
+fn split_base<'g>(prefix: Option<&'g [f32]>, grads: &'g [&'g [f32]]) -> (&'g [f32], &'g [&'g [f32]]) {
+    match prefix {
+        Some(p) => (p, grads),
+        None => (grads[0], &grads[1..]),
+    }
+}
+
+/// Writes `base + grads[0] + grads[1] + ...` (left to right, element by element; base:
+/// the prefix, else the first of `grads`) into every element of `out`, a block at a time
+/// so that each input is read once and `out` is written once: one learner's additions,
+/// bit for bit, straight into a loaned shared-memory sample.
+pub fn sum_into(prefix: Option<&[f32]>, grads: &[&[f32]], out: &mut [std::mem::MaybeUninit<f32>]) {
+    /// Elements per block (16 KiB of f32: the block and its inputs stay in L1/L2).
+    const BLOCK: usize = 4096;
+    let (base, rest) = split_base(prefix, grads);
+    assert!(base.len() == out.len() && rest.iter().all(|g| g.len() == out.len()), "gradients of another size");
+    for (k, dst) in out.chunks_mut(BLOCK).enumerate() {
+        let r = k * BLOCK..k * BLOCK + dst.len();
+        let dst = dst.write_copy_of_slice(&base[r.clone()]);
+        for g in rest {
+            add_into(dst, &g[r.clone()]);
+        }
     }
 }
 
@@ -826,12 +867,11 @@ pub trait ShardChain {
     /// This rank's shards of `n`: consecutive, rank 0's starting at 0, the ranks' in
     /// rank order covering 0..n.
     fn shards(&self, n: usize) -> Range<usize>;
-    /// Calls `fold` once, with the previous rank's sum (none on rank 0), to fold this
-    /// rank's shards onto it; passes the result on to the next rank; returns the whole
-    /// minibatch's sum (the last rank's), the same on every rank. `None`: the group was
-    /// lost in this step and this rank goes on alone (only a group's leader does; the
-    /// others fail).
-    fn chain(&mut self, fold: &mut dyn FnMut(Option<SumRef<'_>>, SumMut<'_>)) -> anyhow::Result<Option<SumRef<'_>>>;
+    /// Folds this rank's part `mine` onto the previous rank's sum (none on rank 0),
+    /// passes the result on to the next rank, and returns the whole minibatch's sum (the
+    /// last rank's), the same on every rank. `None`: the group was lost in this step and
+    /// this rank goes on alone (only a group's leader does; the others fail).
+    fn chain(&mut self, mine: &Contribution<'_>) -> anyhow::Result<Option<SumRef<'_>>>;
 }
 
 /// The learner's thread count: `train.learner_threads`, 0 meaning every core.

@@ -9,7 +9,7 @@
 //! ([`ShardChain::chain`] returns `None`), any other rank fails the iteration.
 
 use super::services::{GROUP_MAGIC, GroupServices, SumHeader, Svc};
-use crate::algo::mappo::{LossSums, ShardChain, ShardSum, SumMut, SumRef};
+use crate::algo::mappo::{Contribution, LossSums, ShardChain, ShardSum, SumRef, sum_into};
 use crate::supervisor::Supervisor;
 use anyhow::{Context, bail};
 use iceoryx2::port::listener::Listener;
@@ -51,7 +51,7 @@ pub struct Exchange {
     step: u64,
     /// The leader lost the group in this iteration and computes every shard itself.
     alone: bool,
-    /// The sum the last rank computed (it sends a copy), or the leader's alone.
+    /// The leader's sum where it goes on alone.
     own: ShardSum,
     /// The minibatch's sum, held in place until the next step.
     held: Option<Sample<Svc, [f32], SumHeader>>,
@@ -198,15 +198,15 @@ impl Exchange {
         }
     }
 
-    /// Sends this rank's sum `out` of the step (`total`: the minibatch's).
-    fn send(&mut self, fold_into: impl FnOnce(SumMut<'_>), total: bool) -> anyhow::Result<()> {
-        let len = self.counts.0 + self.counts.1;
-        let mut sample = self.sum_pub.loan_slice(len).context("cannot loan a sum sample")?;
-        let mut sums = LossSums::default();
-        {
-            let (actor, critic) = sample.payload_mut().split_at_mut(self.counts.0);
-            fold_into(SumMut { actor, critic, sums: &mut sums });
-        }
+    /// Sends this rank's sum of the step: `mine` folded onto `prefix`, written straight
+    /// into a loaned sample (`total`: the minibatch's).
+    fn send(&mut self, prefix: Option<SumRef<'_>>, mine: &Contribution<'_>, total: bool) -> anyhow::Result<()> {
+        let (na, len) = (self.counts.0, self.counts.0 + self.counts.1);
+        let mut sample = self.sum_pub.loan_slice_uninit(len).context("cannot loan a sum sample")?;
+        let (actor, critic) = sample.payload_mut().split_at_mut(na);
+        sum_into(prefix.map(|p| p.actor), &mine.actor, actor);
+        sum_into(prefix.map(|p| p.critic), &mine.critic, critic);
+        let sums = mine.sums_onto(prefix.as_ref().map(|p| &p.sums));
         *sample.user_header_mut() = SumHeader {
             magic: GROUP_MAGIC,
             run: self.run,
@@ -216,15 +216,40 @@ impl Exchange {
             total: total as u32,
             words: sums.to_words(),
         };
-        if total {
-            let p = sample.payload();
-            self.own.actor.copy_from_slice(&p[..self.counts.0]);
-            self.own.critic.copy_from_slice(&p[self.counts.0..]);
-            self.own.sums = sums;
-        }
+        // SAFETY: `sum_into` wrote every element of both halves of the payload.
+        let sample = unsafe { sample.assume_init() };
         sample.send().context("cannot send a sum")?;
         self.wake();
         Ok(())
+    }
+
+    /// This rank's turn in the chain: the previous rank's sum in, `mine` folded onto it
+    /// and passed on, the minibatch's sum (the last rank's, its own included: a rank
+    /// reads its own samples too) held in place. False: the leader lost the group.
+    fn pass_on(&mut self, mine: &Contribution<'_>) -> anyhow::Result<bool> {
+        let last = self.place + 1 == self.members.len();
+        let prefix = match self.place {
+            0 => None,
+            p => match self.wait_sum(self.members[p - 1]) {
+                Ok(s) => Some(s),
+                Err(lost) => {
+                    self.lose(lost)?;
+                    return Ok(false);
+                }
+            },
+        };
+        self.send(prefix.as_ref().map(|s| view_of(s, self.counts.0)), mine, last)?;
+        drop(prefix);
+        match self.wait_sum(*self.members.last().expect("a chain has ranks")) {
+            Ok(s) => {
+                self.held = Some(s);
+                Ok(true)
+            }
+            Err(lost) => {
+                self.lose(lost)?;
+                Ok(false)
+            }
+        }
     }
 
     /// The step's end: a lost group is the leader's to go on without, anyone else's error.
@@ -248,61 +273,28 @@ impl ShardChain for Exchange {
         (self.place * n / m)..((self.place + 1) * n / m)
     }
 
-    fn chain(&mut self, fold: &mut dyn FnMut(Option<SumRef<'_>>, SumMut<'_>)) -> anyhow::Result<Option<SumRef<'_>>> {
+    fn chain(&mut self, mine: &Contribution<'_>) -> anyhow::Result<Option<SumRef<'_>>> {
         let t0 = Instant::now();
         self.held = None;
-        let step = self.step;
         self.steps += 1;
-        let result = if self.alone {
-            fold(None, self.own.view_mut());
-            Some(())
+        let summed = if self.alone {
+            mine.fold_onto(None, &mut self.own);
+            true
         } else {
-            let last = self.place + 1 == self.members.len();
-            let prefix = match self.place {
-                0 => None,
-                p => match self.wait_sum(self.members[p - 1]) {
-                    Ok(s) => Some(s),
-                    Err(lost) => {
-                        self.lose(lost)?;
-                        None
-                    }
-                },
-            };
-            if self.alone {
-                None
-            } else {
-                let view = prefix.as_ref().map(|s| {
-                    let (actor, critic) = s.payload().split_at(self.counts.0);
-                    let words: [f64; LossSums::WORDS] = s.user_header().words;
-                    SumRef { actor, critic, sums: LossSums::from_words(&words) }
-                });
-                self.send(|out| fold(view, out), last)?;
-                drop(prefix);
-                if last {
-                    Some(())
-                } else {
-                    match self.wait_sum(*self.members.last().expect("a chain")) {
-                        Ok(s) => {
-                            self.held = Some(s);
-                            Some(())
-                        }
-                        Err(lost) => {
-                            self.lose(lost)?;
-                            None
-                        }
-                    }
-                }
-            }
+            self.pass_on(mine)?
         };
-        self.step = step + 1;
+        self.step += 1;
         self.exchange_s += t0.elapsed().as_secs_f64();
-        Ok(result.map(|()| match &self.held {
-            Some(s) => {
-                let (actor, critic) = s.payload().split_at(self.counts.0);
-                let words: [f64; LossSums::WORDS] = s.user_header().words;
-                SumRef { actor, critic, sums: LossSums::from_words(&words) }
-            }
+        Ok(summed.then(|| match &self.held {
+            Some(s) => view_of(s, self.counts.0),
             None => self.own.view(),
         }))
     }
+}
+
+/// A sum sample read in place.
+fn view_of(s: &Sample<Svc, [f32], SumHeader>, actor: usize) -> SumRef<'_> {
+    let (a, c) = s.payload().split_at(actor);
+    let words: [f64; LossSums::WORDS] = s.user_header().words;
+    SumRef { actor: a, critic: c, sums: LossSums::from_words(&words) }
 }
