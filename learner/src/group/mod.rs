@@ -10,6 +10,9 @@
 //! ([`job`]), and checks their state hashes after the update ([`leader`]). The other
 //! ranks are `skein learner-rank` processes ([`rank`]). Transport: iceoryx2 on one host
 //! (ARCHITECTURE.md says why).
+//!
+//! Departs from DESIGN.md ("one learner process learns") where `--learners` is above 1:
+//! the learning is spread over processes; its result is one learner's, bit for bit.
 
 pub mod exchange;
 pub mod job;
