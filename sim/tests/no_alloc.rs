@@ -34,6 +34,9 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn step_never_allocates_after_construction() {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    // Every pool thread has started (a thread's start allocates its registry entry): on
+    // a loaded machine the second one could still be starting when counting began.
+    pool.broadcast(|_| ());
     pool.install(|| {
         for filter in [FilterKind::Paper, FilterKind::Braking, FilterKind::Off] {
             let mut cfg = EnvConfig::default();

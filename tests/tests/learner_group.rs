@@ -124,6 +124,30 @@ fn a_hung_rank_is_dropped_after_the_timeout_and_the_group_ends_with_one_learners
     assert!(err.contains("the learner group is now ranks [0]"), "{err}");
 }
 
+/// With worker processes collecting, a group also trains one learner's weights.
+#[test]
+fn a_learner_group_with_worker_processes_trains_one_learners_weights() {
+    let mut args = group_args("train.learner_shards=2", &["--iterations", "2"]);
+    args[1] = "2";
+    let (a, b) = (scratch("group-workers-one"), scratch("group-workers-two"));
+    let (oka, ea) = finish(start_train(&a, &args));
+    args.extend_from_slice(&["--learners", "2"]);
+    let (okb, eb) = finish(start_train(&b, &args));
+    assert!(oka && okb, "{ea}\n{eb}");
+    assert!(weights(&a, 2) == weights(&b, 2), "with 2 workers, 2 learners trained other weights than one");
+}
+
+/// A rank started by hand with a bad rank or group size is refused as a usage error.
+#[test]
+fn a_rank_with_a_bad_rank_or_group_size_is_refused() {
+    for (rank, n) in [("0", "2"), ("2", "2"), ("1", "1"), ("1", "17")] {
+        let out = skein().args(["learner-rank", "--run", "nobody", "--rank", rank, "--learners", n]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--rank {rank} --learners {n}: {err}");
+        assert!(err.contains("--rank") || err.contains("--learners"), "{err}");
+    }
+}
+
 /// A bad --learners is refused before anything runs, naming the flag.
 #[test]
 fn a_bad_learner_count_is_refused() {

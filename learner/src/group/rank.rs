@@ -58,7 +58,13 @@ pub fn report(run_hash: u64, rank: u32, iteration: u64) -> Done {
 
 /// Runs the rank until the group stops it; `Ok` on a stop job or Ctrl-C.
 pub fn run(opts: &RankOptions) -> anyhow::Result<()> {
-    anyhow::ensure!(
+    crate::usage_ensure!(
+        (2..=super::services::MAX_RANKS).contains(&opts.ranks),
+        "--learners {}: a learner group has 2 to {} ranks",
+        opts.ranks,
+        super::services::MAX_RANKS
+    );
+    crate::usage_ensure!(
         opts.rank >= 1 && (opts.rank as usize) < opts.ranks,
         "--rank {}: a learner group of {} has ranks 1 to {} besides its leader (0)",
         opts.rank,
