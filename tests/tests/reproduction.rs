@@ -15,7 +15,8 @@
 //! host.json says `"products": "f32"`, or names none for a baseline), and so does the
 //! evaluation here (`SKEIN_NO_ONEDNN=1`). The f32 path is the same arithmetic on every
 //! CPU measured: the committed evaluations were re-run bit-identical on an Intel Xeon with
-//! AMX and AVX-512, an AMD Zen 4 with AVX-512 and two AMD Zen 3 machines with AVX2
+//! AMX and AVX-512, an AMD Zen 4 with AVX-512, an AMD Zen 5 with AVX-512 (2026-12-24) and two
+//! AMD Zen 3 machines with AVX2
 //! (`paper/LOG.md`, sessions 12-14 and "The entropy in parts"; and this test, run on each
 //! session's machine since): at these layer sizes the `gemm` crate's f32 kernels and our
 //! element-wise loops give the same bits at the AVX2 and AVX-512 widths. bf16 products are the one arithmetic that differs between CPUs (AMX and
