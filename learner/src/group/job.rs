@@ -8,6 +8,19 @@ use crate::algo::mappo::{Mappo, TrainRows};
 use anyhow::{Context, ensure};
 use rand_pcg::Pcg64;
 
+/// The parts of a learner's state a syncing job carries, in its order ([`load_state`]
+/// takes them back in the same order).
+fn state_parts(mappo: &Mappo) -> [&[f32]; 6] {
+    [
+        &mappo.actor.data,
+        &mappo.critic.data,
+        &mappo.actor_opt.m,
+        &mappo.actor_opt.v,
+        &mappo.critic_opt.m,
+        &mappo.critic_opt.v,
+    ]
+}
+
 /// Words of the leader's state in a syncing job.
 pub fn state_words(mappo: &Mappo) -> usize {
     let (na, nc) = mappo.parameter_counts();
@@ -36,14 +49,7 @@ pub fn write(out: &mut [f32], mappo: &Mappo, rows: &TrainRows<'_>, sync: bool) {
         at += src.len();
     };
     if sync {
-        for v in [
-            &mappo.actor.data,
-            &mappo.critic.data,
-            &mappo.actor_opt.m,
-            &mappo.actor_opt.v,
-            &mappo.critic_opt.m,
-            &mappo.critic_opt.v,
-        ] {
+        for v in state_parts(mappo) {
             put(v);
         }
     }
@@ -129,14 +135,7 @@ pub fn encode_rng(rng: &Pcg64, out: &mut [u8]) -> anyhow::Result<usize> {
 /// moments and step counts, and the shuffling stream (CRC-32C of each part, folded).
 pub fn state_hash(mappo: &Mappo) -> u64 {
     let mut h = 0u64;
-    for v in [
-        &mappo.actor.data,
-        &mappo.critic.data,
-        &mappo.actor_opt.m,
-        &mappo.actor_opt.v,
-        &mappo.critic_opt.m,
-        &mappo.critic_opt.v,
-    ] {
+    for v in state_parts(mappo) {
         h = h.rotate_left(5) ^ crc32c::crc32c(bytemuck::cast_slice(v)) as u64;
     }
     let mut rng = [0u8; super::services::RNG_BYTES];
