@@ -164,6 +164,14 @@ fn a_bad_learner_count_is_refused() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
+    let dir = scratch("group-bad-timeout");
+    let out = start_train(&dir, &group_args("train.learner_shards=2", &["--learners", "2", "--learner-timeout", "0s"]))
+        .wait_with_output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--learner-timeout"), "{err}");
+    assert!(!dir.join("config.toml").exists(), "a refused run wrote into {}", dir.display());
 }
 
 /// `skein status` beside a learner group shows each rank: its pid, host, rows per

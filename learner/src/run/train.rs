@@ -40,6 +40,11 @@ fn refuse_taken_run_id(id: &str) -> anyhow::Result<()> {
 /// Runs `skein train`: resolves and validates everything, takes the run directory, then
 /// trains, logging to its `train.log`.
 pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
+    crate::usage_ensure!(
+        opts.learners == 1 || opts.learner_timeout >= Duration::from_millis(1),
+        "--learner-timeout {:?}: a rank needs time to answer; give at least 1ms (default 10s)",
+        opts.learner_timeout
+    );
     let resolved = resolve(opts)?;
     // A running training's directory is refused before anything is written: a new run
     // by claim_new (not empty), a resume by the lock.
