@@ -84,6 +84,8 @@ struct ToLog {
 struct EventText {
     buf: Vec<u8>,
     terminal: bool,
+    /// False: said by a library below a warning, and dropped (Zenoh's session notes).
+    keep: bool,
 }
 
 impl Write for EventText {
@@ -100,7 +102,7 @@ impl Drop for EventText {
     fn drop(&mut self) {
         let text = String::from_utf8_lossy(&self.buf);
         let text = text.trim_end_matches(['\n', '\r']);
-        if text.is_empty() {
+        if text.is_empty() || !self.keep {
             return;
         }
         if self.terminal { line(text) } else { file_only(text) }
@@ -110,10 +112,16 @@ impl Drop for EventText {
 impl<'a> MakeWriter<'a> for ToLog {
     type Writer = EventText;
     fn make_writer(&'a self) -> EventText {
-        EventText { buf: Vec::new(), terminal: true }
+        EventText { buf: Vec::new(), terminal: true, keep: true }
     }
     fn make_writer_for(&'a self, meta: &tracing::Metadata<'_>) -> EventText {
-        EventText { buf: Vec::new(), terminal: *meta.level() <= self.terminal }
+        // Zenoh's info lines (sessions opened and closed) are noise to a user; `-v` shows them.
+        let library_note = meta.target().starts_with("zenoh") && *meta.level() > Level::WARN;
+        EventText {
+            buf: Vec::new(),
+            terminal: *meta.level() <= self.terminal,
+            keep: !library_note || self.terminal >= Level::DEBUG,
+        }
     }
 }
 

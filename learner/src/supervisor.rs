@@ -27,8 +27,9 @@ pub enum Children {
     /// Environment workers: `skein worker --run RUN --worker-id ID`.
     Workers,
     /// Ranks of a learner group of `ranks` with `threads` learner threads each and waits
-    /// of `timeout_ms`: `skein learner-rank --run RUN --rank ID ...`.
-    Ranks { ranks: usize, threads: usize, timeout_ms: u64 },
+    /// of `timeout_ms`: `skein learner-rank --run RUN --rank ID ...`, joining over Zenoh
+    /// at `remote` where the group has ranks on other hosts.
+    Ranks { ranks: usize, threads: usize, timeout_ms: u64, remote: Option<String> },
 }
 
 /// The worker processes of this host.
@@ -65,10 +66,11 @@ impl Supervisor {
         Supervisor { notices_shown: true, ..self }
     }
 
-    /// The same, of a learner group's ranks (their stderr piped into the log).
-    pub fn of_ranks(self, ranks: usize, threads: usize, timeout: Duration) -> Self {
+    /// The same, of a learner group's ranks (their stderr piped into the log), that join
+    /// the leader over Zenoh at `remote` where it is given.
+    pub fn of_ranks(self, ranks: usize, threads: usize, timeout: Duration, remote: Option<String>) -> Self {
         let timeout_ms = timeout.as_millis() as u64;
-        Supervisor { children_are: Children::Ranks { ranks, threads, timeout_ms }, ..self }
+        Supervisor { children_are: Children::Ranks { ranks, threads, timeout_ms, remote }, ..self }
     }
 
     /// What a child is called in messages.
@@ -85,19 +87,14 @@ impl Supervisor {
         let mut cmd = Command::new(exe);
         match &self.children_are {
             Children::Workers => cmd.args(["worker", "--run", &self.run, "--worker-id", &id.to_string()]),
-            Children::Ranks { ranks, threads, timeout_ms } => cmd.args([
-                "learner-rank",
-                "--run",
-                &self.run,
-                "--rank",
-                &id.to_string(),
-                "--learners",
-                &ranks.to_string(),
-                "--threads",
-                &threads.to_string(),
-                "--timeout-ms",
-                &timeout_ms.to_string(),
-            ]),
+            Children::Ranks { ranks, threads, timeout_ms, remote } => {
+                cmd.args(["learner-rank", "--run", &self.run, "--rank", &id.to_string()]);
+                cmd.args(["--threads", &threads.to_string()]);
+                match remote {
+                    Some(endpoint) => cmd.args(["--remote", endpoint]),
+                    None => cmd.args(["--learners", &ranks.to_string(), "--timeout-ms", &timeout_ms.to_string()]),
+                }
+            }
         };
         cmd.args(crate::log::child_flag());
         if self.notices_shown {

@@ -82,6 +82,17 @@ pub fn host_name() -> String {
     .clone()
 }
 
+/// `h` NUL-padded (cut at a character boundary to fit).
+pub fn host_bytes(h: &str) -> [u8; HOST_BYTES] {
+    let mut host = [0u8; HOST_BYTES];
+    let mut n = h.len().min(HOST_BYTES);
+    while !h.is_char_boundary(n) {
+        n -= 1;
+    }
+    host[..n].copy_from_slice(&h.as_bytes()[..n]);
+    host
+}
+
 fn unix_ms() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
@@ -93,11 +104,15 @@ impl StatsRecord {
         String::from_utf8_lossy(&self.host[..end]).into_owned()
     }
 
+    /// The same, naming `host` (cut to fit): a record the learner publishes for a
+    /// process on another host.
+    pub fn with_host(mut self, host: &str) -> Self {
+        self.host = host_bytes(host);
+        self
+    }
+
     fn new(run: u64, kind: StatsKind, source: u32, names: &[&str], values: &[f64]) -> Self {
-        let mut host = [0u8; HOST_BYTES];
-        let h = host_name();
-        let n = h.len().min(HOST_BYTES);
-        host[..n].copy_from_slice(&h.as_bytes()[..n]);
+        let host = host_bytes(&host_name());
         let mut v = [0.0; STATS_VALUES];
         v[..values.len()].copy_from_slice(values);
         StatsRecord {

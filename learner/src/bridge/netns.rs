@@ -15,6 +15,8 @@ pub struct VethPair {
     pub ns_b: String,
     /// Side A's end of the veth.
     pub veth_a: String,
+    /// Side B's end.
+    pub veth_b: String,
     /// Side A's address.
     pub ip_a: String,
     /// Side B's address.
@@ -41,10 +43,11 @@ impl VethPair {
             ns_a: None,
             ns_b: format!("sk{tag}b{id}"),
             veth_a: format!("v{tag}a{id}"),
+            veth_b: format!("v{tag}b{id}"),
             ip_a: format!("{net}.1"),
             ip_b: format!("{net}.2"),
         };
-        let veth_b = format!("v{tag}b{id}");
+        let veth_b = p.veth_b.clone();
         ip(&["netns", "add", &p.ns_b])?;
         if a_in_namespace {
             let a = format!("sk{tag}a{id}");
@@ -85,6 +88,33 @@ impl VethPair {
             }
             None => Command::new(program),
         }
+    }
+
+    /// Adds `ms` milliseconds of latency to what leaves each end of the link (`tc
+    /// netem`, iproute2): a round trip gains twice that.
+    pub fn delay(&self, ms: f64) -> Result<(), String> {
+        let d = format!("{ms}ms");
+        let tc = |ns: Option<&str>, dev: &str| {
+            let mut c = match ns {
+                Some(ns) => {
+                    let mut c = Command::new("ip");
+                    c.args(["netns", "exec", ns, "tc"]);
+                    c
+                }
+                None => Command::new("tc"),
+            };
+            let out = c.args(["qdisc", "add", "dev", dev, "root", "netem", "delay", &d]).output();
+            match out {
+                Ok(o) if o.status.success() => Ok(()),
+                Ok(o) => Err(format!(
+                    "tc qdisc add dev {dev} root netem delay {d}: {}",
+                    String::from_utf8_lossy(&o.stderr).trim()
+                )),
+                Err(e) => Err(format!("tc: {e}")),
+            }
+        };
+        tc(self.ns_a.as_deref(), &self.veth_a)?;
+        tc(Some(&self.ns_b), &self.veth_b)
     }
 
     /// Brings side A's end of the link down (a cut) or up again.

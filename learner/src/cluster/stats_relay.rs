@@ -47,10 +47,10 @@ impl StatsRelay {
         }
     }
 
-    /// Publishes a learner group's rank after an iteration (never blocks).
-    pub fn publish_rank(&self, r: &RankStats) {
+    /// Publishes a learner group's rank (on `host`) after an iteration (never blocks).
+    pub fn publish_rank(&self, host: &str, r: &RankStats) {
         if let Some(tx) = &self.tx {
-            let _ = tx.send(r.to_record(self.run_hash, r.rank as u32));
+            let _ = tx.send(r.to_record(self.run_hash, r.rank as u32).with_host(host));
         }
     }
 }

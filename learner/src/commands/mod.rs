@@ -60,18 +60,26 @@ pub enum Command {
         /// The run (its id).
         #[arg(long)]
         run: String,
-        /// This rank (1 to N-1; the leader is 0).
-        #[arg(long)]
-        rank: u32,
-        /// Ranks in the group (N).
-        #[arg(long)]
-        learners: usize,
+        /// This rank (1 to N-1; the leader is 0). With --remote: any free rank if left out.
+        #[arg(long, required_unless_present = "remote")]
+        rank: Option<u32>,
+        /// Ranks in the group (N), on the leader's host (with --remote the leader says).
+        #[arg(long, required_unless_present = "remote", conflicts_with = "remote")]
+        learners: Option<usize>,
         /// Learner threads of this rank.
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
-        /// Milliseconds a wait of the gradient exchange may take.
-        #[arg(long, default_value_t = 10_000)]
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=1024))]
+        threads: u64,
+        /// Milliseconds a wait of the gradient exchange may take (with --remote the leader
+        /// says).
+        #[arg(long, default_value_t = 10_000, conflicts_with = "remote")]
         timeout_ms: u64,
+        /// Join from another host: the leader's `skein train --learner-listen` endpoint
+        /// (tcp/LEADER_HOST:PORT), over Zenoh.
+        #[arg(long, value_name = "ENDPOINT")]
+        remote: Option<String>,
+        /// With --remote: seconds to wait for the leader at the start.
+        #[arg(long, default_value_t = 60.0, requires = "remote")]
+        join_timeout: f64,
     },
     /// Relay a run between hosts over Zenoh: `--listen` on the learner's host,
     /// `--connect` on a worker host (`skein worker --remote` starts one itself).
@@ -167,13 +175,19 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
         }
         Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::LearnerRank { run, rank, learners, threads, timeout_ms } => {
+        Command::LearnerRank { run, rank, learners, threads, timeout_ms, remote, join_timeout } => {
+            crate::usage_ensure!(
+                join_timeout.is_finite() && join_timeout > 0.0,
+                "--join-timeout {join_timeout}: expected seconds above 0"
+            );
             let opts = crate::group::rank::RankOptions {
                 run,
                 rank,
                 ranks: learners,
-                threads,
+                threads: threads as usize,
                 timeout: std::time::Duration::from_millis(timeout_ms),
+                remote,
+                join_timeout: std::time::Duration::from_secs_f64(join_timeout.min(86_400.0)),
             };
             crate::group::rank::run(&opts).map(|_| ExitCode::SUCCESS)
         }

@@ -54,6 +54,15 @@ pub struct TrainArgs {
     /// train.learner_threads threads (0: the cores / N).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
     pub learners: u64,
+    /// Learner ranks on other hosts: the group waits for them to join with `skein
+    /// learner-rank --run RUN_ID --remote ENDPOINT` (ENDPOINT: --learner-listen's).
+    #[arg(long, default_value_t = 0, requires = "learner_listen", value_parser = clap::value_parser!(u64).range(0..=15))]
+    pub remote_learners: u64,
+    /// The learner group talks over Zenoh with this process listening on ENDPOINT
+    /// (tcp/ADDR:PORT), so that ranks on other hosts can join; this host's ranks join
+    /// there too. Without it the group uses this host's shared memory.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub learner_listen: Option<String>,
     /// How long a learner rank may keep the group waiting before it is dropped (e.g.
     /// 10s, 500ms).
     #[arg(long, value_name = "DURATION", default_value = "10s", value_parser = humantime::parse_duration)]
@@ -86,6 +95,8 @@ impl TrainArgs {
             monitor: self.monitor,
             learners: self.learners as usize,
             learner_timeout: self.learner_timeout,
+            remote_learners: self.remote_learners as usize,
+            learner_listen: self.learner_listen.clone(),
         })
     }
 }

@@ -1,22 +1,19 @@
-//! The gradient exchange of a learner group over iceoryx2 ([`Exchange`], a
-//! [`ShardChain`]): in each minibatch step the ranks of the iteration's chain fold their
-//! shards onto the previous rank's sum, read in place from shared memory, and pass it on;
-//! the last rank's sum is the minibatch's, which every rank reads. A fixed order of
-//! additions, so the group sums as one learner does, bit for bit.
+//! The gradient exchange of a learner group ([`Exchange`], a [`ShardChain`]) over its
+//! [`GroupLink`]: in each minibatch step the ranks of the iteration's chain fold their
+//! shards onto the previous rank's sum (read in place from shared memory on one host,
+//! copied once out of the network's bytes across hosts) and pass it on; the last rank's
+//! sum is the minibatch's, which every rank reads. A fixed order of additions, so the
+//! group sums as one learner does, bit for bit.
 //!
 //! A rank that waits longer than the timeout, or whose chain holds a rank that died,
 //! loses the group: the leader goes on alone for the rest of the iteration
 //! ([`ShardChain::chain`] returns `None`), any other rank fails the iteration.
 
-use super::services::{GROUP_MAGIC, GroupServices, SumHeader, Svc};
+use super::link::{GroupLink, SumMsg};
+use super::services::{GROUP_MAGIC, SumHeader};
 use crate::algo::mappo::{Contribution, LossSums, ShardChain, ShardSum, SumRef, sum_into};
 use crate::supervisor::Supervisor;
 use anyhow::{Context, bail};
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::sample::Sample;
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
@@ -36,11 +33,8 @@ pub struct Lost {
 pub struct Exchange {
     rank: u32,
     run: u64,
-    sum_pub: Publisher<Svc, [f32], SumHeader>,
-    /// Every rank's sums, by rank (this rank's own unused).
-    subs: Vec<Subscriber<Svc, [f32], SumHeader>>,
-    notifier: Notifier<Svc>,
-    listener: Listener<Svc>,
+    /// The group's messages: sums, and the jobs and reports the leader and ranks use.
+    pub link: Box<dyn GroupLink>,
     timeout: Duration,
     /// Parameter counts (actor, critic).
     counts: (usize, usize),
@@ -54,7 +48,7 @@ pub struct Exchange {
     /// The leader's sum where it goes on alone.
     own: ShardSum,
     /// The minibatch's sum, held in place until the next step.
-    held: Option<Sample<Svc, [f32], SumHeader>>,
+    held: Option<SumMsg>,
     /// The leader's local ranks, reaped while it waits (a dead one is lost at once).
     pub local_ranks: Option<Supervisor>,
     /// Why the group was lost in this iteration, if it was.
@@ -67,36 +61,13 @@ pub struct Exchange {
 }
 
 impl Exchange {
-    /// The exchange of rank `rank` on `services`, for networks of `counts` parameters;
+    /// The exchange of rank `rank` over `link`, for networks of `counts` parameters;
     /// waits give up after `timeout`.
-    pub fn new(
-        services: &GroupServices,
-        run_hash: u64,
-        rank: u32,
-        counts: (usize, usize),
-        timeout: Duration,
-    ) -> anyhow::Result<Self> {
-        let len = counts.0 + counts.1;
-        let sum_pub = services.sums[rank as usize]
-            .publisher_builder()
-            .initial_max_slice_len(len)
-            .max_loaned_samples(1)
-            .create()
-            .context("the group's sum publisher")?;
-        let subs = services
-            .sums
-            .iter()
-            .map(|s| s.subscriber_builder().create().context("a group sum subscriber"))
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        let notifier = services.wake.notifier_builder().create().context("the group's wake notifier")?;
-        let listener = services.wake.listener_builder().create().context("the group's wake listener")?;
-        Ok(Exchange {
+    pub fn new(link: Box<dyn GroupLink>, run_hash: u64, rank: u32, counts: (usize, usize), timeout: Duration) -> Self {
+        Exchange {
             rank,
             run: run_hash,
-            sum_pub,
-            subs,
-            notifier,
-            listener,
+            link,
             timeout,
             counts,
             members: vec![rank],
@@ -110,7 +81,7 @@ impl Exchange {
             lost: None,
             exchange_s: 0.0,
             steps: 0,
-        })
+        }
     }
 
     /// Starts iteration `iteration` with the chain `members` (this rank among them).
@@ -128,28 +99,23 @@ impl Exchange {
         Ok(())
     }
 
-    /// Wakes every rank's listener.
-    pub fn wake(&self) {
-        let _ = self.notifier.notify();
-    }
-
-    /// Sleeps until a wake-up or `max` passes.
-    pub fn sleep(&self, max: Duration) {
-        let _ = self.listener.timed_wait(|_| {}, max.max(Duration::from_micros(10)));
+    /// Sleeps until something may have arrived or `max` passes.
+    pub fn sleep(&mut self, max: Duration) {
+        self.link.sleep(max);
     }
 
     /// Waits for `from`'s sum of this step (a total or a prefix), dropping older ones.
-    fn wait_sum(&mut self, from: u32) -> Result<Sample<Svc, [f32], SumHeader>, Lost> {
+    fn wait_sum(&mut self, from: u32) -> Result<SumMsg, Lost> {
         let t0 = Instant::now();
         let mut last_reap = Instant::now();
         loop {
             loop {
-                let sample = match self.subs[from as usize].receive() {
+                let sample = match self.link.receive_sum(from) {
                     Ok(Some(s)) => s,
                     Ok(None) => break,
-                    Err(e) => return Err(Lost { rank: from, why: format!("cannot read its sums: {e}") }),
+                    Err(why) => return Err(Lost { rank: from, why }),
                 };
-                let h = *sample.user_header();
+                let h = *sample.header();
                 if h.magic != GROUP_MAGIC || h.run != self.run || h.rank != from {
                     return Err(Lost { rank: from, why: "a sum of another group or version".into() });
                 }
@@ -186,12 +152,24 @@ impl Exchange {
                     ),
                 });
             }
-            if let Some(sup) = &mut self.local_ranks
-                && last_reap.elapsed() >= LOOK
-            {
+            if last_reap.elapsed() >= LOOK {
                 last_reap = Instant::now();
-                if let Some((r, status)) = sup.reap().into_iter().find(|(r, _)| self.members.contains(r)) {
+                if let Some(sup) = &mut self.local_ranks
+                    && let Some((r, status)) = sup.reap().into_iter().find(|(r, _)| self.members.contains(r))
+                {
                     return Err(Lost { rank: r, why: format!("its process exited ({status})") });
+                }
+                if let Some(r) = self.link.gone().into_iter().find(|r| self.members.contains(r)) {
+                    return Err(Lost {
+                        rank: r,
+                        why: "its link to the leader is gone (cut, or its process ended)".into(),
+                    });
+                }
+                if self.rank != 0 && !self.link.leader_alive() {
+                    return Err(Lost {
+                        rank: 0,
+                        why: "the group's leader is gone (its process ended, or the link to it was cut)".into(),
+                    });
                 }
             }
             self.sleep((self.timeout - waited).min(LOOK));
@@ -199,28 +177,25 @@ impl Exchange {
     }
 
     /// Sends this rank's sum of the step: `mine` folded onto `prefix`, written straight
-    /// into a loaned sample (`total`: the minibatch's).
-    fn send(&mut self, prefix: Option<SumRef<'_>>, mine: &Contribution<'_>, total: bool) -> anyhow::Result<()> {
+    /// into the link's buffer (`total`: the minibatch's, for all; else for rank `to`).
+    fn send(&mut self, prefix: Option<SumRef<'_>>, mine: &Contribution<'_>, to: Option<u32>) -> anyhow::Result<()> {
         let (na, len) = (self.counts.0, self.counts.0 + self.counts.1);
-        let mut sample = self.sum_pub.loan_slice_uninit(len).context("cannot loan a sum sample")?;
-        let (actor, critic) = sample.payload_mut().split_at_mut(na);
-        sum_into(prefix.map(|p| p.actor), &mine.actor, actor);
-        sum_into(prefix.map(|p| p.critic), &mine.critic, critic);
         let sums = mine.sums_onto(prefix.as_ref().map(|p| &p.sums));
-        *sample.user_header_mut() = SumHeader {
+        let header = SumHeader {
             magic: GROUP_MAGIC,
             run: self.run,
             iteration: self.iteration,
             step: self.step,
             rank: self.rank,
-            total: total as u32,
+            total: to.is_none() as u32,
             words: sums.to_words(),
         };
-        // SAFETY: `sum_into` wrote every element of both halves of the payload.
-        let sample = unsafe { sample.assume_init() };
-        sample.send().context("cannot send a sum")?;
-        self.wake();
-        Ok(())
+        let mut fill = |out: &mut [std::mem::MaybeUninit<f32>]| {
+            let (actor, critic) = out.split_at_mut(na);
+            sum_into(prefix.map(|p| p.actor), &mine.actor, actor);
+            sum_into(prefix.map(|p| p.critic), &mine.critic, critic);
+        };
+        self.link.send_sum(header, to, len, &mut fill)
     }
 
     /// This rank's turn in the chain: the previous rank's sum in, `mine` folded onto it
@@ -238,7 +213,8 @@ impl Exchange {
                 }
             },
         };
-        self.send(prefix.as_ref().map(|s| view_of(s, self.counts.0)), mine, last)?;
+        let to = (!last).then(|| self.members[self.place + 1]);
+        self.send(prefix.as_ref().map(|s| view_of(s, self.counts.0)), mine, to)?;
         drop(prefix);
         match self.wait_sum(*self.members.last().expect("a chain has ranks")) {
             Ok(s) => {
@@ -292,9 +268,9 @@ impl ShardChain for Exchange {
     }
 }
 
-/// A sum sample read in place.
-fn view_of(s: &Sample<Svc, [f32], SumHeader>, actor: usize) -> SumRef<'_> {
+/// A sum read in place.
+fn view_of(s: &SumMsg, actor: usize) -> SumRef<'_> {
     let (a, c) = s.payload().split_at(actor);
-    let words: [f64; LossSums::WORDS] = s.user_header().words;
+    let words: [f64; LossSums::WORDS] = s.header().words;
     SumRef { actor: a, critic: c, sums: LossSums::from_words(&words) }
 }

@@ -10,6 +10,8 @@
 
 use super::exchange::Exchange;
 use super::job;
+use super::link::{GroupLink, ShmLink, zeroed};
+use super::net::NetLink;
 use super::services::{
     Done, GROUP_MAGIC, GroupServices, JobHeader, MAX_RANKS, RNG_BYTES, Svc, group_node, rank_node_name,
 };
@@ -18,23 +20,28 @@ use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use shared::wire;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-/// How long the ranks have to start and report ready.
+/// How long the ranks of this host have to start and report ready.
 const START_WAIT: Duration = Duration::from_secs(60);
+/// How long ranks on other hosts have to join (a user starts them by hand).
+const JOIN_WAIT: Duration = Duration::from_secs(300);
+/// How long the leader waits at the end for the ranks on other hosts to take the stop.
+const STOP_WAIT: Duration = Duration::from_secs(3);
 
 /// A rank's numbers from its last report.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RankReport {
     /// The rank.
     pub rank: u32,
     /// Its process id.
     pub pid: u32,
+    /// Its host.
+    pub host: String,
     /// Frames of each minibatch step it computed.
     pub rows_per_step: f64,
     /// Seconds computing its shards in the iteration.
@@ -44,10 +51,15 @@ pub struct RankReport {
 }
 
 /// How a learner group is laid out.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct GroupShape {
     /// Ranks, the leader included.
     pub ranks: usize,
+    /// Of those, ranks that join from other hosts (`skein learner-rank --remote`).
+    pub remote: usize,
+    /// Where the group talks over Zenoh (tcp/ADDR:PORT, the leader listening); `None`:
+    /// over this host's shared memory (every rank local).
+    pub listen: Option<String>,
     /// Learner threads of each.
     pub threads: usize,
     /// How long any wait of the exchange may take before the rank waited for is lost.
@@ -59,9 +71,9 @@ pub struct LearnerGroup {
     _node: Node<Svc>,
     run: String,
     run_hash: u64,
-    config_pub: Publisher<Svc, [u8], ()>,
-    job_pub: Publisher<Svc, [f32], JobHeader>,
-    done_sub: Subscriber<Svc, Done, ()>,
+    /// The config for ranks on this host (shared memory; over Zenoh a rank gets it when it
+    /// joins).
+    config_pub: Option<Publisher<Svc, [u8], ()>>,
     exchange: Exchange,
     /// The ranks of the next job's chain, the leader first.
     members: Vec<u32>,
@@ -89,34 +101,41 @@ impl LearnerGroup {
             "--learners {}: a learner group has 2 to {MAX_RANKS} ranks (1 is a lone learner)",
             shape.ranks
         );
+        anyhow::ensure!(
+            shape.remote < shape.ranks && (shape.remote == 0 || shape.listen.is_some()),
+            "a learner group of {} ranks with {} on other hosts: they join at --learner-listen",
+            shape.ranks,
+            shape.remote
+        );
         let run_hash = wire::run_hash(run);
         let node = group_node(&rank_node_name(run, 0))?;
         // Resources of a killed group of this run go first.
         let _ = wire::scan(run);
-        let services = GroupServices::open_or_create(&node, run, shape.ranks)?;
-        let config_pub = services
-            .config
-            .publisher_builder()
-            .initial_max_slice_len(config_toml.len())
-            .create()
-            .context("the group's config publisher")?;
-        let s = config_pub.loan_slice_uninit(config_toml.len()).context("cannot loan the config sample")?;
-        s.write_from_slice(config_toml.as_bytes()).send().context("cannot publish the group's config")?;
-        let job_pub = services
-            .job
-            .publisher_builder()
-            .initial_max_slice_len(max_job_words)
-            .max_loaned_samples(1)
-            .create()
-            .context("the group's job publisher")?;
-        let done_sub = services.done.subscriber_builder().create().context("the group's report subscriber")?;
-        let mut exchange = Exchange::new(&services, run_hash, 0, mappo.parameter_counts(), shape.timeout)?;
+        let (na, nc) = mappo.parameter_counts();
+        let (link, config_pub): (Box<dyn GroupLink>, _) = match &shape.listen {
+            Some(listen) => (Box::new(NetLink::lead(run, listen, shape.ranks, shape.timeout, config_toml)?), None),
+            None => {
+                let services = GroupServices::open_or_create(&node, run, shape.ranks)?;
+                let config_pub = services
+                    .config
+                    .publisher_builder()
+                    .initial_max_slice_len(config_toml.len())
+                    .create()
+                    .context("the group's config publisher")?;
+                let s = config_pub.loan_slice_uninit(config_toml.len()).context("cannot loan the config sample")?;
+                s.write_from_slice(config_toml.as_bytes()).send().context("cannot publish the group's config")?;
+                (Box::new(ShmLink::new(&services, run, 0, na + nc, max_job_words)?), Some(config_pub))
+            }
+        };
+        let mut exchange = Exchange::new(link, run_hash, 0, (na, nc), shape.timeout);
+        let local = shape.ranks - shape.remote;
         let mut sup = Supervisor::new(run, Attach::PipedOwnGroup).with_notices_shown().of_ranks(
             shape.ranks,
             shape.threads,
             shape.timeout,
+            shape.listen.as_deref().map(local_endpoint),
         );
-        for r in 1..shape.ranks as u32 {
+        for r in 1..local as u32 {
             sup.spawn(r)?;
         }
         exchange.local_ranks = Some(sup);
@@ -125,20 +144,28 @@ impl LearnerGroup {
             run: run.to_string(),
             run_hash,
             config_pub,
-            job_pub,
-            done_sub,
             exchange,
             members: (0..shape.ranks as u32).collect(),
             synced: vec![false; shape.ranks],
-            shape,
+            shape: shape.clone(),
             reports: BTreeMap::new(),
         };
         group.synced[0] = true;
+        if let Some(listen) = &shape.listen
+            && shape.remote > 0
+        {
+            tracing::info!(
+                "skein train: waiting for {} learner rank(s) from other hosts: start each with `skein learner-rank \
+                 --run {run} --remote {listen}` (ADDR as that host reaches this one)",
+                shape.remote
+            );
+        }
         group.wait_ready()?;
         tracing::info!(
-            "skein train: a learner group of {} ranks x {} threads on this host ({} shards per minibatch)",
+            "skein train: a learner group of {} ranks x {} threads ({} on other hosts; {} shards per minibatch)",
             shape.ranks,
             shape.threads,
+            shape.remote,
             mappo.shard_count()
         );
         Ok(group)
@@ -166,14 +193,16 @@ impl LearnerGroup {
     /// Waits for every rank's ready report.
     fn wait_ready(&mut self) -> anyhow::Result<()> {
         let t0 = Instant::now();
+        let wait = if self.shape.remote > 0 { JOIN_WAIT } else { START_WAIT };
         let mut ready = vec![false; self.shape.ranks];
         ready[0] = true;
         while !ready.iter().all(|&r| r) {
             // A late subscriber gets the config's history only when the publisher
             // looks at its connections.
-            let _ = self.config_pub.update_connections();
-            while let Some(s) = self.done_sub.receive().context("the group's reports")? {
-                let d = *s.payload();
+            if let Some(p) = &self.config_pub {
+                let _ = p.update_connections();
+            }
+            while let Some(d) = self.exchange.link.receive_done()? {
                 if d.magic == GROUP_MAGIC
                     && d.run == self.run_hash
                     && d.iteration == 0
@@ -187,9 +216,9 @@ impl LearnerGroup {
             {
                 bail!("learner rank {r} exited while starting ({status}); its lines above say why");
             }
-            if t0.elapsed() > START_WAIT {
+            if t0.elapsed() > wait {
                 let missing: Vec<usize> = (0..ready.len()).filter(|&r| !ready[r]).collect();
-                bail!("learner ranks {missing:?} did not report ready within {START_WAIT:?}");
+                bail!("learner ranks {missing:?} did not report ready within {wait:?}");
             }
             if shared::services::stop_requested() {
                 bail!("interrupted while the learner group started");
@@ -227,6 +256,7 @@ impl LearnerGroup {
             RankReport {
                 rank: 0,
                 pid: std::process::id(),
+                host: shared::stats::host_name(),
                 rows_per_step: mb * mine as f64 / k as f64,
                 compute_s: t0.elapsed().as_secs_f64() - exchange_s,
                 exchange_s,
@@ -245,13 +275,11 @@ impl LearnerGroup {
         let sync = self.members.iter().any(|&r| !self.synced[r as usize]);
         let rows = batch.rows();
         let words = if sync { job::state_words(mappo) } else { 0 } + job::rows_words(mappo, batch.frames);
-        let mut sample = self.job_pub.loan_slice(words).context("cannot loan the group's job sample")?;
-        job::write(sample.payload_mut(), mappo, &rows, sync);
         let mut ranks = [0u32; MAX_RANKS];
         ranks[..self.members.len()].copy_from_slice(&self.members);
         let mut rng = [0u8; RNG_BYTES];
         let rng_len = job::encode_rng(&mappo.rng, &mut rng)?;
-        *sample.user_header_mut() = JobHeader {
+        let header = JobHeader {
             magic: GROUP_MAGIC,
             run: self.run_hash,
             iteration: it,
@@ -264,9 +292,7 @@ impl LearnerGroup {
             adam_t: [mappo.actor_opt.t, mappo.critic_opt.t],
             rng,
         };
-        sample.send().context("cannot send the group's job")?;
-        self.exchange.wake();
-        Ok(())
+        self.exchange.link.send_job(header, words, &mut |out| job::write(zeroed(out), mappo, &rows, sync))
     }
 
     /// Reads the reports of iteration `it` from the chain's `members` (the leader's state
@@ -277,8 +303,7 @@ impl LearnerGroup {
         let mut got: BTreeMap<u32, Done> = BTreeMap::new();
         let want = members.len() - 1;
         while got.len() < want && t0.elapsed() < self.shape.timeout {
-            while let Some(s) = self.done_sub.receive().context("the group's reports")? {
-                let d = *s.payload();
+            while let Some(d) = self.exchange.link.receive_done()? {
                 if d.magic == GROUP_MAGIC && d.run == self.run_hash && d.iteration == it && members.contains(&d.rank) {
                     got.insert(d.rank, d);
                 }
@@ -290,6 +315,12 @@ impl LearnerGroup {
                             tracing::warn!("skein train: learner rank {r} exited ({status})");
                             self.drop_rank(r);
                         }
+                    }
+                }
+                for r in self.exchange.link.gone() {
+                    if members.contains(&r) && !got.contains_key(&r) && self.members.contains(&r) {
+                        tracing::warn!("skein train: learner rank {r}'s link is gone (cut, or its process ended)");
+                        self.drop_rank(r);
                     }
                 }
                 if members.iter().skip(1).all(|r| got.contains_key(r) || !self.members.contains(r)) {
@@ -341,13 +372,20 @@ impl LearnerGroup {
 
     /// Tells every rank to stop and waits for the local ones (killing those that hang).
     pub fn stop(mut self) {
-        if let Ok(mut s) = self.job_pub.loan_slice(0) {
-            *s.user_header_mut() = JobHeader { run: self.run_hash, stop: 1, ..JobHeader::default() };
-            let _ = s.send();
-        }
-        self.exchange.wake();
+        let stop = JobHeader { run: self.run_hash, stop: 1, ..JobHeader::default() };
+        let _ = self.exchange.link.send_job(stop, 0, &mut |_| ());
         if let Some(mut sup) = self.exchange.local_ranks.take() {
             sup.stop(Duration::from_secs(5), "skein train", || std::thread::sleep(Duration::from_millis(10)));
+        }
+        // Ranks on other hosts: the stop reaches them before this process (and its
+        // session) goes; each leaves as it takes it, and its token goes with it.
+        let local = self.shape.ranks - self.shape.remote;
+        let mut remote: Vec<u32> = self.members.iter().copied().filter(|&r| r as usize >= local).collect();
+        let t0 = Instant::now();
+        while !remote.is_empty() && t0.elapsed() < STOP_WAIT {
+            let gone = self.exchange.link.gone();
+            remote.retain(|r| !gone.contains(r));
+            self.exchange.sleep(Duration::from_millis(20));
         }
     }
 }
@@ -380,6 +418,7 @@ fn judge(it: u64, hash: u64, members: &[u32], got: &BTreeMap<u32, Done>) -> anyh
             Some(d) => Verdict::Agrees(RankReport {
                 rank: r,
                 pid: d.pid,
+                host: d.host(),
                 rows_per_step: d.rows_per_step,
                 compute_s: d.compute_s,
                 exchange_s: d.exchange_s,
@@ -388,6 +427,16 @@ fn judge(it: u64, hash: u64, members: &[u32], got: &BTreeMap<u32, Done>) -> anyh
         out.push((r, verdict));
     }
     Ok(out)
+}
+
+/// Where this host's ranks reach a leader listening on `listen`: the same address, or
+/// the loopback one where it listens on every address.
+pub fn local_endpoint(listen: &str) -> String {
+    match listen.strip_prefix("tcp/").and_then(|r| r.rsplit_once(':')) {
+        Some(("0.0.0.0", port)) => format!("tcp/127.0.0.1:{port}"),
+        Some(("[::]", port)) => format!("tcp/[::1]:{port}"),
+        _ => listen.to_string(),
+    }
 }
 
 /// Removes the resources of run `run`'s dead nodes on this host (a killed rank's ports).

@@ -3,15 +3,18 @@
 //! reports ready, then for each job: takes the leader's state where the job syncs, reads
 //! the batch's rows in place, runs the update as one rank of the chain and reports the
 //! hash of its state. It exits on a stop job, when it is left out of a job's chain, when
-//! the leader's node is gone, or on Ctrl-C / SIGTERM.
+//! the leader is gone, or on Ctrl-C / SIGTERM. On the leader's host it talks over shared
+//! memory; from another host (`--remote tcp/LEADER:PORT`) over Zenoh, and the leader
+//! gives it its rank, the group's size, the timeout and the config.
 
 use super::exchange::Exchange;
 use super::job;
+use super::link::{GroupLink, JobMsg, ShmLink};
+use super::net::NetLink;
 use super::services::{Done, GROUP_MAGIC, GroupServices, JobHeader, REASON_BYTES, Svc, group_node, rank_node_name};
 use crate::algo::mappo::{Mappo, ShardChain};
 use anyhow::{Context, bail};
 use iceoryx2::node::NodeView;
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shared::config::Config;
@@ -28,14 +31,19 @@ const LEADER_LOOK: Duration = Duration::from_millis(500);
 pub struct RankOptions {
     /// The run id.
     pub run: String,
-    /// This rank (1..ranks).
-    pub rank: u32,
-    /// Ranks in the group.
-    pub ranks: usize,
+    /// This rank (1..ranks); over the network `None` takes any free rank.
+    pub rank: Option<u32>,
+    /// Ranks in the group (over the network: the leader says).
+    pub ranks: Option<usize>,
     /// Learner threads of this rank.
     pub threads: usize,
-    /// How long an exchange wait may take.
+    /// How long an exchange wait may take (over the network: the leader says).
     pub timeout: Duration,
+    /// The leader's endpoint (tcp/HOST:PORT) where the group talks over Zenoh; `None`:
+    /// over this host's shared memory.
+    pub remote: Option<String>,
+    /// How long to wait for the leader at the start (over the network).
+    pub join_timeout: Duration,
 }
 
 /// A report of `rank` with every field but the outcome's.
@@ -53,51 +61,86 @@ pub fn report(run_hash: u64, rank: u32, iteration: u64) -> Done {
         pid: std::process::id(),
         reason_len: 0,
         reason: [0; REASON_BYTES],
+        host: shared::stats::host_bytes(&shared::stats::host_name()),
     }
+}
+
+/// A rank's place in its group: its number, the exchange timeout, the config, the
+/// learner built from it, and the link.
+struct Seat {
+    rank: u32,
+    timeout: Duration,
+    cfg: Config,
+    mappo: Mappo,
+    link: Box<dyn GroupLink>,
+}
+
+/// Joins the group over this host's shared memory.
+fn seat_here(opts: &RankOptions) -> anyhow::Result<(Seat, Node<Svc>)> {
+    let ranks = opts.ranks.unwrap_or(0);
+    crate::usage_ensure!(
+        (2..=super::services::MAX_RANKS).contains(&ranks),
+        "--learners {ranks}: a learner group has 2 to {} ranks (on one host, give --rank and --learners; from \
+         another host, --remote)",
+        super::services::MAX_RANKS
+    );
+    let rank = opts.rank.unwrap_or(0);
+    crate::usage_ensure!(
+        rank >= 1 && (rank as usize) < ranks,
+        "--rank {rank}: a learner group of {ranks} has ranks 1 to {} besides its leader (0)",
+        ranks - 1
+    );
+    let node = group_node(&rank_node_name(&opts.run, rank))?;
+    let services = GroupServices::open_or_create(&node, &opts.run, ranks)?;
+    let config_sub = services.config.subscriber_builder().create().context("the group's config subscriber")?;
+    let cfg = receive_config(&config_sub, &opts.run)?;
+    let mappo = Mappo::new(&cfg)?;
+    let (na, nc) = mappo.parameter_counts();
+    let link = ShmLink::new(&services, &opts.run, rank, na + nc, 0)?;
+    Ok((Seat { rank, timeout: opts.timeout, cfg, mappo, link: Box::new(link) }, node))
+}
+
+/// Joins the group of the leader at `endpoint` over Zenoh.
+fn seat_remote(opts: &RankOptions, endpoint: &str) -> anyhow::Result<Seat> {
+    let (link, joined) = NetLink::join(&opts.run, endpoint, opts.rank, opts.join_timeout)?;
+    tracing::info!(
+        "skein learner-rank: rank {} of a group of {} at {endpoint} (run {})",
+        joined.rank,
+        joined.ranks,
+        opts.run
+    );
+    let mappo = Mappo::new(&joined.config)?;
+    Ok(Seat { rank: joined.rank, timeout: joined.timeout, cfg: joined.config, mappo, link: Box::new(link) })
 }
 
 /// Runs the rank until the group stops it; `Ok` on a stop job or Ctrl-C.
 pub fn run(opts: &RankOptions) -> anyhow::Result<()> {
-    crate::usage_ensure!(
-        (2..=super::services::MAX_RANKS).contains(&opts.ranks),
-        "--learners {}: a learner group has 2 to {} ranks",
-        opts.ranks,
-        super::services::MAX_RANKS
-    );
-    crate::usage_ensure!(
-        opts.rank >= 1 && (opts.rank as usize) < opts.ranks,
-        "--rank {}: a learner group of {} has ranks 1 to {} besides its leader (0)",
-        opts.rank,
-        opts.ranks,
-        opts.ranks - 1
-    );
+    shared::bridge::check_run_id(&opts.run)?;
+    let (seat, _node) = match &opts.remote {
+        Some(endpoint) => (seat_remote(opts, endpoint)?, None),
+        None => {
+            let (seat, node) = seat_here(opts)?;
+            (seat, Some(node))
+        }
+    };
+    let Seat { rank, timeout, cfg, mut mappo, link } = seat;
     let run_hash = wire::run_hash(&opts.run);
-    let node = group_node(&rank_node_name(&opts.run, opts.rank))?;
-    let services = GroupServices::open_or_create(&node, &opts.run, opts.ranks)?;
-    let config_sub = services.config.subscriber_builder().create().context("the group's config subscriber")?;
-    let job_sub = services.job.subscriber_builder().create().context("the group's job subscriber")?;
-    let done_pub: Publisher<Svc, Done, ()> =
-        services.done.publisher_builder().create().context("the group's report publisher")?;
-    let cfg = receive_config(&config_sub, &opts.run)?;
-    let mut mappo = Mappo::new(&cfg)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.threads.max(1))
         .build()
         .context("cannot start the rank's learner threads")?;
-    let mut ex = Exchange::new(&services, run_hash, opts.rank, mappo.parameter_counts(), opts.timeout)?;
-    done_pub.send_copy(report(run_hash, opts.rank, 0)).context("cannot report ready")?;
-    ex.wake();
-    tracing::debug!("learner rank {}: ready ({} threads)", opts.rank, opts.threads);
-    let leader = rank_node_name(&opts.run, 0);
+    let mut ex = Exchange::new(link, run_hash, rank, mappo.parameter_counts(), timeout);
+    ex.link.send_done(report(run_hash, rank, 0)).context("cannot report ready")?;
+    tracing::debug!("learner rank {rank}: ready ({} threads)", opts.threads);
     let mut synced = false;
     loop {
-        let Some(job) = wait_job(&job_sub, &ex, run_hash, &leader)? else { return Ok(()) };
-        let h: JobHeader = *job.user_header();
+        let Some(job) = wait_job(&mut ex, run_hash)? else { return Ok(()) };
+        let h: JobHeader = *job.header();
         if h.stop == 1 {
             return Ok(());
         }
         let members = &h.ranks[..(h.members as usize).min(h.ranks.len())];
-        if !members.contains(&opts.rank) {
+        if !members.contains(&rank) {
             bail!("the leader left this rank out of iteration {}: the group went on without it", h.iteration);
         }
         let t0 = Instant::now();
@@ -121,7 +164,7 @@ pub fn run(opts: &RankOptions) -> anyhow::Result<()> {
         };
         let result = outcome();
         drop(job);
-        let mut done = report(run_hash, opts.rank, h.iteration);
+        let mut done = report(run_hash, rank, h.iteration);
         done.exchange_s = ex.exchange_s;
         done.compute_s = t0.elapsed().as_secs_f64() - ex.exchange_s;
         match result {
@@ -132,12 +175,11 @@ pub fn run(opts: &RankOptions) -> anyhow::Result<()> {
             Err(e) => {
                 // The state is part-way through an update: the leader syncs it next time.
                 synced = false;
-                tracing::warn!("learner rank {}: iteration {} failed: {e:#}", opts.rank, h.iteration);
+                tracing::warn!("learner rank {rank}: iteration {} failed: {e:#}", h.iteration);
                 done = Done { ok: 0, ..done }.with_reason(&format!("{e:#}"));
             }
         }
-        done_pub.send_copy(done).context("cannot send the rank's report")?;
-        ex.wake();
+        ex.link.send_done(done).context("cannot send the rank's report")?;
     }
 }
 
@@ -160,17 +202,12 @@ fn receive_config(sub: &Subscriber<Svc, [u8], ()>, run: &str) -> anyhow::Result<
     }
 }
 
-/// The next job of this run; `None` on Ctrl-C. Fails when the leader's node is gone.
-fn wait_job(
-    sub: &Subscriber<Svc, [f32], JobHeader>,
-    ex: &Exchange,
-    run_hash: u64,
-    leader: &str,
-) -> anyhow::Result<Option<iceoryx2::sample::Sample<Svc, [f32], JobHeader>>> {
+/// The next job of this run; `None` on Ctrl-C. Fails when the leader is gone.
+fn wait_job(ex: &mut Exchange, run_hash: u64) -> anyhow::Result<Option<JobMsg>> {
     let mut last_look = Instant::now();
     loop {
-        while let Some(s) = sub.receive().context("the group's jobs")? {
-            let h = s.user_header();
+        while let Some(s) = ex.link.receive_job()? {
+            let h = s.header();
             if h.magic == GROUP_MAGIC && h.run == run_hash {
                 return Ok(Some(s));
             }
@@ -181,8 +218,8 @@ fn wait_job(
         }
         if last_look.elapsed() >= LEADER_LOOK {
             last_look = Instant::now();
-            if !node_alive(leader) {
-                bail!("the group's leader ({leader}) is gone");
+            if !ex.link.leader_alive() {
+                bail!("the group's leader is gone (its process ended, or the link to it was cut)");
             }
         }
         ex.sleep(Duration::from_millis(50));

@@ -32,7 +32,7 @@ pub const RNG_BYTES: usize = 48;
 pub const REASON_BYTES: usize = 240;
 
 /// One iteration's update, leader -> ranks.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct JobHeader {
     /// [`GROUP_MAGIC`].
@@ -61,7 +61,7 @@ pub struct JobHeader {
 }
 
 /// One rank's running sum of a minibatch step.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct SumHeader {
     /// [`GROUP_MAGIC`].
@@ -81,7 +81,7 @@ pub struct SumHeader {
 }
 
 /// A rank's report after an iteration's update (iteration 0: it is ready).
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Done {
     /// [`GROUP_MAGIC`].
@@ -108,12 +108,20 @@ pub struct Done {
     pub reason_len: u32,
     /// Why it failed (UTF-8).
     pub reason: [u8; REASON_BYTES],
+    /// Its host's name, NUL-padded.
+    pub host: [u8; shared::stats::HOST_BYTES],
 }
 
 impl Done {
     /// The reason of a failed report.
     pub fn reason(&self) -> String {
         String::from_utf8_lossy(&self.reason[..(self.reason_len as usize).min(REASON_BYTES)]).into_owned()
+    }
+
+    /// The host it names.
+    pub fn host(&self) -> String {
+        let end = self.host.iter().position(|&b| b == 0).unwrap_or(self.host.len());
+        String::from_utf8_lossy(&self.host[..end]).into_owned()
     }
 
     /// `text` cut to fit.

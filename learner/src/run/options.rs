@@ -47,6 +47,17 @@ pub struct TrainOptions {
     pub learners: usize,
     /// How long a learner rank may keep the group waiting.
     pub learner_timeout: std::time::Duration,
+    /// Learner ranks that join from other hosts (at `learner_listen`).
+    pub remote_learners: usize,
+    /// Where the learner group talks over Zenoh (tcp/ADDR:PORT, this process listening).
+    pub learner_listen: Option<String>,
+}
+
+impl TrainOptions {
+    /// Ranks of the learner group, this process included (1: a lone learner).
+    pub fn group_ranks(&self) -> usize {
+        self.learners + self.remote_learners
+    }
 }
 
 impl TrainOptions {
@@ -63,6 +74,8 @@ impl TrainOptions {
             monitor: false,
             learners: 1,
             learner_timeout: std::time::Duration::from_secs(10),
+            remote_learners: 0,
+            learner_listen: None,
         }
     }
 }

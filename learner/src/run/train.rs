@@ -41,10 +41,18 @@ fn refuse_taken_run_id(id: &str) -> anyhow::Result<()> {
 /// trains, logging to its `train.log`.
 pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     crate::usage_ensure!(
-        opts.learners == 1 || opts.learner_timeout >= Duration::from_millis(1),
+        opts.group_ranks() == 1 || opts.learner_timeout >= Duration::from_millis(1),
         "--learner-timeout {:?}: a rank needs time to answer; give at least 1ms (default 10s)",
         opts.learner_timeout
     );
+    if let Some(listen) = &opts.learner_listen {
+        crate::usage_ensure!(
+            opts.group_ranks() > 1,
+            "--learner-listen {listen}: a lone learner has no group to listen for; give --learners N (N > 1) or \
+             --remote-learners M"
+        );
+        crate::bridge::check_endpoint(listen)?;
+    }
     let resolved = resolve(opts)?;
     // A running training's directory is refused before anything is written: a new run
     // by claim_new (not empty), a resume by the lock.
@@ -53,7 +61,7 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
     }
     // A run whose services no other process opens (collection in this process, one
     // learner) may share its id with a live one.
-    let private = resolved.workers == 0 && opts.listen.is_none() && opts.learners == 1;
+    let private = resolved.workers == 0 && opts.listen.is_none() && opts.group_ranks() == 1;
     // A taken run id is refused before `--force` empties the directory.
     if let (RunStart::New { run_dir: Some(dir), .. }, false) = (&opts.start, private) {
         let id = opts.run_id.clone().unwrap_or_else(|| run_id_of(dir));
@@ -326,7 +334,8 @@ fn train(opts: &TrainOptions, resolved: Resolved, run_dir: &Path, run_id: &str) 
     let in_process = workers == 0 && opts.listen.is_none();
     let mut collector = if in_process { Some(Collector::new(&cfg, 0..cfg.train.n_envs as u64, steps)?) } else { None };
     // A learner group's shards and threads are fixed before any rank builds its networks.
-    let group_cfg = (opts.learners > 1).then(|| crate::group::group_config(&cfg, opts.learners));
+    let group_cfg =
+        (opts.group_ranks() > 1).then(|| crate::group::group_config(&cfg, opts.learners, opts.group_ranks()));
     let mut mappo = Mappo::new(group_cfg.as_ref().unwrap_or(&cfg))?;
     let Start { iteration: start, frames, metrics, envs } =
         start_run(run_dir, resume.is_some(), &cfg, &config_toml, &mut mappo, collector.as_mut())?;
@@ -571,7 +580,9 @@ impl Session<'_> {
     /// group's config `gcfg`.
     fn start_group(&self, gcfg: &Config, mappo: &Mappo) -> anyhow::Result<LearnerGroup> {
         let shape = GroupShape {
-            ranks: self.opts.learners,
+            ranks: self.opts.group_ranks(),
+            remote: self.opts.remote_learners,
+            listen: self.opts.learner_listen.clone(),
             threads: crate::algo::mappo::learner_threads(gcfg),
             timeout: self.opts.learner_timeout,
         };
@@ -685,15 +696,18 @@ fn publish_ranks(group: &LearnerGroup, it: u64, relay: &StatsRelay) {
     let mut line = Vec::new();
     for r in group.reports.values() {
         let us = r.exchange_s / steps * 1e6;
-        relay.publish_rank(&shared::stats::RankStats {
-            rank: r.rank as f64,
-            pid: r.pid as f64,
-            iteration: it as f64,
-            rows_per_step: r.rows_per_step,
-            compute_s: r.compute_s,
-            exchange_s: r.exchange_s,
-            exchange_us_per_step: us,
-        });
+        relay.publish_rank(
+            &r.host,
+            &shared::stats::RankStats {
+                rank: r.rank as f64,
+                pid: r.pid as f64,
+                iteration: it as f64,
+                rows_per_step: r.rows_per_step,
+                compute_s: r.compute_s,
+                exchange_s: r.exchange_s,
+                exchange_us_per_step: us,
+            },
+        );
         line.push(format!(
             "rank {} {:.0} rows/step, compute {:.2} s, exchange {:.2} s ({us:.0} us/step)",
             r.rank, r.rows_per_step, r.compute_s, r.exchange_s
