@@ -29,7 +29,7 @@ impl Cluster {
         if self.bridge.is_some() {
             return Err("workers of other hosts take part".into());
         }
-        while self.snapshots_sub.receive().ok().flatten().is_some() {}
+        while self.ports.snapshots_sub.receive().ok().flatten().is_some() {}
         self.plan.snapshot = version;
         let published = self.publish_plan();
         self.plan.snapshot = 0;
@@ -50,7 +50,7 @@ impl Cluster {
                     return Err(format!("worker {gone} is gone"));
                 }
             }
-            match self.snapshots_sub.receive() {
+            match self.ports.snapshots_sub.receive() {
                 Ok(Some(sample)) => {
                     let h = *sample.user_header();
                     if h.version != version || !want.contains_key(&h.worker) {
@@ -89,6 +89,7 @@ impl Cluster {
     pub fn publish_restore(&mut self, version: u64, snap: &CollectorSnapshot) -> anyhow::Result<()> {
         let bytes = env_transfer::encode(snap);
         let publisher = self
+            .ports
             .services
             .restore
             .publisher_builder()
@@ -99,7 +100,7 @@ impl Cluster {
         let mut s = publisher.loan_slice_uninit(bytes.len()).context("cannot loan a sample for the resumed envs")?;
         *s.user_header_mut() = env_transfer::header(self.run_hash, Sender::Learner.id(), version, 0, n_envs, &bytes);
         s.write_from_slice(&bytes).send().context("cannot publish the resumed envs")?;
-        self.restore_pub = Some(publisher);
+        self.ports.restore_pub = Some(publisher);
         self.plan.restore = version;
         if self.plan.epoch > 0 {
             self.publish_plan()?;

@@ -53,7 +53,7 @@ impl Cluster {
                 chunks.clear();
                 plan_since = Instant::now();
             }
-            while let Some(sample) = self.rollouts.receive().context("receive")? {
+            while let Some(sample) = self.ports.rollouts.receive().context("receive")? {
                 let h = *sample.user_header();
                 // Taken out of its queue, whatever the checks below say (a queue is FIFO:
                 // the newest is the last one taken, also for a restarted worker whose
@@ -65,10 +65,10 @@ impl Cluster {
                 {
                     self.received.insert(h.worker, (h.plan_epoch, h.seq.saturating_add(1)));
                 }
-                if self.live.contains(&h.worker) || self.hung.contains(&h.worker) {
-                    self.heard.insert(h.worker, Instant::now());
+                if self.live.contains(&h.worker) || self.health.hung.contains(&h.worker) {
+                    self.health.heard.insert(h.worker, Instant::now());
                 }
-                if self.benched.remove(&h.worker).is_some() {
+                if self.health.benched.remove(&h.worker).is_some() {
                     tracing::info!("skein train: worker {} sends rollouts again; it rejoins with a new plan", h.worker);
                 }
                 let checked = match wire::check_rollout(&h, sample.payload().len(), self.run_hash, &self.per_env) {
@@ -119,8 +119,8 @@ impl Cluster {
                     );
                 }
                 // It works again: stalls counted afresh, a bench starts at `BENCH_FIRST`.
-                self.stalls.remove(&h.worker);
-                self.benches.remove(&h.worker);
+                self.health.stalls.remove(&h.worker);
+                self.health.benches.remove(&h.worker);
                 chunks.insert(h.env_start, (h, checked, sample));
             }
             if !self.live.is_empty() && tiles(&chunks, self.n_envs) {
@@ -155,7 +155,7 @@ impl Cluster {
                 waiting_since = Instant::now();
             }
             // Asleep until a worker announces a chunk (or the next membership look).
-            self.control.wait(MEMBERSHIP_PERIOD.saturating_sub(self.last_scan.elapsed()));
+            self.ports.control.wait(MEMBERSHIP_PERIOD.saturating_sub(self.last_scan.elapsed()));
         }
         let mut frames_by_worker = BTreeMap::new();
         let mut max_lag = 0;

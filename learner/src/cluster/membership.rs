@@ -4,6 +4,23 @@
 
 use super::*;
 
+/// What the learner knows of its workers' health.
+#[derive(Default)]
+pub(super) struct Health {
+    /// When each worker was last heard of (a chunk or a stats record).
+    pub(super) heard: BTreeMap<u32, Instant>,
+    /// Workers in the node list declared hung, out of the plan until heard of again.
+    pub(super) hung: BTreeSet<u32>,
+    /// Workers that report (heartbeats) but delivered no chunk for a plan that assigned
+    /// them envs, and how often in a row; a chunk of theirs clears it.
+    pub(super) stalls: BTreeMap<u32, u32>,
+    /// Workers stalled twice in a row: out of the plan (each also in `hung`) until this
+    /// instant or until a chunk of theirs arrives.
+    pub(super) benched: BTreeMap<u32, Instant>,
+    /// How often each worker was benched (each time doubles its time out).
+    pub(super) benches: BTreeMap<u32, u32>,
+}
+
 impl Cluster {
     /// The first plan waits for the workers started here (so that their first chunks
     /// split the envs as every later iteration does), or for `START_TIMEOUT`; fails when
@@ -46,12 +63,12 @@ impl Cluster {
         self.last_scan = Instant::now();
         // History (config, plan, weights) reaches a new subscriber only when the
         // publisher updates its connections.
-        let _ = self.config_pub.update_connections();
-        let _ = self.plan_pub.update_connections();
-        if let Some(p) = &self.restore_pub {
+        let _ = self.ports.config_pub.update_connections();
+        let _ = self.ports.plan_pub.update_connections();
+        if let Some(p) = &self.ports.restore_pub {
             let _ = p.update_connections();
         }
-        let _ = self.weights.update_connections();
+        let _ = self.ports.weights.update_connections();
         let peers = wire::scan(&self.run);
         // Reap children that exited.
         for (id, status) in &self.workers.reap() {
@@ -62,13 +79,13 @@ impl Cluster {
         let now = self.responsive(&peers.workers);
         for w in now.difference(&self.live) {
             // Back in the plan (new, heard of again, or off the bench): stalls counted afresh.
-            self.stalls.remove(w);
+            self.health.stalls.remove(w);
             tracing::info!("skein train: worker {w} joined");
             self.counters.joins += 1;
         }
         let gone: Vec<u32> = self.live.difference(&now).copied().collect();
         for w in &gone {
-            if !self.hung.contains(w) {
+            if !self.health.hung.contains(w) {
                 tracing::info!("skein train: worker {w} left");
                 self.counters.leaves += 1;
             } else if self.opts.respawn {
@@ -178,7 +195,7 @@ impl Cluster {
     pub(super) fn on_stalled(&mut self, stalled: &[(u32, Stall)], waited: Duration) -> anyhow::Result<bool> {
         let mut replan = false;
         for &(w, why) in stalled {
-            let n = self.stalls.entry(w).or_insert(0);
+            let n = self.health.stalls.entry(w).or_insert(0);
             *n += 1;
             let cause = why.cause();
             if *n == 1 {
@@ -196,11 +213,11 @@ impl Cluster {
                 );
                 continue;
             }
-            let times = self.benches.entry(w).or_insert(0);
+            let times = self.health.benches.entry(w).or_insert(0);
             *times += 1;
             let out_for = BENCH_FIRST.saturating_mul(1 << (*times - 1).min(10)).min(BENCH_MAX);
-            self.benched.insert(w, Instant::now() + out_for);
-            self.hung.insert(w);
+            self.health.benched.insert(w, Instant::now() + out_for);
+            self.health.hung.insert(w);
             self.counters.hangs += 1;
             replan = true;
             let replaced = self.opts.respawn && self.workers.contains(w);
@@ -237,26 +254,26 @@ impl Cluster {
     pub(super) fn responsive(&mut self, alive: &BTreeSet<u32>) -> BTreeSet<u32> {
         self.read_stats();
         let timeout = self.hang_timeout();
-        self.heard.retain(|w, _| alive.contains(w));
-        self.hung.retain(|w| alive.contains(w));
-        self.stalls.retain(|w, _| alive.contains(w));
-        self.benched.retain(|w, _| alive.contains(w));
-        self.benches.retain(|w, _| alive.contains(w));
+        self.health.heard.retain(|w, _| alive.contains(w));
+        self.health.hung.retain(|w| alive.contains(w));
+        self.health.stalls.retain(|w, _| alive.contains(w));
+        self.health.benched.retain(|w, _| alive.contains(w));
+        self.health.benches.retain(|w, _| alive.contains(w));
         let mut out = BTreeSet::new();
         for &w in alive {
-            if let Some(&until) = self.benched.get(&w) {
+            if let Some(&until) = self.health.benched.get(&w) {
                 if Instant::now() < until {
                     continue;
                 }
                 // Its stall count starts afresh in `refresh`, as it joins the plan again.
-                self.benched.remove(&w);
-                self.hung.remove(&w);
+                self.health.benched.remove(&w);
+                self.health.hung.remove(&w);
                 tracing::info!("skein train: worker {w} is taken back into the plan, for another try");
             }
-            let heard = *self.heard.entry(w).or_insert_with(Instant::now);
+            let heard = *self.health.heard.entry(w).or_insert_with(Instant::now);
             let silent = heard.elapsed();
             if silent > timeout {
-                if self.hung.insert(w) {
+                if self.health.hung.insert(w) {
                     tracing::info!(
                         "skein train: worker {w} is hung: nothing from it for {:.1} s (timeout {:.1} s); its envs go to the others",
                         silent.as_secs_f64(),
@@ -266,7 +283,7 @@ impl Cluster {
                 }
                 continue;
             }
-            if self.hung.remove(&w) {
+            if self.health.hung.remove(&w) {
                 tracing::info!("skein train: worker {w} is heard of again; it rejoins with a new plan");
             }
             out.insert(w);

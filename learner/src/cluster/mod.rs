@@ -9,6 +9,7 @@ use actor::env_transfer;
 mod envs;
 mod gather;
 mod membership;
+mod ports;
 pub mod stats_relay;
 
 pub use gather::Gathered;
@@ -16,15 +17,16 @@ pub use gather::Gathered;
 use crate::supervisor::{Attach, Supervisor};
 use anyhow::{Context, bail};
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use membership::Health;
+use ports::Ports;
 use shared::config::{Config, Precision, TrainMode};
 use shared::rollout::{Chunk, ChunkLayout};
-use shared::services::{Control, ControlPorts, RunServices, node};
-use shared::stats::{StatsRecord, WorkerStats};
-use shared::wire::{self, CheckedRollout, EnvsHeader, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
+use shared::services::Control;
+use shared::stats::WorkerStats;
+use shared::wire::{self, CheckedRollout, MAGIC, Plan, RolloutHeader, Sender, WeightsHeader};
 use stats_relay::StatsRelay;
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::{Child, Command};
@@ -119,20 +121,10 @@ pub struct ClusterCounters {
 pub struct Cluster {
     run: String,
     run_hash: u64,
-    _node: Node<ipc::Service>,
-    weights: Publisher<ipc::Service, [f32], WeightsHeader>,
-    plan_pub: Publisher<ipc::Service, Plan, ()>,
-    config_pub: Publisher<ipc::Service, [u8], ()>,
-    rollouts: Subscriber<ipc::Service, [f32], RolloutHeader>,
+    /// The learner's ends of the run's services.
+    ports: Ports,
     /// Iteration records for monitors.
     stats_relay: StatsRelay,
-    stats_sub: Subscriber<ipc::Service, StatsRecord, ()>,
-    /// The workers' answers to snapshot requests.
-    snapshots_sub: Subscriber<ipc::Service, [u8], EnvsHeader>,
-    /// A resumed run's envs for the workers (made when there are some).
-    restore_pub: Option<Publisher<ipc::Service, [u8], EnvsHeader>>,
-    services: RunServices,
-    control: ControlPorts,
     /// The newest throughput record of each worker, and when it arrived.
     worker_stats: BTreeMap<u32, (WorkerStats, Instant)>,
     /// The worker processes started here.
@@ -141,18 +133,8 @@ pub struct Cluster {
     bridge: Option<Child>,
     next_id: u32,
     live: BTreeSet<u32>,
-    /// When each worker was last heard of (a chunk or a stats record).
-    heard: BTreeMap<u32, Instant>,
-    /// Workers in the node list declared hung, out of the plan until heard of again.
-    hung: BTreeSet<u32>,
-    /// Workers that report (heartbeats) but delivered no chunk for a plan that assigned
-    /// them envs, and how often in a row; a chunk of theirs clears it.
-    stalls: BTreeMap<u32, u32>,
-    /// Workers stalled twice in a row: out of the plan (each also in `hung`) until this
-    /// instant or until a chunk of theirs arrives.
-    benched: BTreeMap<u32, Instant>,
-    /// How often each worker was benched (each time doubles its time out).
-    benches: BTreeMap<u32, u32>,
+    /// Who was heard of when, and who is hung, stalled or benched.
+    health: Health,
     /// The newest weights published, and their version (sent again to a worker that
     /// says it lacks them).
     last_weights: (u64, Vec<f32>),
@@ -214,54 +196,21 @@ impl Cluster {
                 shared::services::MAX_CONFIG_BYTES
             );
         }
-        let node = node(&wire::learner_node(run))?;
-        // Stale resources of a killed run with this id go first.
-        let _ = wire::scan(run);
-        let services = RunServices::open_or_create(&node, run)?;
-        let weights = services
-            .weights
-            .publisher_builder()
-            .initial_max_slice_len(n_params)
-            .create()
-            .context("weights publisher")?;
-        let plan_pub = services.plan.publisher_builder().create().context("plan publisher")?;
-        let config_pub = services
-            .config
-            .publisher_builder()
-            .initial_max_slice_len(shared::services::MAX_CONFIG_BYTES)
-            .create()
-            .context("config publisher")?;
-        let rollouts = services.rollouts.subscriber_builder().buffer_size(2).create().context("rollout subscriber")?;
+        let ports = Ports::open(run, n_params)?;
+        publish_config(&ports.config_pub, config_toml)?;
         let stats_relay = StatsRelay::start(run)?;
-        let stats_sub = services.stats.subscriber_builder().create().context("stats subscriber")?;
-        let snapshots_sub = services.snapshots.subscriber_builder().create().context("snapshots subscriber")?;
-        let control = ControlPorts::new(&services)?;
-        publish_config(&config_pub, config_toml)?;
         let steps = cfg.train.frames_per_batch / cfg.train.n_envs;
         let mut c = Cluster {
             run: run.to_string(),
             run_hash: wire::run_hash(run),
-            _node: node,
-            weights,
-            plan_pub,
-            config_pub,
-            rollouts,
+            ports,
             stats_relay,
-            stats_sub,
-            snapshots_sub,
-            restore_pub: None,
-            services,
-            control,
             worker_stats: BTreeMap::new(),
             workers: Supervisor::new(run, Attach::PipedOwnGroup).with_notices_shown(),
             bridge: None,
             next_id: 0,
-            heard: BTreeMap::new(),
+            health: Health::default(),
             received: BTreeMap::new(),
-            hung: BTreeSet::new(),
-            stalls: BTreeMap::new(),
-            benched: BTreeMap::new(),
-            benches: BTreeMap::new(),
             last_weights: (0, Vec::new()),
             slowest_chunk_s: 0.0,
             precision: shared::model::dense::kernels::effective_precision(cfg.train.precision),
@@ -304,7 +253,8 @@ impl Cluster {
     }
 
     fn send_weights(&self, version: u64, params: &[f32]) -> anyhow::Result<()> {
-        let mut s = self.weights.loan_slice_uninit(params.len()).context("cannot loan a sample for the weights")?;
+        let mut s =
+            self.ports.weights.loan_slice_uninit(params.len()).context("cannot loan a sample for the weights")?;
         *s.user_header_mut() = WeightsHeader {
             magic: MAGIC,
             schema: self.weights_schema,
@@ -317,7 +267,7 @@ impl Cluster {
         };
         let s = s.write_from_slice(params);
         s.send().context("cannot publish weights")?;
-        self.control.notify(Control::Weights);
+        self.ports.control.notify(Control::Weights);
         Ok(())
     }
 
@@ -332,9 +282,9 @@ impl Cluster {
     }
 
     fn publish_plan(&self) -> anyhow::Result<()> {
-        let s = self.plan_pub.loan_uninit().context("cannot loan a sample for the plan")?;
+        let s = self.ports.plan_pub.loan_uninit().context("cannot loan a sample for the plan")?;
         s.write_payload(self.plan).send().context("cannot publish the plan")?;
-        self.control.notify(Control::Plan);
+        self.ports.control.notify(Control::Plan);
         Ok(())
     }
 
@@ -345,14 +295,14 @@ impl Cluster {
 
     /// Reads the `stats` records that arrived; keeps each live worker's newest.
     fn read_stats(&mut self) {
-        while let Ok(Some(s)) = self.stats_sub.receive() {
+        while let Ok(Some(s)) = self.ports.stats_sub.receive() {
             let r = *s.payload();
             if Sender::of(r.source) == Sender::Learner {
                 continue;
             }
             if let Ok(w) = WorkerStats::from_record(&r, self.run_hash) {
                 self.worker_stats.insert(r.source, (w, Instant::now()));
-                self.heard.insert(r.source, Instant::now());
+                self.health.heard.insert(r.source, Instant::now());
                 if w.collect_s.is_finite() {
                     self.slowest_chunk_s = self.slowest_chunk_s.max(w.collect_s);
                 }

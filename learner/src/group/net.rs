@@ -16,6 +16,11 @@
 //!
 //! Every message is checked on arrival (size, run, sender) before a rank reads it; a
 //! refused one is logged with its cause and dropped.
+//!
+//! Departs from DESIGN.md's picture of a remote host (workers <-> bridge <-- zenoh -->
+//! bridge <-> learner): ranks talk Zenoh from their own processes, not through bridges,
+//! which would add two processes, two copies and two wake-ups to every exchange
+//! (ARCHITECTURE.md, "Between hosts").
 
 use super::link::{Fill, GroupLink, JobMsg, Msg, SumMsg, decode, decode_slices, encode};
 use super::services::{Done, GROUP_MAGIC, JobHeader, MAX_RANKS, SumHeader};
