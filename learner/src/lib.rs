@@ -22,6 +22,7 @@ pub mod bridge;
 pub mod cluster;
 pub mod commands;
 pub mod eval;
+pub mod export;
 pub mod group;
 pub mod host;
 pub mod log;

@@ -86,6 +86,9 @@ pub enum Command {
     Bridge(crate::bridge::BridgeArgs),
     /// Evaluate a trained run (or the random / greedy baseline) with the paper's protocol.
     Eval(crate::eval::EvalArgs),
+    /// Export a trained run's actor as ONNX (one graph per agent type, one agent with its
+    /// neighbours) and policy.json, which says what every entry means.
+    Export(crate::export::ExportArgs),
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
     Ablate(crate::ablate::AblateArgs),
     /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
@@ -202,6 +205,12 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => crate::eval::run(&args).map(|_| ExitCode::SUCCESS),
+        Command::Export(args) => {
+            for f in crate::export::run(&args)? {
+                println!("{}", f.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Render(args) => crate::render::run(&args).map(|_| ExitCode::SUCCESS),
         Command::Monitor { run } => crate::monitor::monitor(run.as_deref()).map(|_| ExitCode::SUCCESS),
