@@ -6,10 +6,10 @@
 
 mod common;
 use common::*;
-use learner::bridge::netns::{VethPair, iceoryx2_host_dir, iceoryx2_host_root};
+use learner::bridge::netns::{VethPair, iceoryx2_host_root};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use zenoh::Wait;
 
 /// The tiny team config: iterations of a fraction of a second.
@@ -20,44 +20,12 @@ fn tiny_config() -> PathBuf {
 /// Remote workers' ids start here (`skein worker --remote`); the learner host's are 0, 1, ...
 const REMOTE_IDS: u32 = shared::wire::REMOTE_WORKER_IDS;
 
-/// `skein ARGS` on side A or B of `hosts`, in `cwd`, stderr to `log`.
-fn skein_on(hosts: &VethPair, on_a: bool, cwd: &Path, args: &[&str], log: &Path) -> Child {
-    hosts
-        .command(on_a, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
-        .args(args)
-        .current_dir(cwd)
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(log).expect("log file"))
-        .spawn()
-        .expect("skein starts")
-}
-
-/// A host directory whose processes use their own iceoryx2 root and file prefix.
-fn host_dir(dir: &Path, name: &str) -> PathBuf {
-    let d = dir.join(name);
-    iceoryx2_host_dir(&d, name).expect("host dir");
-    d
-}
-
 fn remote_frames(row: &serde_json::Value) -> u64 {
     frames_by_worker(row).iter().filter(|(w, _)| *w >= REMOTE_IDS).map(|(_, f)| f).sum()
 }
 
 fn sigterm(child: &Child) {
     let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
-}
-
-fn wait_exit(mut child: Child, timeout: Duration) -> Option<std::process::ExitStatus> {
-    let t = Instant::now();
-    while t.elapsed() < timeout {
-        if let Ok(Some(s)) = child.try_wait() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
 }
 
 /// Two hosts: network namespaces joined by a veth pair, each with a directory holding
@@ -122,7 +90,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     let Some(hosts) = TwoHosts::new("c", "bridge-two-hosts") else { return };
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let train = hosts.train(&log_a);
+    let mut train = hosts.train(&log_a);
     let logs = || {
         format!(
             "--- learner host:\n{}\n--- worker host:\n{}",
@@ -132,7 +100,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     };
     assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::run::options::run_id_of(run_dir);
-    let worker = hosts.remote_worker(&run, &log_b);
+    let mut worker = hosts.remote_worker(&run, &log_b);
 
     // Three iterations with the remote worker's frames in the batch.
     let with_remote = |rows: &[serde_json::Value]| rows.iter().filter(|r| remote_frames(r) > 0).count();
@@ -213,8 +181,8 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
 
     // A stop reaches the worker host: everything exits by itself.
     sigterm(&train);
-    let a = wait_exit(train, Duration::from_secs(60));
-    let b = wait_exit(worker, Duration::from_secs(30));
+    let a = wait_exit(&mut train, Duration::from_secs(60));
+    let b = wait_exit(&mut worker, Duration::from_secs(30));
     let all = logs();
     assert!(a.is_some_and(|s| s.success()), "learner: {a:?}\n{all}");
     assert!(b.is_some_and(|s| s.success()), "worker host: {b:?}\n{all}");
@@ -236,7 +204,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_a2, log_b) =
         (dir.join("learner.log"), dir.join("learner-resumed.log"), dir.join("worker-host.log"));
-    let train = hosts.train(&log_a);
+    let mut train = hosts.train(&log_a);
     let logs = || {
         [("learner host", &log_a), ("learner host, resumed", &log_a2), ("worker host", &log_b)]
             .map(|(name, log)| format!("--- {name}:\n{}", std::fs::read_to_string(log).unwrap_or_default()))
@@ -244,7 +212,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     };
     assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::run::options::run_id_of(run_dir);
-    let worker = hosts.remote_worker(&run, &log_b);
+    let mut worker = hosts.remote_worker(&run, &log_b);
     let with_remote =
         |from: usize| metrics(run_dir).get(from..).unwrap_or(&[]).iter().filter(|r| remote_frames(r) > 0).count();
     assert!(wait_for(Duration::from_secs(90), || with_remote(0) >= 2), "no remote frames\n{}", logs());
@@ -274,7 +242,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     );
     // The learner dies (no stop reaches the worker host, which waits for it).
     kill9(train.id());
-    let _ = wait_exit(train, Duration::from_secs(10));
+    let _ = wait_exit(&mut train, Duration::from_secs(10));
     assert!(
         wait_for(Duration::from_secs(30), || pids_with(&["bridge", "--run", &run, "--listen", &hosts.endpoint])
             .is_empty()),
@@ -283,7 +251,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     );
     let at_death = metrics(run_dir).len();
     let args = ["train", "--resume", run_dir.to_str().unwrap(), "--workers", "1", "--listen", &hosts.endpoint];
-    let resumed =
+    let mut resumed =
         skein_on(&hosts.net, true, &hosts.side_a, &[&args[..], &["--iterations", "1000000"]].concat(), &log_a2);
     assert!(
         wait_for(Duration::from_secs(60), || with_remote(at_death) >= 2),
@@ -291,8 +259,8 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
         logs()
     );
     sigterm(&resumed);
-    let a = wait_exit(resumed, Duration::from_secs(60));
-    let b = wait_exit(worker, Duration::from_secs(30));
+    let a = wait_exit(&mut resumed, Duration::from_secs(60));
+    let b = wait_exit(&mut worker, Duration::from_secs(30));
     assert!(a.is_some_and(|s| s.success()), "learner: {a:?}\n{}", logs());
     assert!(b.is_some_and(|s| s.success()), "worker host: {b:?}\n{}", logs());
 }
@@ -315,7 +283,7 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
     let log = dir.join("train.log");
     let cfg = tiny_config();
     let run_dir = dir.join("run");
-    let train = skein()
+    let mut train = skein()
         .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
         .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
         .stdout(Stdio::null())
@@ -366,7 +334,7 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
     assert_eq!(same.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&same.stderr).contains("runs on this host"), "{same:?}");
     let _ = Command::new("kill").args(["-TERM", &train.id().to_string()]).status();
-    let status = wait_exit(train, Duration::from_secs(60));
+    let status = wait_exit(&mut train, Duration::from_secs(60));
     let t = text();
     assert!(status.is_some_and(|s| s.success()), "{status:?}\n{t}");
     // One refusal per bad frame, by cause, in the bridge's final line.

@@ -7,25 +7,6 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-/// A heterogeneous team on the small config (both agent types' loss sums travel), in
-/// the learner's own process, one thread per learner, `shards` shards per minibatch.
-fn group_args<'a>(shards: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut a = vec![
-        "--workers",
-        "0",
-        "--set",
-        "env.agents.n_holonomic=2",
-        "--set",
-        "env.agents.n_diff_drive=1",
-        "--set",
-        "train.learner_threads=1",
-        "--set",
-        shards,
-    ];
-    a.extend_from_slice(extra);
-    a
-}
-
 fn weights(run_dir: &Path, it: u32) -> Vec<u8> {
     std::fs::read(run_dir.join(format!("checkpoints/{it:08}/weights.safetensors")))
         .unwrap_or_else(|e| panic!("{}: no checkpoint {it}: {e}", run_dir.display()))

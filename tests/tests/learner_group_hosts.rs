@@ -7,28 +7,14 @@
 
 mod common;
 use common::*;
-use learner::bridge::netns::{VethPair, iceoryx2_host_dir, iceoryx2_host_root};
+use learner::bridge::netns::{VethPair, iceoryx2_host_root};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
-/// The small config's heterogeneous team in the learner's own process, one thread per
-/// learner, 4 shards per minibatch (as `learner_group.rs` trains it).
+/// The group runs of `learner_group.rs`: 4 shards per minibatch.
 fn group_args<'a>(extra: &[&'a str]) -> Vec<&'a str> {
-    let mut a = vec![
-        "--workers",
-        "0",
-        "--set",
-        "env.agents.n_holonomic=2",
-        "--set",
-        "env.agents.n_diff_drive=1",
-        "--set",
-        "train.learner_threads=1",
-        "--set",
-        "train.learner_shards=4",
-    ];
-    a.extend_from_slice(extra);
-    a
+    common::group_args("train.learner_shards=4", extra)
 }
 
 fn weights(run_dir: &Path, it: u32) -> Vec<u8> {
@@ -90,12 +76,7 @@ impl TwoHosts {
         };
         let dir = scratch(name);
         let names = [format!("leader-host-{tag}"), format!("rank-host-{tag}")];
-        let host = |n: &str| {
-            let d = dir.join(n);
-            iceoryx2_host_dir(&d, n).expect("host dir");
-            d
-        };
-        let (side_a, side_b) = (host(&names[0]), host(&names[1]));
+        let (side_a, side_b) = (host_dir(&dir, &names[0]), host_dir(&dir, &names[1]));
         let run_dir = side_a.join("run");
         let endpoint = format!("tcp/{}:7449", net.ip_a);
         Some(TwoHosts { net, _dir: dir, side_a, side_b, run_dir, endpoint, names })
@@ -104,14 +85,7 @@ impl TwoHosts {
     /// `skein ARGS` on side A or B, stderr to `log`.
     fn skein_on(&self, on_a: bool, args: &[&str], log: &Path) -> Child {
         let cwd = if on_a { &self.side_a } else { &self.side_b };
-        self.net
-            .command(on_a, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
-            .args(args)
-            .current_dir(cwd)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(log).expect("log file"))
-            .spawn()
-            .expect("skein starts")
+        common::skein_on(&self.net, on_a, cwd, args, log)
     }
 
     /// The leader: `iterations` of the group run, one rank expected from the other host.
@@ -144,19 +118,6 @@ impl Drop for TwoHosts {
             let _ = std::fs::remove_dir_all(iceoryx2_host_root(name));
         }
     }
-}
-
-fn wait_exit(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
-    let t = Instant::now();
-    while t.elapsed() < timeout {
-        if let Ok(Some(s)) = child.try_wait() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
 }
 
 fn read(log: &Path) -> String {

@@ -146,3 +146,55 @@ impl Watched {
         (status.success(), log)
     }
 }
+
+/// `skein ARGS` on side A or B of `hosts` (network namespaces), in `cwd`, stderr to `log`.
+pub fn skein_on(hosts: &learner::bridge::netns::VethPair, on_a: bool, cwd: &Path, args: &[&str], log: &Path) -> Child {
+    hosts
+        .command(on_a, Path::new(env!("CARGO_BIN_EXE_skein-e2e")))
+        .args(args)
+        .current_dir(cwd)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).expect("log file"))
+        .spawn()
+        .expect("skein starts")
+}
+
+/// A host directory `dir/name` whose processes use their own iceoryx2 root and prefix.
+pub fn host_dir(dir: &Path, name: &str) -> PathBuf {
+    let d = dir.join(name);
+    learner::bridge::netns::iceoryx2_host_dir(&d, name).expect("host dir");
+    d
+}
+
+/// Waits up to `timeout` for `child` to exit; kills it after that (None).
+pub fn wait_exit(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let t = Instant::now();
+    while t.elapsed() < timeout {
+        if let Ok(Some(s)) = child.try_wait() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+/// A learner group's runs: the small config's heterogeneous team in the learner's own
+/// process, one thread per learner, `shards` (`train.learner_shards=K`) per minibatch.
+pub fn group_args<'a>(shards: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut a = vec![
+        "--workers",
+        "0",
+        "--set",
+        "env.agents.n_holonomic=2",
+        "--set",
+        "env.agents.n_diff_drive=1",
+        "--set",
+        "train.learner_threads=1",
+        "--set",
+        shards,
+    ];
+    a.extend_from_slice(extra);
+    a
+}
