@@ -4,8 +4,7 @@
 //! Figs. 2-4 with the paper's colours plus `summary.md`.
 
 use crate::eval::{self, EvalArgs, EvalReport, PolicyChoice};
-use crate::plots::figures::{self, BarPanel, LinePanel, Panel, Series, scheme_color};
-use crate::plots::report::{column, read_rows};
+use crate::plots::ablation::{self, SchemeCurves};
 use crate::run::checkpoint;
 use crate::run::options::{RunStart, TrainOptions};
 use crate::run::train;
@@ -13,7 +12,6 @@ use crate::usage::ConfigArgs;
 use actor::eval::ci95;
 use anyhow::{Context, bail};
 use shared::config::Config;
-use shared::metrics::MetricsRow;
 use sim::RewardScheme;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -42,6 +40,11 @@ pub struct AblateArgs {
     /// Evaluation steps per episode (default: 100, or env.max_steps where shorter).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Another ablation's folder (a `skein ablate --out` with evaluated runs): Figs. 2-4
+    /// of its runs are drawn beside this one's, each pair on the same axes, into
+    /// `figures/beside-<its name>/` (its files are read, not evaluated again).
+    #[arg(long, value_name = "DIR")]
+    pub beside: Option<PathBuf>,
 }
 
 /// One scheme's (or baseline's) results.
@@ -141,6 +144,11 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
     if args.schemes.is_empty() {
         crate::usage_bail!("--schemes: name at least one of R1, R2, R3, R4");
     }
+    if let Some(other) = &args.beside
+        && !other.is_dir()
+    {
+        crate::usage_bail!("--beside {}: not a folder (expected another `skein ablate --out` folder)", other.display());
+    }
     let base = args.config.resolve()?;
     let iterations = args.iterations.unwrap_or(base.train.iterations);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -189,7 +197,7 @@ pub fn run(args: &AblateArgs) -> anyhow::Result<()> {
         entries.push(Entry { label, iterations: report.iteration, run_dir: Some(run_dir), report });
     }
     entries.extend(other_evaluations(args)?);
-    let figs = draw_figures(&args.out.join("figures"), &entries)?;
+    let figs = draw_figures(&args.out.join("figures"), &entries, &args.out, args.beside.as_deref())?;
     let summary = summary_md(&entries, iterations);
     crate::run::run_dir::write_atomic(&args.out.join("summary.md"), &summary)?;
     print!("{summary}");
@@ -273,93 +281,36 @@ fn eval_base(args: &AblateArgs) -> EvalArgs {
     }
 }
 
-/// Figs. 2, 3 and 4 of the paper for the trained schemes.
-/// The letter of panel `k` of a figure: a, b, ..., z, then aa, ab, ...
-fn panel_letter(k: usize) -> String {
-    let letter = |i: usize| char::from(b'a' + (i % 26) as u8);
-    if k < 26 { letter(k).to_string() } else { format!("{}{}", letter(k / 26 - 1), letter(k)) }
-}
-
-fn draw_figures(dir: &Path, entries: &[Entry]) -> anyhow::Result<Vec<PathBuf>> {
-    let schemes: Vec<(usize, &Entry)> = entries.iter().filter(|e| e.run_dir.is_some()).enumerate().collect();
-    let rows: Vec<Vec<MetricsRow>> = schemes
+/// Figs. 2, 3 (3b) and 4 of the paper for the trained schemes into `dir`; with
+/// `beside`, the same figures of that other ablation's committed runs beside them, each
+/// pair on the same axes (`dir/beside-<name>/`).
+fn draw_figures(dir: &Path, entries: &[Entry], out: &Path, beside: Option<&Path>) -> anyhow::Result<Vec<PathBuf>> {
+    let schemes: Vec<SchemeCurves> = entries
         .iter()
-        .map(|(_, e)| read_rows(e.run_dir.as_deref().expect("a trained scheme")))
-        .collect::<Result<_, _>>()?;
-    let curves = |field: fn(&MetricsRow) -> f64| -> Vec<Series> {
-        schemes
-            .iter()
-            .zip(&rows)
-            .map(|((k, e), r)| Series {
-                name: e.label.clone(),
-                color: scheme_color(&e.label, *k),
-                points: column(r, field),
-                band: None,
-            })
-            .collect()
-    };
-    let line = |title: &str, y: &str, series: Vec<Series>| {
-        Panel::Line(LinePanel { title: title.into(), x_label: "iteration".into(), y_label: y.into(), series })
-    };
-    let mut out = Vec::new();
-    let fig2 = [
-        line("(a) Mean episode reward: team", "return per agent", curves(|r| r.return_mean)),
-        line("(b) Holonomic agents", "return per agent", curves(|r| r.return_holonomic)),
-        line("(c) Diff-drive agent", "return", curves(|r| r.return_diff_drive)),
-    ];
-    out.extend(figures::draw(&dir.join("fig2-episode-reward"), &fig2, 3)?);
-    let targets: Vec<Series> = schemes
-        .iter()
-        .map(|(k, e)| figures::targets_series(&e.label, scheme_color(&e.label, *k), &e.report.summary))
-        .collect();
-    let n_t = schemes.first().map_or(0, |(_, e)| e.report.summary.n_targets);
-    let pmf = Panel::Bar(BarPanel {
-        title: "(d) Targets acquired at the final step".into(),
-        x_label: "targets".into(),
-        y_label: "probability".into(),
-        categories: (0..=n_t).map(|k| k.to_string()).collect(),
-        groups: schemes
-            .iter()
-            .map(|(k, e)| (e.label.clone(), scheme_color(&e.label, *k), e.report.summary.final_targets_pmf.clone()))
-            .collect(),
-    });
-    let over_time = |title: &str| {
-        Panel::Line(LinePanel {
-            title: title.into(),
-            x_label: "step".into(),
-            y_label: "targets acquired".into(),
-            series: targets.clone(),
-        })
-    };
-    // Every panel its own letter (the paper's Fig. 3 has (a) entropy, (b) over time,
-    // (c) PMF; its entropy panel is two here, one per agent type).
-    let fig3 = [
-        line("(a) Entropy: holonomic agents", "entropy (nats)", curves(|r| r.entropy_holonomic)),
-        line("(b) Entropy: diff-drive agent", "entropy (nats)", curves(|r| r.entropy_diff_drive)),
-        over_time("(c) Targets acquired over time (mean ± std)"),
-        pmf,
-    ];
-    out.extend(figures::draw(&dir.join("fig3-entropy-targets-pmf"), &fig3, 2)?);
-    // Fig. 3b alone, the headline figure (the top-level README shows it).
-    out.extend(figures::draw(
-        &dir.join("fig3b-targets-over-time"),
-        &[over_time("Targets acquired over time (mean ± std)")],
-        1,
-    )?);
-    let fig4: Vec<Panel> = schemes
-        .iter()
+        .filter_map(|e| e.run_dir.as_deref().map(|d| (e, d)))
         .enumerate()
-        .map(|(k, (_, e))| {
-            Panel::Line(LinePanel {
-                title: format!("({}) {}: per-agent target discovery", panel_letter(k), e.label),
-                x_label: "step".into(),
-                y_label: "targets acquired (mean)".into(),
-                series: figures::discovery_series(&e.report.summary),
-            })
-        })
-        .collect();
-    out.extend(figures::draw(&dir.join("fig4-agent-discovery"), &fig4, fig4.len().min(4))?);
-    Ok(out)
+        .map(|(k, (e, d))| SchemeCurves::from_summary(&e.label, k, d, &e.report.summary))
+        .collect::<anyhow::Result<_>>()?;
+    let mut files = ablation::draw_ablation(dir, &schemes)?;
+    if let Some(other) = beside {
+        let labels: Vec<String> = schemes.iter().map(|s| s.label.clone()).collect();
+        let theirs = ablation::read_ablation(other, &labels, "ablation")?;
+        if theirs.is_empty() {
+            bail!(
+                "--beside {}: no run of {} there with an evaluation (<scheme>/eval/ablation/): expected another `skein ablate --out` folder",
+                other.display(),
+                labels.join(", ")
+            );
+        }
+        let name = other.file_name().map_or_else(|| "other".into(), |n| n.to_string_lossy().into_owned());
+        let first = &schemes.first().map_or(String::new(), |s| s.label.clone());
+        files.extend(ablation::draw_beside(
+            &dir.join(format!("beside-{name}")),
+            (&ablation::setup_label(other, &theirs[0].label), &theirs),
+            (&ablation::setup_label(out, first), &schemes),
+        )?);
+    }
+    Ok(files)
 }
 
 /// The table of final metrics, with 95% confidence intervals of the means.

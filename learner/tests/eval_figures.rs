@@ -347,8 +347,13 @@ fn count_axes_take_integer_ticks() {
     std::fs::create_dir_all(&*dir).unwrap();
     let points: Vec<(f64, f64)> = (0..=834).map(|i| (i as f64, (i as f64 / 834.0).sqrt())).collect();
     let series = vec![Series { name: "R1".into(), color: plotters::style::RGBColor(0, 0, 200), points, band: None }];
-    let panel =
-        Panel::Line(LinePanel { title: "(a) t".into(), x_label: "iteration".into(), y_label: "v".into(), series });
+    let panel = Panel::Line(LinePanel {
+        title: "(a) t".into(),
+        x_label: "iteration".into(),
+        y_label: "v".into(),
+        series,
+        ranges: None,
+    });
     draw(&dir.join("ticks"), &[panel], 1).unwrap();
     let svg = std::fs::read_to_string(dir.join("ticks.svg")).unwrap();
     let doc = roxmltree::Document::parse(&svg).unwrap();
@@ -359,4 +364,101 @@ fn count_axes_take_integer_ticks() {
         "{texts:?}"
     );
     assert!(texts.iter().any(|t| *t == "0.5" || *t == "0.50"), "the fractional axis keeps decimals: {texts:?}");
+}
+
+/// The text nodes of an SVG figure.
+fn svg_texts(stem: &Path) -> Vec<String> {
+    let svg = std::fs::read_to_string(format!("{}.svg", stem.display())).unwrap();
+    let doc = roxmltree::Document::parse(&svg).unwrap();
+    doc.descendants().filter(|n| n.is_text()).filter_map(|n| n.text()).map(|t| t.trim().to_string()).collect()
+}
+
+/// `skein ablate --beside OTHER`: every panel of Figs. 2-4 beside the other ablation's, the
+/// pair captioned with each setup, read from the other's files (not evaluated again); a
+/// `--beside` that is no folder is refused before anything trains.
+#[test]
+fn ablate_beside_draws_each_panel_next_to_the_other_setups() {
+    let (printed, vmas) = (scratch("beside-printed"), scratch("beside-vmas"));
+    let common = ["--config", &tiny(), "--schemes", "R1,R2", "--iterations", "2", "--workers", "0"];
+    let small = ["--episodes", "20", "--steps", "40"];
+    ok(skein(&[&["ablate"], &common[..], &small, &["--out", printed.to_str().unwrap()]].concat()));
+    let before = std::fs::read(printed.join("R1/eval/ablation/metrics.json")).unwrap();
+    let args = [
+        &["ablate"],
+        &common[..],
+        &small,
+        &["--set", "env.dynamics=\"vmas\"", "--out", vmas.to_str().unwrap(), "--beside", printed.to_str().unwrap()],
+    ]
+    .concat();
+    ok(skein(&args));
+    assert_eq!(std::fs::read(printed.join("R1/eval/ablation/metrics.json")).unwrap(), before, "--beside wrote there");
+    let name = printed.file_name().unwrap().to_string_lossy().into_owned();
+    let dir = vmas.join(format!("figures/beside-{name}"));
+    // Two columns, one row per panel of the figure alone.
+    for (fig, rows) in [
+        ("fig2-episode-reward", 3),
+        ("fig3-entropy-targets-pmf", 4),
+        ("fig3b-targets-over-time", 1),
+        ("fig4-agent-discovery", 2),
+    ] {
+        let stem = dir.join(format!("{fig}-beside"));
+        check_figure(&stem, (1280, 420 * rows));
+        let texts = svg_texts(&stem);
+        for k in 0..2 * rows {
+            let letter = char::from(b'a' + k as u8);
+            let titles: Vec<&String> = texts.iter().filter(|t| t.starts_with(&format!("({letter})"))).collect();
+            assert_eq!(titles.len(), 1, "{fig}: panels titled ({letter}): {texts:?}");
+            let setup = if k % 2 == 0 { "printed dynamics)" } else { "VMAS dynamics)" };
+            assert!(
+                titles[0].ends_with(setup),
+                "{fig}: panel ({letter}) is {:?}, expected its setup {setup:?}",
+                titles[0]
+            );
+        }
+    }
+    let missing = scratch("beside-missing");
+    let out = skein(
+        &[&["ablate"], &common[..], &["--out", missing.to_str().unwrap(), "--beside", "/nonexistent/x"]].concat(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--beside /nonexistent/x: not a folder"), "{err}");
+    assert!(!missing.join("R1").exists(), "it trained before refusing --beside");
+}
+
+/// Panels put on one scale share their axes: the union of their data, whatever each
+/// holds; bars share their top.
+#[test]
+fn shared_axes_cover_every_panel_of_the_pair() {
+    use learner::plots::figures::{BarPanel, LinePanel, Panel, Series, share_axes};
+    let c = plotters::style::RGBColor(0, 0, 200);
+    let line = |pts: Vec<(f64, f64)>| {
+        Panel::Line(LinePanel {
+            series: vec![Series { name: "s".into(), color: c, points: pts, band: None }],
+            ..LinePanel::default()
+        })
+    };
+    let bar = |v: Vec<f64>| {
+        Panel::Bar(BarPanel {
+            title: String::new(),
+            x_label: String::new(),
+            y_label: String::new(),
+            categories: vec!["0".into(), "1".into()],
+            groups: vec![("g".into(), c, v)],
+            y_top: None,
+        })
+    };
+    let mut lines = [line(vec![(0.0, -1.0), (10.0, 2.0)]), line(vec![(0.0, 5.0), (20.0, 6.0)])];
+    share_axes(&mut lines);
+    let ranges: Vec<_> =
+        lines.iter().map(|p| if let Panel::Line(l) = p { l.ranges.clone().unwrap() } else { unreachable!() }).collect();
+    assert_eq!(ranges[0], ranges[1]);
+    let (x, y) = &ranges[0];
+    assert!(x.start <= 0.0 && x.end >= 20.0 && y.start <= -1.0 && y.end >= 6.0, "{ranges:?}");
+    let mut bars = [bar(vec![0.2, 0.3]), bar(vec![0.1, 0.8])];
+    share_axes(&mut bars);
+    for b in &bars {
+        let Panel::Bar(b) = b else { unreachable!() };
+        assert!(b.y_top.is_some_and(|t| (t - 0.88).abs() < 1e-12), "{:?}", b.y_top);
+    }
 }

@@ -53,7 +53,7 @@ pub struct Series {
 }
 
 /// A panel of curves.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct LinePanel {
     /// Caption.
     pub title: String,
@@ -63,6 +63,9 @@ pub struct LinePanel {
     pub y_label: String,
     /// The curves.
     pub series: Vec<Series>,
+    /// Fixed axis ranges (x, y), so that panels drawn beside each other share their
+    /// axes; `None`: each fitted to the panel's own data, widened by 5%.
+    pub ranges: Option<(std::ops::Range<f64>, std::ops::Range<f64>)>,
 }
 
 /// A panel of grouped bars: one group of bars per category, one bar per group entry.
@@ -78,6 +81,9 @@ pub struct BarPanel {
     pub categories: Vec<String>,
     /// (legend, colour, one value per category).
     pub groups: Vec<(String, RGBColor, Vec<f64>)>,
+    /// A fixed top of the y axis (bars start at 0), so that panels beside each other
+    /// share it; `None`: 10% above the tallest bar.
+    pub y_top: Option<f64>,
 }
 
 /// A panel.
@@ -170,13 +176,41 @@ fn padded(vals: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     (lo - 0.05 * w)..(hi + 0.05 * w)
 }
 
-fn draw_lines<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &LinePanel) -> DrawResult<DB> {
-    let xs = p.series.iter().flat_map(|s| s.points.iter().map(|q| q.0));
-    let ys = p
-        .series
+/// The x values of a panel's curves.
+pub fn xs(p: &LinePanel) -> impl Iterator<Item = f64> + '_ {
+    p.series.iter().flat_map(|s| s.points.iter().map(|q| q.0))
+}
+
+/// The y values of a panel's curves and bands.
+pub fn ys(p: &LinePanel) -> impl Iterator<Item = f64> + '_ {
+    p.series.iter().flat_map(|s| s.points.iter().map(|q| q.1).chain(s.band.iter().flatten().flat_map(|b| [b.1, b.2])))
+}
+
+/// Gives every line panel of `panels` the same axis ranges (the union of their data,
+/// widened by 5%) and every bar panel the same top, so that they read on one scale.
+pub fn share_axes(panels: &mut [Panel]) {
+    let lines = || panels.iter().filter_map(|p| if let Panel::Line(l) = p { Some(l) } else { None });
+    let (xr, yr) = (padded(lines().flat_map(xs)), padded(lines().flat_map(ys)));
+    let top = panels
         .iter()
-        .flat_map(|s| s.points.iter().map(|q| q.1).chain(s.band.iter().flatten().flat_map(|b| [b.1, b.2])));
-    let (xr, yr) = (padded(xs), padded(ys));
+        .filter_map(|p| if let Panel::Bar(b) = p { Some(bar_top(b)) } else { None })
+        .fold(f64::NAN, f64::max);
+    for p in panels {
+        match p {
+            Panel::Line(l) => l.ranges = Some((xr.clone(), yr.clone())),
+            Panel::Bar(b) => b.y_top = Some(top),
+        }
+    }
+}
+
+/// 10% above a bar panel's tallest bar (1 where it has none above 0).
+fn bar_top(p: &BarPanel) -> f64 {
+    let top = p.groups.iter().flat_map(|g| g.2.iter().copied()).filter(|v| v.is_finite()).fold(0.0f64, f64::max);
+    if top > 0.0 { top * 1.1 } else { 1.0 }
+}
+
+fn draw_lines<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &LinePanel) -> DrawResult<DB> {
+    let (xr, yr) = p.ranges.clone().unwrap_or_else(|| (padded(xs(p)), padded(ys(p))));
     let mut chart = ChartBuilder::on(area)
         .caption(&p.title, ("sans-serif", 20))
         .margin(12)
@@ -227,8 +261,7 @@ fn draw_lines<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &LinePanel) 
 
 fn draw_bars<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &BarPanel) -> DrawResult<DB> {
     let n = p.categories.len().max(1);
-    let top = p.groups.iter().flat_map(|g| g.2.iter().copied()).filter(|v| v.is_finite()).fold(0.0f64, f64::max);
-    let top = if top > 0.0 { top * 1.1 } else { 1.0 };
+    let top = p.y_top.unwrap_or_else(|| bar_top(p));
     let mut chart = ChartBuilder::on(area)
         .caption(&p.title, ("sans-serif", 20))
         .margin(12)
@@ -286,19 +319,33 @@ pub fn agent_color(kind: &str, holonomic_rank: usize) -> RGBColor {
     if kind == "diff_drive" { DIFF_DRIVE_COLOR } else { HOLONOMIC_COLORS[holonomic_rank % HOLONOMIC_COLORS.len()] }
 }
 
-/// Per-agent discovery curves of one evaluation.
-pub fn discovery_series(s: &EvalSummary) -> Vec<Series> {
+/// The legend entries and colours of a team's agents in per-agent figures, in id order:
+/// "agent 2 (diff-drive)", "agent 0 (holonomic 1)", ... (`kinds`: "holonomic" or
+/// "diff_drive" per agent).
+pub fn agent_names(kinds: &[&str]) -> Vec<(String, RGBColor)> {
     let mut rank = 0;
-    s.agents
+    kinds
         .iter()
-        .map(|a| {
-            let color = agent_color(a.kind, rank);
-            let name = if a.kind == "diff_drive" {
-                format!("agent {} (diff-drive)", a.agent)
+        .enumerate()
+        .map(|(i, &kind)| {
+            let color = agent_color(kind, rank);
+            if kind == "diff_drive" {
+                (format!("agent {i} (diff-drive)"), color)
             } else {
                 rank += 1;
-                format!("agent {} (holonomic {rank})", a.agent)
-            };
+                (format!("agent {i} (holonomic {rank})"), color)
+            }
+        })
+        .collect()
+}
+
+/// Per-agent discovery curves of one evaluation.
+pub fn discovery_series(s: &EvalSummary) -> Vec<Series> {
+    let kinds: Vec<&str> = s.agents.iter().map(|a| a.kind).collect();
+    s.agents
+        .iter()
+        .zip(agent_names(&kinds))
+        .map(|(a, (name, color))| {
             let pts = s.discovery_mean.iter().enumerate().map(|(t, row)| ((t + 1) as f64, row[a.agent])).collect();
             Series { name, color, points: pts, band: None }
         })
@@ -332,6 +379,7 @@ pub fn eval_figures(dir: &Path, name: &str, s: &EvalSummary) -> anyhow::Result<V
         x_label: "step".into(),
         y_label: "targets acquired (mean ± std)".into(),
         series: vec![targets_series(s.policy, PALETTE[0], s)],
+        ranges: None,
     });
     out.extend(draw(&stem("targets"), &[targets], 1)?);
     let pmf = Panel::Bar(BarPanel {
@@ -340,6 +388,7 @@ pub fn eval_figures(dir: &Path, name: &str, s: &EvalSummary) -> anyhow::Result<V
         y_label: "probability".into(),
         categories: (0..s.final_targets_pmf.len()).map(|k| k.to_string()).collect(),
         groups: vec![(s.policy.to_string(), PALETTE[0], s.final_targets_pmf.clone())],
+        y_top: None,
     });
     out.extend(draw(&stem("pmf"), &[pmf], 1)?);
     let disc = Panel::Line(LinePanel {
@@ -347,6 +396,7 @@ pub fn eval_figures(dir: &Path, name: &str, s: &EvalSummary) -> anyhow::Result<V
         x_label: "step".into(),
         y_label: "targets acquired by the agent (mean)".into(),
         series: discovery_series(s),
+        ranges: None,
     });
     out.extend(draw(&stem("discovery"), &[disc], 1)?);
     let agents: Vec<String> = s.agents.iter().map(|a| format!("{} {}", a.agent, short_kind(a.kind))).collect();
@@ -360,6 +410,7 @@ pub fn eval_figures(dir: &Path, name: &str, s: &EvalSummary) -> anyhow::Result<V
             ("filter interventions".into(), PALETTE[0], s.agents.iter().map(|a| a.interventions).collect()),
             ("infeasible".into(), PALETTE[5], s.agents.iter().map(|a| a.infeasible).collect()),
         ],
+        y_top: None,
     });
     out.extend(draw(&stem("safety"), &[safety], 1)?);
     Ok(out)

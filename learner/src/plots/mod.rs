@@ -2,5 +2,6 @@
 //! it is given and needs no other part of the learner (`render`, which evaluates an
 //! episode to draw it, sits beside `eval`).
 
+pub mod ablation;
 pub mod figures;
 pub mod report;

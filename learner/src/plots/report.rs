@@ -34,6 +34,7 @@ fn line(title: &str, y: &str, series: Vec<(&str, usize, Column)>) -> Panel {
             .into_iter()
             .map(|(name, c, points)| Series { name: name.into(), color: PALETTE[c], points, band: None })
             .collect(),
+        ranges: None,
     })
 }
 
