@@ -52,6 +52,47 @@ fn a_group_over_zenoh_on_one_host_ends_with_the_weights_of_one_learner() {
     assert!(!err.contains("zid"), "{err}");
 }
 
+/// A rank from another host that dies after it took its seat, before the group starts,
+/// gives the seat back: a rank that asks for the same seat is let in (not refused as
+/// "taken"), and the group of 3 (the leader and 2 ranks "from other hosts", here over
+/// loopback Zenoh) ends with one learner's weights.
+#[test]
+fn a_rank_that_dies_before_the_group_starts_gives_its_seat_back() {
+    let one = one_learner("net-seat-one", "3");
+    let (dir, logs) = (scratch("net-seat"), scratch("net-seat-logs"));
+    let listen = format!("tcp/127.0.0.1:{}", port(2));
+    let args = group_args(&["--iterations", "3", "--remote-learners", "2", "--learner-listen", &listen]);
+    let leader = Watched::new(start_train(&dir, &args));
+    let run = learner::run::options::run_id_of(&dir);
+    let rank = |n: &str, log: &str| {
+        skein()
+            .args(["learner-rank", "--run", &run, "--remote", &listen, "--rank", n, "--join-timeout", "60"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(logs.join(log)).unwrap())
+            .spawn()
+            .unwrap()
+    };
+    let mut first = rank("1", "rank1-first.log");
+    if !wait_for(Duration::from_secs(120), || leader.said("learner rank 1 joined")) {
+        leader.interrupt();
+        let (_, log) = leader.finish();
+        panic!("rank 1 never joined: {}\nleader: {log}", read(&logs.join("rank1-first.log")));
+    }
+    first.kill().unwrap();
+    let _ = first.wait();
+    if !wait_for(Duration::from_secs(60), || leader.said("its seat is open again")) {
+        leader.interrupt();
+        panic!("the leader kept the dead rank's seat: {}", leader.finish().1);
+    }
+    let (mut again, mut second) = (rank("1", "rank1-again.log"), rank("2", "rank2.log"));
+    let (ok, log) = leader.finish();
+    let (a, b) = (wait_exit(&mut again, Duration::from_secs(30)), wait_exit(&mut second, Duration::from_secs(30)));
+    assert!(ok, "leader: {log}\nrank 1 again: {}", read(&logs.join("rank1-again.log")));
+    assert!(a.is_some_and(|s| s.success()) && b.is_some_and(|s| s.success()), "{log}");
+    assert!(!log.contains("lost rank") && !log.contains("failed iteration"), "{log}");
+    assert!(weights(&dir, 3) == weights(&one, 3), "the re-seated group trained other weights than one learner");
+}
+
 /// A leader host and a rank host: namespaces joined by a veth pair, each with its own
 /// iceoryx2 root.
 struct TwoHosts {

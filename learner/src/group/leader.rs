@@ -216,6 +216,19 @@ impl LearnerGroup {
             {
                 bail!("learner rank {r} exited while starting ({status}); its lines above say why");
             }
+            // A rank from another host that left before the group started (its process
+            // ended, its link was cut): its seat goes to the next rank that joins.
+            for r in self.exchange.link.gone() {
+                if let Some(was_ready) = ready.get_mut(r as usize)
+                    && self.exchange.link.reopen_seat(r)
+                {
+                    *was_ready = false;
+                    tracing::warn!(
+                        "skein train: learner rank {r} left before the group started (its process ended or its link \
+                         was cut); its seat is open again for the next `skein learner-rank --remote`"
+                    );
+                }
+            }
             if t0.elapsed() > wait {
                 let missing: Vec<usize> = (0..ready.len()).filter(|&r| !ready[r]).collect();
                 bail!("learner ranks {missing:?} did not report ready within {wait:?}");

@@ -79,6 +79,12 @@ pub trait GroupLink: Send {
     fn gone(&mut self) -> Vec<u32> {
         Vec::new()
     }
+    /// Offers the seat of rank `rank`, which left before the group started, to the next
+    /// rank that joins (the leader of a group across hosts); false where this link seats
+    /// no ranks (a local rank is started by the leader's supervisor, not seated).
+    fn reopen_seat(&mut self, _rank: u32) -> bool {
+        false
+    }
 }
 
 /// A group's link on one host: the iceoryx2 services of [`super::services`], read in

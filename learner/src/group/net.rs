@@ -39,6 +39,11 @@ use zenoh::sample::Locality;
 /// after the last message (keep-alives go 4 times per lease).
 pub const LINK_LEASE_MS: u64 = 2000;
 
+/// How long (ms) a rank seated by the leader has to show its liveliness token (it
+/// declares it right after its seat's answer): one that shows none by then died or lost
+/// its link in between, and its seat is offered again.
+pub const SEAT_GRACE_MS: u64 = 30_000;
+
 /// What a rank's session delivers to it.
 enum Inbound {
     Sum(u32, SumMsg),
@@ -46,6 +51,8 @@ enum Inbound {
     Done(Box<Done>),
     /// A rank's token went (its link or process is gone).
     Gone(u32),
+    /// A rank's token came (the leader watches every rank's).
+    Alive(u32),
 }
 
 /// The rank a joining rank is given, and what it trains with.
@@ -65,6 +72,8 @@ pub struct Joined {
 struct Seats {
     /// Ranks not taken yet, lowest first.
     open: Vec<u32>,
+    /// Ranks seated whose liveliness token has not come yet, and when each was seated.
+    pending: Vec<(u32, Instant)>,
     /// What a join is answered with after the rank: `<ranks> <timeout ms>\n<config TOML>`.
     answer: String,
 }
@@ -81,6 +90,9 @@ pub struct NetLink {
     dones: VecDeque<Done>,
     gone: Vec<u32>,
     leader_alive: Arc<AtomicBool>,
+    /// The leader's seats (the leader only), so a rank that leaves before the group
+    /// starts gives its seat back.
+    seats: Option<Arc<Mutex<Seats>>>,
     _keep: Vec<Box<dyn std::any::Any + Send>>,
 }
 
@@ -123,8 +135,10 @@ impl NetLink {
         let mut link = Self::with_session(session, run, 0)?;
         let seats = Arc::new(Mutex::new(Seats {
             open: (1..ranks as u32).collect(),
+            pending: Vec::new(),
             answer: format!("{ranks} {}\n{config_toml}", timeout.as_millis()),
         }));
+        link.seats = Some(seats.clone());
         let key = format!("{}/join", link.prefix);
         let q = link
             .session
@@ -233,8 +247,8 @@ impl NetLink {
                 };
                 if r == 0 {
                     alive.store(put, Ordering::Release);
-                } else if !put {
-                    let _ = gone_tx.send(Inbound::Gone(r));
+                } else {
+                    let _ = gone_tx.send(if put { Inbound::Alive(r) } else { Inbound::Gone(r) });
                 }
             })
             .wait()
@@ -256,6 +270,7 @@ impl NetLink {
             dones: VecDeque::new(),
             gone: Vec::new(),
             leader_alive,
+            seats: None,
             _keep: keep,
         })
     }
@@ -276,6 +291,15 @@ impl NetLink {
             Inbound::Job(j) => self.jobs.push_back(j),
             Inbound::Done(d) => self.dones.push_back(*d),
             Inbound::Gone(r) => self.gone.push(r),
+            Inbound::Alive(r) => {
+                if let Some(seats) = &self.seats
+                    && let Ok(mut s) = seats.lock()
+                {
+                    s.pending.retain(|&(p, _)| p != r);
+                    // A rank given up for late that shows up after all keeps its seat.
+                    s.open.retain(|&o| o != r);
+                }
+            }
         }
     }
 
@@ -309,8 +333,21 @@ fn seat(seats: &Mutex<Seats>, ask: &str) -> Result<String, String> {
         }
     };
     s.open.retain(|&o| o != rank);
+    s.pending.push((rank, Instant::now()));
     tracing::info!("skein train: learner rank {rank} joined ({ask})");
     Ok(format!("{rank} {}", s.answer))
+}
+
+/// Offers rank `rank`'s seat again (a rank that left before the group started); false
+/// where the seats cannot be read.
+fn reopen(seats: &Mutex<Seats>, rank: u32) -> bool {
+    let Ok(mut s) = seats.lock() else { return false };
+    if !s.open.contains(&rank) {
+        s.open.push(rank);
+        s.open.sort_unstable();
+    }
+    s.pending.retain(|&(p, _)| p != rank);
+    true
 }
 
 /// Asks the leader for a seat: `None` where nobody answered, else its answer (the rank
@@ -455,7 +492,21 @@ impl GroupLink for NetLink {
 
     fn gone(&mut self) -> Vec<u32> {
         self.drain();
+        // A rank seated that never showed its token died (or lost its link) between its
+        // seat and its first step: as gone as one whose token went.
+        if let Some(seats) = &self.seats
+            && let Ok(mut s) = seats.lock()
+        {
+            let grace = Duration::from_millis(SEAT_GRACE_MS);
+            let (late, waiting): (Vec<_>, Vec<_>) = s.pending.iter().partition(|(_, at)| at.elapsed() > grace);
+            s.pending = waiting;
+            self.gone.extend(late.into_iter().map(|(r, _)| r));
+        }
         std::mem::take(&mut self.gone)
+    }
+
+    fn reopen_seat(&mut self, rank: u32) -> bool {
+        self.seats.as_ref().is_some_and(|s| reopen(s, rank))
     }
 }
 
@@ -494,12 +545,19 @@ mod tests {
     /// free, and never twice.
     #[test]
     fn ranks_are_seated_once_each() {
-        let seats = Mutex::new(Seats { open: vec![1, 2, 3], answer: "4 1000\n".into() });
+        let seats = Mutex::new(Seats { open: vec![1, 2, 3], pending: Vec::new(), answer: "4 1000\n".into() });
         assert_eq!(seat(&seats, "run=r rank=2 host=h pid=1").unwrap(), "2 4 1000\n");
         assert_eq!(seat(&seats, "run=r rank=any host=h pid=2").unwrap(), "1 4 1000\n");
         assert!(seat(&seats, "run=r rank=2 host=h pid=3").unwrap_err().contains("taken"));
         assert!(seat(&seats, "run=r rank=x host=h pid=3").unwrap_err().contains("not a number"));
         assert_eq!(seat(&seats, "run=r rank=any").unwrap(), "3 4 1000\n");
+        assert!(seat(&seats, "run=r rank=any").unwrap_err().contains("every rank"));
+        // A rank that left before the group started gives its seat back, to a rank that
+        // asks for it or for any.
+        assert!(reopen(&seats, 2));
+        assert_eq!(seat(&seats, "run=r rank=any").unwrap(), "2 4 1000\n");
+        assert!(reopen(&seats, 1) && reopen(&seats, 1));
+        assert_eq!(seat(&seats, "run=r rank=1").unwrap(), "1 4 1000\n");
         assert!(seat(&seats, "run=r rank=any").unwrap_err().contains("every rank"));
         let j = parse_answer(3, "4 1500\n", "test").unwrap();
         assert_eq!((j.rank, j.ranks, j.timeout), (3, 4, Duration::from_millis(1500)));
