@@ -30,7 +30,7 @@
 //! back) fails until README.md says so. Then the training claims, on the committed
 //! training metrics.
 //!
-//! Cost: 13 evaluations of 200 envs x 100 steps, two at a time, ~20 s in CI.
+//! Cost: 25 evaluations of 200 envs x 100 steps, two at a time, ~20 s in CI.
 
 mod common;
 
@@ -402,31 +402,39 @@ fn the_paper_filter_lowers_collisions_but_does_not_remove_them() {
 /// variance is at most μ (3 - μ), Bhatia-Davis): agents.csv keeps no per-episode sd.
 #[test]
 fn the_ugv_acquires_fewer_targets_than_each_uav() {
-    for scheme in ["R1", "R2", "R3", "R4"] {
-        let r = find("paper", scheme, "ablation");
+    // On VMAS's dynamics too, where the UGV is the faster agent (0.8 m/s against 0.4):
+    // R1 0.22 against 0.49 and 0.56, R2 and R3 0.16 against 0.435 and 0.565, R4 0.165
+    // against 0.44 and 0.51.
+    for (reproduction, scheme) in REPRODUCTIONS.iter().flat_map(|&r| ["R1", "R2", "R3", "R4"].map(|s| (r, s))) {
+        let r = find(reproduction, scheme, "ablation");
         let n = episodes(r);
         let targets = |kind: &str| -> Vec<f64> {
             let agents = r.metrics["agents"].as_array().expect("agents");
             agents.iter().filter(|a| a["kind"] == kind).map(|a| a["targets"].as_f64().expect("targets")).collect()
         };
         let (uavs, ugvs) = (targets("holonomic"), targets("diff_drive"));
-        assert_eq!((uavs.len(), ugvs.len()), (2, 1), "{scheme}: the team");
+        assert_eq!((uavs.len(), ugvs.len()), (2, 1), "{reproduction}/{scheme}: the team");
         let bound_sd = |m: f64| (m * (3.0 - m)).max(0.0).sqrt();
         let ugv = ugvs[0];
         for uav in uavs {
             let se = se_diff(bound_sd(uav), n, bound_sd(ugv), n);
-            assert!(uav - ugv > 2.0 * se, "{scheme}: a UAV acquires {uav}, the UGV {ugv} (bound on the se {se:.3})");
+            assert!(
+                uav - ugv > 2.0 * se,
+                "{reproduction}/{scheme}: a UAV acquires {uav}, the UGV {ugv} (bound on the se {se:.3})"
+            );
         }
     }
 }
 
 /// Paper (Fig. 3c): "typically one or two" of the 3 targets acquired at t = 100. Holds:
 /// in every scheme's evaluation more than half of the episodes end with 1 or 2 (R1 .690,
-/// R2 .620), and the mean is between 1 and 2.5.
+/// R2 .620; on VMAS's dynamics R1 .715, R2 and R3 .650, R4 .685), and the mean is between
+/// 1 and 2.5.
 #[test]
 fn evaluations_typically_acquire_one_or_two_targets() {
-    for scheme in ["R1", "R2", "R3", "R4"] {
-        let r = find("paper", scheme, "ablation");
+    for (reproduction, scheme) in REPRODUCTIONS.iter().flat_map(|&r| ["R1", "R2", "R3", "R4"].map(|s| (r, s))) {
+        let r = find(reproduction, scheme, "ablation");
+        let scheme = format!("{reproduction}/{scheme}");
         let pmf: Vec<f64> =
             r.metrics["final_targets_pmf"].as_array().expect("a PMF").iter().map(|p| p.as_f64().unwrap()).collect();
         assert_eq!(pmf.len(), 4, "{scheme}: PMF over 0..=3 targets");
@@ -462,7 +470,12 @@ fn braking_evaluations_never_collide() {
 
 /// The iterations of a scheme's committed training (`<scheme>/metrics.jsonl`).
 fn training_rows(scheme: &str) -> Vec<Value> {
-    let path = reproduction_dir("paper").join(scheme).join("metrics.jsonl");
+    training_rows_of("paper", scheme)
+}
+
+/// The iterations of a scheme's committed training in `tests/reproduction/<reproduction>/`.
+fn training_rows_of(reproduction: &str, scheme: &str) -> Vec<Value> {
+    let path = reproduction_dir(reproduction).join(scheme).join("metrics.jsonl");
     let text = std::fs::read_to_string(&path).unwrap_or_default();
     text.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).collect()
 }
@@ -500,7 +513,16 @@ fn mean_entropy(rows: &[Value], kind: &str, from: u64, to: u64) -> f64 {
 
 /// The schemes of the paper's ablation (not the extra runs) with committed training.
 fn trained_schemes() -> Vec<(&'static str, Vec<Value>)> {
-    ["R1", "R2", "R3", "R4"].into_iter().map(|s| (s, training_rows(s))).filter(|(_, r)| !r.is_empty()).collect()
+    trained_schemes_of("paper")
+}
+
+/// The same, in `tests/reproduction/<reproduction>/`.
+fn trained_schemes_of(reproduction: &str) -> Vec<(&'static str, Vec<Value>)> {
+    ["R1", "R2", "R3", "R4"]
+        .into_iter()
+        .map(|s| (s, training_rows_of(reproduction, s)))
+        .filter(|(_, r)| !r.is_empty())
+        .collect()
 }
 
 /// Paper: R1 stays near zero reward. Ours: over its last 10 iterations R1's return per
@@ -510,7 +532,14 @@ fn trained_schemes() -> Vec<(&'static str, Vec<Value>)> {
 /// acquire (R3 ends at -5.6, below R1: README.md, "R2 and R3 converge ...").
 #[test]
 fn r1_ends_near_zero_and_far_below_r2() {
-    let all = trained_schemes();
+    // On VMAS's dynamics: R1 0.54, R2 3.48.
+    for reproduction in REPRODUCTIONS {
+        r1_ends_near_zero_and_far_below_r2_in(reproduction);
+    }
+}
+
+fn r1_ends_near_zero_and_far_below_r2_in(reproduction: &str) {
+    let all = trained_schemes_of(reproduction);
     let rows = |scheme: &str| all.iter().find(|(s, _)| *s == scheme).map(|(_, r)| r);
     let r1 = rows("R1").expect("R1's committed training");
     assert_eq!(r1.len(), 834, "R1 trained 834 iterations");
@@ -527,7 +556,13 @@ fn r1_ends_near_zero_and_far_below_r2() {
 /// 2.8, R3 6.8 / 1.6), and it falls on to the end.
 #[test]
 fn entropy_falls_fast_under_the_goal_paying_schemes() {
-    for (scheme, rows) in trained_schemes().iter().filter(|(s, r)| *s != "R1" && r.len() >= 200) {
+    // On VMAS's dynamics: R2 and R3 4.2 / -4.5 at 200, R4 5.5 / 5.9.
+    let all: Vec<(String, Vec<Value>)> = REPRODUCTIONS
+        .iter()
+        .flat_map(|&r| trained_schemes_of(r).into_iter().map(move |(s, rows)| (format!("{r}/{s}"), rows)))
+        .collect();
+    assert_eq!(all.len(), 8, "R1-R4 of both reproductions");
+    for (scheme, rows) in all.iter().filter(|(s, r)| !s.ends_with("/R1") && r.len() >= 200) {
         for kind in ["holonomic", "diff_drive"] {
             let start = mean_entropy(rows, kind, 1, 10);
             let at_200 = mean_entropy(rows, kind, 191, 200);
@@ -544,14 +579,15 @@ fn entropy_falls_fast_under_the_goal_paying_schemes() {
 /// the end (-16.1 / -19.9).
 #[test]
 fn r1_entropy_falls_in_training_too() {
-    let rows = training_rows("R1");
-    assert_eq!(rows.len(), 834, "R1 trained 834 iterations");
-    for kind in ["holonomic", "diff_drive"] {
+    // On VMAS's dynamics: 0.2 / -19.7 at 400, -3.4 / -37.9 at the end.
+    for (reproduction, kind) in REPRODUCTIONS.iter().flat_map(|&r| ["holonomic", "diff_drive"].map(|k| (r, k))) {
+        let rows = training_rows_of(reproduction, "R1");
+        assert_eq!(rows.len(), 834, "{reproduction}/R1 trained 834 iterations");
         let start = mean_entropy(&rows, kind, 1, 10);
         let at_400 = mean_entropy(&rows, kind, 391, 400);
         let end = mean_entropy(&rows, kind, 825, 834);
-        assert!(at_400 < start - 4.0, "R1 {kind}: entropy {start:.2} at the start, {at_400:.2} at 400");
-        assert!(end < at_400, "R1 {kind}: entropy {at_400:.2} at 400, {end:.2} at 834");
+        assert!(at_400 < start - 4.0, "{reproduction}/R1 {kind}: entropy {start:.2} at the start, {at_400:.2} at 400");
+        assert!(end < at_400, "{reproduction}/R1 {kind}: entropy {at_400:.2} at 400, {end:.2} at 834");
     }
 }
 
@@ -563,23 +599,31 @@ fn r1_entropy_falls_in_training_too() {
 /// 16-dimensional messages are close to orthogonal (README.md, "R4 reaches the highest").
 #[test]
 fn r4_earns_the_highest_training_return_through_its_communication_term() {
-    let all = trained_schemes();
-    let end = |scheme: &str, key: &str| {
-        let rows = &all.iter().find(|(s, _)| *s == scheme).unwrap_or_else(|| panic!("{scheme}'s training")).1;
-        assert_eq!(rows.len(), 834, "{scheme} trained 834 iterations");
-        per_episode(rows, key, 825, 834).unwrap_or_else(|| panic!("{scheme}'s last episodes"))
-    };
-    let r4 = end("R4", "return_mean");
-    for other in ["R1", "R2", "R3"] {
-        let theirs = end(other, "return_mean");
-        assert!(r4 > theirs, "R4 ends at {r4:.2}, {other} at {theirs:.2}");
+    // On VMAS's dynamics: R4 21.49 (r_comm 18.54 of it) against R2's 3.48; in evaluation
+    // random 18.80 against the trained 19.35.
+    for reproduction in REPRODUCTIONS {
+        let all = trained_schemes_of(reproduction);
+        let end = |scheme: &str, key: &str| {
+            let rows = &all.iter().find(|(s, _)| *s == scheme).unwrap_or_else(|| panic!("{scheme}'s training")).1;
+            assert_eq!(rows.len(), 834, "{reproduction}/{scheme} trained 834 iterations");
+            per_episode(rows, key, 825, 834).unwrap_or_else(|| panic!("{reproduction}/{scheme}'s last episodes"))
+        };
+        let r4 = end("R4", "return_mean");
+        for other in ["R1", "R2", "R3"] {
+            let theirs = end(other, "return_mean");
+            assert!(r4 > theirs, "{reproduction}: R4 ends at {r4:.2}, {other} at {theirs:.2}");
+        }
+        let comm = end("R4", "return_comm");
+        assert!((0.0..=20.0).contains(&comm), "{reproduction}: R4's r_comm per episode {comm:.2}: outside 0..=20");
+        assert!(r4 - comm < end("R2", "return_mean"), "{reproduction}: R4 without r_comm {:.2}", r4 - comm);
+        let eval_return = |name: &str| num(find(reproduction, "R4", name), "return_mean");
+        let (trained, random) = (eval_return("ablation"), eval_return("ablation-random"));
+        // A random policy earns nearly all of it (printed dynamics: more than the trained).
+        assert!(random > 0.9 * trained, "{reproduction}, under R4's reward: random {random:.2}, trained {trained:.2}");
+        if reproduction == "paper" {
+            assert!(random > trained, "under R4's reward: random {random:.2}, trained {trained:.2}");
+        }
     }
-    let comm = end("R4", "return_comm");
-    assert!((0.0..=20.0).contains(&comm), "R4's r_comm per episode {comm:.2}: outside 0..=20");
-    assert!(r4 - comm < end("R2", "return_mean"), "R4 without r_comm {:.2}", r4 - comm);
-    let eval_return = |name: &str| num(find("paper", "R4", name), "return_mean");
-    let (trained, random) = (eval_return("ablation"), eval_return("ablation-random"));
-    assert!(random > trained, "under R4's reward: random {random:.2}, trained {trained:.2}");
 }
 
 /// Paper: the holonomic and diff-drive rewards are closely aligned. Ours: under R4, over
@@ -588,19 +632,23 @@ fn r4_earns_the_highest_training_return_through_its_communication_term() {
 /// apart (R2 8.6 against 3.7: the UAVs acquire about twice the UGV's targets).
 #[test]
 fn holonomic_and_diff_drive_returns_align_under_r4_only() {
-    let all = trained_schemes();
-    let schemes: Vec<&str> = all.iter().map(|(s, _)| *s).collect();
-    assert_eq!(schemes, ["R1", "R2", "R3", "R4"], "committed trainings");
-    for (scheme, rows) in &all {
-        assert_eq!(rows.len(), 834, "{scheme} trained 834 iterations");
-        let hol = per_episode(rows, "return_holonomic", 825, 834).expect("holonomic returns");
-        let dd = per_episode(rows, "return_diff_drive", 825, 834).expect("diff-drive returns");
-        let gap = (hol - dd).abs() / hol.abs().max(dd.abs());
-        if *scheme == "R4" {
-            assert!(gap < 0.1, "R4: holonomic {hol:.2}, diff-drive {dd:.2}");
-        } else {
-            // R1 68%, R2 57%, R3 43% apart.
-            assert!(gap > 0.3, "{scheme}: holonomic {hol:.2}, diff-drive {dd:.2}: aligned");
+    // Within 10% under R4 on the printed dynamics (16.7 / 17.2), 15.5% on VMAS's (22.7 /
+    // 19.2); R1-R3 more than 30% apart on both (on VMAS's R1 40%, R2 and R3 89%: 4.93
+    // against 0.56).
+    for (reproduction, r4_within) in [("paper", 0.1), ("paper-vmas", 0.2)] {
+        let all = trained_schemes_of(reproduction);
+        let schemes: Vec<&str> = all.iter().map(|(s, _)| *s).collect();
+        assert_eq!(schemes, ["R1", "R2", "R3", "R4"], "{reproduction}: committed trainings");
+        for (scheme, rows) in &all {
+            assert_eq!(rows.len(), 834, "{reproduction}/{scheme} trained 834 iterations");
+            let hol = per_episode(rows, "return_holonomic", 825, 834).expect("holonomic returns");
+            let dd = per_episode(rows, "return_diff_drive", 825, 834).expect("diff-drive returns");
+            let gap = (hol - dd).abs() / hol.abs().max(dd.abs());
+            if *scheme == "R4" {
+                assert!(gap < r4_within, "{reproduction}/R4: holonomic {hol:.2}, diff-drive {dd:.2}");
+            } else {
+                assert!(gap > 0.3, "{reproduction}/{scheme}: holonomic {hol:.2}, diff-drive {dd:.2}: aligned");
+            }
         }
     }
 }
@@ -619,4 +667,74 @@ fn r4_braking_never_collides_in_training() {
         let c = r["collisions"].as_f64().unwrap_or_else(|| panic!("collisions {}", r["collisions"]));
         assert_eq!(c, 0.0, "R4-braking collides at iteration {}", r["iteration"]);
     }
+}
+
+// The ablation on VMAS's dynamics (`paper-vmas/`, README.md there): the verdicts that
+// change with the dynamics and those that do not, asserted on the evaluations re-run
+// above and on the committed training.
+
+/// Paper: "safe execution with the filter on". On VMAS's dynamics it holds: under the
+/// paper's filter no evaluation episode of any scheme collides (exact on any machine),
+/// and no training episode of R1-R4 (403,199 of them) had a collision event.
+#[test]
+fn on_vmas_dynamics_the_paper_filter_lets_no_episode_collide() {
+    for scheme in ["R1", "R2", "R3", "R4"] {
+        let r = find("paper-vmas", scheme, "ablation");
+        assert_eq!(r.metrics["filter"], "paper", "{scheme}");
+        assert_eq!(num(r, "collision_episode_fraction"), 0.0, "paper-vmas/{scheme}");
+        assert_eq!(num(r, "collisions_mean"), 0.0, "paper-vmas/{scheme}");
+    }
+    for scheme in ["R1", "R2", "R3", "R4"] {
+        let rows = training_rows_of("paper-vmas", scheme);
+        assert_eq!(rows.len(), 834, "paper-vmas/{scheme} trained 834 iterations");
+        let events: f64 = rows.iter().filter_map(|r| Some(r["collisions"].as_f64()? * r["episodes"].as_f64()?)).sum();
+        assert_eq!(events, 0.0, "paper-vmas/{scheme}: collision events in training");
+    }
+    // Not because the policy stays clear by itself: without a filter R4's policy collides
+    // in 12.5% of the episodes, more than 3 standard errors above none.
+    let off = find("paper-vmas", "R4", "ablation-filter-off");
+    assert_eq!(off.metrics["filter"], "off");
+    let p = num(off, "collision_episode_fraction");
+    assert!(p > 3.0 * (p * (1.0 - p) / episodes(off)).sqrt(), "paper-vmas R4 with no filter: {p} of episodes collide");
+}
+
+/// R3 is R2 plus r_coll; on VMAS's dynamics, with the paper's filter, r_coll never
+/// fired, every seed stream is shared, so the two trainings are one computation: R3's
+/// final policy is R2's, byte for byte, and so is every training row but the timings.
+#[test]
+fn on_vmas_dynamics_r3_trains_to_r2s_policy_byte_for_byte() {
+    let weights = |scheme: &str| {
+        let dir = reproduction_dir("paper-vmas").join(scheme).join("checkpoints");
+        let ckpts = subdirs(&dir);
+        assert_eq!(ckpts.len(), 1, "{}: one committed checkpoint", dir.display());
+        std::fs::read(ckpts[0].join("weights.safetensors")).expect("weights.safetensors")
+    };
+    assert!(weights("R2") == weights("R3"), "paper-vmas: R3's policy differs from R2's");
+    let learned = |scheme: &str| -> Vec<Value> {
+        training_rows_of("paper-vmas", scheme)
+            .into_iter()
+            .map(|mut r| {
+                let o = r.as_object_mut().expect("a row");
+                o.retain(|k, _| !k.ends_with("_s") && !k.ends_with("per_s"));
+                r
+            })
+            .collect()
+    };
+    let (r2, r3) = (learned("R2"), learned("R3"));
+    assert_eq!(r2.len(), 834);
+    if let Some(k) = (0..r2.len()).find(|&k| r2[k] != r3[k]) {
+        panic!("paper-vmas: R3's training row {} differs from R2's:\n  {}\n  {}", k + 1, r2[k], r3[k]);
+    }
+}
+
+/// Paper: "R1 fails to learn". On VMAS's dynamics ours still differs: R1 acquires far
+/// more targets than the random policy on the same scenes (more than 5 standard errors of
+/// the difference).
+#[test]
+fn on_vmas_dynamics_r1_still_learns_far_above_random() {
+    let (r1, random) = (find("paper-vmas", "R1", "ablation"), find("paper-vmas", "R1", "ablation-random"));
+    assert_eq!(r1.metrics["spec"], random.metrics["spec"], "the same scenes as random's");
+    let (a, b) = (num(r1, "final_targets_mean"), num(random, "final_targets_mean"));
+    let se = se_diff(num(r1, "final_targets_std"), episodes(r1), num(random, "final_targets_std"), episodes(random));
+    assert!(a - b > 5.0 * se, "paper-vmas R1: {a:.3} targets, random {b:.3} (se of the difference {se:.3})");
 }
