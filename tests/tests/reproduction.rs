@@ -511,12 +511,8 @@ fn mean_entropy(rows: &[Value], kind: &str, from: u64, to: u64) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
-/// The schemes of the paper's ablation (not the extra runs) with committed training.
-fn trained_schemes() -> Vec<(&'static str, Vec<Value>)> {
-    trained_schemes_of("paper")
-}
-
-/// The same, in `tests/reproduction/<reproduction>/`.
+/// The schemes of an ablation (not the extra runs) with committed training, in
+/// `tests/reproduction/<reproduction>/`.
 fn trained_schemes_of(reproduction: &str) -> Vec<(&'static str, Vec<Value>)> {
     ["R1", "R2", "R3", "R4"]
         .into_iter()
