@@ -91,19 +91,7 @@ impl SchemeCurves {
 
     /// Targets over time with its ±1 std band.
     fn targets(&self) -> Series {
-        Series {
-            name: self.label.clone(),
-            color: self.color,
-            points: figures::by_step(&self.targets_mean),
-            band: Some(
-                self.targets_mean
-                    .iter()
-                    .zip(&self.targets_std)
-                    .enumerate()
-                    .map(|(k, (m, d))| ((k + 1) as f64, m - d, m + d))
-                    .collect(),
-            ),
-        }
+        figures::mean_std_series(&self.label, self.color, &self.targets_mean, &self.targets_std)
     }
 }
 
@@ -248,14 +236,18 @@ pub fn panel_letter(k: usize) -> String {
     if k < 26 { letter(k).to_string() } else { format!("{}{}", letter(k / 26 - 1), letter(k)) }
 }
 
-/// `panel` captioned "(letter) caption".
-fn captioned(mut panel: Panel, k: usize, caption: &str) -> Panel {
-    let title = format!("({}) {caption}", panel_letter(k));
+/// `panel` titled `title`.
+fn titled(mut panel: Panel, title: String) -> Panel {
     match &mut panel {
         Panel::Line(p) => p.title = title,
         Panel::Bar(p) => p.title = title,
     }
     panel
+}
+
+/// `panel` captioned "(letter) caption".
+fn captioned(panel: Panel, k: usize, caption: &str) -> Panel {
+    titled(panel, format!("({}) {caption}", panel_letter(k)))
 }
 
 /// Figs. 2, 3, 3b and 4 of one ablation into `dir` (PNG and SVG); returns the files. A
@@ -268,19 +260,11 @@ pub fn draw_ablation(dir: &Path, schemes: &[SchemeCurves]) -> anyhow::Result<Vec
             .panels
             .into_iter()
             .enumerate()
-            .map(|(k, (caption, p))| if single { uncaptioned(p, &caption) } else { captioned(p, k, &caption) })
+            .map(|(k, (caption, p))| if single { titled(p, caption) } else { captioned(p, k, &caption) })
             .collect();
         out.extend(figures::draw(&dir.join(fig.stem), &panels, fig.cols)?);
     }
     Ok(out)
-}
-
-fn uncaptioned(mut panel: Panel, caption: &str) -> Panel {
-    match &mut panel {
-        Panel::Line(p) => p.title = caption.to_string(),
-        Panel::Bar(p) => p.title = caption.to_string(),
-    }
-    panel
 }
 
 /// Figs. 2, 3, 3b and 4 of two ablations side by side into `dir`: each panel of `left`

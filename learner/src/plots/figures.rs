@@ -354,18 +354,16 @@ pub fn discovery_series(s: &EvalSummary) -> Vec<Series> {
 
 /// Targets over time, with its ±1 std band.
 pub fn targets_series(name: &str, color: RGBColor, s: &EvalSummary) -> Series {
+    mean_std_series(name, color, &s.targets_mean, &s.targets_std)
+}
+
+/// A per-step mean (steps count from 1) with its ±1 std band.
+pub fn mean_std_series(name: &str, color: RGBColor, mean: &[f64], std: &[f64]) -> Series {
     Series {
         name: name.to_string(),
         color,
-        points: by_step(&s.targets_mean),
-        band: Some(
-            s.targets_mean
-                .iter()
-                .zip(&s.targets_std)
-                .enumerate()
-                .map(|(k, (m, d))| ((k + 1) as f64, m - d, m + d))
-                .collect(),
-        ),
+        points: by_step(mean),
+        band: Some(mean.iter().zip(std).enumerate().map(|(k, (m, d))| ((k + 1) as f64, m - d, m + d)).collect()),
     }
 }
 
