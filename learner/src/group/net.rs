@@ -496,6 +496,7 @@ impl GroupLink for NetLink {
         // seat and its first step: as gone as one whose token went.
         if let Some(seats) = &self.seats
             && let Ok(mut s) = seats.lock()
+            && !s.pending.is_empty()
         {
             let grace = Duration::from_millis(SEAT_GRACE_MS);
             let (late, waiting): (Vec<_>, Vec<_>) = s.pending.iter().partition(|(_, at)| at.elapsed() > grace);
