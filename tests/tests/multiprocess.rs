@@ -164,11 +164,19 @@ fn async_workers_collect_one_chunk_ahead_of_a_slow_learner() {
             &iterations.to_string(),
             "--set",
             "train.mode=\"async\"",
-            // Updates of 20 passes over the batch: many chunks' time.
+            // Chunks of 10,240 frames, ~0.1 s a worker: longer than the learner's work
+            // between publishing weights and gathering again (metrics, progress; tens of
+            // ms on a loaded 2-core machine), or each worker's next chunk would be made
+            // before the learner looks and replace its one made while training.
             "--set",
-            "mappo.epochs=20",
+            "train.n_envs=512",
             "--set",
-            "mappo.minibatch_size=160",
+            "train.frames_per_batch=20480",
+            // Updates of 3 passes over 20,480 frames: ~0.9 s, many chunks' time.
+            "--set",
+            "mappo.epochs=3",
+            "--set",
+            "mappo.minibatch_size=2048",
         ],
     ));
     assert!(ok, "{err}");
