@@ -65,20 +65,23 @@ fn config_show_of_a_partial_file_resolves_the_rest_from_the_paper() {
 /// with the paper's value and the file's comment on each; the output stays valid TOML.
 #[test]
 fn config_show_explains_every_key_that_differs_from_the_paper() {
-    let vmas = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-vmas.toml");
-    let out = skein(&["config", "show", vmas]);
+    let printed = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-printed.toml");
+    let out = skein(&["config", "show", printed]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let s = text(&out.stdout);
     for (key, paper) in [
-        ("env.dynamics = \"vmas\"", "(paper: \"paper\"): VMAS 1.5.2's World.step"),
-        ("env.agents.v_scale_holonomic = 0.4", "(paper: 4.0): the UAV's terminal speed"),
-        ("env.agents.v_scale_diff_drive = 0.8", "(paper: 1.0)"),
-        ("model.critic_output = \"shared\"", "(paper: \"per_agent\"): BenchMARL's MAPPO critic"),
-        ("train.precision = \"f32\"", "(paper: \"bf16\")"),
+        ("env.dynamics = \"paper\"", "(paper: \"vmas\"): the printed equations"),
+        ("env.agents.v_scale_holonomic = 4.0", "(paper: 0.4): the UAV's terminal speed on the printed equation"),
+        ("env.agents.v_scale_diff_drive = 1.0", "(paper: 0.8)"),
+        ("model.critic_output = \"per_agent\"", "(paper: \"shared\"): one value per agent"),
     ] {
         assert!(s.contains(&format!("#   {key} {paper}")), "{key}: {s}");
     }
-    assert!(s.contains("5 keys differ"), "{s}");
+    assert!(s.contains("4 keys differ"), "{s}");
+    // A key that restates the paper's value is not listed as differing.
+    let vmas = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-vmas.toml");
+    let s = text(&skein(&["config", "show", vmas]).stdout);
+    assert!(s.contains("1 key differs") && s.contains("#   train.precision = \"f32\" (paper: \"bf16\")"), "{s}");
     // A key without a comment says so; the whole output reads back as the same config.
     let (_dir, f) = temp_file("uncommented", "[env.comm]\ncomm_radius = 6.0\n");
     let out = skein(&["config", "show", f.to_str().unwrap()]);

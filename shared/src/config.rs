@@ -269,7 +269,9 @@ pub struct ModelConfig {
     pub critic_phi_hidden: Vec<usize>,
     /// Widths of the critic's pooled rho (ELU). Default [256, 256].
     pub critic_rho_hidden: Vec<usize>,
-    /// `"per_agent"` or `"shared"`. Default `"per_agent"`.
+    /// `"shared"` (one V(s) for every agent: BenchMARL's `share_param_critic`, the
+    /// paper's "shared centralized critic") or `"per_agent"`. Default `"shared"` (departs
+    /// from LEARNING.md's `per_agent` default: the paper's experiments ran BenchMARL's).
     pub critic_output: CriticOutput,
     /// softplus(x + b) = this at x = 0: BenchMARL's "biased_softplus_1.0". Default 1.0.
     pub scale_softplus_at_zero: f64,
@@ -286,7 +288,7 @@ impl Default for ModelConfig {
             head_hidden: vec![256, 256],
             critic_phi_hidden: vec![128, 128],
             critic_rho_hidden: vec![256, 256],
-            critic_output: CriticOutput::PerAgent,
+            critic_output: CriticOutput::Shared,
             scale_softplus_at_zero: 1.0,
             scale_min: 1e-4,
         }

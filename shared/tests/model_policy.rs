@@ -121,10 +121,15 @@ fn parameter_counts_follow_the_architecture() -> Result<()> {
     let gat = 2 * (nd * h + h) + 5 * h + h + h;
     let head = (h * 256 + 256) + (256 * 256 + 256) + (256 * 36 + 36);
     assert_eq!(count(&vm), gat + 2 * head);
-    let cvm = VarMap::new();
-    let _c = Critic::new(&cfg.model, &f, VarBuilder::from_varmap(&cvm, DType::F32, &Device::Cpu))?;
     let cd = f.critic_dim();
-    let critic = (cd * 128 + 128) + (128 * 128 + 128) + (128 * 256 + 256) + (256 * 256 + 256) + (256 + 128 + 1);
-    assert_eq!(count(&cvm), critic);
+    let body = (cd * 128 + 128) + (128 * 128 + 128) + (128 * 256 + 256) + (256 * 256 + 256);
+    // The shared V(s) reads rho's output; one value per agent reads rho's and phi_i's.
+    for (output, last) in [(CriticOutput::Shared, 256 + 1), (CriticOutput::PerAgent, 256 + 128 + 1)] {
+        let mut model = cfg.model.clone();
+        model.critic_output = output;
+        let cvm = VarMap::new();
+        let _c = Critic::new(&model, &f, VarBuilder::from_varmap(&cvm, DType::F32, &Device::Cpu))?;
+        assert_eq!(count(&cvm), body + last, "{output:?}");
+    }
     Ok(())
 }

@@ -55,7 +55,9 @@ pub struct EnvConfig {
     /// eq:holo_dynamics, the kinematic unicycle, walls at the disc's edge) or `"vmas"`
     /// (VMAS 1.5.2's `World.step`: drag once per step, `vmas.substeps` of semi-implicit
     /// Euler, `DiffDrive`'s force rule, contact forces, the centre clamped at d/2; see
-    /// ENVIRONMENT.md, "VMAS semantics"). Default `"paper"`. Also read under its former
+    /// ENVIRONMENT.md, "VMAS semantics"). Default `"vmas"`, what the paper's experiments ran
+    /// (departs from ENVIRONMENT.md's "our default follows the printed equation": the VMAS
+    /// reproduction, tests/reproduction/paper-vmas/, matches the paper best). Also read under its former
     /// name `holonomic_integrator`, whose `"vmas"` covered holonomic agents only.
     #[serde(alias = "holonomic_integrator")]
     pub dynamics: Dynamics,
@@ -150,9 +152,11 @@ pub struct AgentsConfig {
     /// RK4 substeps per step of the differential-drive pose (and of its filter's
     /// prediction). Default 5.
     pub rk4_substeps: u32,
-    /// Velocity scale of holonomic agents in observations, m/s. Default 4 (terminal speed).
+    /// Velocity scale of holonomic agents in observations, m/s. Default 0.4, the top
+    /// speed under `dynamics = "vmas"`, u_max Δt / (m c_d) (4 under `"paper"`).
     pub v_scale_holonomic: f64,
-    /// Velocity scale of differential-drive agents in observations, m/s. Default 1.
+    /// Velocity scale of differential-drive agents in observations, m/s. Default 0.8, the
+    /// top speed under `"vmas"`, u_max / (1 + c_d) (1, kinematic, under `"paper"`).
     pub v_scale_diff_drive: f64,
 }
 
@@ -305,7 +309,7 @@ impl Default for EnvConfig {
             arena_size: 10.0,
             dt: 0.1,
             max_steps: 100,
-            dynamics: Dynamics::Paper,
+            dynamics: Dynamics::Vmas,
             vmas: VmasConfig::default(),
             agents: AgentsConfig::default(),
             targets: TargetsConfig::default(),
@@ -329,8 +333,8 @@ impl Default for AgentsConfig {
             drag: 0.25,
             u_max: 1.0,
             rk4_substeps: 5,
-            v_scale_holonomic: 4.0,
-            v_scale_diff_drive: 1.0,
+            v_scale_holonomic: 0.4,
+            v_scale_diff_drive: 0.8,
         }
     }
 }

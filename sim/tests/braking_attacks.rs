@@ -144,9 +144,11 @@ fn run(cfg: &EnvConfig, attack: Attack, seed: u64) -> Outcome {
     }
 }
 
-/// The paper config with `filter`, changed by `f`.
+/// The paper config on the printed equations (the fastest closing speeds) with `filter`,
+/// changed by `f`.
 fn case(filter: FilterKind, f: impl Fn(&mut EnvConfig)) -> EnvConfig {
     let mut c = EnvConfig::default();
+    c.dynamics = Dynamics::Paper;
     c.safety.filter = filter;
     f(&mut c);
     c.validate("env.").unwrap();

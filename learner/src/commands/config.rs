@@ -43,8 +43,11 @@ pub fn show(file: Option<&Path>) -> anyhow::Result<ExitCode> {
 fn differences(cfg: &Config, name: &str, source: &str) -> anyhow::Result<String> {
     let comments = key_comments(source);
     let diffs = crate::run::run_dir::differing_keys(cfg, &Config::paper())?;
-    let mut out =
-        format!("# {name}: {} keys differ from the embedded paper config (configs/paper.toml)\n", diffs.len());
+    let count = match diffs.len() {
+        1 => "1 key differs".to_string(),
+        n => format!("{n} keys differ"),
+    };
+    let mut out = format!("# {name}: {count} from the embedded paper config (configs/paper.toml)\n");
     for (key, ours, paper) in diffs {
         let show = |v: Option<toml::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
         let why = comments.get(&key).map_or("(no comment in the file)", String::as_str);

@@ -63,10 +63,22 @@ pub fn target(x: f64, y: f64) -> Target {
     Target { pos: Vec2::new(x, y), acquired: false }
 }
 
-/// The paper config with `n_h` holonomic and `n_d` diff-drive agents, `n_t` targets, a
-/// large arena (walls far away), filter off, and small spawn gaps.
-pub fn open_cfg(n_h: u32, n_d: u32, n_t: u32) -> EnvConfig {
+/// The paper config on the printed equations (`configs/paper-printed.toml`'s env):
+/// eq:holo_dynamics, the kinematic unicycle and walls at the disc's edge, the rules these
+/// tests compute by hand. (The default runs VMAS's; tests of those set
+/// `dynamics = Dynamics::Vmas` themselves.)
+pub fn printed() -> EnvConfig {
     let mut c = EnvConfig::default();
+    c.dynamics = sim::config::Dynamics::Paper;
+    c.agents.v_scale_holonomic = 4.0;
+    c.agents.v_scale_diff_drive = 1.0;
+    c
+}
+
+/// The printed-equations paper config with `n_h` holonomic and `n_d` diff-drive agents,
+/// `n_t` targets, a large arena (walls far away), filter off, and small spawn gaps.
+pub fn open_cfg(n_h: u32, n_d: u32, n_t: u32) -> EnvConfig {
+    let mut c = printed();
     c.arena_size = 100.0;
     c.agents.n_holonomic = n_h;
     c.agents.n_diff_drive = n_d;
