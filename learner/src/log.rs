@@ -86,6 +86,19 @@ struct EventText {
     terminal: bool,
     /// False: said by a library below a warning, and dropped (Zenoh's session notes).
     keep: bool,
+    /// Zenoh's TLS listener refused a connection (its warning, said when a handshake
+    /// fails: the peer showed no certificate, or one the run's CA did not sign).
+    tls_refusal: bool,
+}
+
+/// Connections zenoh's TLS listener refused in this process (see [`tls_refusals`]).
+static TLS_REFUSALS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many connections zenoh's TLS listener refused in this process so far: its
+/// accept loop warns once per failed handshake (target `zenoh_link_tls`), which is where
+/// this count comes from. Zenoh does not say the peer's address there.
+pub fn tls_refusals() -> u64 {
+    TLS_REFUSALS.load(Ordering::SeqCst)
 }
 
 impl Write for EventText {
@@ -105,6 +118,16 @@ impl Drop for EventText {
         if text.is_empty() || !self.keep {
             return;
         }
+        if self.tls_refusal {
+            TLS_REFUSALS.fetch_add(1, Ordering::SeqCst);
+            // Zenoh's own hint (the open-file limit) is for its other accept errors.
+            let why =
+                text.trim_start_matches("warning: ").trim_end_matches(". Hint: increase the system open file limit.");
+            line(&format!(
+                "warning: skein: refused a TLS connection ({why}): the peer has no certificate from this run's CA"
+            ));
+            return;
+        }
         if self.terminal { line(text) } else { file_only(text) }
     }
 }
@@ -112,7 +135,7 @@ impl Drop for EventText {
 impl<'a> MakeWriter<'a> for ToLog {
     type Writer = EventText;
     fn make_writer(&'a self) -> EventText {
-        EventText { buf: Vec::new(), terminal: true, keep: true }
+        EventText { buf: Vec::new(), terminal: true, keep: true, tls_refusal: false }
     }
     fn make_writer_for(&'a self, meta: &tracing::Metadata<'_>) -> EventText {
         // Zenoh's info lines (sessions opened and closed) are noise to a user; `-v` shows them.
@@ -121,6 +144,7 @@ impl<'a> MakeWriter<'a> for ToLog {
             buf: Vec::new(),
             terminal: *meta.level() <= self.terminal,
             keep: !library_note || self.terminal >= Level::DEBUG,
+            tls_refusal: meta.target().starts_with("zenoh_link_tls") && *meta.level() == Level::WARN,
         }
     }
 }

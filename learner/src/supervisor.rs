@@ -29,7 +29,7 @@ pub enum Children {
     /// Ranks of a learner group of `ranks` with `threads` learner threads each and waits
     /// of `timeout_ms`: `skein learner-rank --run RUN --rank ID ...`, joining over Zenoh
     /// at `remote` where the group has ranks on other hosts.
-    Ranks { ranks: usize, threads: usize, timeout_ms: u64, remote: Option<String> },
+    Ranks { ranks: usize, threads: usize, timeout_ms: u64, remote: Option<(String, Vec<String>)> },
 }
 
 /// The worker processes of this host.
@@ -68,7 +68,13 @@ impl Supervisor {
 
     /// The same, of a learner group's ranks (their stderr piped into the log), that join
     /// the leader over Zenoh at `remote` where it is given.
-    pub fn of_ranks(self, ranks: usize, threads: usize, timeout: Duration, remote: Option<String>) -> Self {
+    pub fn of_ranks(
+        self,
+        ranks: usize,
+        threads: usize,
+        timeout: Duration,
+        remote: Option<(String, Vec<String>)>,
+    ) -> Self {
         let timeout_ms = timeout.as_millis() as u64;
         Supervisor { children_are: Children::Ranks { ranks, threads, timeout_ms, remote }, ..self }
     }
@@ -91,7 +97,7 @@ impl Supervisor {
                 cmd.args(["learner-rank", "--run", &self.run, "--rank", &id.to_string()]);
                 cmd.args(["--threads", &threads.to_string()]);
                 match remote {
-                    Some(endpoint) => cmd.args(["--remote", endpoint]),
+                    Some((endpoint, link)) => cmd.args(["--remote", endpoint]).args(link),
                     None => cmd.args(["--learners", &ranks.to_string(), "--timeout-ms", &timeout_ms.to_string()]),
                 }
             }

@@ -191,10 +191,45 @@ fn train_refuses_a_batch_larger_than_the_memory_up_front() {
 fn bridge_and_remote_workers_refuse_bad_endpoints_and_say_when_no_run_is_there() {
     let out = skein(&["bridge", "--run", "r", "--listen", "localhost:7447"]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("expected tcp/HOST:PORT"), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("expected tls/HOST:PORT"), "{}", text(&out.stderr));
     let out = skein(&["worker", "--run", "r", "--remote", "tcp/host:99999"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(text(&out.stderr).contains("port from 0 to 65535"), "{}", text(&out.stderr));
+    // Plain TCP off loopback, and TLS without credentials, are usage errors naming the fix.
+    let out = skein(&["worker", "--run", "r", "--remote", "tcp/10.1.2.3:7447"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("tls/10.1.2.3:7447") && text(&out.stderr).contains("--insecure"));
+    let out = skein(&["worker", "--run", "r", "--remote", "tls/10.1.2.3:7447"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("--tls-dir"), "{}", text(&out.stderr));
+    // A key others can read is refused, naming the fix; so is a directory without one.
+    let (dir, _) = temp_file("tls", "");
+    let creds = dir.join("creds");
+    std::fs::create_dir_all(&creds).unwrap();
+    for f in ["ca.pem", "host.pem", "host.key"] {
+        std::fs::write(creds.join(f), "-----BEGIN-----\n").unwrap();
+    }
+    std::fs::set_permissions(creds.join("host.key"), std::os::unix::fs::PermissionsExt::from_mode(0o644)).unwrap();
+    let c = creds.to_str().unwrap();
+    let out = skein(&["worker", "--run", "r", "--remote", "tls/10.1.2.3:7447", "--tls-dir", c]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("chmod 600") && text(&out.stderr).contains("0644"), "{}", text(&out.stderr));
+    std::fs::remove_file(creds.join("host.key")).unwrap();
+    let out = skein(&["worker", "--run", "r", "--remote", "tls/10.1.2.3:7447", "--tls-dir", c]);
+    assert!(text(&out.stderr).contains("host.key"), "{}", text(&out.stderr));
+    // `skein train` refuses plain TCP off loopback before it takes the run directory.
+    let run_dir = dir.join("run");
+    let out = skein(&["train", "--listen", "tcp/0.0.0.0:7447", "--run-dir", run_dir.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("--insecure"), "{}", text(&out.stderr));
+    assert!(!run_dir.exists(), "a refused run took its directory");
+    // Credentials are issued only from a run's CA.
+    let out = skein(&["credentials", "--run-dir", run_dir.to_str().unwrap(), "--out", dir.join("w").to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("has no CA key"), "{}", text(&out.stderr));
+    let out = skein(&["worker", "--run", "r", "--tls-dir", "/tmp"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("go with --remote"), "{}", text(&out.stderr));
     let out = skein(&["bridge", "--run", "a/b", "--connect", "tcp/127.0.0.1:7447"]);
     assert!(text(&out.stderr).contains("cannot be part of a Zenoh key"), "{}", text(&out.stderr));
     // Neither side given: clap's usage error.

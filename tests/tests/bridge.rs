@@ -56,7 +56,8 @@ impl TwoHosts {
         let names = [format!("learner-host-{tag}"), format!("worker-host-{tag}")];
         let (side_a, side_b) = (host_dir(&dir, &names[0]), host_dir(&dir, &names[1]));
         let run_dir = side_a.join("run");
-        let endpoint = format!("tcp/{}:7447", net.ip_a);
+        // The secure recipe: mutual TLS, the run's credentials made by `skein train`.
+        let endpoint = format!("tls/{}:7447", net.ip_a);
         Some(TwoHosts { net, dir, side_a, side_b, run_dir, endpoint, names })
     }
 
@@ -70,9 +71,20 @@ impl TwoHosts {
         skein_on(&self.net, true, &self.side_a, &args, log)
     }
 
-    /// `skein worker --remote` with 1 worker on the worker host, stderr to `log`.
+    /// `skein worker --remote` with 1 worker on the worker host, stderr to `log`, with
+    /// the credentials `skein credentials` issued it from the run's CA (once).
     fn remote_worker(&self, run: &str, log: &Path) -> Child {
-        let args = ["worker", "--run", run, "--remote", &self.endpoint, "--workers", "1"];
+        let creds = self.side_b.join("tls");
+        if !creds.exists() {
+            issue_credentials(&self.run_dir, &creds);
+        }
+        self.remote_worker_with(run, &creds, log)
+    }
+
+    /// `skein worker --remote` with the credentials in `creds`.
+    fn remote_worker_with(&self, run: &str, creds: &Path, log: &Path) -> Child {
+        let args = ["worker", "--run", run, "--remote", &self.endpoint, "--workers", "1", "--tls-dir"];
+        let args = [&args[..], &[creds.to_str().unwrap()]].concat();
         skein_on(&self.net, false, &self.side_b, &args, log)
     }
 }
@@ -293,6 +305,13 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
     let text = || std::fs::read_to_string(&log).unwrap_or_default();
     assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
     let run = learner::run::options::run_id_of(&run_dir);
+    // Plain TCP (loopback) carries the config in the clear: what the TLS test's tap
+    // would read without TLS.
+    let tap = Tap::start(format!("127.0.0.1:{port}").parse().unwrap());
+    let tapped = zenoh_peer(&format!("tcp/127.0.0.1:{}", tap.port));
+    assert!(wait_for(Duration::from_secs(20), || latest_config(&tapped, &run).is_some()), "no config over plain TCP");
+    assert!(tap.saw(b"frames_per_batch"), "plain TCP did not carry the config's text through the tap");
+    drop(tapped);
     let session = zenoh_peer(&endpoint);
     std::thread::sleep(Duration::from_millis(500));
     let put = |key: &str, bytes: Vec<u8>| session.put(format!("skein/{run}/{key}"), bytes).wait().unwrap();
@@ -343,4 +362,184 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
         assert!(t.contains(cause), "no refusal for {cause:?}\n{t}");
     }
     assert!(!t.contains("refused a chunk"), "a bad frame reached the learner\n{t}");
+}
+
+/// A zenoh peer that connects to `endpoint` over TLS with the CA certificate of `creds`
+/// and, where `creds` has one, its host certificate and key (a worker host's session).
+fn tls_peer(endpoint: &str, creds: &Path) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
+    c.insert_json5("connect/timeout_ms", "3000").unwrap();
+    c.insert_json5("connect/exit_on_failure", "false").unwrap();
+    let path = |f: &str| serde_json::to_string(&creds.join(f).to_string_lossy()).unwrap();
+    c.insert_json5("transport/link/tls/root_ca_certificate", &path("ca.pem")).unwrap();
+    if creds.join("host.pem").exists() {
+        // Zenoh's client shows its certificate only under mTLS.
+        c.insert_json5("transport/link/tls/enable_mtls", "true").unwrap();
+        c.insert_json5("transport/link/tls/connect_certificate", &path("host.pem")).unwrap();
+        c.insert_json5("transport/link/tls/connect_private_key", &path("host.key")).unwrap();
+    }
+    zenoh::open(c).wait().expect("zenoh session")
+}
+
+/// The config frame the learner host's bridge answers a worker host's query with.
+fn latest_config(session: &zenoh::Session, run: &str) -> Option<Vec<u8>> {
+    let replies = session.get(format!("skein/{run}/latest/*")).timeout(Duration::from_secs(3)).wait().ok()?;
+    while let Ok(Some(reply)) = replies.recv_timeout(Duration::from_secs(3)) {
+        if let Ok(s) = reply.result()
+            && s.key_expr().as_str().ends_with("/config")
+        {
+            return Some(s.payload().to_bytes().into_owned());
+        }
+    }
+    None
+}
+
+/// The link as someone on the network sees it: through a tap, a worker host's TLS
+/// session gets the run's config, and the tap's bytes never hold its text; a peer that
+/// trusts the run's CA but shows no certificate of its own gets nothing, and the
+/// learner host's bridge counts and logs the refusal.
+#[test]
+fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() {
+    let dir = scratch("bridge-tls-tap");
+    let port = 20_000 + (std::process::id() + 9_973) % 20_000;
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let (log, run_dir, cfg) = (dir.join("train.log"), dir.join("run"), tiny_config());
+    let mut train = skein()
+        .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
+        .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let text = || std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
+    let run = learner::run::options::run_id_of(&run_dir);
+    let creds = dir.join("worker-host-tls");
+    issue_credentials(&run_dir, &creds);
+    let tap = Tap::start(format!("127.0.0.1:{port}").parse().unwrap());
+    let session = tls_peer(&format!("tls/127.0.0.1:{}", tap.port), &creds);
+    let mut config = None;
+    assert!(wait_for(Duration::from_secs(20), || {
+        config = latest_config(&session, &run);
+        config.is_some()
+    }));
+    let config = config.unwrap();
+    let needle = b"frames_per_batch";
+    assert!(config.windows(needle.len()).any(|w| w == needle), "the config frame holds the config's text");
+    assert!(tap.bytes() > config.len(), "the config did not cross the tap ({} bytes)", tap.bytes());
+    assert!(!tap.saw(needle), "the config crossed the link in the clear");
+    assert!(!tap.saw(run.as_bytes()), "the run id crossed the link in the clear");
+    drop(session);
+    // The CA's certificate but no host certificate: refused before any service answers.
+    let bare = dir.join("no-certificate");
+    std::fs::create_dir_all(&bare).unwrap();
+    std::fs::copy(creds.join("ca.pem"), bare.join("ca.pem")).unwrap();
+    let stranger = tls_peer(&endpoint, &bare);
+    assert_eq!(latest_config(&stranger, &run), None, "a peer without a certificate read the config");
+    drop(stranger);
+    assert!(
+        wait_for(Duration::from_secs(10), || text().contains("refused a TLS connection")),
+        "no refusal logged\n{}",
+        text()
+    );
+    sigterm(&train);
+    let status = wait_exit(&mut train, Duration::from_secs(60));
+    let t = text();
+    assert!(status.is_some_and(|s| s.success()), "{status:?}\n{t}");
+    assert!(t.contains("tls-handshake"), "the bridge's final line counts no TLS refusal\n{t}");
+}
+
+/// A worker host whose certificate another run's CA signed is refused: it adds no
+/// frame to any batch, and the learner host's bridge counts the refusal; the run goes on.
+#[test]
+fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chunk() {
+    let Some(hosts) = TwoHosts::new("f", "bridge-foreign-ca") else { return };
+    let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
+    let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
+    let mut train = hosts.train(&log_a);
+    let logs = || {
+        format!(
+            "--- learner host:\n{}\n--- worker host:\n{}",
+            std::fs::read_to_string(&log_a).unwrap_or_default(),
+            std::fs::read_to_string(&log_b).unwrap_or_default()
+        )
+    };
+    assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::run::options::run_id_of(run_dir);
+    // Credentials of another run: its own CA, a host certificate it signed.
+    let other = hosts.side_b.join("other-run-tls");
+    learner::bridge::tls::make_run_credentials(&other, "another-run", &["another-host".into()]).unwrap();
+    let foreign = hosts.side_b.join("foreign-tls");
+    learner::bridge::tls::issue(&other, &foreign, &["worker-host".into()], Duration::from_secs(3600)).unwrap();
+    let mut worker = hosts.remote_worker_with(&run, &foreign, &log_b);
+    let rows_then = metrics(run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(run_dir).len() > rows_then + 5
+            && std::fs::read_to_string(&log_a).unwrap_or_default().contains("refused a TLS connection")),
+        "no refusal, or training stopped\n{}",
+        logs()
+    );
+    let rows = metrics(run_dir);
+    assert!(rows.iter().all(|r| remote_frames(r) == 0), "a refused host's frames entered a batch\n{}", logs());
+    let _ = worker.kill();
+    let _ = worker.wait();
+    sigterm(&train);
+    let status = wait_exit(&mut train, Duration::from_secs(60));
+    assert!(status.is_some_and(|s| s.success()), "learner: {status:?}\n{}", logs());
+    assert!(logs().contains("tls-handshake"), "the bridge's final line counts no TLS refusal\n{}", logs());
+}
+
+/// A worker host's certificate that expires mid-run: its link closes at the expiry (the
+/// learner host's bridge watches its peers' certificates) and it cannot join again, so
+/// its frames stop; the run goes on with the learner host's own worker.
+#[test]
+fn a_worker_hosts_certificate_that_expires_mid_run_ends_its_part() {
+    let Some(hosts) = TwoHosts::new("x", "bridge-expiry") else { return };
+    let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
+    let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
+    let mut train = hosts.train(&log_a);
+    let logs = || {
+        format!(
+            "--- learner host:\n{}\n--- worker host:\n{}",
+            std::fs::read_to_string(&log_a).unwrap_or_default(),
+            std::fs::read_to_string(&log_b).unwrap_or_default()
+        )
+    };
+    assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
+    let run = learner::run::options::run_id_of(run_dir);
+    let creds = hosts.side_b.join("short-tls");
+    let o = skein()
+        .args(["credentials", "--run-dir", run_dir.to_str().unwrap(), "--out", creds.to_str().unwrap()])
+        .args(["--valid-for", "20s"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let issued = std::time::Instant::now();
+    let mut worker = hosts.remote_worker_with(&run, &creds, &log_b);
+    let with_remote = |rows: &[serde_json::Value]| rows.iter().filter(|r| remote_frames(r) > 0).count();
+    assert!(
+        wait_for(Duration::from_secs(18), || with_remote(&metrics(run_dir)) >= 1),
+        "the worker host never took part while its certificate was valid\n{}",
+        logs()
+    );
+    // Past the expiry, and the link lease and a batch after it.
+    while issued.elapsed() < Duration::from_secs(28) {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let rows_then = metrics(run_dir).len();
+    assert!(
+        wait_for(Duration::from_secs(60), || metrics(run_dir).len() > rows_then + 10),
+        "training stopped\n{}",
+        logs()
+    );
+    let late = &metrics(run_dir)[rows_then..];
+    assert_eq!(with_remote(late), 0, "frames of an expired certificate's host entered batches\n{}", logs());
+    let _ = worker.kill();
+    let _ = worker.wait();
+    sigterm(&train);
+    let status = wait_exit(&mut train, Duration::from_secs(60));
+    assert!(status.is_some_and(|s| s.success()), "learner: {status:?}\n{}", logs());
 }

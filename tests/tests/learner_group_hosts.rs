@@ -119,7 +119,8 @@ impl TwoHosts {
         let names = [format!("leader-host-{tag}"), format!("rank-host-{tag}")];
         let (side_a, side_b) = (host_dir(&dir, &names[0]), host_dir(&dir, &names[1]));
         let run_dir = side_a.join("run");
-        let endpoint = format!("tcp/{}:7449", net.ip_a);
+        // The secure recipe: mutual TLS, the run's credentials made by `skein train`.
+        let endpoint = format!("tls/{}:7449", net.ip_a);
         Some(TwoHosts { net, _dir: dir, side_a, side_b, run_dir, endpoint, names })
     }
 
@@ -146,10 +147,20 @@ impl TwoHosts {
         self.skein_on(true, &args, log)
     }
 
-    /// The rank on the other host.
+    /// The rank on the other host, with the credentials `skein credentials` issued it
+    /// from the run's CA (once).
     fn rank(&self, log: &Path) -> Child {
         let run = learner::run::options::run_id_of(&self.run_dir);
-        self.skein_on(false, &["learner-rank", "--run", &run, "--remote", &self.endpoint], log)
+        let creds = self.side_b.join("tls");
+        if !creds.exists() {
+            assert!(
+                wait_for(Duration::from_secs(60), || self.run_dir.join("tls/ca.pem").exists()),
+                "the leader made no credentials"
+            );
+            common::issue_credentials(&self.run_dir, &creds);
+        }
+        let args = ["learner-rank", "--run", &run, "--remote", &self.endpoint, "--tls-dir", creds.to_str().unwrap()];
+        self.skein_on(false, &args, log)
     }
 }
 

@@ -11,7 +11,7 @@
 use crate::bench::dist::column;
 use crate::bench::sim::median;
 use crate::bridge::netns::{VethPair, iceoryx2_host_dir, iceoryx2_host_root};
-use crate::bridge::{Side, zenoh_config};
+use crate::bridge::{LinkSecurity, Side, zenoh_config};
 use crate::plots::report::read_rows;
 use crate::run::options::{RunStart, TrainOptions, run_id_of};
 use crate::run::train::run as train_run;
@@ -46,6 +46,9 @@ pub struct BenchBridgeArgs {
     /// The far end of the chunk measurement (started by the bench itself).
     #[arg(long, hide = true, value_name = "ENDPOINT")]
     pub peer: Option<String>,
+    /// The far end's credentials, for a tls/ endpoint.
+    #[arg(long, hide = true, value_name = "DIR")]
+    pub peer_tls_dir: Option<PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -63,6 +66,18 @@ struct BridgeResult {
     added_latency_ms: f64,
     /// Chunks back to back.
     gb_per_s: f64,
+    /// From starting the far end until its session is seen here (process start, link
+    /// and session handshake), plain TCP.
+    connect_ms: f64,
+    /// The same four over mutual TLS on the same link, and its throughput's ratio to
+    /// plain TCP's.
+    tls_gb_per_s: f64,
+    tls_over_plain: f64,
+    tls_chunk_latency_ms: f64,
+    tls_small_rtt_ms: f64,
+    /// As `connect_ms`, with the TLS handshake: the difference is what a reconnect's
+    /// handshake adds.
+    tls_connect_ms: f64,
     repeats: usize,
     iterations: u64,
     /// Seconds per training iteration (medians), one local worker and one remote worker.
@@ -78,7 +93,8 @@ const KEY: &str = "skein/bench-bridge";
 /// `skein bench bridge`.
 pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     if let Some(endpoint) = &args.peer {
-        return peer(endpoint);
+        let security = args.peer_tls_dir.clone().map_or(LinkSecurity::Plain, LinkSecurity::Tls);
+        return peer(endpoint, &security);
     }
     crate::usage_ensure!(args.repeats >= 1, "--repeats must be >= 1");
     crate::usage_ensure!(args.workers >= 1, "--workers must be >= 1");
@@ -100,60 +116,29 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         Err(_) => std::process::Command::new(program),
     };
 
-    // Chunks over the link.
-    let endpoint = format!("tcp/{ip_a}:{port}");
-    let session = zenoh::open(zenoh_config(&Side::Learner { listen: endpoint.clone() })?)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot listen on {endpoint}: {e}"))?;
-    let acks = session
-        .declare_subscriber(format!("{KEY}/ack"))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))?;
-    let mut peer_proc =
-        far(&exe).args(["bench", "bridge", "--peer", &endpoint]).spawn().context("cannot start the peer")?;
-    let t0 = Instant::now();
-    loop {
-        let r = session.liveliness().get(format!("{KEY}/alive")).timeout(Duration::from_millis(500)).wait();
-        if r.is_ok_and(|r| r.recv_timeout(Duration::from_millis(500)).is_ok_and(|x| x.is_some())) {
-            break;
+    // Chunks over the link: plain TCP, then mutual TLS on the same link.
+    let creds = std::env::temp_dir().join(format!("skein-bench-bridge-tls-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&creds);
+    crate::bridge::tls::make_run_credentials(&creds.join("learner"), "bench", std::slice::from_ref(&ip_a))?;
+    crate::bridge::tls::issue(
+        &creds.join("learner"),
+        &creds.join("peer"),
+        &["bench-peer".to_string()],
+        crate::bridge::tls::DEFAULT_VALIDITY,
+    )?;
+    let over = |proto: &str, offset: u32, security: &LinkSecurity, peer_dir: Option<&std::path::Path>| {
+        let endpoint = format!("{proto}/{ip_a}:{}", port + offset);
+        let mut cmd = far(&exe);
+        cmd.args(["bench", "bridge", "--peer", &endpoint]);
+        if let Some(d) = peer_dir {
+            cmd.args(["--peer-tls-dir", &d.to_string_lossy()]);
         }
-        if t0.elapsed() > Duration::from_secs(30) || matches!(peer_proc.try_wait(), Ok(Some(_))) {
-            let _ = peer_proc.kill();
-            bail!("the peer never connected to {endpoint}");
-        }
-    }
-    let run = run_hash(KEY);
-    let values: Vec<f32> = (0..layout.len()).map(|i| i as f32).collect();
-    let h = RolloutHeader { magic: MAGIC, payload_len: values.len() as u64, ..Default::default() };
-    let send =
-        |kind: &str, f: Vec<u8>| session.put(format!("{KEY}/{kind}"), f).wait().map_err(|e| anyhow::anyhow!("{e}"));
-    let ack = || acks.recv_timeout(Duration::from_secs(30)).ok().flatten().context("no acknowledgement within 30 s");
-    let mut small = Vec::new();
-    for _ in 0..args.repeats {
-        let t = Instant::now();
-        send("plan", encode(FrameKind::Plan, run, 0, &Plan::default(), &[]))?;
-        ack()?;
-        small.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    let mut chunk = Vec::new();
-    for _ in 0..args.repeats {
-        let t = Instant::now();
-        send("rollouts", encode(FrameKind::Rollout, run, 0, &h, bytemuck::cast_slice(&values)))?;
-        ack()?;
-        chunk.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    let t = Instant::now();
-    for _ in 0..args.repeats {
-        send("rollouts", encode(FrameKind::Rollout, run, 0, &h, bytemuck::cast_slice(&values)))?;
-    }
-    for _ in 0..args.repeats {
-        ack()?;
-    }
-    let gb_per_s = (args.repeats * layout.len() * 4) as f64 / t.elapsed().as_secs_f64() / 1e9;
-    send("stop", Vec::new())?;
-    let _ = peer_proc.wait();
-    drop(acks);
-    let _ = session.close().wait();
+        chunks_over(&endpoint, security, cmd, &layout, args.repeats)
+    };
+    let plain = over("tcp", 0, &LinkSecurity::Plain, None);
+    let tls = over("tls", 2, &LinkSecurity::Tls(creds.join("learner")), Some(&creds.join("peer")));
+    let _ = std::fs::remove_dir_all(&creds);
+    let (plain, tls) = (plain?, tls?);
 
     // Training: one local worker, then one remote worker.
     let (mut local, mut remote) = (None, None);
@@ -166,6 +151,8 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
             iterations: Some(args.iterations),
             workers: Some(workers),
             listen,
+            // The bench's own veth pair: nobody else is on it.
+            link: crate::bridge::LinkArgs { tls_dir: None, insecure: true },
             ..TrainOptions::new(RunStart::New { config: Box::new(cfg.clone()), run_dir: Some(dir), force: false })
         };
         train_run(&targs(base.join("local"), 1, None))?;
@@ -176,7 +163,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         iceoryx2_host_dir(&host, "bench")?;
         let endpoint = format!("tcp/{ip_a}:{}", port + 1);
         let mut worker = far(&exe)
-            .args(["worker", "--run", &run_id_of(&run_dir), "--remote", &endpoint, "--workers", "1"])
+            .args(["worker", "--run", &run_id_of(&run_dir), "--remote", &endpoint, "--workers", "1", "--insecure"])
             .current_dir(&host)
             .spawn()
             .context("cannot start the remote worker host")?;
@@ -192,16 +179,20 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&base);
         let _ = std::fs::remove_dir_all(iceoryx2_host_root("bench"));
     }
-    let small_rtt_ms = median(small);
-    let chunk_latency_ms = median(chunk);
     let res = BridgeResult {
         bench: "bridge",
         link,
         chunk_bytes: layout.len() * 4,
-        small_rtt_ms,
-        chunk_latency_ms,
-        added_latency_ms: chunk_latency_ms - small_rtt_ms / 2.0,
-        gb_per_s,
+        small_rtt_ms: plain.small_rtt_ms,
+        chunk_latency_ms: plain.chunk_latency_ms,
+        added_latency_ms: plain.chunk_latency_ms - plain.small_rtt_ms / 2.0,
+        gb_per_s: plain.gb_per_s,
+        connect_ms: plain.connect_ms,
+        tls_gb_per_s: tls.gb_per_s,
+        tls_over_plain: tls.gb_per_s / plain.gb_per_s,
+        tls_chunk_latency_ms: tls.chunk_latency_ms,
+        tls_small_rtt_ms: tls.small_rtt_ms,
+        tls_connect_ms: tls.connect_ms,
         repeats: args.repeats,
         iterations: args.iterations,
         local_s_per_iteration: local.map(|t| t.0),
@@ -214,17 +205,94 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&res)?);
     } else {
         println!(
-            "bridge over {}: {:.1} MB chunk {:.2} ms (small frame round trip {:.2} ms), {:.2} GB/s; training {:?} s/it with a remote worker vs {:?} with a local one",
+            "bridge over {}: {:.1} MB chunk {:.2} ms (small frame round trip {:.2} ms), {:.2} GB/s; over mutual TLS {:.2} ms, {:.2} GB/s ({:.2}x), connecting in {:.0} ms against {:.0}; training {:?} s/it with a remote worker vs {:?} with a local one",
             res.link,
             res.chunk_bytes as f64 / 1e6,
             res.chunk_latency_ms,
             res.small_rtt_ms,
             res.gb_per_s,
+            res.tls_chunk_latency_ms,
+            res.tls_gb_per_s,
+            res.tls_over_plain,
+            res.tls_connect_ms,
+            res.connect_ms,
             res.remote_s_per_iteration,
             res.local_s_per_iteration
         );
     }
     Ok(())
+}
+
+/// What one link carried: medians of `repeats`.
+struct ChunkTimes {
+    small_rtt_ms: f64,
+    chunk_latency_ms: f64,
+    gb_per_s: f64,
+    connect_ms: f64,
+}
+
+/// Listens on `endpoint` (secured by `security`), starts the far end with `far`, and
+/// times small frames and chunks of `layout` to it and their acknowledgements back.
+fn chunks_over(
+    endpoint: &str,
+    security: &LinkSecurity,
+    mut far: std::process::Command,
+    layout: &ChunkLayout,
+    repeats: usize,
+) -> anyhow::Result<ChunkTimes> {
+    let session = zenoh::open(zenoh_config(&Side::Learner { listen: endpoint.to_string() }, security)?)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot listen on {endpoint}: {e}"))?;
+    let acks = session
+        .declare_subscriber(format!("{KEY}/ack"))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))?;
+    let t0 = Instant::now();
+    let mut peer_proc = far.spawn().context("cannot start the peer")?;
+    loop {
+        let r = session.liveliness().get(format!("{KEY}/alive")).timeout(Duration::from_millis(500)).wait();
+        if r.is_ok_and(|r| r.recv_timeout(Duration::from_millis(500)).is_ok_and(|x| x.is_some())) {
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(30) || matches!(peer_proc.try_wait(), Ok(Some(_))) {
+            let _ = peer_proc.kill();
+            bail!("the peer never connected to {endpoint}");
+        }
+    }
+    let connect_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let run = run_hash(KEY);
+    let values: Vec<f32> = (0..layout.len()).map(|i| i as f32).collect();
+    let h = RolloutHeader { magic: MAGIC, payload_len: values.len() as u64, ..Default::default() };
+    let send =
+        |kind: &str, f: Vec<u8>| session.put(format!("{KEY}/{kind}"), f).wait().map_err(|e| anyhow::anyhow!("{e}"));
+    let ack = || acks.recv_timeout(Duration::from_secs(30)).ok().flatten().context("no acknowledgement within 30 s");
+    let mut small = Vec::new();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        send("plan", encode(FrameKind::Plan, run, 0, &Plan::default(), &[]))?;
+        ack()?;
+        small.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let mut chunk = Vec::new();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        send("rollouts", encode(FrameKind::Rollout, run, 0, &h, bytemuck::cast_slice(&values)))?;
+        ack()?;
+        chunk.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let t = Instant::now();
+    for _ in 0..repeats {
+        send("rollouts", encode(FrameKind::Rollout, run, 0, &h, bytemuck::cast_slice(&values)))?;
+    }
+    for _ in 0..repeats {
+        ack()?;
+    }
+    let gb_per_s = (repeats * layout.len() * 4) as f64 / t.elapsed().as_secs_f64() / 1e9;
+    send("stop", Vec::new())?;
+    let _ = peer_proc.wait();
+    drop(acks);
+    let _ = session.close().wait();
+    Ok(ChunkTimes { small_rtt_ms: median(small), chunk_latency_ms: median(chunk), gb_per_s, connect_ms })
 }
 
 /// Median seconds per iteration and collection seconds of a run's metrics.
@@ -235,8 +303,8 @@ fn timings(run_dir: &std::path::Path) -> anyhow::Result<(f64, f64)> {
 }
 
 /// The far end: checks and reads every frame as a bridge does, acknowledges it.
-fn peer(endpoint: &str) -> anyhow::Result<()> {
-    let session = zenoh::open(zenoh_config(&Side::Workers { connect: endpoint.to_string() })?)
+fn peer(endpoint: &str, security: &LinkSecurity) -> anyhow::Result<()> {
+    let session = zenoh::open(zenoh_config(&Side::Workers { connect: endpoint.to_string() }, security)?)
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let frames = session.declare_subscriber(format!("{KEY}/*")).wait().map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -254,6 +254,8 @@ fn time_group(
         ranks: 2,
         remote: net.is_some() as usize,
         listen: net.as_ref().map(|(e, _)| e.clone()),
+        // The bench's own veth pair: nobody else is on it.
+        link: crate::bridge::LinkArgs { tls_dir: None, insecure: true },
         threads: 1,
         timeout: Duration::from_secs(30),
     };
@@ -316,7 +318,7 @@ fn time_over_zenoh(
     let exe = std::env::current_exe().context("cannot find the skein binary")?;
     let mut rank = pair
         .command(false, &exe)
-        .args(["learner-rank", "--run", &run, "--remote", &endpoint, "--rank", "1", "--threads", "1"])
+        .args(["learner-rank", "--run", &run, "--remote", &endpoint, "--rank", "1", "--threads", "1", "--insecure"])
         .stdout(std::process::Stdio::null())
         .spawn()
         .context("cannot start learner rank 1 in the namespace")?;

@@ -25,9 +25,11 @@
 
 mod learner_end;
 pub mod netns;
+pub mod tls;
 mod worker_end;
 
 use learner_end::LearnerSide;
+pub use tls::{LinkArgs, LinkSecurity};
 use worker_end::WorkerSide;
 pub use worker_end::remote_workers;
 
@@ -69,6 +71,8 @@ const STOP_LINGER: Duration = Duration::from_millis(1500);
 const INTERRUPT_LINGER: Duration = Duration::from_secs(60);
 /// The learner's side leaves this long after its learner's node is gone.
 const LEARNER_GRACE: Duration = Duration::from_secs(3);
+/// The cause under which refused TLS handshakes are counted (`refused_by`).
+pub const TLS_REFUSED: &str = "tls-handshake";
 /// Relayed stats records remembered, so a record never travels back where it came from.
 const ECHO_MEMORY: usize = 4096;
 
@@ -78,10 +82,11 @@ pub struct BridgeArgs {
     /// The run to relay (printed by `skein train`).
     #[arg(long)]
     pub run: String,
-    /// On the learner's host: accept worker hosts on this endpoint (tcp/ADDR:PORT).
+    /// On the learner's host: accept worker hosts on this endpoint (tls/ADDR:PORT; tcp/ on
+    /// loopback or with --insecure).
     #[arg(long, value_name = "ENDPOINT", conflicts_with = "connect", required_unless_present = "connect")]
     pub listen: Option<String>,
-    /// On a worker host: connect to the learner host's bridge (tcp/HOST:PORT).
+    /// On a worker host: connect to the learner host's bridge (tls/HOST:PORT).
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Option<String>,
     /// Seconds to wait for the run (listen) or the learner host (connect) at the start.
@@ -93,6 +98,9 @@ pub struct BridgeArgs {
     /// Print the final counters as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// How the link is secured.
+    #[command(flatten)]
+    pub link: LinkArgs,
 }
 
 /// What a bridge relayed and refused.
@@ -140,21 +148,24 @@ struct Latest {
     frames: BTreeMap<&'static str, Arc<Vec<u8>>>,
 }
 
-/// Checks an endpoint: `tcp/HOST:PORT`.
+/// Checks an endpoint: `tls/HOST:PORT` (mutual TLS) or `tcp/HOST:PORT` (plain).
 pub fn check_endpoint(e: &str) -> anyhow::Result<()> {
-    let Some((host, port)) = e.strip_prefix("tcp/").and_then(|rest| rest.rsplit_once(':')) else {
-        crate::usage_bail!("endpoint {e:?}: expected tcp/HOST:PORT");
+    let rest = e.strip_prefix("tls/").or_else(|| e.strip_prefix("tcp/"));
+    let Some((host, port)) = rest.and_then(|rest| rest.rsplit_once(':')) else {
+        crate::usage_bail!("endpoint {e:?}: expected tls/HOST:PORT (or tcp/HOST:PORT)");
     };
     if host.is_empty() || port.parse::<u16>().is_err() {
-        crate::usage_bail!("endpoint {e:?}: expected tcp/HOST:PORT with a port from 0 to 65535");
+        crate::usage_bail!("endpoint {e:?}: expected tls/HOST:PORT with a port from 0 to 65535");
     }
     Ok(())
 }
 
 /// The Zenoh settings of a bridge of `side`: peer mode, no multicast scouting, a short
-/// lease, big receive buffers; a worker host connects in the background and reconnects.
-pub fn zenoh_config(side: &Side) -> anyhow::Result<zenoh::Config> {
+/// lease, big receive buffers, the link secured by `security`; a worker host connects in
+/// the background and reconnects.
+pub fn zenoh_config(side: &Side, security: &LinkSecurity) -> anyhow::Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
+    tls::apply(&mut c, security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
@@ -170,6 +181,8 @@ pub fn zenoh_config(side: &Side) -> anyhow::Result<zenoh::Config> {
         }
         Side::Workers { connect } => {
             set(&mut c, "connect/endpoints", format!("[\"{connect}\"]"))?;
+            // A peer listens on tcp/[::]:0 by default: a worker host listens nowhere.
+            set(&mut c, "listen/endpoints", "[]".into())?;
             // Connect in the background and reconnect after a cut, every second at most.
             set(&mut c, "connect/timeout_ms", "-1".into())?;
             set(&mut c, "connect/exit_on_failure", "false".into())?;
@@ -229,7 +242,13 @@ type WeightsPublisher = Publisher<ipc::Service, [f32], WeightsHeader>;
 
 impl Bridge {
     /// Joins the run's services on this host and opens the Zenoh session.
-    pub fn start(run: &str, side: Side, timeout: Duration, patience: Duration) -> anyhow::Result<Self> {
+    pub fn start(
+        run: &str,
+        side: Side,
+        security: &LinkSecurity,
+        timeout: Duration,
+        patience: Duration,
+    ) -> anyhow::Result<Self> {
         frames::check_run_id(run)?;
         let endpoint = match &side {
             Side::Learner { listen } => listen.clone(),
@@ -257,7 +276,7 @@ impl Bridge {
         } else {
             Role::Workers(WorkerSide::open(&services, run, patience)?)
         };
-        let session = zenoh::open(zenoh_config(&side)?)
+        let session = zenoh::open(zenoh_config(&side, security)?)
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot open a Zenoh session on {endpoint}: {e}"))?;
         let (tx, rx) = std::sync::mpsc::channel();
@@ -542,6 +561,13 @@ impl Bridge {
 
     /// Every [`TICK`]: liveliness both ways, catching up, iceoryx2 connections.
     fn tick(&mut self) -> anyhow::Result<()> {
+        // Connections refused by the TLS handshake, counted where zenoh logs them.
+        let tls = crate::log::tls_refusals();
+        let counted = self.counters.refused_by.get(TLS_REFUSED).copied().unwrap_or(0);
+        if tls > counted {
+            self.counters.refused += tls - counted;
+            self.counters.refused_by.insert(TLS_REFUSED.to_string(), tls);
+        }
         let peers = wire::scan(&self.run);
         let _ = self.stats_pub.update_connections();
         if let Role::Learner(l) = &mut self.role {
@@ -741,8 +767,13 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
             crate::usage_bail!("--{what} {s}: must be > 0 and at most {max:e} seconds")
         }
     };
-    let mut b =
-        Bridge::start(&args.run, side.clone(), secs(args.timeout, "timeout")?, secs(args.patience, "patience")?)?;
+    let (flag, endpoint) = match &side {
+        Side::Learner { listen } => ("--listen", listen),
+        Side::Workers { connect } => ("--connect", connect),
+    };
+    let security = args.link.security(flag, endpoint)?;
+    let (timeout, patience) = (secs(args.timeout, "timeout")?, secs(args.patience, "patience")?);
+    let mut b = Bridge::start(&args.run, side.clone(), &security, timeout, patience)?;
     match &side {
         Side::Learner { listen } => tracing::info!("skein bridge: relaying run {} on {listen}", args.run),
         Side::Workers { connect } => tracing::info!("skein bridge: relaying run {} to {connect}", args.run),
@@ -764,15 +795,18 @@ pub fn run(args: &BridgeArgs) -> anyhow::Result<BridgeCounters> {
         }
         b.step(TICK)?;
     };
+    b.tick()?;
     let c = b.counters.clone();
+    let causes = c.refused_by.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ");
     tracing::info!(
-        "skein bridge: {reason}; sent {} frames ({:.1} MB), received {} ({:.1} MB), {} chunks, refused {}",
+        "skein bridge: {reason}; sent {} frames ({:.1} MB), received {} ({:.1} MB), {} chunks, refused {}{}",
         c.frames_sent,
         c.bytes_sent as f64 / 1e6,
         c.frames_received,
         c.bytes_received as f64 / 1e6,
         c.chunks,
-        c.refused
+        c.refused,
+        if causes.is_empty() { String::new() } else { format!(" ({causes})") }
     );
     if args.json {
         println!("{}", serde_json::to_string(&c)?);

@@ -181,13 +181,14 @@ fn remote_id_base() -> u32 {
 /// worker processes on this host; a worker that exits while the run goes on is started
 /// again. Returns when the run stops, the learner host stays unreachable past the
 /// patience, or on Ctrl-C.
-pub fn remote_workers(run: &str, endpoint: &str, n: usize) -> anyhow::Result<BridgeCounters> {
+pub fn remote_workers(run: &str, endpoint: &str, security: &LinkSecurity, n: usize) -> anyhow::Result<BridgeCounters> {
     if n == 0 || n > wire::MAX_WORKERS {
         crate::usage_bail!("--workers {n}: a host runs 1 to {} workers", wire::MAX_WORKERS);
     }
     let mut b = Bridge::start(
         run,
         Side::Workers { connect: endpoint.to_string() },
+        security,
         Duration::from_secs(30),
         Duration::from_secs(60),
     )?;

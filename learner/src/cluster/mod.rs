@@ -55,6 +55,8 @@ pub struct ClusterOptions {
     pub max_policy_lag: u64,
     /// Start `skein bridge --listen` on this endpoint, for workers on other hosts.
     pub listen: Option<String>,
+    /// How that link is secured (passed to `skein bridge`).
+    pub link: crate::bridge::LinkArgs,
     /// A live worker silent this long is hung (`None`: derived from the chunk times).
     pub worker_timeout: Option<Duration>,
 }
@@ -167,11 +169,12 @@ fn publish_config(publisher: &Publisher<ipc::Service, [u8], ()>, config_toml: &s
 
 /// Starts `skein bridge --listen ENDPOINT` for run `run`. It keeps this terminal: it may
 /// outlive the learner (to relay the stop), and a pipe would close under it.
-fn start_bridge(run: &str, endpoint: &str) -> anyhow::Result<Child> {
+fn start_bridge(run: &str, endpoint: &str, link: &crate::bridge::LinkArgs) -> anyhow::Result<Child> {
     crate::bridge::check_endpoint(endpoint)?;
     let exe = std::env::current_exe().context("cannot find the skein binary to start the bridge")?;
     Command::new(exe)
         .args(["bridge", "--run", run, "--listen", endpoint])
+        .args(link.to_args())
         .spawn()
         .context("cannot start `skein bridge`")
 }
@@ -232,7 +235,7 @@ impl Cluster {
             c.spawn()?;
         }
         if let Some(endpoint) = c.opts.listen.clone() {
-            c.bridge = Some(start_bridge(run, &endpoint)?);
+            c.bridge = Some(start_bridge(run, &endpoint, &c.opts.link)?);
         }
         c.wait_for_workers()?;
         Ok(c)

@@ -45,14 +45,17 @@ pub enum Command {
         #[arg(long, conflicts_with = "remote")]
         worker_id: Option<u32>,
         /// The learner is on another host: relay to its `skein bridge --listen` at this
-        /// endpoint (tcp/HOST:PORT) with a bridge of this host, and run `--workers`
-        /// worker processes here.
+        /// endpoint (tls/HOST:PORT, with --tls-dir) with a bridge of this host, and run
+        /// `--workers` worker processes here.
         #[arg(long, value_name = "ENDPOINT")]
         remote: Option<String>,
         /// With --remote: worker processes on this host (default: `workers` of
         /// configs/machines/<hostname>.toml, else the number of cores).
         #[arg(long, requires = "remote")]
         workers: Option<usize>,
+        /// With --remote: how the link is secured.
+        #[command(flatten)]
+        link: crate::bridge::LinkArgs,
     },
     /// A rank of a learner group: started by `skein train --learners N`, not by hand.
     #[command(hide = true)]
@@ -74,13 +77,20 @@ pub enum Command {
         #[arg(long, default_value_t = 10_000, conflicts_with = "remote")]
         timeout_ms: u64,
         /// Join from another host: the leader's `skein train --learner-listen` endpoint
-        /// (tcp/LEADER_HOST:PORT), over Zenoh.
+        /// (tls/LEADER_HOST:PORT, with --tls-dir), over Zenoh.
         #[arg(long, value_name = "ENDPOINT")]
         remote: Option<String>,
         /// With --remote: seconds to wait for the leader at the start.
         #[arg(long, default_value_t = 60.0, requires = "remote")]
         join_timeout: f64,
+        /// With --remote: how the link is secured.
+        #[command(flatten)]
+        link: crate::bridge::LinkArgs,
     },
+    /// Issue a worker host's credentials (its certificate and key, and the run's CA
+    /// certificate) from the CA of a run that listens on a tls/ endpoint. Run it on the
+    /// learner's host and copy OUT to the worker host.
+    Credentials(crate::bridge::tls::CredentialsArgs),
     /// Relay a run between hosts over Zenoh: `--listen` on the learner's host,
     /// `--connect` on a worker host (`skein worker --remote` starts one itself).
     Bridge(crate::bridge::BridgeArgs),
@@ -173,12 +183,14 @@ pub enum ConfigCommand {
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Train(args) => crate::commands::train::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::Worker { run, remote: Some(endpoint), workers, .. } => {
+        Command::Worker { run, remote: Some(endpoint), workers, link, .. } => {
+            let security = link.security("--remote", &endpoint)?;
             let n = crate::run::options::machine_workers(workers)?;
-            crate::bridge::remote_workers(&run, &endpoint, n).map(|_| ExitCode::SUCCESS)
+            crate::bridge::remote_workers(&run, &endpoint, &security, n).map(|_| ExitCode::SUCCESS)
         }
+        Command::Credentials(args) => crate::bridge::tls::credentials(&args).map(|_| ExitCode::SUCCESS),
         Command::Bridge(args) => crate::bridge::run(&args).map(|_| ExitCode::SUCCESS),
-        Command::LearnerRank { run, rank, learners, threads, timeout_ms, remote, join_timeout } => {
+        Command::LearnerRank { run, rank, learners, threads, timeout_ms, remote, join_timeout, link } => {
             crate::usage_ensure!(
                 join_timeout.is_finite() && join_timeout > 0.0,
                 "--join-timeout {join_timeout}: expected seconds above 0"
@@ -190,9 +202,15 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 threads: threads as usize,
                 timeout: std::time::Duration::from_millis(timeout_ms),
                 remote,
+                link,
                 join_timeout: std::time::Duration::from_secs_f64(join_timeout.min(86_400.0)),
             };
             crate::group::rank::run(&opts).map(|_| ExitCode::SUCCESS)
+        }
+        Command::Worker { link, remote: None, .. } if link != crate::bridge::LinkArgs::default() => {
+            crate::usage_bail!(
+                "--tls-dir and --insecure secure the link to a learner on another host: they go with --remote"
+            )
         }
         Command::Worker { run, worker_id, remote: None, .. } => {
             let id = worker_id.unwrap_or_else(std::process::id);

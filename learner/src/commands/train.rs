@@ -44,10 +44,20 @@ pub struct TrainArgs {
     #[arg(long)]
     pub respawn: bool,
     /// Also take workers from other hosts: start `skein bridge --listen ENDPOINT`
-    /// (tcp/ADDR:PORT) for this run; worker hosts join with `skein worker --run RUN_ID
-    /// --remote tcp/THIS_HOST:PORT`. With `--workers 0` every worker is remote.
+    /// (tls/ADDR:PORT: mutual TLS with the run's credentials, made in RUN_DIR/tls unless
+    /// --tls-dir holds them; tcp/ on loopback or with --insecure) for this run; worker
+    /// hosts join with `skein worker --run RUN_ID --remote tls/THIS_HOST:PORT --tls-dir
+    /// DIR` (DIR from `skein credentials`). With `--workers 0` every worker is remote.
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Option<String>,
+    /// Names and addresses worker hosts reach this host by, put in the certificate the
+    /// run's credentials make for it (besides the --listen address, this hostname and
+    /// loopback). Repeat for more.
+    #[arg(long, value_name = "NAME")]
+    pub tls_name: Vec<String>,
+    /// How the links to other hosts (--listen, --learner-listen) are secured.
+    #[command(flatten)]
+    pub link: crate::bridge::LinkArgs,
     /// Learner processes on this machine: a learner group that splits every minibatch's
     /// shards over N processes (this one and N-1 `skein learner-rank`s) and sums their
     /// gradients, ending each iteration with the weights one learner would. Each gets
@@ -59,7 +69,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0, requires = "learner_listen", value_parser = clap::value_parser!(u64).range(0..=15))]
     pub remote_learners: u64,
     /// The learner group talks over Zenoh with this process listening on ENDPOINT
-    /// (tcp/ADDR:PORT), so that ranks on other hosts can join; this host's ranks join
+    /// (tls/ADDR:PORT, as --listen), so that ranks on other hosts can join; this host's ranks join
     /// there too. Without it the group uses this host's shared memory.
     #[arg(long, value_name = "ENDPOINT")]
     pub learner_listen: Option<String>,
@@ -97,6 +107,8 @@ impl TrainArgs {
             learner_timeout: self.learner_timeout,
             remote_learners: self.remote_learners as usize,
             learner_listen: self.learner_listen.clone(),
+            link: self.link.clone(),
+            tls_names: self.tls_name.clone(),
         })
     }
 }

@@ -57,9 +57,11 @@ pub struct GroupShape {
     pub ranks: usize,
     /// Of those, ranks that join from other hosts (`skein learner-rank --remote`).
     pub remote: usize,
-    /// Where the group talks over Zenoh (tcp/ADDR:PORT, the leader listening); `None`:
+    /// Where the group talks over Zenoh (tls/ADDR:PORT, the leader listening); `None`:
     /// over this host's shared memory (every rank local).
     pub listen: Option<String>,
+    /// How that link is secured (its flags are passed on to the local ranks).
+    pub link: crate::bridge::LinkArgs,
     /// Learner threads of each.
     pub threads: usize,
     /// How long any wait of the exchange may take before the rank waited for is lost.
@@ -113,7 +115,10 @@ impl LearnerGroup {
         let _ = wire::scan(run);
         let (na, nc) = mappo.parameter_counts();
         let (link, config_pub): (Box<dyn GroupLink>, _) = match &shape.listen {
-            Some(listen) => (Box::new(NetLink::lead(run, listen, shape.ranks, shape.timeout, config_toml)?), None),
+            Some(listen) => {
+                let security = shape.link.security("--learner-listen", listen)?;
+                (Box::new(NetLink::lead(run, listen, &security, shape.ranks, shape.timeout, config_toml)?), None)
+            }
             None => {
                 let services = GroupServices::open_or_create(&node, run, shape.ranks)?;
                 let config_pub = services
@@ -133,7 +138,7 @@ impl LearnerGroup {
             shape.ranks,
             shape.threads,
             shape.timeout,
-            shape.listen.as_deref().map(local_endpoint),
+            shape.listen.as_deref().map(|l| (local_endpoint(l), shape.link.to_args())),
         );
         for r in 1..local as u32 {
             sup.spawn(r)?;
@@ -445,9 +450,10 @@ fn judge(it: u64, hash: u64, members: &[u32], got: &BTreeMap<u32, Done>) -> anyh
 /// Where this host's ranks reach a leader listening on `listen`: the same address, or
 /// the loopback one where it listens on every address.
 pub fn local_endpoint(listen: &str) -> String {
-    match listen.strip_prefix("tcp/").and_then(|r| r.rsplit_once(':')) {
-        Some(("0.0.0.0", port)) => format!("tcp/127.0.0.1:{port}"),
-        Some(("[::]", port)) => format!("tcp/[::1]:{port}"),
+    let Some((proto, rest)) = listen.split_once('/') else { return listen.to_string() };
+    match rest.rsplit_once(':') {
+        Some(("0.0.0.0", port)) => format!("{proto}/127.0.0.1:{port}"),
+        Some(("[::]", port)) => format!("{proto}/[::1]:{port}"),
         _ => listen.to_string(),
     }
 }

@@ -24,6 +24,7 @@
 
 use super::link::{Fill, GroupLink, JobMsg, Msg, SumMsg, decode, decode_slices, encode};
 use super::services::{Done, GROUP_MAGIC, JobHeader, MAX_RANKS, SumHeader};
+use crate::bridge::LinkSecurity;
 use anyhow::{Context, bail};
 use shared::config::Config;
 use std::collections::VecDeque;
@@ -99,8 +100,13 @@ pub struct NetLink {
 /// The Zenoh settings of a group's session: the leader a router listening on `listen`,
 /// the others clients connecting to `connect` (within `connect_timeout`); no multicast
 /// scouting, the link lease, big receive buffers.
-fn config(listen: Option<&str>, connect: Option<(&str, Duration)>) -> anyhow::Result<zenoh::Config> {
+fn config(
+    listen: Option<&str>,
+    connect: Option<(&str, Duration)>,
+    security: &LinkSecurity,
+) -> anyhow::Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
+    crate::bridge::tls::apply(&mut c, security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
@@ -127,9 +133,16 @@ fn config(listen: Option<&str>, connect: Option<(&str, Duration)>) -> anyhow::Re
 impl NetLink {
     /// The leader's link: a router on `listen` that seats ranks 1..ranks as they join,
     /// answering each with `timeout` and the config `config_toml`.
-    pub fn lead(run: &str, listen: &str, ranks: usize, timeout: Duration, config_toml: &str) -> anyhow::Result<Self> {
+    pub fn lead(
+        run: &str,
+        listen: &str,
+        security: &LinkSecurity,
+        ranks: usize,
+        timeout: Duration,
+        config_toml: &str,
+    ) -> anyhow::Result<Self> {
         crate::bridge::check_endpoint(listen)?;
-        let session = zenoh::open(config(Some(listen), None)?)
+        let session = zenoh::open(config(Some(listen), None, security)?)
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot listen for learner ranks on {listen}: {e}"))?;
         let mut link = Self::with_session(session, run, 0)?;
@@ -163,9 +176,15 @@ impl NetLink {
 
     /// A rank's link: connects to the leader at `endpoint` within `timeout` and joins the
     /// group of run `run` as `want` (a rank number), or as any free rank.
-    pub fn join(run: &str, endpoint: &str, want: Option<u32>, timeout: Duration) -> anyhow::Result<(Self, Joined)> {
+    pub fn join(
+        run: &str,
+        endpoint: &str,
+        security: &LinkSecurity,
+        want: Option<u32>,
+        timeout: Duration,
+    ) -> anyhow::Result<(Self, Joined)> {
         crate::bridge::check_endpoint(endpoint)?;
-        let session = zenoh::open(config(None, Some((endpoint, timeout)))?).wait().map_err(|e| {
+        let session = zenoh::open(config(None, Some((endpoint, timeout)), security)?).wait().map_err(|e| {
             anyhow::anyhow!(
                 "no learner group answered at {endpoint} within {:.0} s (is `skein train --learner-listen {endpoint}` \
                  running there?): {e}",

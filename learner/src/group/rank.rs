@@ -39,9 +39,11 @@ pub struct RankOptions {
     pub threads: usize,
     /// How long an exchange wait may take (over the network: the leader says).
     pub timeout: Duration,
-    /// The leader's endpoint (tcp/HOST:PORT) where the group talks over Zenoh; `None`:
+    /// The leader's endpoint (tls/HOST:PORT) where the group talks over Zenoh; `None`:
     /// over this host's shared memory.
     pub remote: Option<String>,
+    /// How that link is secured.
+    pub link: crate::bridge::LinkArgs,
     /// How long to wait for the leader at the start (over the network).
     pub join_timeout: Duration,
 }
@@ -102,7 +104,8 @@ fn seat_here(opts: &RankOptions) -> anyhow::Result<(Seat, Node<Svc>)> {
 
 /// Joins the group of the leader at `endpoint` over Zenoh.
 fn seat_remote(opts: &RankOptions, endpoint: &str) -> anyhow::Result<Seat> {
-    let (link, joined) = NetLink::join(&opts.run, endpoint, opts.rank, opts.join_timeout)?;
+    let security = opts.link.security("--remote", endpoint)?;
+    let (link, joined) = NetLink::join(&opts.run, endpoint, &security, opts.rank, opts.join_timeout)?;
     tracing::info!(
         "skein learner-rank: rank {} of a group of {} at {endpoint} (run {})",
         joined.rank,

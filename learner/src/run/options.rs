@@ -49,8 +49,13 @@ pub struct TrainOptions {
     pub learner_timeout: std::time::Duration,
     /// Learner ranks that join from other hosts (at `learner_listen`).
     pub remote_learners: usize,
-    /// Where the learner group talks over Zenoh (tcp/ADDR:PORT, this process listening).
+    /// Where the learner group talks over Zenoh (tls/ADDR:PORT, this process listening).
     pub learner_listen: Option<String>,
+    /// How the links to other hosts are secured (a tls/ endpoint without a `tls_dir`:
+    /// the run's own credentials in RUN_DIR/tls, made when missing).
+    pub link: crate::bridge::LinkArgs,
+    /// Extra names for the learner host's certificate (`--tls-name`).
+    pub tls_names: Vec<String>,
 }
 
 impl TrainOptions {
@@ -76,6 +81,8 @@ impl TrainOptions {
             learner_timeout: std::time::Duration::from_secs(10),
             remote_learners: 0,
             learner_listen: None,
+            link: crate::bridge::LinkArgs::default(),
+            tls_names: Vec::new(),
         }
     }
 }
@@ -229,10 +236,56 @@ pub(crate) fn resolve(opts: &TrainOptions) -> anyhow::Result<Resolved> {
     );
     if let Some(endpoint) = &opts.listen {
         crate::bridge::check_endpoint(endpoint).context("--listen")?;
+        early_security(opts, "--listen", endpoint)?;
     }
     let shm_bytes = if workers > 0 { shm_preflight(&cfg, workers, resume.is_some())? } else { 0 };
     ram_preflight(&cfg, in_process, shm_bytes)?;
     Ok(Resolved { cfg, resume, info, workers, iterations })
+}
+
+/// Refuses, before anything is written, a link the flags leave unsecured: plain TCP
+/// off loopback without `--insecure`, or `--insecure` with a tls/ endpoint. A tls/
+/// endpoint without `--tls-dir` is fine here: the run's own credentials are made.
+pub fn early_security(opts: &TrainOptions, flag: &str, endpoint: &str) -> anyhow::Result<()> {
+    let dir = match (&opts.link.tls_dir, endpoint.starts_with("tls/")) {
+        (Some(d), _) => Some(d.clone()),
+        (None, true) => Some(PathBuf::from("RUN_DIR/tls")),
+        (None, false) => None,
+    };
+    crate::bridge::tls::security_of(flag, endpoint, dir.as_deref(), opts.link.insecure).map(|_| ())
+}
+
+/// `opts` with the credentials of its tls/ endpoints resolved: `--tls-dir`, else
+/// `run_dir`/tls; the run's CA and this host's certificate are made there when the
+/// directory holds none (a resumed run keeps its own).
+pub fn secure_links(opts: &TrainOptions, run_dir: &Path, run_id: &str) -> anyhow::Result<TrainOptions> {
+    let endpoints: Vec<&String> = opts.listen.iter().chain(opts.learner_listen.iter()).collect();
+    let tls: Vec<&String> = endpoints.iter().copied().filter(|e| e.starts_with("tls/")).collect();
+    if tls.is_empty() {
+        return Ok(opts.clone());
+    }
+    let dir = opts.link.tls_dir.clone().unwrap_or_else(|| run_dir.join("tls"));
+    if !dir.join(crate::bridge::tls::CA_CERT).exists() {
+        let mut names = Vec::new();
+        for e in &tls {
+            let host = crate::bridge::tls::split_endpoint(e).map_or("", |(_, h)| h);
+            names.extend(crate::bridge::tls::learner_names(host, &opts.tls_names));
+        }
+        names.dedup();
+        crate::bridge::tls::make_run_credentials(&dir, run_id, &names)?;
+        tracing::info!(
+            "skein train: made the run's credentials in {} (a CA for run {run_id}, and this host's certificate for \
+             {}); issue a worker host's with `skein credentials --tls-dir {} --out DIR`",
+            dir.display(),
+            names.join(", "),
+            dir.display()
+        );
+    } else {
+        crate::bridge::tls::check_dir(&dir)?;
+    }
+    let mut out = opts.clone();
+    out.link.tls_dir = Some(dir);
+    Ok(out)
 }
 
 /// Refuses (a usage error) a run whose workers would write more into shared memory

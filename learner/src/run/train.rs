@@ -52,6 +52,7 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
              --remote-learners M"
         );
         crate::bridge::check_endpoint(listen)?;
+        crate::run::options::early_security(opts, "--learner-listen", listen)?;
     }
     let resolved = resolve(opts)?;
     // A running training's directory is refused before anything is written: a new run
@@ -84,7 +85,8 @@ pub fn run(opts: &TrainOptions) -> anyhow::Result<Finish> {
         return Err(e);
     }
     log::open(&run_dir.join("train.log"))?;
-    let result = train(opts, resolved, &run_dir, &run_id);
+    let result = crate::run::options::secure_links(opts, &run_dir, &run_id)
+        .and_then(|opts| train(&opts, resolved, &run_dir, &run_id));
     if let Err(e) = &result {
         log::file_only(&format!("error: {e:#}"));
     }
@@ -535,6 +537,7 @@ impl Session<'_> {
             mode: cfg.train.mode,
             max_policy_lag: cfg.train.max_policy_lag,
             listen: self.opts.listen.clone(),
+            link: self.opts.link.clone(),
             worker_timeout: (cfg.train.worker_timeout_s > 0.0)
                 .then(|| Duration::from_secs_f64(cfg.train.worker_timeout_s)),
         };
@@ -583,6 +586,7 @@ impl Session<'_> {
             ranks: self.opts.group_ranks(),
             remote: self.opts.remote_learners,
             listen: self.opts.learner_listen.clone(),
+            link: self.opts.link.clone(),
             threads: crate::algo::mappo::learner_threads(gcfg),
             timeout: self.opts.learner_timeout,
         };

@@ -198,3 +198,62 @@ pub fn group_args<'a>(shards: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     a.extend_from_slice(extra);
     a
 }
+
+/// Issues a worker host's credentials into `out` with `skein credentials`, from the run
+/// in `run_dir` (whose `skein train --listen tls/...` made its CA in RUN_DIR/tls).
+pub fn issue_credentials(run_dir: &Path, out: &Path) {
+    let o = skein()
+        .args(["credentials", "--run-dir", run_dir.to_str().expect("utf-8"), "--out", out.to_str().expect("utf-8")])
+        .output()
+        .expect("skein credentials runs");
+    assert!(o.status.success(), "skein credentials: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A TCP relay from a port of its own on 127.0.0.1 to `to`, keeping every byte that
+/// crosses it either way: what someone listening in on the link would read.
+pub struct Tap {
+    pub port: u16,
+    pub seen: std::sync::Arc<std::sync::Mutex<Vec<u8>>>,
+}
+
+impl Tap {
+    /// Starts relaying (each connection on two threads of its own, for the process's life).
+    pub fn start(to: std::net::SocketAddr) -> Tap {
+        use std::io::{Read, Write};
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a port for the tap");
+        let port = listener.local_addr().expect("the tap's address").port();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let keep = seen.clone();
+        std::thread::spawn(move || {
+            for inbound in listener.incoming().map_while(Result::ok) {
+                let Ok(outbound) = std::net::TcpStream::connect(to) else { continue };
+                for (mut from, mut into) in
+                    [(inbound.try_clone().expect("clone"), outbound.try_clone().expect("clone")), (outbound, inbound)]
+                {
+                    let keep = keep.clone();
+                    std::thread::spawn(move || {
+                        let mut buf = [0u8; 65536];
+                        while let Ok(n) = from.read(&mut buf) {
+                            if n == 0 || into.write_all(&buf[..n]).is_err() {
+                                break;
+                            }
+                            keep.lock().expect("tap bytes").extend_from_slice(&buf[..n]);
+                        }
+                        let _ = into.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+            }
+        });
+        Tap { port, seen }
+    }
+
+    /// Whether `needle` crossed the tap in the clear.
+    pub fn saw(&self, needle: &[u8]) -> bool {
+        self.seen.lock().expect("tap bytes").windows(needle.len()).any(|w| w == needle)
+    }
+
+    /// Bytes that crossed it.
+    pub fn bytes(&self) -> usize {
+        self.seen.lock().expect("tap bytes").len()
+    }
+}
