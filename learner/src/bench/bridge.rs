@@ -71,16 +71,19 @@ struct BridgeResult {
     connect_ms: f64,
     /// The same four over mutual TLS on the same link, and its throughput's ratio to
     /// plain TCP's.
-    tls_gb_per_s: f64,
-    tls_over_plain: f64,
-    tls_chunk_latency_ms: f64,
-    tls_small_rtt_ms: f64,
+    tls_gb_per_s: Option<f64>,
+    tls_over_plain: Option<f64>,
+    tls_chunk_latency_ms: Option<f64>,
+    tls_small_rtt_ms: Option<f64>,
     /// As `connect_ms`, with the TLS handshake: the difference is what a reconnect's
     /// handshake adds.
-    tls_connect_ms: f64,
+    tls_connect_ms: Option<f64>,
+    /// Why the TLS measurement failed, if it did.
+    tls_error: Option<String>,
     repeats: usize,
     iterations: u64,
-    /// Seconds per training iteration (medians), one local worker and one remote worker.
+    /// Seconds per training iteration (medians), one local worker and one remote worker
+    /// (over mutual TLS).
     local_s_per_iteration: Option<f64>,
     remote_s_per_iteration: Option<f64>,
     remote_over_local: Option<f64>,
@@ -137,8 +140,13 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
     };
     let plain = over("tcp", 0, &LinkSecurity::Plain, None);
     let tls = over("tls", 2, &LinkSecurity::Tls(creds.join("learner")), Some(&creds.join("peer")));
-    let _ = std::fs::remove_dir_all(&creds);
-    let (plain, tls) = (plain?, tls?);
+    let plain = plain.context("over plain TCP")?;
+    // A burst of chunks back to back over zenoh's TLS link sometimes stalls past zenoh's
+    // blocking limit (it then closes the transport): said in the result, not fatal.
+    let (tls, tls_error) = match tls {
+        Ok(t) => (Some(t), None),
+        Err(e) => (None, Some(format!("{e:#}"))),
+    };
 
     // Training: one local worker, then one remote worker.
     let (mut local, mut remote) = (None, None);
@@ -151,8 +159,8 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
             iterations: Some(args.iterations),
             workers: Some(workers),
             listen,
-            // The bench's own veth pair: nobody else is on it.
-            link: crate::bridge::LinkArgs { tls_dir: None, insecure: true },
+            // The secure recipe: mutual TLS, with the credentials made above.
+            link: crate::bridge::LinkArgs { tls_dir: Some(creds.join("learner")), insecure: false },
             ..TrainOptions::new(RunStart::New { config: Box::new(cfg.clone()), run_dir: Some(dir), force: false })
         };
         train_run(&targs(base.join("local"), 1, None))?;
@@ -161,9 +169,11 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(&run_dir)?;
         let host = base.join("worker-host");
         iceoryx2_host_dir(&host, "bench")?;
-        let endpoint = format!("tcp/{ip_a}:{}", port + 1);
+        let endpoint = format!("tls/{ip_a}:{}", port + 1);
+        let peer_creds = creds.join("peer").to_string_lossy().into_owned();
         let mut worker = far(&exe)
-            .args(["worker", "--run", &run_id_of(&run_dir), "--remote", &endpoint, "--workers", "1", "--insecure"])
+            .args(["worker", "--run", &run_id_of(&run_dir), "--remote", &endpoint, "--workers", "1"])
+            .args(["--tls-dir", &peer_creds])
             .current_dir(&host)
             .spawn()
             .context("cannot start the remote worker host")?;
@@ -179,6 +189,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&base);
         let _ = std::fs::remove_dir_all(iceoryx2_host_root("bench"));
     }
+    let _ = std::fs::remove_dir_all(&creds);
     let res = BridgeResult {
         bench: "bridge",
         link,
@@ -188,11 +199,12 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         added_latency_ms: plain.chunk_latency_ms - plain.small_rtt_ms / 2.0,
         gb_per_s: plain.gb_per_s,
         connect_ms: plain.connect_ms,
-        tls_gb_per_s: tls.gb_per_s,
-        tls_over_plain: tls.gb_per_s / plain.gb_per_s,
-        tls_chunk_latency_ms: tls.chunk_latency_ms,
-        tls_small_rtt_ms: tls.small_rtt_ms,
-        tls_connect_ms: tls.connect_ms,
+        tls_gb_per_s: tls.as_ref().map(|t| t.gb_per_s),
+        tls_over_plain: tls.as_ref().map(|t| t.gb_per_s / plain.gb_per_s),
+        tls_chunk_latency_ms: tls.as_ref().map(|t| t.chunk_latency_ms),
+        tls_small_rtt_ms: tls.as_ref().map(|t| t.small_rtt_ms),
+        tls_connect_ms: tls.as_ref().map(|t| t.connect_ms),
+        tls_error,
         repeats: args.repeats,
         iterations: args.iterations,
         local_s_per_iteration: local.map(|t| t.0),
@@ -205,7 +217,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&res)?);
     } else {
         println!(
-            "bridge over {}: {:.1} MB chunk {:.2} ms (small frame round trip {:.2} ms), {:.2} GB/s; over mutual TLS {:.2} ms, {:.2} GB/s ({:.2}x), connecting in {:.0} ms against {:.0}; training {:?} s/it with a remote worker vs {:?} with a local one",
+            "bridge over {}: {:.1} MB chunk {:.2} ms (small frame round trip {:.2} ms), {:.2} GB/s; over mutual TLS {:?} ms, {:?} GB/s ({:?}x), connecting in {:?} ms against {:.0} {}; training over TLS {:?} s/it with a remote worker vs {:?} with a local one",
             res.link,
             res.chunk_bytes as f64 / 1e6,
             res.chunk_latency_ms,
@@ -216,6 +228,7 @@ pub fn run(args: &BenchBridgeArgs) -> anyhow::Result<()> {
             res.tls_over_plain,
             res.tls_connect_ms,
             res.connect_ms,
+            res.tls_error.as_deref().unwrap_or(""),
             res.remote_s_per_iteration,
             res.local_s_per_iteration
         );
@@ -264,7 +277,14 @@ fn chunks_over(
     let values: Vec<f32> = (0..layout.len()).map(|i| i as f32).collect();
     let h = RolloutHeader { magic: MAGIC, payload_len: values.len() as u64, ..Default::default() };
     let send =
-        |kind: &str, f: Vec<u8>| session.put(format!("{KEY}/{kind}"), f).wait().map_err(|e| anyhow::anyhow!("{e}"));
+        // Blocking, as the bridge sends: a dropped frame would leave its acknowledgement unsent.
+        |kind: &str, f: Vec<u8>| {
+            session
+                .put(format!("{KEY}/{kind}"), f)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{e}"))
+        };
     let ack = || acks.recv_timeout(Duration::from_secs(30)).ok().flatten().context("no acknowledgement within 30 s");
     let mut small = Vec::new();
     for _ in 0..repeats {
@@ -323,7 +343,11 @@ fn peer(endpoint: &str, security: &LinkSecurity) -> anyhow::Result<()> {
         let head = read_frame(&mut r, s.payload().len(), run, kind, u64::MAX).map_err(|e| anyhow::anyhow!("{e}"))?;
         buf.resize(head.frame.payload_len as usize, 0u8);
         r.read_exact(&mut buf)?;
-        session.put(format!("{KEY}/ack"), vec![1u8; 8]).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+        session
+            .put(format!("{KEY}/ack"), vec![1u8; 8])
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
     }
     let _ = session.close().wait();
     Ok(())
