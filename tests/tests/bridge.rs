@@ -433,6 +433,17 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
     assert!(!tap.saw(needle), "the config crossed the link in the clear");
     assert!(!tap.saw(run.as_bytes()), "the run id crossed the link in the clear");
     drop(session);
+    // A CA file replaced on disk does not change the running listener (documented: the
+    // credentials are read when the bridge starts): the host it issued still joins.
+    let other = dir.join("other-run-tls");
+    learner::bridge::tls::make_run_credentials(&other, "another-run", &["x".into()]).unwrap();
+    std::fs::copy(other.join("ca.pem"), run_dir.join("tls/ca.pem")).unwrap();
+    let again = tls_peer(&endpoint, &creds);
+    assert!(
+        wait_for(Duration::from_secs(20), || latest_config(&again, &run).is_some()),
+        "a replaced CA file changed the running listener"
+    );
+    drop(again);
     // The CA's certificate but no host certificate: refused before any service answers.
     let bare = dir.join("no-certificate");
     std::fs::create_dir_all(&bare).unwrap();

@@ -314,8 +314,15 @@ impl Bridge {
         let t0 = Instant::now();
         while self.config_text().is_none() {
             if t0.elapsed() > timeout {
+                let tls_hint = if endpoint.starts_with("tls/") {
+                    "; over TLS the host in the endpoint must be a name in the learner host's certificate (`skein \
+                     train --tls-name HOST` adds one) and --tls-dir must hold credentials issued from this run's CA \
+                     (`skein credentials`)"
+                } else {
+                    ""
+                };
                 bail!(
-                    "no learner of run {run} answered at {endpoint} within {:.0} s (is `skein bridge --run {run} --listen ...` running there?)",
+                    "no learner of run {run} answered at {endpoint} within {:.0} s (is `skein bridge --run {run} --listen ...` running there?){tls_hint}",
                     timeout.as_secs_f64()
                 );
             }
