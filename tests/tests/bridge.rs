@@ -102,7 +102,7 @@ fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     let Some(hosts) = TwoHosts::new("c", "bridge-two-hosts") else { return };
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let mut train = hosts.train(&log_a);
+    let mut train = Reaper(hosts.train(&log_a));
     let logs = || {
         format!(
             "--- learner host:\n{}\n--- worker host:\n{}",
@@ -216,7 +216,7 @@ fn a_remote_worker_takes_part_again_when_its_dead_learner_is_resumed() {
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_a2, log_b) =
         (dir.join("learner.log"), dir.join("learner-resumed.log"), dir.join("worker-host.log"));
-    let mut train = hosts.train(&log_a);
+    let mut train = Reaper(hosts.train(&log_a));
     let logs = || {
         [("learner host", &log_a), ("learner host, resumed", &log_a2), ("worker host", &log_b)]
             .map(|(name, log)| format!("--- {name}:\n{}", std::fs::read_to_string(log).unwrap_or_default()))
@@ -295,13 +295,15 @@ fn malformed_and_foreign_frames_are_refused_and_counted() {
     let log = dir.join("train.log");
     let cfg = tiny_config();
     let run_dir = dir.join("run");
-    let mut train = skein()
-        .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
-        .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let mut train = Reaper(
+        skein()
+            .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
+            .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
     let text = || std::fs::read_to_string(&log).unwrap_or_default();
     assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
     let run = learner::run::options::run_id_of(&run_dir);
@@ -407,13 +409,15 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
     let port = 20_000 + (std::process::id() + 9_973) % 20_000;
     let endpoint = format!("tls/127.0.0.1:{port}");
     let (log, run_dir, cfg) = (dir.join("train.log"), dir.join("run"), tiny_config());
-    let mut train = skein()
-        .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
-        .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let mut train = Reaper(
+        skein()
+            .args(["train", "--config", cfg.to_str().unwrap(), "--workers", "1", "--listen", &endpoint])
+            .args(["--iterations", "1000000", "--run-dir", run_dir.to_str().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
     let text = || std::fs::read_to_string(&log).unwrap_or_default();
     assert!(wait_for(Duration::from_secs(60), || text().contains("relaying run")), "no bridge\n{}", text());
     let run = learner::run::options::run_id_of(&run_dir);
@@ -470,7 +474,7 @@ fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chu
     let Some(hosts) = TwoHosts::new("f", "bridge-foreign-ca") else { return };
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let mut train = hosts.train(&log_a);
+    let mut train = Reaper(hosts.train(&log_a));
     let logs = || {
         format!(
             "--- learner host:\n{}\n--- worker host:\n{}",
@@ -511,7 +515,7 @@ fn a_worker_hosts_certificate_that_expires_mid_run_ends_its_part() {
     let Some(hosts) = TwoHosts::new("x", "bridge-expiry") else { return };
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
-    let mut train = hosts.train(&log_a);
+    let mut train = Reaper(hosts.train(&log_a));
     let logs = || {
         format!(
             "--- learner host:\n{}\n--- worker host:\n{}",

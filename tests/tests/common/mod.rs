@@ -257,3 +257,30 @@ impl Tap {
         self.seen.lock().expect("tap bytes").len()
     }
 }
+
+/// A child process killed when dropped, unless it has exited: a test that fails before
+/// it stops its `skein train --iterations 1000000` must not leave it training (its
+/// workers and bridge leave once it is gone).
+pub struct Reaper(pub Child);
+
+impl std::ops::Deref for Reaper {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Reaper {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+impl Drop for Reaper {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
