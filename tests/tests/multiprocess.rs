@@ -462,7 +462,8 @@ fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_wa
 #[test]
 fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
     let err = hung_worker_drill("hung-async", &["--set", "train.mode=\"async\""], |_| {});
-    let refused = err.contains("dropped a stale chunk of worker 1 made under plan");
+    // Refused as made under the old plan, or (async) with weights older than the lag limit.
+    let refused = err.contains("dropped a stale chunk of worker 1 made");
     let given_up = err.lines().any(|l| l.contains("skein worker 1: chunk") && l.contains("not delivered"));
     assert!(refused || given_up, "{err}");
     assert!(err.contains("stale chunks dropped"), "{err}");

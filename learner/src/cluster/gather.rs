@@ -102,6 +102,16 @@ impl Cluster {
                             h.plan_epoch,
                             self.plan.epoch
                         );
+                    } else if current && self.opts.mode == TrainMode::Async && lag > self.opts.max_policy_lag {
+                        // A worker that was hung while the learner trained on: its chunk
+                        // is older than the lag limit allows.
+                        tracing::info!(
+                            "skein train: dropped a stale chunk of worker {} made with weights {} (the learner is at {}, max lag {})",
+                            h.worker,
+                            h.policy_version,
+                            version,
+                            self.opts.max_policy_lag
+                        );
                     }
                     continue;
                 }
