@@ -97,19 +97,22 @@ impl Drop for TwoHosts {
     }
 }
 
+/// The learner host's log and the worker host's, for a failure message.
+fn both_logs(learner: &Path, worker: &Path) -> String {
+    format!(
+        "--- learner host:\n{}\n--- worker host:\n{}",
+        std::fs::read_to_string(learner).unwrap_or_default(),
+        std::fs::read_to_string(worker).unwrap_or_default()
+    )
+}
+
 #[test]
 fn a_remote_worker_counts_toward_the_batch_and_rejoins_after_the_link_is_cut() {
     let Some(hosts) = TwoHosts::new("c", "bridge-two-hosts") else { return };
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
     let mut train = Reaper(hosts.train(&log_a));
-    let logs = || {
-        format!(
-            "--- learner host:\n{}\n--- worker host:\n{}",
-            std::fs::read_to_string(&log_a).unwrap_or_default(),
-            std::fs::read_to_string(&log_b).unwrap_or_default()
-        )
-    };
+    let logs = || both_logs(&log_a, &log_b);
     assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::run::options::run_id_of(run_dir);
     let mut worker = hosts.remote_worker(&run, &log_b);
@@ -475,13 +478,7 @@ fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chu
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
     let mut train = Reaper(hosts.train(&log_a));
-    let logs = || {
-        format!(
-            "--- learner host:\n{}\n--- worker host:\n{}",
-            std::fs::read_to_string(&log_a).unwrap_or_default(),
-            std::fs::read_to_string(&log_b).unwrap_or_default()
-        )
-    };
+    let logs = || both_logs(&log_a, &log_b);
     assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::run::options::run_id_of(run_dir);
     // Credentials of another run: its own CA, a host certificate it signed.
@@ -516,13 +513,7 @@ fn a_worker_hosts_certificate_that_expires_mid_run_ends_its_part() {
     let (run_dir, dir) = (&hosts.run_dir, &hosts.dir);
     let (log_a, log_b) = (dir.join("learner.log"), dir.join("worker-host.log"));
     let mut train = Reaper(hosts.train(&log_a));
-    let logs = || {
-        format!(
-            "--- learner host:\n{}\n--- worker host:\n{}",
-            std::fs::read_to_string(&log_a).unwrap_or_default(),
-            std::fs::read_to_string(&log_b).unwrap_or_default()
-        )
-    };
+    let logs = || both_logs(&log_a, &log_b);
     assert!(wait_for(Duration::from_secs(60), || !metrics(run_dir).is_empty()), "training never started\n{}", logs());
     let run = learner::run::options::run_id_of(run_dir);
     let creds = hosts.side_b.join("short-tls");
