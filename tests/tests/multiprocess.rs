@@ -353,7 +353,8 @@ fn a_stats_reader_attaching_mid_run_sees_every_worker_and_the_iterations() {
 /// it) once the run trains, `while_hung(run id)` runs once worker 0 has collected every
 /// env alone for 3 iterations, then worker 1 is woken (SIGCONT) and must contribute
 /// again; the run is interrupted. Returns the learner's stderr, after checking that
-/// every iteration trained on exactly one batch (nothing of an old plan went in).
+/// every iteration trained on exactly one batch (nothing of an old plan went in) and that
+/// every stale chunk the learner counted it also named.
 fn hung_worker_drill(name: &str, extra: &[&str], while_hung: impl Fn(&str)) -> String {
     let dir = scratch(name);
     let flags = [&["--workers", "2", "--iterations", "400", "--set", "train.worker_timeout_s=2"][..], extra].concat();
@@ -390,6 +391,14 @@ fn hung_worker_drill(name: &str, extra: &[&str], while_hung: impl Fn(&str)) -> S
     for r in metrics(&dir) {
         assert_eq!(frames_by_worker(&r).iter().map(|(_, f)| f).sum::<u64>(), 2560, "{r}");
     }
+    // Every stale chunk the learner counts it also names, with its worker and the reason.
+    let named = err.lines().filter(|l| l.contains("skein train: dropped a stale chunk of worker")).count();
+    let counted = err
+        .lines()
+        .find_map(|l| l.split(" stale chunks dropped").next().filter(|_| l.contains(" stale chunks dropped")))
+        .map(|head| head.rsplit(' ').next().unwrap().parse::<usize>().expect("a count of stale chunks"))
+        .unwrap_or(0);
+    assert_eq!(named, counted, "stale chunks counted but not named (or named but not counted): {err}");
     err
 }
 
@@ -453,20 +462,21 @@ fn a_two_worker_run_interrupted_and_resumed_ends_with_the_weights_of_one_that_wa
     }
 }
 
-/// The drill in async mode, where workers collect while the learner trains: the worker
+/// The drill in async mode, where workers collect while the learner trains. A worker
 /// stopped mid-chunk finishes that chunk when woken, and the learner refuses it as stale
-/// (made under the plan before the re-split) and counts it. On a loaded machine the
-/// learner may not take it within the publishers' second of retries: then the worker
-/// gives it up and says so. Either way it is in no batch (the drill checks every
-/// iteration's frames); a stale chunk taken in would show neither line.
+/// (made under the plan before the re-split, or older than the lag limit); one stopped
+/// while its chunks waited in the learner's queue has them dropped at the re-split; one
+/// stopped while it waited for weights has none in flight. On a loaded machine the
+/// learner may not take a chunk within the publishers' second of retries: then the
+/// worker gives it up and says so. Whichever it was, no stale frame is in a batch (the
+/// drill checks every iteration's frames), and every stale chunk the learner counts it
+/// also names.
 #[test]
-fn in_async_mode_a_woken_hung_workers_stale_chunk_is_refused_and_counted() {
+fn in_async_mode_a_woken_hung_workers_stale_chunks_are_refused_and_counted() {
     let err = hung_worker_drill("hung-async", &["--set", "train.mode=\"async\""], |_| {});
-    // Refused as made under the old plan, or (async) with weights older than the lag limit.
-    let refused = err.contains("dropped a stale chunk of worker 1 made");
-    let given_up = err.lines().any(|l| l.contains("skein worker 1: chunk") && l.contains("not delivered"));
-    assert!(refused || given_up, "{err}");
-    assert!(err.contains("stale chunks dropped"), "{err}");
+    for l in err.lines().filter(|l| l.contains("dropped a stale chunk of worker 1 ")) {
+        assert!(l.contains("made under plan") || l.contains("made with weights"), "{l}");
+    }
 }
 
 /// A peer in the node list of a 1-worker run that only sends a waiting worker's

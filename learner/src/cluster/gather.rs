@@ -49,8 +49,7 @@ impl Cluster {
         loop {
             if self.last_scan.elapsed() >= MEMBERSHIP_PERIOD && self.refresh()? {
                 // A new plan: chunks of the old split no longer tile the envs.
-                self.counters.stale += chunks.len() as u64;
-                chunks.clear();
+                self.drop_gathered(&mut chunks, "the plan changed");
                 plan_since = Instant::now();
             }
             while let Some(sample) = self.ports.rollouts.receive().context("receive")? {
@@ -79,40 +78,9 @@ impl Cluster {
                         continue;
                     }
                 };
-                let lag = version.saturating_sub(h.policy_version);
-                let current = h.plan_epoch == self.plan.epoch
-                    && self
-                        .plan
-                        .assignment(h.worker)
-                        .is_some_and(|a| a.env_start == h.env_start && a.n_envs == h.n_envs)
-                    && checked.layout.n_steps == self.plan.n_steps as usize;
-                let fresh = match self.opts.mode {
-                    TrainMode::Sync => h.policy_version == version,
-                    // (Weights newer than the learner's: a previous session's.)
-                    TrainMode::Async => h.policy_version <= version && lag <= self.opts.max_policy_lag,
-                };
-                if !(current && fresh) {
+                if let Some(why) = self.stale_cause(&h, checked.layout.n_steps, version) {
                     self.counters.stale += 1;
-                    if h.plan_epoch < self.plan.epoch {
-                        // A worker that missed a re-split (it was hung, or the plan
-                        // changed mid-chunk): its chunk tiles the old split, not this one.
-                        tracing::info!(
-                            "skein train: dropped a stale chunk of worker {} made under plan {} (the plan is now {})",
-                            h.worker,
-                            h.plan_epoch,
-                            self.plan.epoch
-                        );
-                    } else if current && self.opts.mode == TrainMode::Async && lag > self.opts.max_policy_lag {
-                        // A worker that was hung while the learner trained on: its chunk
-                        // is older than the lag limit allows.
-                        tracing::info!(
-                            "skein train: dropped a stale chunk of worker {} made with weights {} (the learner is at {}, max lag {})",
-                            h.worker,
-                            h.policy_version,
-                            version,
-                            self.opts.max_policy_lag
-                        );
-                    }
+                    tracing::info!("skein train: dropped a stale chunk of worker {} {why}", h.worker);
                     continue;
                 }
                 if checked.sampled_in != self.precision && self.other_precision.insert(h.worker) {
@@ -139,8 +107,7 @@ impl Cluster {
             let stalled = self.stalled(&chunks, plan_since, version);
             if !stalled.is_empty() {
                 if self.on_stalled(&stalled, plan_since.elapsed())? {
-                    self.counters.stale += chunks.len() as u64;
-                    chunks.clear();
+                    self.drop_gathered(&mut chunks, "a stalled worker's envs were re-split");
                 }
                 plan_since = Instant::now();
             }
@@ -174,6 +141,61 @@ impl Cluster {
             max_lag = max_lag.max(version.saturating_sub(h.policy_version));
         }
         Ok(Some(Gathered { chunks: chunks.into_values().collect(), frames_by_worker, max_lag, version }))
+    }
+
+    /// Why chunk `h` (of `n_steps` steps) cannot go into the batch of weights `version`:
+    /// `None` when it can. The cause is worded to follow "dropped a stale chunk of
+    /// worker W".
+    fn stale_cause(&self, h: &RolloutHeader, n_steps: usize, version: u64) -> Option<String> {
+        if h.plan_epoch != self.plan.epoch {
+            // A worker that missed a re-split (it was hung, or the plan changed
+            // mid-chunk): its chunk tiles the old split, not this one.
+            return Some(format!("made under plan {} (the plan is now {})", h.plan_epoch, self.plan.epoch));
+        }
+        let Some(a) = self.plan.assignment(h.worker) else {
+            return Some(format!("made under plan {}, which gives it no envs", h.plan_epoch));
+        };
+        if (a.env_start, a.n_envs) != (h.env_start, h.n_envs) || n_steps != self.plan.n_steps as usize {
+            return Some(format!(
+                "for envs {}..{} x {n_steps} steps (its plan assigns envs {}..{} x {} steps)",
+                h.env_start,
+                h.env_start + h.n_envs,
+                a.env_start,
+                a.env_start + a.n_envs,
+                self.plan.n_steps
+            ));
+        }
+        if h.policy_version > version {
+            // A previous session's weights, newer than the learner's.
+            return Some(format!("made with weights {} (the learner is at {version})", h.policy_version));
+        }
+        let lag = version - h.policy_version;
+        match self.opts.mode {
+            TrainMode::Sync if lag > 0 => {
+                Some(format!("made with weights {} (this iteration takes weights {version})", h.policy_version))
+            }
+            // A worker that was hung while the learner trained on: its chunk is older
+            // than the lag limit allows.
+            TrainMode::Async if lag > self.opts.max_policy_lag => Some(format!(
+                "made with weights {} (the learner is at {version}, max lag {})",
+                h.policy_version, self.opts.max_policy_lag
+            )),
+            _ => None,
+        }
+    }
+
+    /// Drops the chunks gathered so far for this iteration, each counted as stale and
+    /// logged with `why` (the plan they tile changed).
+    fn drop_gathered(&mut self, chunks: &mut BTreeMap<u32, (RolloutHeader, CheckedRollout, ChunkSample)>, why: &str) {
+        for (h, _, _) in chunks.values() {
+            self.counters.stale += 1;
+            tracing::info!(
+                "skein train: dropped a stale chunk of worker {} made under plan {} ({why} before the iteration's chunks were in)",
+                h.worker,
+                h.plan_epoch
+            );
+        }
+        chunks.clear();
     }
 }
 
