@@ -217,3 +217,106 @@ fn ranks_exit_when_the_leader_is_killed_and_the_run_resumes_as_a_group() {
     assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
     assert!(weights(&dir, 5) == weights(&one, 5), "the resumed group trained other weights than one learner");
 }
+
+/// `len` bytes of parameter data from the middle of a checkpoint's `weights.safetensors`
+/// (past its header), 4-byte aligned: a pattern that, in a replica's memory, is where
+/// that replica holds those parameters.
+fn parameter_bytes(weights: &[u8], len: usize) -> Vec<u8> {
+    let header = u64::from_le_bytes(weights[..8].try_into().unwrap()) as usize;
+    let data = 8 + header;
+    let at = (data + (weights.len() - data) / 2) & !3;
+    weights[at..at + len].to_vec()
+}
+
+/// Flips the lowest mantissa bit of the first f32 at every place `pattern` occurs in the
+/// private writable memory of process `pid` (stopped), as a faulty DIMM would: through
+/// `/proc/PID/mem`, so the process itself is not changed. Shared-memory mappings (the
+/// group's iceoryx2 samples, which the leader reads too) are left alone. Returns how
+/// many places it changed.
+fn flip_a_bit_where(pid: u32, pattern: &[u8]) -> usize {
+    use std::io::{Read, Seek, SeekFrom, Write};
+    let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).expect("the rank's memory map");
+    let mut mem = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(format!("/proc/{pid}/mem"))
+        .expect("/proc/PID/mem opens read-write (the drill needs root or ptrace rights over the rank)");
+    let mut flipped = 0;
+    for line in maps.lines() {
+        let mut f = line.split_whitespace();
+        let (Some(range), Some(perms)) = (f.next(), f.next()) else { continue };
+        if !perms.starts_with("rw") || perms.as_bytes()[3] != b'p' {
+            continue;
+        }
+        let (a, b) = range.split_once('-').unwrap();
+        let (a, b) = (u64::from_str_radix(a, 16).unwrap(), u64::from_str_radix(b, 16).unwrap());
+        let mut buf = vec![0u8; (b - a) as usize];
+        if mem.seek(SeekFrom::Start(a)).is_err() || mem.read_exact(&mut buf).is_err() {
+            continue;
+        }
+        let mut i = 0;
+        while let Some(at) = buf[i..].windows(pattern.len()).position(|w| w == pattern) {
+            let at = i + at;
+            mem.seek(SeekFrom::Start(a + at as u64)).unwrap();
+            mem.write_all(&[buf[at] ^ 1]).expect("a write into the rank's memory");
+            flipped += 1;
+            i = at + pattern.len();
+        }
+    }
+    flipped
+}
+
+/// A replica that really diverges: a bit of rank 1's parameters flipped in its memory
+/// between two iterations (rank 1 stopped while the leader collects). The group's state
+/// hashes disagree after the next iteration, the run stops naming rank 1, before that
+/// iteration's checkpoint, and `--resume` from the last one ends with the weights of one
+/// learner that was never hit.
+#[test]
+fn a_replica_whose_memory_is_corrupted_stops_the_group_naming_it_and_the_run_resumes() {
+    let one = one_learner("group-diverge-one", "train.learner_shards=2", "6");
+    let dir = scratch("group-diverge");
+    let child = start_train(
+        &dir,
+        &group_args(
+            "train.learner_shards=2",
+            &["--iterations", "6", "--learners", "2", "--learner-timeout", "60s", "--set", "train.checkpoint_every=1"],
+        ),
+    );
+    let rank1 = rank_pid(&learner::run::options::run_id_of(&dir), "1");
+    let signal = |sig: &str| {
+        let _ = Command::new("kill").args([sig, &rank1.to_string()]).status();
+    };
+    // After checkpoint k, until the job of iteration k + 1 arrives, rank 1 holds the
+    // parameters that checkpoint holds. Stopped in that window, a bit of them is
+    // flipped; a rank already at work (the pattern is gone) is let go and tried again.
+    let mut hit = None;
+    for k in 1..=4 {
+        let ck = dir.join(format!("checkpoints/{k:08}/weights.safetensors"));
+        if !wait_for(Duration::from_secs(120), || ck.exists() && metrics(&dir).len() as u32 >= k) {
+            break;
+        }
+        signal("-STOP");
+        let flipped = flip_a_bit_where(rank1, &parameter_bytes(&weights(&dir, k), 64));
+        signal("-CONT");
+        if flipped > 0 {
+            hit = Some(k);
+            break;
+        }
+    }
+    let (ok, err) = finish(child);
+    let k = hit.unwrap_or_else(|| panic!("rank 1 never idled between iterations long enough to be hit: {err}"));
+    assert!(!ok, "the run went on with a diverged replica: {err}");
+    assert!(
+        err.contains(&format!("learner rank 1's state after iteration {}", k + 1)) && err.contains("diverged"),
+        "{err}"
+    );
+    assert!(!dir.join(format!("checkpoints/{:08}", k + 1)).exists(), "the diverged iteration was checkpointed");
+    assert!(wait_for(Duration::from_secs(10), || !alive(rank1)), "rank 1 outlived the stopped run");
+    let resumed = skein()
+        .args(["train", "--resume", dir.to_str().unwrap(), "--learners", "2"])
+        .stdout(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(weights(&dir, 6) == weights(&one, 6), "resumed after the divergence, the group trained other weights");
+}
