@@ -21,6 +21,7 @@ pub mod bench;
 pub mod bridge;
 pub mod cluster;
 pub mod commands;
+pub mod deploy;
 pub mod eval;
 pub mod export;
 pub mod group;

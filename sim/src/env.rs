@@ -207,6 +207,29 @@ impl Env {
     pub fn step(&mut self, params: &Params, actions: &[f32], out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
         self.check_actions(params, actions);
         self.filter_actions(params, actions);
+        self.advance(params, actions, out)
+    }
+
+    /// [`Self::step`] where the agents filtered their movements themselves
+    /// (`skein deploy`: each robot runs its own safety filter on what it hears):
+    /// `commands[i]` is agent i's filter outcome (the movement executed, its alpha), in
+    /// place of this env's filter; `actions` still gives the messages (and the validity
+    /// counts). `commands` holds one outcome per agent.
+    pub fn step_commanded(
+        &mut self,
+        params: &Params,
+        actions: &[f32],
+        commands: &[FilterOutcome],
+        out: &mut StepBuffers<'_>,
+    ) -> Result<(), SpawnError> {
+        self.check_actions(params, actions);
+        self.scratch.outcome.copy_from_slice(commands);
+        self.advance(params, actions, out)
+    }
+
+    /// The phases after the filter: integrate, messages, rewards, metrics, the end of an
+    /// episode or the next observation.
+    fn advance(&mut self, params: &Params, actions: &[f32], out: &mut StepBuffers<'_>) -> Result<(), SpawnError> {
         self.remember_target_distances();
         self.integrate(params);
         self.pass_messages(params, actions);

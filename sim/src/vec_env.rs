@@ -25,6 +25,9 @@ pub enum SimError {
     /// The actions slice has the wrong length.
     #[error("actions hold {got} values, the layout needs {expected} ([env][agent][2 + comm_dim])")]
     Actions { got: usize, expected: usize },
+    /// The agents' filtered movements are not one per agent.
+    #[error("{got} filtered movements, the envs have {expected} agents ([env][agent])")]
+    Commands { got: usize, expected: usize },
     /// A reset could not place the bodies.
     #[error("env {env_index}: {source}")]
     Spawn { env_index: u64, source: SpawnError },
@@ -150,6 +153,31 @@ impl VecEnv {
             return Err(SimError::Actions { got: actions.len(), expected: self.layout.actions_len() });
         }
         step_range(&self.params, &mut self.envs, self.first_index, actions, out)
+    }
+
+    /// [`Env::step_commanded`] for every env, in order: `commands` is `[env][agent]`,
+    /// the movements the agents' own filters chose.
+    pub fn step_commanded(
+        &mut self,
+        actions: &[f32],
+        commands: &[crate::safety_filter::FilterOutcome],
+        mut out: StepBuffers<'_>,
+    ) -> Result<(), SimError> {
+        out.check(&self.layout)?;
+        if actions.len() != self.layout.actions_len() {
+            return Err(SimError::Actions { got: actions.len(), expected: self.layout.actions_len() });
+        }
+        let n = self.layout.n_agents;
+        if commands.len() != self.envs.len() * n {
+            return Err(SimError::Commands { got: commands.len(), expected: self.envs.len() * n });
+        }
+        let per_env = n * self.layout.act_dim;
+        for (e, env) in self.envs.iter_mut().enumerate() {
+            let (a, c) = (&actions[e * per_env..(e + 1) * per_env], &commands[e * n..(e + 1) * n]);
+            env.step_commanded(&self.params, a, c, &mut out.env(e, &self.layout))
+                .map_err(|source| SimError::Spawn { env_index: self.first_index + e as u64, source })?;
+        }
+        Ok(())
     }
 }
 

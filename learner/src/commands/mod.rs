@@ -99,6 +99,12 @@ pub enum Command {
     /// Export a trained run's actor as ONNX (one graph per agent type, one agent with its
     /// neighbours) and policy.json, which says what every entry means.
     Export(crate::export::ExportArgs),
+    /// Run the team decentralised, as on robots: a world process playing the sensors and
+    /// one process per agent with its own exported policy and safety filter, over Zenoh.
+    Deploy(crate::deploy::DeployArgs),
+    /// One robot of `skein deploy` (the world starts them; start one by hand with the
+    /// line `skein deploy --external` prints). Prints its radio's counts as JSON.
+    DeployAgent(crate::deploy::agent::AgentArgs),
     /// The paper's reward ablation: train, evaluate and compare R1-R4 (and the baselines).
     Ablate(crate::ablate::AblateArgs),
     /// Draw one evaluation episode: an animated GIF or an SVG of the whole episode.
@@ -227,6 +233,20 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             for f in crate::export::run(&args)? {
                 println!("{}", f.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Deploy(args) => {
+            let report = crate::deploy::run(&args)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", crate::deploy::table(&report));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::DeployAgent(args) => {
+            let counts = crate::deploy::agent::run(&args)?;
+            println!("{}", serde_json::to_string(&counts)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Ablate(args) => crate::ablate::run(&args).map(|_| ExitCode::SUCCESS),

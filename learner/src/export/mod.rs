@@ -2,7 +2,8 @@
 //! type of its team ([`graph`]), for one agent with up to K neighbours, and beside them
 //! `policy.json`: what every input and output entry means (the observation layout,
 //! units and scales, r_c), the skein version and the run, so that a user builds the
-//! inputs from a robot's own sensors and radio with that file alone.
+//! inputs from a robot's own sensors and radio with that file alone; and the run's
+//! `config.toml` (its env and filter settings, for `skein deploy`).
 
 pub mod graph;
 
@@ -132,6 +133,11 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<Vec<PathBuf>> {
         written.push(path);
         graphs.push(GraphFile { agent_type: name.into(), file, type_entry: features.obs_dim + type_entry });
     }
+    // The run's resolved config: what `skein deploy-agent` builds its safety filter and
+    // the policy's layout from (and what a user reads the env's settings in).
+    let path = out.join("config.toml");
+    write_atomically(&path, meta.config_toml.as_bytes())?;
+    written.push(path);
     let doc = policy_doc(cfg, &features, &lay, &shape, graphs, (&run, &located.checkpoint, meta.iteration));
     let path = out.join("policy.json");
     write_atomically(&path, serde_json::to_string_pretty(&doc)?.as_bytes())?;

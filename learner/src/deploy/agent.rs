@@ -1,0 +1,254 @@
+//! `skein deploy-agent`: one robot. It holds its own copy of the exported policy and the
+//! safety filter, hears its own sensors from the world, tells every agent its node
+//! features and state (a beacon), and acts on the beacons of the same step that reached
+//! it in time, within r_c. A beacon lost, or later than the radio deadline, is a
+//! neighbour out of range: no value of an older step is ever taken for this one.
+
+use super::policy::{Controller, export_config};
+use super::radio::Radio;
+use super::wire::{Command, Observed};
+use super::{DeployKeys, session_hash};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// `skein deploy-agent` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AgentArgs {
+    /// The export's directory (`skein export RUN` wrote it: the ONNX graphs,
+    /// policy.json, config.toml).
+    pub export: PathBuf,
+    /// This robot's index in the team (holonomic agents first, as in the config).
+    #[arg(long)]
+    pub agent: usize,
+    /// The world's Zenoh endpoint (tcp/HOST:PORT).
+    #[arg(long)]
+    pub connect: String,
+    /// The deployment's name (the world prints it).
+    #[arg(long)]
+    pub session: String,
+    /// Config overrides, KEY=VALUE, as the world's (e.g. env.safety.filter="braking").
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    #[command(flatten)]
+    pub radio: super::radio::RadioArgs,
+    /// Exit when the world has sent nothing for this long.
+    #[arg(long, default_value = "30s", value_parser = humantime::parse_duration)]
+    pub world_timeout: Duration,
+}
+
+/// What one agent saw of its radio, for the world's report.
+#[derive(Debug, Default, Clone, Copy, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct RadioCounts {
+    /// Beacons of other agents taken (in time, whether in range or not).
+    pub heard: u64,
+    /// Lost on the way (the loss the radio was told to apply).
+    pub lost: u64,
+    /// Arrived after the deadline (with the radio's latency), so left out.
+    pub late: u64,
+}
+
+enum Event {
+    Sensor(Vec<u8>),
+    Beacon(Vec<u8>, Instant),
+    Stop,
+    WorldGone,
+}
+
+/// Runs agent `args.agent` until the world says stop or is gone; its radio's counts.
+pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
+    let cfg = export_config(&args.export, &args.sets)?;
+    let mut ctl = Controller::load(&args.export, &cfg, args.agent)?;
+    let (n, id) = (ctl.n_agents(), args.agent);
+    let (obs_dim, _) = ctl.dims();
+    let session_id = session_hash(&args.session);
+    let keys = DeployKeys::new(&args.session);
+    let radio = Radio::new(&args.radio, id as u32)?;
+    crate::bridge::check_endpoint(&args.connect)?;
+    let mut zc = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| {
+        c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut zc, "mode", "\"client\"".into())?;
+    set(&mut zc, "scouting/multicast/enabled", "false".into())?;
+    set(&mut zc, "connect/endpoints", format!("[\"{}\"]", args.connect))?;
+    let session = zenoh::open(zc)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("skein deploy-agent {id}: cannot reach the world at {}: {e}", args.connect))?;
+    let (tx, rx) = channel();
+    let _keep = subscribe(&session, &keys, id, &tx)?;
+    let beacon_pub = session
+        .declare_publisher(keys.beacon(id))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("beacon publisher: {e}"))?;
+    let command_pub = session
+        .declare_publisher(keys.command(id))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("command publisher: {e}"))?;
+    // Subscribed: the world may start once it sees this token.
+    let _token = session
+        .liveliness()
+        .declare_token(keys.agent_alive(id))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+    let mut ear = Ear { session: session_id, n, obs_dim, id, radio, counts: RadioCounts::default(), ..Ear::default() };
+    loop {
+        let Some(own) = ear.next_sensor(&rx, args.world_timeout)? else { return Ok(ear.counts) };
+        anyhow::ensure!(own.agent as usize == id, "the world sent agent {}'s sensors on agent {id}'s key", own.agent);
+        let at = (own.scene, own.step);
+        beacon_pub.put(own.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("beacon: {e}"))?;
+        let deadline = Instant::now() + ear.radio.deadline();
+        // Wait until every other agent's beacon of this step arrived, or the deadline.
+        while ear.pending.get(&at).map_or(0, |m| m.len()) + 1 < n {
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            match rx.recv_timeout(deadline - now) {
+                Ok(Event::Beacon(b, arrived)) => ear.take_beacon(&b, arrived),
+                Ok(Event::Sensor(_)) => anyhow::bail!("the world sent new sensors before agent {id} acted on {at:?}"),
+                Ok(Event::Stop) | Ok(Event::WorldGone) => return Ok(ear.counts),
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            }
+        }
+        let heard = ear.heard_by(at, deadline);
+        let (action, outcome, _) = ctl.act(&own, &heard)?;
+        let c = Command { scene: own.scene, step: own.step, agent: id as u32, action, outcome };
+        command_pub.put(c.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("command: {e}"))?;
+    }
+}
+
+/// An agent's receiving side: the beacons of steps not yet acted on, through the radio.
+#[derive(Default)]
+struct Ear {
+    session: u64,
+    n: usize,
+    obs_dim: usize,
+    id: usize,
+    radio: Radio,
+    counts: RadioCounts,
+    /// (scene, step) -> sender -> (beacon, when the radio lets it be seen).
+    pending: BTreeMap<(u32, u32), BTreeMap<u32, (Observed, Instant)>>,
+    /// The last step acted on: a beacon of it or before that comes later is stale.
+    done_upto: Option<(u32, u32)>,
+}
+
+impl Ear {
+    /// Waits for this agent's next sensor frame, taking the beacons that come
+    /// meanwhile; `None` when the world said stop or is gone.
+    fn next_sensor(&mut self, rx: &Receiver<Event>, timeout: Duration) -> anyhow::Result<Option<Observed>> {
+        loop {
+            match rx.recv_timeout(timeout) {
+                Ok(Event::Sensor(b)) => {
+                    let o = Observed::decode(&b, self.session, self.n, self.obs_dim)
+                        .map_err(|e| anyhow::anyhow!("a sensor frame: {e}"))?;
+                    return Ok(Some(o));
+                }
+                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
+                Ok(Event::Stop) | Ok(Event::WorldGone) => return Ok(None),
+                Err(RecvTimeoutError::Timeout) => {
+                    anyhow::bail!("the world sent nothing for {timeout:?} (it is hung, or the link is cut)")
+                }
+                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            }
+        }
+    }
+
+    /// Checks a beacon, puts it through the radio (loss, latency) and keeps it for its
+    /// step, unless it is this agent's own or its step is already acted on.
+    fn take_beacon(&mut self, b: &[u8], arrived: Instant) {
+        let o = match Observed::decode(b, self.session, self.n, self.obs_dim) {
+            Ok(o) if o.agent as usize == self.id => return,
+            Ok(o) => o,
+            Err(e) => return tracing::warn!("skein deploy-agent {}: refused a beacon: {e}", self.id),
+        };
+        let at = (o.scene, o.step);
+        if self.done_upto.is_some_and(|d| at <= d) {
+            self.counts.late += 1;
+            return;
+        }
+        match self.radio.deliver(o.agent, o.scene, o.step, arrived) {
+            Some(visible) => {
+                self.pending.entry(at).or_default().insert(o.agent, (o, visible));
+            }
+            None => self.counts.lost += 1,
+        }
+    }
+
+    /// The beacons of step `at` seen by `deadline` (the others are late: out of range);
+    /// the step is then done, and everything of it or before is forgotten.
+    fn heard_by(&mut self, at: (u32, u32), deadline: Instant) -> Vec<Observed> {
+        let mut heard = Vec::new();
+        for (o, visible) in self.pending.remove(&at).unwrap_or_default().into_values() {
+            if visible <= deadline {
+                heard.push(o);
+            } else {
+                self.counts.late += 1;
+            }
+        }
+        self.counts.heard += heard.len() as u64;
+        self.done_upto = Some(at);
+        self.pending.retain(|k, _| *k > at);
+        heard
+    }
+}
+
+/// The subscriptions of agent `id`: its sensors, every beacon, the world's stop and
+/// liveliness. Returns what must be kept alive.
+fn subscribe(
+    session: &zenoh::Session,
+    keys: &DeployKeys,
+    id: usize,
+    tx: &Sender<Event>,
+) -> anyhow::Result<Vec<Box<dyn std::any::Any>>> {
+    let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
+    let t = tx.clone();
+    keep.push(Box::new(
+        session
+            .declare_subscriber(keys.sensor(id))
+            .callback(move |s: zenoh::sample::Sample| {
+                let _ = t.send(Event::Sensor(s.payload().to_bytes().into_owned()));
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("sensor subscriber: {e}"))?,
+    ));
+    let t = tx.clone();
+    keep.push(Box::new(
+        session
+            .declare_subscriber(keys.beacons())
+            .callback(move |s: zenoh::sample::Sample| {
+                let _ = t.send(Event::Beacon(s.payload().to_bytes().into_owned(), Instant::now()));
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("beacon subscriber: {e}"))?,
+    ));
+    let t = tx.clone();
+    keep.push(Box::new(
+        session
+            .declare_subscriber(keys.stop())
+            .callback(move |_| {
+                let _ = t.send(Event::Stop);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("stop subscriber: {e}"))?,
+    ));
+    let t = tx.clone();
+    keep.push(Box::new(
+        session
+            .liveliness()
+            .declare_subscriber(keys.world_alive())
+            .callback(move |s: zenoh::sample::Sample| {
+                if s.kind() == zenoh::sample::SampleKind::Delete {
+                    let _ = t.send(Event::WorldGone);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?,
+    ));
+    Ok(keep)
+}

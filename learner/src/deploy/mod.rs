@@ -1,0 +1,537 @@
+//! `skein deploy EXPORT`: the team run decentralised, as on robots. A world process (this
+//! one) runs the sim and plays every robot's sensors; each agent is its own process
+//! (`skein deploy-agent`, [`agent`]) with its own copy of the exported policy and safety
+//! filter, seeing only its own observation and the beacons of the agents within r_c,
+//! all over Zenoh. The world is a Zenoh router on one endpoint; agents are clients of it
+//! (started here, or by hand on other hosts with `--external`).
+//!
+//! Each step: the world sends agent i its sensors (`sensor/i`: observation row and
+//! state); agent i sends its beacon (`beacon/i`) to every agent, waits for the others'
+//! of the same step until the radio deadline, acts and filters (`command/i`); the world
+//! steps the sim under the commanded movements once all n are in. Scene k is env k of
+//! `skein eval`'s seed, so without radio faults a deployment's trajectories are
+//! `skein eval`'s, action for action.
+
+pub mod agent;
+pub mod policy;
+pub mod radio;
+pub mod wire;
+
+use anyhow::{Context, bail};
+use policy::export_config;
+use serde::Serialize;
+use sim::safety_filter::FilterOutcome;
+use sim::{StepOutput, VecEnv};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command as Process, Stdio};
+use std::sync::mpsc::{RecvTimeoutError, channel};
+use std::time::{Duration, Instant};
+use wire::{Command, Observed};
+use zenoh::Wait;
+
+/// `skein deploy` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DeployArgs {
+    /// The export's directory (`skein export RUN` writes RUN/export), or a run directory
+    /// that holds one.
+    pub export: PathBuf,
+    /// Scenes to run: env 0..N of the evaluation seed, one episode each.
+    #[arg(long, default_value_t = 20)]
+    pub scenes: u32,
+    /// Steps per episode at most (default: `skein eval`'s, the paper's 100).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seed of the scenes (default: `skein eval`'s, 1000003 + train.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Config overrides for the world and every agent, KEY=VALUE (e.g.
+    /// env.safety.filter="braking").
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// The world's Zenoh endpoint (port 0: a free one).
+    #[arg(long, default_value = "tcp/127.0.0.1:0")]
+    pub listen: String,
+    /// Start no agents: print their command lines and wait for them to join (robots,
+    /// or other hosts).
+    #[arg(long)]
+    pub external: bool,
+    /// How long the agents may take to join.
+    #[arg(long, default_value = "60s", value_parser = humantime::parse_duration)]
+    pub join_timeout: Duration,
+    /// How long the world waits for an agent's command before it stops, naming it.
+    #[arg(long, default_value = "10s", value_parser = humantime::parse_duration)]
+    pub agent_timeout: Duration,
+    #[command(flatten)]
+    pub radio: radio::RadioArgs,
+    /// Write every step's positions, velocities and filter scales (JSON).
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The Zenoh keys of deployment `session`.
+pub struct DeployKeys(String);
+
+impl DeployKeys {
+    pub fn new(session: &str) -> Self {
+        DeployKeys(format!("skein/deploy/{session}"))
+    }
+    pub fn sensor(&self, i: usize) -> String {
+        format!("{}/sensor/{i}", self.0)
+    }
+    pub fn beacon(&self, i: usize) -> String {
+        format!("{}/beacon/{i}", self.0)
+    }
+    pub fn beacons(&self) -> String {
+        format!("{}/beacon/*", self.0)
+    }
+    pub fn command(&self, i: usize) -> String {
+        format!("{}/command/{i}", self.0)
+    }
+    pub fn commands(&self) -> String {
+        format!("{}/command/*", self.0)
+    }
+    pub fn stop(&self) -> String {
+        format!("{}/stop", self.0)
+    }
+    pub fn world_alive(&self) -> String {
+        format!("{}/alive/world", self.0)
+    }
+    pub fn agent_alive(&self, i: usize) -> String {
+        format!("{}/alive/agent/{i}", self.0)
+    }
+    pub fn agents_alive(&self) -> String {
+        format!("{}/alive/agent/*", self.0)
+    }
+}
+
+/// The 64-bit id of a deployment's frames (FNV-1a of its name).
+pub fn session_hash(session: &str) -> u64 {
+    session.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// One scene's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct SceneReport {
+    pub scene: u32,
+    pub steps: u32,
+    pub targets_acquired: u32,
+    pub collisions: u32,
+    pub interventions: u32,
+    pub infeasible: u32,
+}
+
+/// What `skein deploy` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeployReport {
+    pub export: String,
+    pub filter: String,
+    pub seed: u64,
+    pub scenes: u32,
+    pub max_steps: usize,
+    pub radio_latency_ms: f64,
+    pub radio_loss: f64,
+    pub radio_deadline_ms: f64,
+    /// Targets acquired per scene, mean, of n_t.
+    pub targets_acquired_mean: f64,
+    pub n_targets: u32,
+    /// Collisions summed over scenes, and scenes with at least one.
+    pub collisions: u32,
+    pub scenes_with_collision: u32,
+    /// Steps where an agent's filter scaled its movement down (alpha < 1), summed.
+    pub interventions: u32,
+    /// The agents' radios, summed (none for --external agents).
+    pub beacons: agent::RadioCounts,
+    /// The process of each agent this deployment started (empty with --external).
+    pub agent_pids: Vec<u32>,
+    pub seconds: f64,
+    pub per_scene: Vec<SceneReport>,
+}
+
+/// One step of a trace: per agent, position and velocity (the sim's f32 buffers, before
+/// an episode's reset) and the filter's alpha, each written as the f64 of that f32 (so
+/// the JSON gives back the exact value).
+#[derive(Debug, Clone, Serialize)]
+pub struct TraceStep {
+    pub pos: Vec<[f64; 2]>,
+    pub vel: Vec<[f64; 2]>,
+    pub alpha: Vec<f64>,
+}
+
+/// Child processes killed when dropped (a world that fails leaves no agent behind).
+struct Agents(Vec<Child>);
+
+impl Drop for Agents {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The export directory `target` names: itself, or RUN/export.
+fn export_dir(target: &Path) -> anyhow::Result<PathBuf> {
+    if target.join("policy.json").is_file() {
+        return Ok(target.to_path_buf());
+    }
+    if target.join("export/policy.json").is_file() {
+        return Ok(target.join("export"));
+    }
+    crate::usage_bail!(
+        "{}: no exported policy there (policy.json); write one with `skein export RUN` and deploy RUN/export",
+        target.display()
+    );
+}
+
+/// A free TCP port on `host` for an endpoint `tcp/HOST:0`.
+fn resolve_port(listen: &str) -> anyhow::Result<String> {
+    crate::bridge::check_endpoint(listen)?;
+    let Some(rest) = listen.strip_prefix("tcp/") else {
+        crate::usage_bail!(
+            "--listen {listen}: the world listens on tcp/HOST:PORT (on a robot network, behind its own link security)"
+        );
+    };
+    let (host, port) = rest.rsplit_once(':').context("HOST:PORT")?;
+    if port != "0" {
+        return Ok(listen.to_string());
+    }
+    let l = std::net::TcpListener::bind((host.trim_matches(['[', ']']), 0))
+        .with_context(|| format!("--listen {listen}: cannot bind {host}"))?;
+    Ok(format!("tcp/{host}:{}", l.local_addr()?.port()))
+}
+
+/// Runs `skein deploy`.
+pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
+    let dir = export_dir(&args.export)?;
+    let cfg = export_config(&dir, &args.sets)?;
+    let steps = crate::eval::default_steps(args.steps, &cfg);
+    crate::usage_ensure!(args.scenes >= 1, "--scenes 0: deploy at least one scene");
+    crate::usage_ensure!(
+        steps >= 1 && steps <= cfg.env.max_steps as usize,
+        "--steps {steps}: from 1 to env.max_steps = {}",
+        cfg.env.max_steps
+    );
+    let seed = args.seed.unwrap_or(1_000_003 + cfg.train.seed);
+    let deadline = args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt));
+    let endpoint = resolve_port(&args.listen)?;
+    let session_name = format!("{}-{}", std::process::id(), shared::stats::unix_now_s().to_bits() % 1_000_000_007);
+    let session_id = session_hash(&session_name);
+    let keys = DeployKeys::new(&session_name);
+    let n = (cfg.env.agents.n_holonomic + cfg.env.agents.n_diff_drive) as usize;
+    let mut zc = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| {
+        c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut zc, "mode", "\"router\"".into())?;
+    set(&mut zc, "scouting/multicast/enabled", "false".into())?;
+    set(&mut zc, "listen/endpoints", format!("[\"{endpoint}\"]"))?;
+    let session =
+        zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("skein deploy: cannot listen on {endpoint}: {e}"))?;
+    let (tx, rx) = channel();
+    let t = tx.clone();
+    let _commands = session
+        .declare_subscriber(keys.commands())
+        .callback(move |s: zenoh::sample::Sample| {
+            let _ = t.send(WorldEvent::Command(s.payload().to_bytes().into_owned()));
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("command subscriber: {e}"))?;
+    let t = tx.clone();
+    let _alive = session
+        .liveliness()
+        .declare_subscriber(keys.agents_alive())
+        .history(true)
+        .callback(move |s: zenoh::sample::Sample| {
+            let id = s.key_expr().as_str().rsplit('/').next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
+            let _ = t.send(WorldEvent::Alive(id, s.kind() == zenoh::sample::SampleKind::Put));
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.world_alive())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+    let agent_args = |i: usize| {
+        let mut a = vec![
+            "deploy-agent".to_string(),
+            dir.display().to_string(),
+            "--agent".into(),
+            i.to_string(),
+            "--connect".into(),
+            endpoint.clone(),
+            "--session".into(),
+            session_name.clone(),
+        ];
+        for s in &args.sets {
+            a.extend(["--set".to_string(), s.clone()]);
+        }
+        a.extend(args.radio.to_args(deadline));
+        a
+    };
+    let mut agents = Agents(Vec::new());
+    if args.external {
+        for i in 0..n {
+            eprintln!("skein deploy: waiting for agent {i}: skein {}", agent_args(i).join(" "));
+        }
+    } else {
+        let exe = std::env::current_exe().context("the skein binary's path")?;
+        for i in 0..n {
+            let child = Process::new(&exe)
+                .args(agent_args(i))
+                .stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .spawn()
+                .with_context(|| format!("cannot start agent {i} ({})", exe.display()))?;
+            agents.0.push(child);
+        }
+    }
+    let mut world = World { rx, n, alive: BTreeSet::new(), agents: &mut agents, stale: 0 };
+    world.wait_for_agents(args.join_timeout)?;
+    tracing::info!("skein deploy: {n} agents joined on {endpoint} (session {session_name})");
+    let t0 = Instant::now();
+    let sensor_pubs: Vec<_> = (0..n)
+        .map(|i| {
+            session
+                .declare_publisher(keys.sensor(i))
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("sensor publisher: {e}"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mut per_scene = Vec::new();
+    let mut trace: Vec<Vec<TraceStep>> = Vec::new();
+    for k in 0..args.scenes {
+        let mut envs = VecEnv::with_env_range(&cfg.env, seed, u64::from(k)..u64::from(k) + 1)?;
+        let lay = envs.layout();
+        let (od, ad) = (lay.obs_dim, lay.act_dim);
+        let mut out = StepOutput::new(lay);
+        envs.observe(out.buffers())?;
+        let (mut actions, mut outcomes) = (
+            vec![0f32; lay.actions_len()],
+            vec![FilterOutcome { u: sim::Vec2::zeros(), alpha: 1.0, infeasible: false }; n],
+        );
+        let mut steps_of = Vec::new();
+        let mut finished = None;
+        for t in 0..steps as u32 {
+            for (i, p) in sensor_pubs.iter().enumerate() {
+                let o = Observed {
+                    scene: k,
+                    step: t,
+                    agent: i as u32,
+                    obs: out.obs[i * od..(i + 1) * od].to_vec(),
+                    state: envs.env(0).agents()[i].clone(),
+                };
+                p.put(o.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
+            }
+            for c in world.commands(k, t, session_id, ad, args.agent_timeout)? {
+                let i = c.agent as usize;
+                actions[i * ad..(i + 1) * ad].copy_from_slice(&c.action);
+                outcomes[i] = c.outcome;
+            }
+            envs.step_commanded(&actions, &outcomes, out.buffers())?;
+            let done = out.done[0] == 1;
+            let (pos, vel) = if done { (&out.final_pos, &out.final_vel) } else { (&out.pos, &out.vel) };
+            steps_of.push(TraceStep {
+                pos: (0..n).map(|i| [f64::from(pos[2 * i]), f64::from(pos[2 * i + 1])]).collect(),
+                vel: (0..n).map(|i| [f64::from(vel[2 * i]), f64::from(vel[2 * i + 1])]).collect(),
+                alpha: out.alpha[..n].iter().map(|&a| f64::from(a)).collect(),
+            });
+            if done {
+                finished = Some(envs.last_episode(0).clone());
+                break;
+            }
+        }
+        let m = finished.unwrap_or_else(|| envs.episode(0).clone());
+        per_scene.push(SceneReport {
+            scene: k,
+            steps: steps_of.len() as u32,
+            targets_acquired: m.targets_acquired,
+            collisions: m.collisions,
+            interventions: m.interventions.iter().sum(),
+            infeasible: m.infeasible.iter().sum(),
+        });
+        trace.push(steps_of);
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"))?;
+    if world.stale > 0 {
+        tracing::info!("skein deploy: {} commands of steps already stepped were dropped", world.stale);
+    }
+    let agent_pids = agents.0.iter().map(Child::id).collect();
+    let beacons = agents.finish(Duration::from_secs(5));
+    let scenes = per_scene.len() as f64;
+    let report = DeployReport {
+        export: dir.display().to_string(),
+        filter: format!("{:?}", cfg.env.safety.filter).to_lowercase(),
+        seed,
+        scenes: args.scenes,
+        max_steps: steps,
+        radio_latency_ms: args.radio.radio_latency.as_secs_f64() * 1e3,
+        radio_loss: args.radio.radio_loss,
+        radio_deadline_ms: deadline.as_secs_f64() * 1e3,
+        targets_acquired_mean: per_scene.iter().map(|s| f64::from(s.targets_acquired)).sum::<f64>() / scenes,
+        n_targets: cfg.env.targets.n_targets,
+        collisions: per_scene.iter().map(|s| s.collisions).sum(),
+        scenes_with_collision: per_scene.iter().filter(|s| s.collisions > 0).count() as u32,
+        interventions: per_scene.iter().map(|s| s.interventions).sum(),
+        beacons,
+        agent_pids,
+        seconds,
+        per_scene,
+    };
+    if let Some(path) = &args.trace {
+        let json = serde_json::json!({ "seed": seed, "scenes": trace });
+        std::fs::write(path, serde_json::to_vec(&json)?).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(report)
+}
+
+enum WorldEvent {
+    Command(Vec<u8>),
+    Alive(usize, bool),
+}
+
+/// The world's side of the link: the agents' tokens and commands.
+struct World<'a> {
+    rx: std::sync::mpsc::Receiver<WorldEvent>,
+    n: usize,
+    alive: BTreeSet<usize>,
+    agents: &'a mut Agents,
+    /// Commands of steps already stepped (an agent's duplicate), dropped.
+    stale: u64,
+}
+
+impl World<'_> {
+    /// Waits until every agent's token is up, failing early when a started one exits.
+    fn wait_for_agents(&mut self, timeout: Duration) -> anyhow::Result<()> {
+        let t = Instant::now();
+        while self.alive.len() < self.n {
+            if let Some(e) = self.agents.exited() {
+                bail!("{e} before the team was up");
+            }
+            if t.elapsed() > timeout {
+                let missing: Vec<usize> = (0..self.n).filter(|i| !self.alive.contains(i)).collect();
+                bail!("agents {missing:?} did not join within {timeout:?} (--join-timeout)");
+            }
+            match self.rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(WorldEvent::Alive(i, true)) if i < self.n => {
+                    self.alive.insert(i);
+                }
+                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => bail!("the Zenoh session closed"),
+            }
+        }
+        Ok(())
+    }
+
+    /// Every agent's command of step `t` of scene `k`, by agent.
+    fn commands(
+        &mut self,
+        k: u32,
+        t: u32,
+        session: u64,
+        act_dim: usize,
+        timeout: Duration,
+    ) -> anyhow::Result<Vec<Command>> {
+        let mut got: BTreeMap<u32, Command> = BTreeMap::new();
+        let since = Instant::now();
+        while got.len() < self.n {
+            let left = timeout.saturating_sub(since.elapsed());
+            if left.is_zero() {
+                let missing: Vec<usize> = (0..self.n).filter(|i| !got.contains_key(&(*i as u32))).collect();
+                bail!(
+                    "agents {missing:?} sent no command for step {t} of scene {k} within {timeout:?} (--agent-timeout)"
+                );
+            }
+            match self.rx.recv_timeout(left.min(Duration::from_millis(200))) {
+                Ok(WorldEvent::Command(b)) => match Command::decode(&b, session, self.n, act_dim) {
+                    Ok(c) if (c.scene, c.step) == (k, t) => {
+                        got.insert(c.agent, c);
+                    }
+                    Ok(_) => self.stale += 1,
+                    Err(e) => tracing::warn!("skein deploy: refused a command: {e}"),
+                },
+                Ok(WorldEvent::Alive(i, false)) if i < self.n => {
+                    bail!("agent {i} left at step {t} of scene {k} (its process exited, or its link was cut)")
+                }
+                Ok(WorldEvent::Alive(i, true)) => {
+                    self.alive.insert(i);
+                }
+                Ok(_) => {}
+                Err(RecvTimeoutError::Timeout) => {
+                    if let Some(e) = self.agents.exited() {
+                        bail!("{e} at step {t} of scene {k}");
+                    }
+                }
+                Err(RecvTimeoutError::Disconnected) => bail!("the Zenoh session closed"),
+            }
+        }
+        Ok(got.into_values().collect())
+    }
+}
+
+impl Agents {
+    /// The first started agent that exited, as "agent i exited (status)".
+    fn exited(&mut self) -> Option<String> {
+        self.0.iter_mut().enumerate().find_map(|(i, c)| match c.try_wait() {
+            Ok(Some(s)) => Some(format!("agent {i} exited ({s})")),
+            _ => None,
+        })
+    }
+
+    /// Waits up to `grace` for the agents to exit (killing the rest) and sums the radio
+    /// counts each printed.
+    fn finish(&mut self, grace: Duration) -> agent::RadioCounts {
+        let t = Instant::now();
+        let mut sum = agent::RadioCounts::default();
+        for (i, mut c) in std::mem::take(&mut self.0).into_iter().enumerate() {
+            while t.elapsed() < grace && matches!(c.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if matches!(c.try_wait(), Ok(None)) {
+                tracing::warn!("skein deploy: agent {i} did not stop within {grace:?}; killed");
+                let _ = c.kill();
+            }
+            let out = c.wait_with_output().map(|o| o.stdout).unwrap_or_default();
+            let last = String::from_utf8_lossy(&out).lines().last().map(str::to_string).unwrap_or_default();
+            match serde_json::from_str::<agent::RadioCounts>(&last) {
+                Ok(r) => {
+                    sum.heard += r.heard;
+                    sum.lost += r.lost;
+                    sum.late += r.late;
+                }
+                Err(_) => tracing::warn!("skein deploy: agent {i} reported no radio counts"),
+            }
+        }
+        sum
+    }
+}
+
+/// The report as a table.
+pub fn table(r: &DeployReport) -> String {
+    format!(
+        "skein deploy: {} scenes x <= {} steps, filter {}, radio latency {} ms, loss {}, deadline {} ms\n\
+         targets acquired {:.2} of {} per scene; collisions {} ({} scenes); interventions {}\n\
+         beacons heard {}, lost {}, late {}; {:.1} s\n",
+        r.scenes,
+        r.max_steps,
+        r.filter,
+        r.radio_latency_ms,
+        r.radio_loss,
+        r.radio_deadline_ms,
+        r.targets_acquired_mean,
+        r.n_targets,
+        r.collisions,
+        r.scenes_with_collision,
+        r.interventions,
+        r.beacons.heard,
+        r.beacons.lost,
+        r.beacons.late,
+        r.seconds
+    )
+}
