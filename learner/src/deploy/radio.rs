@@ -111,10 +111,8 @@ mod tests {
         assert!((800..1200).contains(&lost), "{lost} of 20000 lost");
         let again = (0..20_000).filter(|&s| r.deliver(0, s / 100, s % 100, t).is_none()).count();
         assert_eq!(lost, again);
-        assert_eq!(
-            r.deliver(0, 7, 7, t).map(|v| v - t),
-            Some(Duration::from_millis(20)).filter(|_| r.deliver(0, 7, 7, t).is_some())
-        );
+        let kept = (0..100).find_map(|s| r.deliver(0, 7, s, t)).expect("a beacon kept");
+        assert_eq!(kept - t, Duration::from_millis(20));
         let none = Radio::new(&RadioArgs::default(), 1).unwrap();
         assert!((0..1000).all(|s| none.deliver(2, 0, s, t) == Some(t)));
         assert!(loss_fraction("1.5").is_err() && loss_fraction("x").is_err() && loss_fraction("0.05") == Ok(0.05));
