@@ -207,3 +207,84 @@ fn bad_deploy_input_is_refused_naming_it() {
     assert_ne!(code, Some(0), "{err}");
     assert!(err.contains("diff_drive.onnx"), "{err}");
 }
+
+/// `--external`: the world starts no agent and prints each one's command line; agents
+/// started from those lines by hand (as on robots) join and the scenes run.
+#[test]
+fn agents_started_by_hand_from_the_printed_lines_join_an_external_deployment() {
+    let dir = scratch("deploy-external");
+    let exported = export(&dir);
+    let report = dir.join("report.json");
+    let world = Watched::new(
+        skein()
+            .arg("deploy")
+            .arg(&exported)
+            .args(["--external", "--scenes", "2", "--json", "--set", "env.safety.filter=\"braking\""])
+            .stdout(std::fs::File::create(&report).unwrap())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let lines = || {
+        world
+            .log()
+            .lines()
+            .filter_map(|l| l.split_once("waiting for agent ").and_then(|(_, r)| r.split_once(": skein ")))
+            .map(|(_, cmd)| cmd.to_string())
+            .collect::<Vec<_>>()
+    };
+    assert!(wait_for(std::time::Duration::from_secs(30), || lines().len() == 3), "{}", world.log());
+    let mut agents: Vec<_> = lines()
+        .iter()
+        .map(|cmd| {
+            // The line as a user pastes it into a shell (with a filter set, so it has quotes).
+            let line = format!("{} {cmd}", env!("CARGO_BIN_EXE_skein-e2e"));
+            std::process::Command::new("sh").args(["-c", &line]).stdout(std::process::Stdio::null()).spawn().unwrap()
+        })
+        .collect();
+    let (ok, err) = world.finish();
+    assert!(ok, "{err}");
+    for a in &mut agents {
+        assert!(a.wait().unwrap().success(), "an agent failed: {err}");
+    }
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["per_scene"].as_array().unwrap().len(), 2, "{r}");
+    assert_eq!(r["agent_pids"].as_array().unwrap().len(), 0, "{r}");
+    assert_eq!(r["filter"], "braking", "{r}");
+}
+
+/// A robot set up with another filter than the world's is refused when it joins, named.
+#[test]
+fn an_agent_under_another_config_is_refused_naming_it() {
+    let dir = scratch("deploy-mismatch");
+    let exported = export(&dir);
+    let world = Watched::new(
+        skein()
+            .arg("deploy")
+            .arg(&exported)
+            .args(["--external", "--scenes", "1", "--join-timeout", "30s"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_for(std::time::Duration::from_secs(30), || world.said("waiting for agent 2")), "{}", world.log());
+    let line =
+        world.log().lines().find_map(|l| l.split_once("waiting for agent 0: skein ").map(|(_, c)| c.to_string()));
+    let line = format!("{} {} --set env.safety.filter='\"off\"'", env!("CARGO_BIN_EXE_skein-e2e"), line.unwrap());
+    let mut agent =
+        std::process::Command::new("sh").args(["-c", &line]).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let (ok, err) = world.finish();
+    assert!(!ok, "{err}");
+    assert!(err.contains("agent 0 acts under another config"), "{err}");
+    // The agent leaves once the world is gone, and says it did not end well.
+    let mut status = None;
+    assert!(
+        wait_for(std::time::Duration::from_secs(40), || {
+            status = agent.try_wait().unwrap();
+            status.is_some()
+        }),
+        "the agent stayed"
+    );
+    assert!(!status.unwrap().success(), "an agent whose world failed exited 0");
+}

@@ -50,6 +50,9 @@ pub struct RadioCounts {
     pub late: u64,
 }
 
+/// Why an agent stops when the world leaves without saying stop.
+const WORLD_GONE: &str = "the world left without a stop (it failed or was killed: see its log)";
+
 enum Event {
     Sensor(Vec<u8>),
     Beacon(Vec<u8>, Instant),
@@ -64,7 +67,6 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     let (n, id) = (ctl.n_agents(), args.agent);
     let (obs_dim, _) = ctl.dims();
     let session_id = session_hash(&args.session);
-    let keys = DeployKeys::new(&args.session);
     let radio = Radio::new(&args.radio, id as u32)?;
     crate::bridge::check_endpoint(&args.connect)?;
     let mut zc = zenoh::Config::default();
@@ -77,8 +79,27 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     let session = zenoh::open(zc)
         .wait()
         .map_err(|e| anyhow::anyhow!("skein deploy-agent {id}: cannot reach the world at {}: {e}", args.connect))?;
+    let ear = Ear { session: session_id, n, obs_dim, id, radio, counts: RadioCounts::default(), ..Ear::default() };
+    let counts = serve(args, &cfg, &mut ctl, &session, ear);
+    // Closed while the token is still known (a session dropped mid-way makes zenoh log
+    // an error for the token it undeclares).
+    let _ = session.close().wait();
+    counts
+}
+
+/// The agent's part on `session`: its subscriptions and token, then one step after
+/// another until the world says stop or is gone.
+fn serve(
+    args: &AgentArgs,
+    cfg: &shared::config::Config,
+    ctl: &mut Controller,
+    session: &zenoh::Session,
+    mut ear: Ear,
+) -> anyhow::Result<RadioCounts> {
+    let (n, id, session_id) = (ear.n, ear.id, ear.session);
+    let keys = DeployKeys::new(&args.session);
     let (tx, rx) = channel();
-    let _keep = subscribe(&session, &keys, id, &tx)?;
+    let _keep = subscribe(session, &keys, id, &tx)?;
     let beacon_pub = session
         .declare_publisher(keys.beacon(id))
         .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -92,10 +113,9 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     // Subscribed: the world may start once it sees this token.
     let _token = session
         .liveliness()
-        .declare_token(keys.agent_alive(id))
+        .declare_token(keys.agent_alive(id, super::config_hash(cfg)?))
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-    let mut ear = Ear { session: session_id, n, obs_dim, id, radio, counts: RadioCounts::default(), ..Ear::default() };
     loop {
         let Some(own) = ear.next_sensor(&rx, args.world_timeout)? else { return Ok(ear.counts) };
         anyhow::ensure!(own.agent as usize == id, "the world sent agent {}'s sensors on agent {id}'s key", own.agent);
@@ -111,7 +131,8 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
             match rx.recv_timeout(deadline - now) {
                 Ok(Event::Beacon(b, arrived)) => ear.take_beacon(&b, arrived),
                 Ok(Event::Sensor(_)) => anyhow::bail!("the world sent new sensors before agent {id} acted on {at:?}"),
-                Ok(Event::Stop) | Ok(Event::WorldGone) => return Ok(ear.counts),
+                Ok(Event::Stop) => return Ok(ear.counts),
+                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
                 Err(RecvTimeoutError::Timeout) => break,
                 Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
             }
@@ -150,7 +171,8 @@ impl Ear {
                     return Ok(Some(o));
                 }
                 Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
-                Ok(Event::Stop) | Ok(Event::WorldGone) => return Ok(None),
+                Ok(Event::Stop) => return Ok(None),
+                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
                 Err(RecvTimeoutError::Timeout) => {
                     anyhow::bail!("the world sent nothing for {timeout:?} (it is hung, or the link is cut)")
                 }
@@ -242,6 +264,9 @@ fn subscribe(
         session
             .liveliness()
             .declare_subscriber(keys.world_alive())
+            // (With the token's history: zenoh logs an error for the end of a token it
+            // never saw begin.)
+            .history(true)
             .callback(move |s: zenoh::sample::Sample| {
                 if s.kind() == zenoh::sample::SampleKind::Delete {
                     let _ = t.send(Event::WorldGone);

@@ -100,12 +100,18 @@ impl DeployKeys {
     pub fn world_alive(&self) -> String {
         format!("{}/alive/world", self.0)
     }
-    pub fn agent_alive(&self, i: usize) -> String {
-        format!("{}/alive/agent/{i}", self.0)
+    /// Agent i's token, naming the hash of the config it acts under.
+    pub fn agent_alive(&self, i: usize, config: u64) -> String {
+        format!("{}/alive/agent/{i}/{config:016x}", self.0)
     }
     pub fn agents_alive(&self) -> String {
-        format!("{}/alive/agent/*", self.0)
+        format!("{}/alive/agent/*/*", self.0)
     }
+}
+
+/// The hash of a resolved config (its TOML), which the world and every agent must share.
+pub fn config_hash(cfg: &shared::config::Config) -> anyhow::Result<u64> {
+    Ok(session_hash(&cfg.to_toml()?))
 }
 
 /// The 64-bit id of a deployment's frames (FNV-1a of its name).
@@ -187,6 +193,15 @@ fn export_dir(target: &Path) -> anyhow::Result<PathBuf> {
     );
 }
 
+/// `a` as a POSIX shell reads it back: as it is when plain, else in single quotes.
+fn shell_quoted(a: &str) -> String {
+    if !a.is_empty() && a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./:=@%+,".contains(c)) {
+        a.to_string()
+    } else {
+        format!("'{}'", a.replace('\'', "'\\''"))
+    }
+}
+
 /// A free TCP port on `host` for an endpoint `tcp/HOST:0`.
 fn resolve_port(listen: &str) -> anyhow::Result<String> {
     crate::bridge::check_endpoint(listen)?;
@@ -204,6 +219,18 @@ fn resolve_port(listen: &str) -> anyhow::Result<String> {
     Ok(format!("tcp/{host}:{}", l.local_addr()?.port()))
 }
 
+/// What a deployment runs: resolved from its flags and the export.
+struct Plan {
+    dir: PathBuf,
+    cfg: shared::config::Config,
+    steps: usize,
+    seed: u64,
+    deadline: Duration,
+    endpoint: String,
+    session: String,
+    n: usize,
+}
+
 /// Runs `skein deploy`.
 pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
     let dir = export_dir(&args.export)?;
@@ -215,22 +242,77 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         "--steps {steps}: from 1 to env.max_steps = {}",
         cfg.env.max_steps
     );
-    let seed = args.seed.unwrap_or(1_000_003 + cfg.train.seed);
-    let deadline = args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt));
-    let endpoint = resolve_port(&args.listen)?;
-    let session_name = format!("{}-{}", std::process::id(), shared::stats::unix_now_s().to_bits() % 1_000_000_007);
-    let session_id = session_hash(&session_name);
-    let keys = DeployKeys::new(&session_name);
-    let n = (cfg.env.agents.n_holonomic + cfg.env.agents.n_diff_drive) as usize;
+    let plan = Plan {
+        seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed),
+        deadline: args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt)),
+        endpoint: resolve_port(&args.listen)?,
+        session: format!("{}-{}", std::process::id(), shared::stats::unix_now_s().to_bits() % 1_000_000_007),
+        n: (cfg.env.agents.n_holonomic + cfg.env.agents.n_diff_drive) as usize,
+        dir,
+        cfg,
+        steps,
+    };
     let mut zc = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
     set(&mut zc, "mode", "\"router\"".into())?;
     set(&mut zc, "scouting/multicast/enabled", "false".into())?;
-    set(&mut zc, "listen/endpoints", format!("[\"{endpoint}\"]"))?;
+    set(&mut zc, "listen/endpoints", format!("[\"{}\"]", plan.endpoint))?;
     let session =
-        zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("skein deploy: cannot listen on {endpoint}: {e}"))?;
+        zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("skein deploy: cannot listen on {}: {e}", plan.endpoint))?;
+    let report = serve(args, &plan, &session);
+    // Closed before the agents' tokens go (zenoh logs an error for a token it no longer
+    // knows when a session is dropped mid-way).
+    let _ = session.close().wait();
+    report
+}
+
+/// The agents' command line (after `skein`).
+fn agent_args(args: &DeployArgs, plan: &Plan, i: usize) -> Vec<String> {
+    let mut a = vec![
+        "deploy-agent".to_string(),
+        plan.dir.display().to_string(),
+        "--agent".into(),
+        i.to_string(),
+        "--connect".into(),
+        plan.endpoint.clone(),
+        "--session".into(),
+        plan.session.clone(),
+    ];
+    for s in &args.sets {
+        a.extend(["--set".to_string(), s.clone()]);
+    }
+    a.extend(args.radio.to_args(plan.deadline));
+    a
+}
+
+/// Starts the agents (or prints their command lines with `--external`).
+fn start_agents(args: &DeployArgs, plan: &Plan) -> anyhow::Result<Agents> {
+    let mut agents = Agents(Vec::new());
+    if args.external {
+        for i in 0..plan.n {
+            let line: Vec<String> = agent_args(args, plan, i).iter().map(|a| shell_quoted(a)).collect();
+            eprintln!("skein deploy: waiting for agent {i}: skein {}", line.join(" "));
+        }
+        return Ok(agents);
+    }
+    let exe = std::env::current_exe().context("the skein binary's path")?;
+    for i in 0..plan.n {
+        let child = Process::new(&exe)
+            .args(agent_args(args, plan, i))
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot start agent {i} ({})", exe.display()))?;
+        agents.0.push(child);
+    }
+    Ok(agents)
+}
+
+/// The world's part on `session`: subscriptions, the agents, every scene, the report.
+fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Result<DeployReport> {
+    let keys = DeployKeys::new(&plan.session);
     let (tx, rx) = channel();
     let t = tx.clone();
     let _commands = session
@@ -240,14 +322,15 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("command subscriber: {e}"))?;
-    let t = tx.clone();
     let _alive = session
         .liveliness()
         .declare_subscriber(keys.agents_alive())
         .history(true)
         .callback(move |s: zenoh::sample::Sample| {
-            let id = s.key_expr().as_str().rsplit('/').next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
-            let _ = t.send(WorldEvent::Alive(id, s.kind() == zenoh::sample::SampleKind::Put));
+            let mut parts = s.key_expr().as_str().rsplit('/');
+            let config = parts.next().and_then(|x| u64::from_str_radix(x, 16).ok()).unwrap_or(0);
+            let id = parts.next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
+            let _ = tx.send(WorldEvent::Alive(id, s.kind() == zenoh::sample::SampleKind::Put, config));
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
@@ -256,106 +339,36 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         .declare_token(keys.world_alive())
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-    let agent_args = |i: usize| {
-        let mut a = vec![
-            "deploy-agent".to_string(),
-            dir.display().to_string(),
-            "--agent".into(),
-            i.to_string(),
-            "--connect".into(),
-            endpoint.clone(),
-            "--session".into(),
-            session_name.clone(),
-        ];
-        for s in &args.sets {
-            a.extend(["--set".to_string(), s.clone()]);
-        }
-        a.extend(args.radio.to_args(deadline));
-        a
+    let mut agents = start_agents(args, plan)?;
+    let config = config_hash(&plan.cfg)?;
+    let n = plan.n;
+    let mut world = World {
+        rx,
+        n,
+        config,
+        session: session_hash(&plan.session),
+        alive: BTreeSet::new(),
+        agents: &mut agents,
+        stale: 0,
+        sensors: (0..n)
+            .map(|i| {
+                session
+                    .declare_publisher(keys.sensor(i))
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("sensor publisher: {e}"))
+            })
+            .collect::<anyhow::Result<_>>()?,
     };
-    let mut agents = Agents(Vec::new());
-    if args.external {
-        for i in 0..n {
-            eprintln!("skein deploy: waiting for agent {i}: skein {}", agent_args(i).join(" "));
-        }
-    } else {
-        let exe = std::env::current_exe().context("the skein binary's path")?;
-        for i in 0..n {
-            let child = Process::new(&exe)
-                .args(agent_args(i))
-                .stdin(Stdio::null())
-                .stdout(Stdio::piped())
-                .spawn()
-                .with_context(|| format!("cannot start agent {i} ({})", exe.display()))?;
-            agents.0.push(child);
-        }
-    }
-    let mut world = World { rx, n, alive: BTreeSet::new(), agents: &mut agents, stale: 0 };
     world.wait_for_agents(args.join_timeout)?;
-    tracing::info!("skein deploy: {n} agents joined on {endpoint} (session {session_name})");
+    tracing::info!("skein deploy: {n} agents joined on {} (session {})", plan.endpoint, plan.session);
     let t0 = Instant::now();
-    let sensor_pubs: Vec<_> = (0..n)
-        .map(|i| {
-            session
-                .declare_publisher(keys.sensor(i))
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("sensor publisher: {e}"))
-        })
-        .collect::<anyhow::Result<_>>()?;
     let mut per_scene = Vec::new();
     let mut trace: Vec<Vec<TraceStep>> = Vec::new();
     for k in 0..args.scenes {
-        let mut envs = VecEnv::with_env_range(&cfg.env, seed, u64::from(k)..u64::from(k) + 1)?;
-        let lay = envs.layout();
-        let (od, ad) = (lay.obs_dim, lay.act_dim);
-        let mut out = StepOutput::new(lay);
-        envs.observe(out.buffers())?;
-        let (mut actions, mut outcomes) = (
-            vec![0f32; lay.actions_len()],
-            vec![FilterOutcome { u: sim::Vec2::zeros(), alpha: 1.0, infeasible: false }; n],
-        );
-        let mut steps_of = Vec::new();
-        let mut finished = None;
-        for t in 0..steps as u32 {
-            for (i, p) in sensor_pubs.iter().enumerate() {
-                let o = Observed {
-                    scene: k,
-                    step: t,
-                    agent: i as u32,
-                    obs: out.obs[i * od..(i + 1) * od].to_vec(),
-                    state: envs.env(0).agents()[i].clone(),
-                };
-                p.put(o.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
-            }
-            for c in world.commands(k, t, session_id, ad, args.agent_timeout)? {
-                let i = c.agent as usize;
-                actions[i * ad..(i + 1) * ad].copy_from_slice(&c.action);
-                outcomes[i] = c.outcome;
-            }
-            envs.step_commanded(&actions, &outcomes, out.buffers())?;
-            let done = out.done[0] == 1;
-            let (pos, vel) = if done { (&out.final_pos, &out.final_vel) } else { (&out.pos, &out.vel) };
-            steps_of.push(TraceStep {
-                pos: (0..n).map(|i| [f64::from(pos[2 * i]), f64::from(pos[2 * i + 1])]).collect(),
-                vel: (0..n).map(|i| [f64::from(vel[2 * i]), f64::from(vel[2 * i + 1])]).collect(),
-                alpha: out.alpha[..n].iter().map(|&a| f64::from(a)).collect(),
-            });
-            if done {
-                finished = Some(envs.last_episode(0).clone());
-                break;
-            }
-        }
-        let m = finished.unwrap_or_else(|| envs.episode(0).clone());
-        per_scene.push(SceneReport {
-            scene: k,
-            steps: steps_of.len() as u32,
-            targets_acquired: m.targets_acquired,
-            collisions: m.collisions,
-            interventions: m.interventions.iter().sum(),
-            infeasible: m.infeasible.iter().sum(),
-        });
-        trace.push(steps_of);
+        let (report, steps) = world.scene(plan, k, args.agent_timeout)?;
+        per_scene.push(report);
+        trace.push(steps);
     }
     let seconds = t0.elapsed().as_secs_f64();
     session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"))?;
@@ -366,16 +379,16 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
     let beacons = agents.finish(Duration::from_secs(5));
     let scenes = per_scene.len() as f64;
     let report = DeployReport {
-        export: dir.display().to_string(),
-        filter: format!("{:?}", cfg.env.safety.filter).to_lowercase(),
-        seed,
+        export: plan.dir.display().to_string(),
+        filter: format!("{:?}", plan.cfg.env.safety.filter).to_lowercase(),
+        seed: plan.seed,
         scenes: args.scenes,
-        max_steps: steps,
+        max_steps: plan.steps,
         radio_latency_ms: args.radio.radio_latency.as_secs_f64() * 1e3,
         radio_loss: args.radio.radio_loss,
-        radio_deadline_ms: deadline.as_secs_f64() * 1e3,
+        radio_deadline_ms: plan.deadline.as_secs_f64() * 1e3,
         targets_acquired_mean: per_scene.iter().map(|s| f64::from(s.targets_acquired)).sum::<f64>() / scenes,
-        n_targets: cfg.env.targets.n_targets,
+        n_targets: plan.cfg.env.targets.n_targets,
         collisions: per_scene.iter().map(|s| s.collisions).sum(),
         scenes_with_collision: per_scene.iter().filter(|s| s.collisions > 0).count() as u32,
         interventions: per_scene.iter().map(|s| s.interventions).sum(),
@@ -385,7 +398,7 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         per_scene,
     };
     if let Some(path) = &args.trace {
-        let json = serde_json::json!({ "seed": seed, "scenes": trace });
+        let json = serde_json::json!({ "seed": plan.seed, "scenes": trace });
         std::fs::write(path, serde_json::to_vec(&json)?).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
@@ -393,13 +406,20 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
 
 enum WorldEvent {
     Command(Vec<u8>),
-    Alive(usize, bool),
+    /// Agent, up (or gone), the hash of its config.
+    Alive(usize, bool, u64),
 }
 
 /// The world's side of the link: the agents' tokens and commands.
 struct World<'a> {
     rx: std::sync::mpsc::Receiver<WorldEvent>,
     n: usize,
+    /// The id of the deployment's frames.
+    session: u64,
+    /// Each agent's sensor publisher.
+    sensors: Vec<zenoh::pubsub::Publisher<'static>>,
+    /// The hash of the world's config: every agent must act under the same.
+    config: u64,
     alive: BTreeSet<usize>,
     agents: &'a mut Agents,
     /// Commands of steps already stepped (an agent's duplicate), dropped.
@@ -419,7 +439,14 @@ impl World<'_> {
                 bail!("agents {missing:?} did not join within {timeout:?} (--join-timeout)");
             }
             match self.rx.recv_timeout(Duration::from_millis(100)) {
-                Ok(WorldEvent::Alive(i, true)) if i < self.n => {
+                Ok(WorldEvent::Alive(i, true, config)) if i < self.n => {
+                    if config != self.config {
+                        bail!(
+                            "agent {i} acts under another config (hash {config:016x}, the world's {:016x}): give it \
+                             the world's export and --set flags",
+                            self.config
+                        );
+                    }
                     self.alive.insert(i);
                 }
                 Ok(_) | Err(RecvTimeoutError::Timeout) => {}
@@ -429,15 +456,62 @@ impl World<'_> {
         Ok(())
     }
 
+    /// Scene `k`, one episode of at most `plan.steps` steps: its report and trace.
+    fn scene(&mut self, plan: &Plan, k: u32, timeout: Duration) -> anyhow::Result<(SceneReport, Vec<TraceStep>)> {
+        let n = self.n;
+        let mut envs = VecEnv::with_env_range(&plan.cfg.env, plan.seed, u64::from(k)..u64::from(k) + 1)?;
+        let lay = envs.layout();
+        let (od, ad) = (lay.obs_dim, lay.act_dim);
+        let mut out = StepOutput::new(lay);
+        envs.observe(out.buffers())?;
+        let mut actions = vec![0f32; lay.actions_len()];
+        let mut outcomes = vec![FilterOutcome { u: sim::Vec2::zeros(), alpha: 1.0, infeasible: false }; n];
+        let mut steps = Vec::new();
+        let mut finished = None;
+        for t in 0..plan.steps as u32 {
+            for (i, p) in self.sensors.iter().enumerate() {
+                let o = Observed {
+                    scene: k,
+                    step: t,
+                    agent: i as u32,
+                    obs: out.obs[i * od..(i + 1) * od].to_vec(),
+                    state: envs.env(0).agents()[i].clone(),
+                };
+                p.put(o.encode(self.session)).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
+            }
+            for c in self.commands(k, t, ad, timeout)? {
+                let i = c.agent as usize;
+                actions[i * ad..(i + 1) * ad].copy_from_slice(&c.action);
+                outcomes[i] = c.outcome;
+            }
+            envs.step_commanded(&actions, &outcomes, out.buffers())?;
+            let done = out.done[0] == 1;
+            let (pos, vel) = if done { (&out.final_pos, &out.final_vel) } else { (&out.pos, &out.vel) };
+            steps.push(TraceStep {
+                pos: (0..n).map(|i| [f64::from(pos[2 * i]), f64::from(pos[2 * i + 1])]).collect(),
+                vel: (0..n).map(|i| [f64::from(vel[2 * i]), f64::from(vel[2 * i + 1])]).collect(),
+                alpha: out.alpha[..n].iter().map(|&a| f64::from(a)).collect(),
+            });
+            if done {
+                finished = Some(envs.last_episode(0).clone());
+                break;
+            }
+        }
+        let m = finished.unwrap_or_else(|| envs.episode(0).clone());
+        let report = SceneReport {
+            scene: k,
+            steps: steps.len() as u32,
+            targets_acquired: m.targets_acquired,
+            collisions: m.collisions,
+            interventions: m.interventions.iter().sum(),
+            infeasible: m.infeasible.iter().sum(),
+        };
+        Ok((report, steps))
+    }
+
     /// Every agent's command of step `t` of scene `k`, by agent.
-    fn commands(
-        &mut self,
-        k: u32,
-        t: u32,
-        session: u64,
-        act_dim: usize,
-        timeout: Duration,
-    ) -> anyhow::Result<Vec<Command>> {
+    fn commands(&mut self, k: u32, t: u32, act_dim: usize, timeout: Duration) -> anyhow::Result<Vec<Command>> {
+        let session = self.session;
         let mut got: BTreeMap<u32, Command> = BTreeMap::new();
         let since = Instant::now();
         while got.len() < self.n {
@@ -456,11 +530,8 @@ impl World<'_> {
                     Ok(_) => self.stale += 1,
                     Err(e) => tracing::warn!("skein deploy: refused a command: {e}"),
                 },
-                Ok(WorldEvent::Alive(i, false)) if i < self.n => {
+                Ok(WorldEvent::Alive(i, false, _)) if i < self.n => {
                     bail!("agent {i} left at step {t} of scene {k} (its process exited, or its link was cut)")
-                }
-                Ok(WorldEvent::Alive(i, true)) => {
-                    self.alive.insert(i);
                 }
                 Ok(_) => {}
                 Err(RecvTimeoutError::Timeout) => {

@@ -131,6 +131,11 @@ impl Watched {
         self.log.lock().unwrap().contains(words)
     }
 
+    /// Its stderr so far.
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
     /// Sends SIGINT (Ctrl-C).
     pub fn interrupt(&self) {
         let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
