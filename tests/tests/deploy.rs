@@ -288,3 +288,24 @@ fn an_agent_under_another_config_is_refused_naming_it() {
     );
     assert!(!status.unwrap().success(), "an agent whose world failed exited 0");
 }
+
+/// Off loopback the world's link is mutual TLS: `--listen tls/...` makes the
+/// deployment's CA and the world's certificate in EXPORT/tls (keys 0600) and its agents
+/// join over TLS; plain TCP on an address others reach needs --insecure.
+#[test]
+fn a_deployment_runs_over_mutual_tls_and_plain_tcp_off_loopback_is_refused() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = scratch("deploy-tls");
+    let exported = export(&dir);
+    let (report, err) = deploy(&exported, &["--listen", "tls/127.0.0.1:0", "--scenes", "1"]);
+    assert_eq!(report["per_scene"].as_array().unwrap().len(), 1, "{report}");
+    assert!(err.contains("made the deployment's credentials"), "{err}");
+    for key in ["ca.key", "host.key"] {
+        let mode = std::fs::metadata(exported.join("tls").join(key)).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600, "{key}");
+    }
+    let out = skein().arg("deploy").arg(&exported).args(["--listen", "tcp/0.0.0.0:0"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--insecure") && err.contains("tls/"), "{err}");
+}

@@ -23,9 +23,14 @@ pub struct AgentArgs {
     /// This robot's index in the team (holonomic agents first, as in the config).
     #[arg(long)]
     pub agent: usize,
-    /// The world's Zenoh endpoint (tcp/HOST:PORT).
+    /// The world's Zenoh endpoint: tls/HOST:PORT (with --tls-dir), or tcp/HOST:PORT on
+    /// loopback or with --insecure.
     #[arg(long)]
     pub connect: String,
+    /// This robot's credentials for a tls/ endpoint (`skein credentials --tls-dir
+    /// EXPORT/tls --out DIR` on the world's host), and --insecure for plain TCP.
+    #[command(flatten)]
+    pub link: crate::bridge::LinkArgs,
     /// The deployment's name (the world prints it).
     #[arg(long)]
     pub session: String,
@@ -68,8 +73,9 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     let (obs_dim, _) = ctl.dims();
     let session_id = session_hash(&args.session);
     let radio = Radio::new(&args.radio, id as u32)?;
-    crate::bridge::check_endpoint(&args.connect)?;
+    let security = args.link.security("--connect", &args.connect)?;
     let mut zc = zenoh::Config::default();
+    crate::bridge::tls::apply(&mut zc, &security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };

@@ -49,9 +49,18 @@ pub struct DeployArgs {
     /// env.safety.filter="braking").
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// The world's Zenoh endpoint (port 0: a free one).
+    /// The world's Zenoh endpoint (port 0: a free one): tls/HOST:PORT (mutual TLS) or,
+    /// on loopback or with --insecure, tcp/HOST:PORT.
     #[arg(long, default_value = "tcp/127.0.0.1:0")]
     pub listen: String,
+    /// With a tls/ endpoint: the world's credentials (default: EXPORT/tls, made there
+    /// with a CA of its own when missing); and --insecure for plain TCP off loopback.
+    #[command(flatten)]
+    pub link: crate::bridge::LinkArgs,
+    /// More names (hostnames, addresses) for the world's certificate, which agents
+    /// check when they connect.
+    #[arg(long = "tls-name", value_name = "NAME")]
+    pub tls_names: Vec<String>,
     /// Start no agents: print their command lines and wait for them to join (robots,
     /// or other hosts).
     #[arg(long)]
@@ -202,21 +211,42 @@ fn shell_quoted(a: &str) -> String {
     }
 }
 
-/// A free TCP port on `host` for an endpoint `tcp/HOST:0`.
+/// `listen` with a free TCP port on its host where it names port 0.
 fn resolve_port(listen: &str) -> anyhow::Result<String> {
-    crate::bridge::check_endpoint(listen)?;
-    let Some(rest) = listen.strip_prefix("tcp/") else {
-        crate::usage_bail!(
-            "--listen {listen}: the world listens on tcp/HOST:PORT (on a robot network, behind its own link security)"
-        );
-    };
+    crate::bridge::check_endpoint(listen).context("--listen")?;
+    let (proto, rest) = listen.split_once('/').context("PROTO/HOST:PORT")?;
     let (host, port) = rest.rsplit_once(':').context("HOST:PORT")?;
     if port != "0" {
         return Ok(listen.to_string());
     }
     let l = std::net::TcpListener::bind((host.trim_matches(['[', ']']), 0))
         .with_context(|| format!("--listen {listen}: cannot bind {host}"))?;
-    Ok(format!("tcp/{host}:{}", l.local_addr()?.port()))
+    Ok(format!("{proto}/{host}:{}", l.local_addr()?.port()))
+}
+
+/// How the world's link is secured: a tls/ endpoint with `--tls-dir`, or EXPORT/tls
+/// (a CA and the world's certificate made there when it holds none); a tcp/ one on
+/// loopback, or elsewhere with `--insecure` (else a usage error naming the flags).
+fn world_security(args: &DeployArgs, export: &Path, endpoint: &str) -> anyhow::Result<crate::bridge::LinkSecurity> {
+    use crate::bridge::tls;
+    if !endpoint.starts_with("tls/") {
+        return args.link.security("--listen", endpoint);
+    }
+    let dir = args.link.tls_dir.clone().unwrap_or_else(|| export.join("tls"));
+    if !dir.join(tls::CA_CERT).exists() {
+        let host = tls::split_endpoint(endpoint).map_or("", |(_, h)| h);
+        let names = tls::learner_names(host, &args.tls_names);
+        tls::make_run_credentials(&dir, &format!("deploy of {}", export.display()), &names)?;
+        tracing::info!(
+            "skein deploy: made the deployment's credentials in {} (a CA, and the world's certificate for {}); issue \
+             a robot's with `skein credentials --tls-dir {} --out DIR`",
+            dir.display(),
+            names.join(", "),
+            dir.display()
+        );
+    }
+    let link = crate::bridge::LinkArgs { tls_dir: Some(dir), insecure: args.link.insecure };
+    link.security("--listen", endpoint)
 }
 
 /// What a deployment runs: resolved from its flags and the export.
@@ -227,6 +257,8 @@ struct Plan {
     seed: u64,
     deadline: Duration,
     endpoint: String,
+    /// How the world's link is secured (the agents it starts get the same credentials).
+    security: crate::bridge::LinkSecurity,
     session: String,
     n: usize,
 }
@@ -242,10 +274,12 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         "--steps {steps}: from 1 to env.max_steps = {}",
         cfg.env.max_steps
     );
+    let endpoint = resolve_port(&args.listen)?;
     let plan = Plan {
         seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed),
         deadline: args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt)),
-        endpoint: resolve_port(&args.listen)?,
+        security: world_security(args, &dir, &endpoint)?,
+        endpoint,
         session: format!("{}-{}", std::process::id(), shared::stats::unix_now_s().to_bits() % 1_000_000_007),
         n: (cfg.env.agents.n_holonomic + cfg.env.agents.n_diff_drive) as usize,
         dir,
@@ -253,6 +287,7 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         steps,
     };
     let mut zc = zenoh::Config::default();
+    crate::bridge::tls::apply(&mut zc, &plan.security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
@@ -284,6 +319,13 @@ fn agent_args(args: &DeployArgs, plan: &Plan, i: usize) -> Vec<String> {
         a.extend(["--set".to_string(), s.clone()]);
     }
     a.extend(args.radio.to_args(plan.deadline));
+    match &plan.security {
+        // This host's agents use the world's own certificate; a robot elsewhere, its own
+        // (`skein credentials`), in place of this directory.
+        crate::bridge::LinkSecurity::Tls(dir) => a.extend(["--tls-dir".to_string(), dir.display().to_string()]),
+        crate::bridge::LinkSecurity::Plain if args.link.insecure => a.push("--insecure".into()),
+        crate::bridge::LinkSecurity::Plain => {}
+    }
     a
 }
 
@@ -372,6 +414,9 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
     }
     let seconds = t0.elapsed().as_secs_f64();
     session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"))?;
+    // Until every agent has left (it got the stop: a world that closed its session at
+    // once could take the stop with it, and its agents would see it gone instead).
+    world.wait_for_departures(Duration::from_secs(5));
     if world.stale > 0 {
         tracing::info!("skein deploy: {} commands of steps already stepped were dropped", world.stale);
     }
@@ -454,6 +499,23 @@ impl World<'_> {
             }
         }
         Ok(())
+    }
+
+    /// Waits up to `grace` for every agent's token to go; says which stayed.
+    fn wait_for_departures(&mut self, grace: Duration) {
+        let t = Instant::now();
+        while !self.alive.is_empty() && t.elapsed() < grace {
+            match self.rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(WorldEvent::Alive(i, false, _)) => {
+                    self.alive.remove(&i);
+                }
+                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => return,
+            }
+        }
+        if !self.alive.is_empty() {
+            tracing::warn!("skein deploy: agents {:?} did not leave within {grace:?} of the stop", self.alive);
+        }
     }
 
     /// Scene `k`, one episode of at most `plan.steps` steps: its report and trace.
