@@ -309,3 +309,32 @@ fn a_deployment_runs_over_mutual_tls_and_plain_tcp_off_loopback_is_refused() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("--insecure") && err.contains("tls/"), "{err}");
 }
+
+/// Ctrl-C stops a deployment within a second or two: the world tells its agents to
+/// stop, says it was interrupted, and leaves no agent behind.
+#[test]
+fn ctrl_c_stops_a_deployment_and_its_agents() {
+    let dir = scratch("deploy-int");
+    let exported = export(&dir);
+    let world = Watched::new(
+        skein()
+            .arg("deploy")
+            .arg(&exported)
+            .args(["--scenes", "200"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_for(std::time::Duration::from_secs(60), || world.said("agents joined")), "{}", world.log());
+    let export_arg = exported.to_str().unwrap().to_string();
+    let agents = pids_with(&["deploy-agent", &export_arg]);
+    assert_eq!(agents.len(), 3, "{agents:?}");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    world.interrupt();
+    let t = std::time::Instant::now();
+    let (ok, err) = world.finish();
+    assert!(!ok && err.contains("interrupted"), "{err}");
+    assert!(t.elapsed() < std::time::Duration::from_secs(10), "Ctrl-C took {:?}", t.elapsed());
+    assert!(wait_for(std::time::Duration::from_secs(5), || agents.iter().all(|&p| !alive(p))), "an agent stayed");
+}

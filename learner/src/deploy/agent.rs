@@ -55,6 +55,9 @@ pub struct RadioCounts {
     pub late: u64,
 }
 
+/// Longest wait between looks at Ctrl-C.
+const LOOK: Duration = Duration::from_millis(200);
+
 /// Why an agent stops when the world leaves without saying stop.
 const WORLD_GONE: &str = "the world left without a stop (it failed or was killed: see its log)";
 
@@ -169,8 +172,15 @@ impl Ear {
     /// Waits for this agent's next sensor frame, taking the beacons that come
     /// meanwhile; `None` when the world said stop or is gone.
     fn next_sensor(&mut self, rx: &Receiver<Event>, timeout: Duration) -> anyhow::Result<Option<Observed>> {
+        let since = Instant::now();
         loop {
-            match rx.recv_timeout(timeout) {
+            if shared::services::stop_requested() {
+                anyhow::bail!("interrupted (Ctrl-C or SIGTERM)");
+            }
+            if since.elapsed() >= timeout {
+                anyhow::bail!("the world sent nothing for {timeout:?} (it is hung, or the link is cut)");
+            }
+            match rx.recv_timeout(LOOK.min(timeout.saturating_sub(since.elapsed()))) {
                 Ok(Event::Sensor(b)) => {
                     let o = Observed::decode(&b, self.session, self.n, self.obs_dim)
                         .map_err(|e| anyhow::anyhow!("a sensor frame: {e}"))?;
@@ -179,9 +189,7 @@ impl Ear {
                 Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
                 Ok(Event::Stop) => return Ok(None),
                 Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
-                Err(RecvTimeoutError::Timeout) => {
-                    anyhow::bail!("the world sent nothing for {timeout:?} (it is hung, or the link is cut)")
-                }
+                Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
             }
         }

@@ -23,6 +23,7 @@ use serde::Serialize;
 use sim::safety_filter::FilterOutcome;
 use sim::{StepOutput, VecEnv};
 use std::collections::{BTreeMap, BTreeSet};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
 use std::sync::mpsc::{RecvTimeoutError, channel};
@@ -341,7 +342,10 @@ fn start_agents(args: &DeployArgs, plan: &Plan) -> anyhow::Result<Agents> {
     }
     let exe = std::env::current_exe().context("the skein binary's path")?;
     for i in 0..plan.n {
+        // Its own process group: Ctrl-C in the terminal reaches the world, which stops
+        // the agents itself (an agent that took it first would look like one that died).
         let child = Process::new(&exe)
+            .process_group(0)
             .args(agent_args(args, plan, i))
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -407,16 +411,28 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
     let t0 = Instant::now();
     let mut per_scene = Vec::new();
     let mut trace: Vec<Vec<TraceStep>> = Vec::new();
+    let mut ran = Ok(());
     for k in 0..args.scenes {
-        let (report, steps) = world.scene(plan, k, args.agent_timeout)?;
-        per_scene.push(report);
-        trace.push(steps);
+        match world.scene(plan, k, args.agent_timeout) {
+            Ok((report, steps)) => {
+                per_scene.push(report);
+                trace.push(steps);
+            }
+            Err(e) => {
+                ran = Err(e);
+                break;
+            }
+        }
     }
     let seconds = t0.elapsed().as_secs_f64();
-    session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"))?;
+    // The agents stop too when a scene failed or Ctrl-C came (one that died or hung is
+    // killed when `agents` goes).
+    let stopped = session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"));
     // Until every agent has left (it got the stop: a world that closed its session at
     // once could take the stop with it, and its agents would see it gone instead).
     world.wait_for_departures(Duration::from_secs(5));
+    ran?;
+    stopped?;
     if world.stale > 0 {
         tracing::info!("skein deploy: {} commands of steps already stepped were dropped", world.stale);
     }
@@ -478,6 +494,9 @@ impl World<'_> {
         while self.alive.len() < self.n {
             if let Some(e) = self.agents.exited() {
                 bail!("{e} before the team was up");
+            }
+            if shared::services::stop_requested() {
+                bail!("interrupted (Ctrl-C or SIGTERM) while the agents joined");
             }
             if t.elapsed() > timeout {
                 let missing: Vec<usize> = (0..self.n).filter(|i| !self.alive.contains(i)).collect();
@@ -574,6 +593,9 @@ impl World<'_> {
     /// Every agent's command of step `t` of scene `k`, by agent.
     fn commands(&mut self, k: u32, t: u32, act_dim: usize, timeout: Duration) -> anyhow::Result<Vec<Command>> {
         let session = self.session;
+        if shared::services::stop_requested() {
+            bail!("interrupted (Ctrl-C or SIGTERM) at step {t} of scene {k}");
+        }
         let mut got: BTreeMap<u32, Command> = BTreeMap::new();
         let since = Instant::now();
         while got.len() < self.n {
