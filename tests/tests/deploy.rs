@@ -202,6 +202,29 @@ fn bad_deploy_input_is_refused_naming_it() {
     assert!(err.contains("fraction from 0 to 1"), "{err}");
     let (code, err) = run(&["deploy", exported.to_str().unwrap(), "--scenes", "0"]);
     assert_eq!(code, Some(2), "{err}");
+    for (flags, says) in [
+        (&["--radio-deadline", "0ms"][..], "above 0"),
+        (&["--agent-timeout", "0s"][..], "above 0"),
+        (&["--listen", "quic/127.0.0.1:0", "--tls-dir", "/nonexistent/creds"][..], "no such directory"),
+        (&["--trace", "/nonexistent/dir/t.json"][..], "--trace"),
+    ] {
+        let (code, err) = run(&[&["deploy", exported.to_str().unwrap()][..], flags].concat());
+        assert!(code == Some(2) || flags[0] == "--trace" && code == Some(1), "{flags:?}: {err}");
+        assert!(err.contains(says), "{flags:?}: {err}");
+        assert!(!err.contains("joined"), "{flags:?} started the agents: {err}");
+    }
+    // A config.toml edited to another team than the one trained is refused, named.
+    let edited = dir.join("edited");
+    std::fs::create_dir_all(&edited).unwrap();
+    for f in ["policy.json", "holonomic.onnx", "diff_drive.onnx"] {
+        std::fs::copy(exported.join(f), edited.join(f)).unwrap();
+    }
+    let toml = std::fs::read_to_string(exported.join("config.toml")).unwrap();
+    assert!(toml.contains("n_holonomic = 2"), "{toml}");
+    std::fs::write(edited.join("config.toml"), toml.replace("n_holonomic = 2", "n_holonomic = 3")).unwrap();
+    let (code, err) = run(&["deploy", edited.to_str().unwrap(), "--scenes", "1"]);
+    assert_ne!(code, Some(0), "{err}");
+    assert!(err.contains("n_holonomic = 3") && err.contains("trained with 2"), "{err}");
     std::fs::remove_file(exported.join("diff_drive.onnx")).unwrap();
     let (code, err) = run(&["deploy", exported.to_str().unwrap(), "--scenes", "1"]);
     assert_ne!(code, Some(0), "{err}");
@@ -251,6 +274,9 @@ fn agents_started_by_hand_from_the_printed_lines_join_an_external_deployment() {
     assert_eq!(r["per_scene"].as_array().unwrap().len(), 2, "{r}");
     assert_eq!(r["agent_pids"].as_array().unwrap().len(), 0, "{r}");
     assert_eq!(r["filter"], "braking", "{r}");
+    // The agents' radio counts reach the world's report, started by hand as they are.
+    assert_eq!(r["radio_reports"], 3, "{r}");
+    assert!(r["beacons"]["heard"].as_u64().unwrap() > 0, "{r}");
 }
 
 /// A robot set up with another filter than the world's is refused when it joins, named.
@@ -289,25 +315,50 @@ fn an_agent_under_another_config_is_refused_naming_it() {
     assert!(!status.unwrap().success(), "an agent whose world failed exited 0");
 }
 
-/// Off loopback the world's link is mutual TLS: `--listen tls/...` makes the
-/// deployment's CA and the world's certificate in EXPORT/tls (keys 0600) and its agents
-/// join over TLS; plain TCP on an address others reach needs --insecure.
+/// Off loopback the world's link is mutual TLS over QUIC: `--listen quic/...` makes
+/// the deployment's CA and the world's certificate in EXPORT/tls (keys 0600), and its
+/// agents join and act as over plain TCP, run after run; zenoh's tls/ link (which drops
+/// under this traffic) is refused, naming quic/; plain TCP on an address others reach
+/// needs --insecure.
 #[test]
-fn a_deployment_runs_over_mutual_tls_and_plain_tcp_off_loopback_is_refused() {
+fn a_deployment_runs_over_mutual_tls_on_quic_and_plain_tcp_off_loopback_is_refused() {
     use std::os::unix::fs::PermissionsExt;
-    let dir = scratch("deploy-tls");
+    let dir = scratch("deploy-quic");
     let exported = export(&dir);
-    let (report, err) = deploy(&exported, &["--listen", "tls/127.0.0.1:0", "--scenes", "1"]);
-    assert_eq!(report["per_scene"].as_array().unwrap().len(), 1, "{report}");
+    let plain = dir.join("plain.json");
+    deploy(&exported, &["--scenes", "3", "--radio-deadline", "20s", "--trace", plain.to_str().unwrap()]);
+    let mut err = String::new();
+    for run in 0..3 {
+        let quic = dir.join(format!("quic-{run}.json"));
+        let (report, e) = deploy(
+            &exported,
+            &[
+                "--listen",
+                "quic/127.0.0.1:0",
+                "--scenes",
+                "3",
+                "--radio-deadline",
+                "20s",
+                "--trace",
+                quic.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(report["radio_reports"], 3, "{report}");
+        assert_eq!(report["beacons"]["late"], 0, "{report}");
+        assert!(read_trace(&quic) == read_trace(&plain), "run {run} over QUIC acted otherwise than over TCP: {e}");
+        err.push_str(&e);
+    }
     assert!(err.contains("made the deployment's credentials"), "{err}");
     for key in ["ca.key", "host.key"] {
         let mode = std::fs::metadata(exported.join("tls").join(key)).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o600, "{key}");
     }
-    let out = skein().arg("deploy").arg(&exported).args(["--listen", "tcp/0.0.0.0:0"]).output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("--insecure") && err.contains("tls/"), "{err}");
+    for (listen, says) in [("tcp/0.0.0.0:0", "--insecure"), ("tls/127.0.0.1:0", "quic/127.0.0.1:0")] {
+        let out = skein().arg("deploy").arg(&exported).args(["--listen", listen]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(says) && err.contains("quic/"), "{err}");
+    }
 }
 
 /// Ctrl-C stops a deployment within a second or two: the world tells its agents to
@@ -337,4 +388,35 @@ fn ctrl_c_stops_a_deployment_and_its_agents() {
     assert!(!ok && err.contains("interrupted"), "{err}");
     assert!(t.elapsed() < std::time::Duration::from_secs(10), "Ctrl-C took {:?}", t.elapsed());
     assert!(wait_for(std::time::Duration::from_secs(5), || agents.iter().all(|&p| !alive(p))), "an agent stayed");
+}
+
+/// Two robots started with one index: the second is refused by name, before or during
+/// the run, and the deployment stops (a newcomer never replaces a member).
+#[test]
+fn an_agent_index_held_twice_is_refused_naming_it() {
+    let dir = scratch("deploy-twice");
+    let exported = export(&dir);
+    let world = Watched::new(
+        skein()
+            .arg("deploy")
+            .arg(&exported)
+            .args(["--external", "--scenes", "1", "--join-timeout", "30s"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_for(std::time::Duration::from_secs(30), || world.said("waiting for agent 2")), "{}", world.log());
+    let line =
+        world.log().lines().find_map(|l| l.split_once("waiting for agent 0: skein ").map(|(_, c)| c.to_string()));
+    let line = format!("{} {}", env!("CARGO_BIN_EXE_skein-e2e"), line.unwrap());
+    let start =
+        || std::process::Command::new("sh").args(["-c", &line]).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut twins = [start(), start()];
+    let (ok, err) = world.finish();
+    assert!(!ok, "{err}");
+    assert!(err.contains("agent 0 joined twice"), "{err}");
+    for t in &mut twins {
+        assert!(wait_for(std::time::Duration::from_secs(30), || t.try_wait().unwrap().is_some()), "an agent stayed");
+    }
 }

@@ -235,15 +235,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Deploy(args) => {
-            let report = crate::deploy::run(&args)?;
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", crate::deploy::table(&report));
-            }
-            Ok(ExitCode::SUCCESS)
-        }
+        // (It prints its report itself, before the trace is written.)
+        Command::Deploy(args) => crate::deploy::run(&args).map(|_| ExitCode::SUCCESS),
         Command::DeployAgent(args) => {
             let counts = crate::deploy::agent::run(&args)?;
             println!("{}", serde_json::to_string(&counts)?);

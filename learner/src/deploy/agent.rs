@@ -23,11 +23,11 @@ pub struct AgentArgs {
     /// This robot's index in the team (holonomic agents first, as in the config).
     #[arg(long)]
     pub agent: usize,
-    /// The world's Zenoh endpoint: tls/HOST:PORT (with --tls-dir), or tcp/HOST:PORT on
+    /// The world's Zenoh endpoint: quic/HOST:PORT (with --tls-dir), or tcp/HOST:PORT on
     /// loopback or with --insecure.
     #[arg(long)]
     pub connect: String,
-    /// This robot's credentials for a tls/ endpoint (`skein credentials --tls-dir
+    /// This robot's credentials for a quic/ endpoint (`skein credentials --tls-dir
     /// EXPORT/tls --out DIR` on the world's host), and --insecure for plain TCP.
     #[command(flatten)]
     pub link: crate::bridge::LinkArgs,
@@ -40,7 +40,7 @@ pub struct AgentArgs {
     #[command(flatten)]
     pub radio: super::radio::RadioArgs,
     /// Exit when the world has sent nothing for this long.
-    #[arg(long, default_value = "30s", value_parser = humantime::parse_duration)]
+    #[arg(long, default_value = "30s", value_parser = super::radio::positive_duration)]
     pub world_timeout: Duration,
 }
 
@@ -59,12 +59,27 @@ pub struct RadioCounts {
 const LOOK: Duration = Duration::from_millis(200);
 
 /// Why an agent stops when the world leaves without saying stop.
-const WORLD_GONE: &str = "the world left without a stop (it failed or was killed: see its log)";
+const WORLD_GONE: &str =
+    "the world is gone without a stop (its process died or hung past its link's lease, or the link was cut)";
+
+/// How long an agent waits for the world of its session to show itself.
+const WORLD_JOIN: Duration = Duration::from_secs(10);
+
+/// The error of a world that stopped before its scenes were done, saying why.
+fn stopped(why: &str) -> anyhow::Error {
+    if why.is_empty() {
+        anyhow::anyhow!("the world stopped while this agent acted")
+    } else {
+        anyhow::anyhow!("the world stopped: {why}")
+    }
+}
 
 enum Event {
     Sensor(Vec<u8>),
     Beacon(Vec<u8>, Instant),
-    Stop,
+    /// The world's stop: empty when the scenes are done, else why it stopped.
+    Stop(String),
+    WorldUp,
     WorldGone,
 }
 
@@ -76,9 +91,9 @@ pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     let (obs_dim, _) = ctl.dims();
     let session_id = session_hash(&args.session);
     let radio = Radio::new(&args.radio, id as u32)?;
-    let security = args.link.security("--connect", &args.connect)?;
+    let security = super::link_security("--connect", &args.connect, &args.link)?;
     let mut zc = zenoh::Config::default();
-    crate::bridge::tls::apply(&mut zc, &security)?;
+    super::secure(&mut zc, &security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
@@ -120,15 +135,42 @@ fn serve(
         .wait()
         .map_err(|e| anyhow::anyhow!("command publisher: {e}"))?;
     // Subscribed: the world may start once it sees this token.
+    // This process's own mark in its token: the world tells two holders of one index apart.
+    let nonce = super::session_hash(&format!("{}-{:?}", std::process::id(), Instant::now()));
     let _token = session
         .liveliness()
-        .declare_token(keys.agent_alive(id, super::config_hash(cfg)?))
+        .declare_token(keys.agent_alive(id, super::config_hash(cfg)?, nonce))
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+    ear.wait_for_world(&rx, args.world_timeout.min(WORLD_JOIN), &args.session, &args.connect)?;
+    // The last command sent: a step's sensors that come again (the world's command was
+    // lost, or its first sensors were) get it again.
+    let mut last: Option<((u32, u32), Vec<u8>)> = None;
     loop {
-        let Some(own) = ear.next_sensor(&rx, args.world_timeout)? else { return Ok(ear.counts) };
+        let Some(own) = ear.next_sensor(&rx, args.world_timeout)? else {
+            // The scenes are done: the world sums every agent's radio counts.
+            let counts = serde_json::to_vec(&ear.counts)?;
+            // A query: its answer says the world has them (a put just before the session
+            // closes may go with it).
+            let replies = session
+                .get(keys.report(id))
+                .payload(counts)
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("report: {e}"))?;
+            if replies.recv().is_err() {
+                tracing::warn!("skein deploy-agent {id}: the world did not take its radio counts");
+            }
+            return Ok(ear.counts);
+        };
         anyhow::ensure!(own.agent as usize == id, "the world sent agent {}'s sensors on agent {id}'s key", own.agent);
         let at = (own.scene, own.step);
+        if ear.done_upto.is_some_and(|d| at <= d) {
+            if let Some((_, bytes)) = last.as_ref().filter(|(l, _)| *l == at) {
+                command_pub.put(bytes.clone()).wait().map_err(|e| anyhow::anyhow!("command: {e}"))?;
+            }
+            continue;
+        }
         beacon_pub.put(own.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("beacon: {e}"))?;
         let deadline = Instant::now() + ear.radio.deadline();
         // Wait until every other agent's beacon of this step arrived, or the deadline.
@@ -139,17 +181,21 @@ fn serve(
             }
             match rx.recv_timeout(deadline - now) {
                 Ok(Event::Beacon(b, arrived)) => ear.take_beacon(&b, arrived),
-                Ok(Event::Sensor(_)) => anyhow::bail!("the world sent new sensors before agent {id} acted on {at:?}"),
-                Ok(Event::Stop) => return Ok(ear.counts),
+                // (The world sends the next step's only once this one's commands are in:
+                // this is the same step's, sent again.)
+                Ok(Event::Sensor(_)) => {}
+                Ok(Event::Stop(why)) => return Err(stopped(&why)),
                 Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
+                Ok(Event::WorldUp) => {}
                 Err(RecvTimeoutError::Timeout) => break,
                 Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
             }
         }
         let heard = ear.heard_by(at, deadline);
         let (action, outcome, _) = ctl.act(&own, &heard)?;
-        let c = Command { scene: own.scene, step: own.step, agent: id as u32, action, outcome };
-        command_pub.put(c.encode(session_id)).wait().map_err(|e| anyhow::anyhow!("command: {e}"))?;
+        let c = Command { scene: own.scene, step: own.step, agent: id as u32, action, outcome }.encode(session_id);
+        command_pub.put(c.clone()).wait().map_err(|e| anyhow::anyhow!("command: {e}"))?;
+        last = Some((at, c));
     }
 }
 
@@ -169,6 +215,36 @@ struct Ear {
 }
 
 impl Ear {
+    /// Waits up to `timeout` for the world's token of `session` (taking beacons meanwhile).
+    fn wait_for_world(
+        &mut self,
+        rx: &Receiver<Event>,
+        timeout: Duration,
+        session: &str,
+        at: &str,
+    ) -> anyhow::Result<()> {
+        let since = Instant::now();
+        loop {
+            if shared::services::stop_requested() {
+                anyhow::bail!("interrupted (Ctrl-C or SIGTERM)");
+            }
+            let left = timeout.saturating_sub(since.elapsed());
+            if left.is_zero() {
+                anyhow::bail!(
+                    "no world of session {session} at {at} within {timeout:?} (is --session the one the world printed, \
+                     and is it still running?)"
+                );
+            }
+            match rx.recv_timeout(LOOK.min(left)) {
+                Ok(Event::WorldUp) => return Ok(()),
+                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
+                Ok(Event::Stop(why)) => return Err(stopped(&why)),
+                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            }
+        }
+    }
+
     /// Waits for this agent's next sensor frame, taking the beacons that come
     /// meanwhile; `None` when the world said stop or is gone.
     fn next_sensor(&mut self, rx: &Receiver<Event>, timeout: Duration) -> anyhow::Result<Option<Observed>> {
@@ -187,8 +263,10 @@ impl Ear {
                     return Ok(Some(o));
                 }
                 Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
-                Ok(Event::Stop) => return Ok(None),
+                Ok(Event::Stop(why)) if why.is_empty() => return Ok(None),
+                Ok(Event::Stop(why)) => return Err(stopped(&why)),
                 Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
+                Ok(Event::WorldUp) => {}
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
             }
@@ -267,8 +345,8 @@ fn subscribe(
     keep.push(Box::new(
         session
             .declare_subscriber(keys.stop())
-            .callback(move |_| {
-                let _ = t.send(Event::Stop);
+            .callback(move |s: zenoh::sample::Sample| {
+                let _ = t.send(Event::Stop(String::from_utf8_lossy(&s.payload().to_bytes()).into_owned()));
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("stop subscriber: {e}"))?,
@@ -282,9 +360,11 @@ fn subscribe(
             // never saw begin.)
             .history(true)
             .callback(move |s: zenoh::sample::Sample| {
-                if s.kind() == zenoh::sample::SampleKind::Delete {
-                    let _ = t.send(Event::WorldGone);
-                }
+                let _ = t.send(if s.kind() == zenoh::sample::SampleKind::Delete {
+                    Event::WorldGone
+                } else {
+                    Event::WorldUp
+                });
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?,

@@ -22,7 +22,7 @@ use policy::export_config;
 use serde::Serialize;
 use sim::safety_filter::FilterOutcome;
 use sim::{StepOutput, VecEnv};
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
@@ -50,11 +50,11 @@ pub struct DeployArgs {
     /// env.safety.filter="braking").
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// The world's Zenoh endpoint (port 0: a free one): tls/HOST:PORT (mutual TLS) or,
-    /// on loopback or with --insecure, tcp/HOST:PORT.
+    /// The world's Zenoh endpoint (port 0: a free one): quic/HOST:PORT (mutual TLS over
+    /// QUIC) or, on loopback or with --insecure, tcp/HOST:PORT.
     #[arg(long, default_value = "tcp/127.0.0.1:0")]
     pub listen: String,
-    /// With a tls/ endpoint: the world's credentials (default: EXPORT/tls, made there
+    /// With a quic/ endpoint: the world's credentials (default: EXPORT/tls, made there
     /// with a CA of its own when missing); and --insecure for plain TCP off loopback.
     #[command(flatten)]
     pub link: crate::bridge::LinkArgs,
@@ -67,10 +67,10 @@ pub struct DeployArgs {
     #[arg(long)]
     pub external: bool,
     /// How long the agents may take to join.
-    #[arg(long, default_value = "60s", value_parser = humantime::parse_duration)]
+    #[arg(long, default_value = "60s", value_parser = radio::positive_duration)]
     pub join_timeout: Duration,
     /// How long the world waits for an agent's command before it stops, naming it.
-    #[arg(long, default_value = "10s", value_parser = humantime::parse_duration)]
+    #[arg(long, default_value = "10s", value_parser = radio::positive_duration)]
     pub agent_timeout: Duration,
     #[command(flatten)]
     pub radio: radio::RadioArgs,
@@ -110,12 +110,20 @@ impl DeployKeys {
     pub fn world_alive(&self) -> String {
         format!("{}/alive/world", self.0)
     }
-    /// Agent i's token, naming the hash of the config it acts under.
-    pub fn agent_alive(&self, i: usize, config: u64) -> String {
-        format!("{}/alive/agent/{i}/{config:016x}", self.0)
+    /// Agent i's token, naming the hash of the config it acts under and a mark of its
+    /// process (two processes holding one index differ in it).
+    pub fn agent_alive(&self, i: usize, config: u64, nonce: u64) -> String {
+        format!("{}/alive/agent/{i}/{config:016x}/{nonce:016x}", self.0)
     }
     pub fn agents_alive(&self) -> String {
-        format!("{}/alive/agent/*/*", self.0)
+        format!("{}/alive/agent/*/*/*", self.0)
+    }
+    /// Agent i's radio counts, sent once the scenes are done.
+    pub fn report(&self, i: usize) -> String {
+        format!("{}/report/{i}", self.0)
+    }
+    pub fn reports(&self) -> String {
+        format!("{}/report/*", self.0)
     }
 }
 
@@ -159,8 +167,10 @@ pub struct DeployReport {
     pub scenes_with_collision: u32,
     /// Steps where an agent's filter scaled its movement down (alpha < 1), summed.
     pub interventions: u32,
-    /// The agents' radios, summed (none for --external agents).
+    /// The agents' radios, summed over those that sent their counts.
     pub beacons: agent::RadioCounts,
+    /// How many agents sent their radio counts (all of them, unless one failed).
+    pub radio_reports: usize,
     /// The process of each agent this deployment started (empty with --external).
     pub agent_pids: Vec<u32>,
     pub seconds: f64,
@@ -176,6 +186,12 @@ pub struct TraceStep {
     pub vel: Vec<[f64; 2]>,
     pub alpha: Vec<f64>,
 }
+
+/// How long the world waits for a step's commands before it sends the sensors again.
+const RESEND: Duration = Duration::from_secs(1);
+
+/// How long the world waits for radio reports once every agent has left.
+const REPORT_GRACE: Duration = Duration::from_millis(500);
 
 /// Child processes killed when dropped (a world that fails leaves no agent behind).
 struct Agents(Vec<Child>);
@@ -212,26 +228,83 @@ fn shell_quoted(a: &str) -> String {
     }
 }
 
-/// `listen` with a free TCP port on its host where it names port 0.
+/// A deployment's link: `quic/HOST:PORT` (mutual TLS 1.3 over QUIC, with the same
+/// credentials as the run's tls/ links) or `tcp/HOST:PORT`. Not zenoh's tls/ link: it
+/// drops under a deployment's steady two-way traffic (zenoh-link-tls 1.10 reads and
+/// writes one rustls stream from two tasks through an `UnsafeCell`; the link fails with
+/// "handshake not complete" within seconds, eclipse-zenoh/zenoh#2557), where QUIC
+/// (quinn) keeps its streams apart.
+///
+/// Returns how `endpoint` (given by `flag`) is secured: the credentials of `tls_dir`
+/// for quic/, none for tcp/ on loopback or with `insecure` (else a usage error).
+pub fn link_security(
+    flag: &str,
+    endpoint: &str,
+    link: &crate::bridge::LinkArgs,
+) -> anyhow::Result<crate::bridge::LinkSecurity> {
+    if let Some(rest) = endpoint.strip_prefix("tls/") {
+        crate::usage_bail!(
+            "{flag} {endpoint}: a deployment's link is quic/{rest} (the same mutual TLS, over QUIC): zenoh's tls/ link \
+             drops under a deployment's two-way traffic (eclipse-zenoh/zenoh#2557)"
+        );
+    }
+    if let Some(rest) = endpoint.strip_prefix("tcp/")
+        && !link.insecure
+        && !crate::bridge::tls::split_endpoint(endpoint).is_some_and(|(_, h)| crate::bridge::tls::is_loopback(h))
+    {
+        crate::usage_bail!(
+            "{flag} {endpoint}: plain TCP on a non-loopback address lets any host that reaches it read the robots' \
+             sensors and send them commands; use quic/{rest} (mutual TLS with the deployment's credentials), or pass \
+             --insecure on a network nobody else can reach"
+        );
+    }
+    // The rules of the run's links, with quic/ standing where tls/ does.
+    let as_tls = endpoint.strip_prefix("quic/").map(|rest| format!("tls/{rest}"));
+    link.security(flag, as_tls.as_deref().unwrap_or(endpoint))
+}
+
+/// Applies `security` to the Zenoh config `c` of a deployment: its credentials, and
+/// QUIC as the only link where they are given.
+pub fn secure(c: &mut zenoh::Config, security: &crate::bridge::LinkSecurity) -> anyhow::Result<()> {
+    crate::bridge::tls::apply(c, security)?;
+    if matches!(security, crate::bridge::LinkSecurity::Tls(_)) {
+        c.insert_json5("transport/link/protocols", "[\"quic\"]")
+            .map_err(|e| anyhow::anyhow!("zenoh config transport/link/protocols: {e}"))?;
+    }
+    Ok(())
+}
+
+/// `listen` with a free port on its host where it names port 0 (UDP for quic/).
 fn resolve_port(listen: &str) -> anyhow::Result<String> {
-    crate::bridge::check_endpoint(listen).context("--listen")?;
     let (proto, rest) = listen.split_once('/').context("PROTO/HOST:PORT")?;
     let (host, port) = rest.rsplit_once(':').context("HOST:PORT")?;
     if port != "0" {
         return Ok(listen.to_string());
     }
-    let l = std::net::TcpListener::bind((host.trim_matches(['[', ']']), 0))
-        .with_context(|| format!("--listen {listen}: cannot bind {host}"))?;
-    Ok(format!("{proto}/{host}:{}", l.local_addr()?.port()))
+    let at = (host.trim_matches(['[', ']']), 0);
+    let bound = if proto == "quic" {
+        std::net::UdpSocket::bind(at).and_then(|s| s.local_addr())
+    } else {
+        std::net::TcpListener::bind(at).and_then(|l| l.local_addr())
+    };
+    let port = bound.with_context(|| format!("--listen {listen}: cannot bind {host}"))?.port();
+    Ok(format!("{proto}/{host}:{port}"))
 }
 
-/// How the world's link is secured: a tls/ endpoint with `--tls-dir`, or EXPORT/tls
+/// How the world's link is secured: a quic/ endpoint with `--tls-dir`, or EXPORT/tls
 /// (a CA and the world's certificate made there when it holds none); a tcp/ one on
 /// loopback, or elsewhere with `--insecure` (else a usage error naming the flags).
 fn world_security(args: &DeployArgs, export: &Path, endpoint: &str) -> anyhow::Result<crate::bridge::LinkSecurity> {
     use crate::bridge::tls;
-    if !endpoint.starts_with("tls/") {
-        return args.link.security("--listen", endpoint);
+    if !endpoint.starts_with("quic/") {
+        return link_security("--listen", endpoint, &args.link);
+    }
+    if let Some(d) = args.link.tls_dir.as_ref().filter(|d| !d.exists()) {
+        crate::usage_bail!(
+            "--tls-dir {}: no such directory (the deployment's credentials; leave the flag out to make them in {})",
+            d.display(),
+            export.join("tls").display()
+        );
     }
     let dir = args.link.tls_dir.clone().unwrap_or_else(|| export.join("tls"));
     if !dir.join(tls::CA_CERT).exists() {
@@ -247,7 +320,7 @@ fn world_security(args: &DeployArgs, export: &Path, endpoint: &str) -> anyhow::R
         );
     }
     let link = crate::bridge::LinkArgs { tls_dir: Some(dir), insecure: args.link.insecure };
-    link.security("--listen", endpoint)
+    link_security("--listen", endpoint, &link)
 }
 
 /// What a deployment runs: resolved from its flags and the export.
@@ -275,12 +348,25 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         "--steps {steps}: from 1 to env.max_steps = {}",
         cfg.env.max_steps
     );
-    let endpoint = resolve_port(&args.listen)?;
+    // (The link's rules are checked on the endpoint as given, port 0 and all.)
+    let security = world_security(args, &dir, &args.listen)?;
+    let deadline = args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt));
+    if args.radio.radio_latency >= deadline {
+        tracing::warn!(
+            "skein deploy: --radio-latency {:?} is not below the radio deadline {deadline:?}: beacons will be late \
+             and every robot will act as if alone",
+            args.radio.radio_latency
+        );
+    }
+    if let Some(path) = &args.trace {
+        // Checked before anything runs (the file is written at the end).
+        std::fs::File::create(path).with_context(|| format!("--trace {}: cannot write it", path.display()))?;
+    }
     let plan = Plan {
         seed: args.seed.unwrap_or(1_000_003 + cfg.train.seed),
-        deadline: args.radio.radio_deadline.unwrap_or(Duration::from_secs_f64(cfg.env.dt)),
-        security: world_security(args, &dir, &endpoint)?,
-        endpoint,
+        deadline,
+        security,
+        endpoint: resolve_port(&args.listen)?,
         session: format!("{}-{}", std::process::id(), shared::stats::unix_now_s().to_bits() % 1_000_000_007),
         n: (cfg.env.agents.n_holonomic + cfg.env.agents.n_diff_drive) as usize,
         dir,
@@ -288,7 +374,7 @@ pub fn run(args: &DeployArgs) -> anyhow::Result<DeployReport> {
         steps,
     };
     let mut zc = zenoh::Config::default();
-    crate::bridge::tls::apply(&mut zc, &plan.security)?;
+    secure(&mut zc, &plan.security)?;
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
@@ -348,7 +434,7 @@ fn start_agents(args: &DeployArgs, plan: &Plan) -> anyhow::Result<Agents> {
             .process_group(0)
             .args(agent_args(args, plan, i))
             .stdin(Stdio::null())
-            .stdout(Stdio::piped())
+            .stdout(Stdio::null())
             .spawn()
             .with_context(|| format!("cannot start agent {i} ({})", exe.display()))?;
         agents.0.push(child);
@@ -368,18 +454,34 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("command subscriber: {e}"))?;
+    let t = tx.clone();
     let _alive = session
         .liveliness()
         .declare_subscriber(keys.agents_alive())
         .history(true)
         .callback(move |s: zenoh::sample::Sample| {
             let mut parts = s.key_expr().as_str().rsplit('/');
-            let config = parts.next().and_then(|x| u64::from_str_radix(x, 16).ok()).unwrap_or(0);
+            let mut hex = || parts.next().and_then(|x| u64::from_str_radix(x, 16).ok()).unwrap_or(0);
+            let (nonce, config) = (hex(), hex());
             let id = parts.next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
-            let _ = tx.send(WorldEvent::Alive(id, s.kind() == zenoh::sample::SampleKind::Put, config));
+            let up = s.kind() == zenoh::sample::SampleKind::Put;
+            let _ = t.send(WorldEvent::Alive(Token { id, up, config, nonce }));
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+    // A query, so that the agent knows its report arrived before it leaves (a put just
+    // before a session closes may go with it).
+    let _reports = session
+        .declare_queryable(keys.reports())
+        .callback(move |q: zenoh::query::Query| {
+            let key = q.key_expr().clone();
+            let id = key.as_str().rsplit('/').next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
+            let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let _ = tx.send(WorldEvent::Report(id, bytes));
+            let _ = q.reply(key, "taken").wait();
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("report queryable: {e}"))?;
     let _token = session
         .liveliness()
         .declare_token(keys.world_alive())
@@ -393,9 +495,10 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
         n,
         config,
         session: session_hash(&plan.session),
-        alive: BTreeSet::new(),
+        alive: BTreeMap::new(),
         agents: &mut agents,
         stale: 0,
+        reports: BTreeMap::new(),
         sensors: (0..n)
             .map(|i| {
                 session
@@ -427,7 +530,9 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
     let seconds = t0.elapsed().as_secs_f64();
     // The agents stop too when a scene failed or Ctrl-C came (one that died or hung is
     // killed when `agents` goes).
-    let stopped = session.put(keys.stop(), vec![0u8]).wait().map_err(|e| anyhow::anyhow!("stop: {e}"));
+    // The stop says why when it is not the end of the scenes.
+    let why = ran.as_ref().err().map_or(String::new(), |e| format!("{e:#}"));
+    let stopped = session.put(keys.stop(), why.into_bytes()).wait().map_err(|e| anyhow::anyhow!("stop: {e}"));
     // Until every agent has left (it got the stop: a world that closed its session at
     // once could take the stop with it, and its agents would see it gone instead).
     world.wait_for_departures(Duration::from_secs(5));
@@ -436,8 +541,19 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
     if world.stale > 0 {
         tracing::info!("skein deploy: {} commands of steps already stepped were dropped", world.stale);
     }
+    let reports = std::mem::take(&mut world.reports);
     let agent_pids = agents.0.iter().map(Child::id).collect();
-    let beacons = agents.finish(Duration::from_secs(5));
+    agents.finish(Duration::from_secs(5));
+    let mut beacons = agent::RadioCounts::default();
+    for r in reports.values() {
+        beacons.heard += r.heard;
+        beacons.lost += r.lost;
+        beacons.late += r.late;
+    }
+    let missing: Vec<usize> = (0..n).filter(|i| !reports.contains_key(i)).collect();
+    if !missing.is_empty() {
+        tracing::warn!("skein deploy: agents {missing:?} sent no radio counts; the beacon totals leave them out");
+    }
     let scenes = per_scene.len() as f64;
     let report = DeployReport {
         export: plan.dir.display().to_string(),
@@ -454,21 +570,40 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
         scenes_with_collision: per_scene.iter().filter(|s| s.collisions > 0).count() as u32,
         interventions: per_scene.iter().map(|s| s.interventions).sum(),
         beacons,
+        radio_reports: reports.len(),
         agent_pids,
         seconds,
         per_scene,
     };
+    // The report first: a trace that cannot be written (a full disk) loses only itself.
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", table(&report));
+    }
     if let Some(path) = &args.trace {
         let json = serde_json::json!({ "seed": plan.seed, "scenes": trace });
-        std::fs::write(path, serde_json::to_vec(&json)?).with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, serde_json::to_vec(&json)?)
+            .with_context(|| format!("--trace {}: cannot write it (the report above is whole)", path.display()))?;
     }
     Ok(report)
 }
 
+/// An agent's liveliness token, up or gone.
+struct Token {
+    id: usize,
+    up: bool,
+    /// The hash of the config it acts under.
+    config: u64,
+    /// Its process's mark.
+    nonce: u64,
+}
+
 enum WorldEvent {
     Command(Vec<u8>),
-    /// Agent, up (or gone), the hash of its config.
-    Alive(usize, bool, u64),
+    Alive(Token),
+    /// An agent's radio counts (JSON).
+    Report(usize, Vec<u8>),
 }
 
 /// The world's side of the link: the agents' tokens and commands.
@@ -481,7 +616,10 @@ struct World<'a> {
     sensors: Vec<zenoh::pubsub::Publisher<'static>>,
     /// The hash of the world's config: every agent must act under the same.
     config: u64,
-    alive: BTreeSet<usize>,
+    /// The agents in the team: index -> its process's mark.
+    alive: BTreeMap<usize, u64>,
+    /// The radio counts the agents sent at the end.
+    reports: BTreeMap<usize, agent::RadioCounts>,
     agents: &'a mut Agents,
     /// Commands of steps already stepped (an agent's duplicate), dropped.
     stale: u64,
@@ -499,19 +637,14 @@ impl World<'_> {
                 bail!("interrupted (Ctrl-C or SIGTERM) while the agents joined");
             }
             if t.elapsed() > timeout {
-                let missing: Vec<usize> = (0..self.n).filter(|i| !self.alive.contains(i)).collect();
+                let missing: Vec<usize> = (0..self.n).filter(|i| !self.alive.contains_key(i)).collect();
                 bail!("agents {missing:?} did not join within {timeout:?} (--join-timeout)");
             }
             match self.rx.recv_timeout(Duration::from_millis(100)) {
-                Ok(WorldEvent::Alive(i, true, config)) if i < self.n => {
-                    if config != self.config {
-                        bail!(
-                            "agent {i} acts under another config (hash {config:016x}, the world's {:016x}): give it \
-                             the world's export and --set flags",
-                            self.config
-                        );
+                Ok(WorldEvent::Alive(tok)) => {
+                    if let Some(i) = self.on_token(tok)? {
+                        bail!("agent {i} left before the team was up (its process exited, or its link was cut)");
                     }
-                    self.alive.insert(i);
                 }
                 Ok(_) | Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => bail!("the Zenoh session closed"),
@@ -520,20 +653,77 @@ impl World<'_> {
         Ok(())
     }
 
+    /// Takes an agent's token: one that joins under another config, or under an index
+    /// another process holds, is refused (the deployment stops naming it); returns the
+    /// index of a member whose token went.
+    fn on_token(&mut self, tok: Token) -> anyhow::Result<Option<usize>> {
+        let Token { id, up, config, nonce } = tok;
+        if id >= self.n {
+            tracing::warn!("skein deploy: a token of agent {id}, in a team of agents 0 to {}: ignored", self.n - 1);
+            return Ok(None);
+        }
+        if !up {
+            return Ok((self.alive.get(&id) == Some(&nonce)).then(|| {
+                self.alive.remove(&id);
+                id
+            }));
+        }
+        if config != self.config {
+            bail!(
+                "agent {id} acts under another config (hash {config:016x}, the world's {:016x}): give it the world's \
+                 export and --set flags",
+                self.config
+            );
+        }
+        match self.alive.get(&id) {
+            Some(&held) if held != nonce => bail!(
+                "agent {id} joined twice: two processes hold index {id} (give each robot its own --agent, 0 to {})",
+                self.n - 1
+            ),
+            _ => {
+                self.alive.insert(id, nonce);
+                Ok(None)
+            }
+        }
+    }
+
     /// Waits up to `grace` for every agent's token to go; says which stayed.
     fn wait_for_departures(&mut self, grace: Duration) {
         let t = Instant::now();
-        while !self.alive.is_empty() && t.elapsed() < grace {
-            match self.rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(WorldEvent::Alive(i, false, _)) => {
-                    self.alive.remove(&i);
+        // An agent that reported is done (it leaves once the world took its report); the
+        // report and the end of a token come through different callbacks, so a report
+        // may come just after its token went: a little longer for the missing ones.
+        let mut all_left = None;
+        loop {
+            if t.elapsed() >= grace {
+                break;
+            }
+            self.alive.retain(|i, _| !self.reports.contains_key(i));
+            if self.alive.is_empty() {
+                let since = *all_left.get_or_insert_with(Instant::now);
+                if self.reports.len() == self.n || since.elapsed() >= REPORT_GRACE {
+                    break;
                 }
+            }
+            match self.rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(WorldEvent::Alive(tok)) if !tok.up => {
+                    if self.alive.get(&tok.id) == Some(&tok.nonce) {
+                        self.alive.remove(&tok.id);
+                    }
+                }
+                Ok(WorldEvent::Report(i, b)) => match serde_json::from_slice::<agent::RadioCounts>(&b) {
+                    Ok(r) if i < self.n => {
+                        self.reports.insert(i, r);
+                    }
+                    _ => tracing::warn!("skein deploy: refused a radio report of agent {i}"),
+                },
                 Ok(_) | Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => return,
             }
         }
         if !self.alive.is_empty() {
-            tracing::warn!("skein deploy: agents {:?} did not leave within {grace:?} of the stop", self.alive);
+            let stayed: Vec<&usize> = self.alive.keys().collect();
+            tracing::warn!("skein deploy: agents {stayed:?} did not leave within {grace:?} of the stop");
         }
     }
 
@@ -550,17 +740,22 @@ impl World<'_> {
         let mut steps = Vec::new();
         let mut finished = None;
         for t in 0..plan.steps as u32 {
-            for (i, p) in self.sensors.iter().enumerate() {
-                let o = Observed {
-                    scene: k,
-                    step: t,
-                    agent: i as u32,
-                    obs: out.obs[i * od..(i + 1) * od].to_vec(),
-                    state: envs.env(0).agents()[i].clone(),
-                };
-                p.put(o.encode(self.session)).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
+            let frames: Vec<Vec<u8>> = (0..n)
+                .map(|i| {
+                    let o = Observed {
+                        scene: k,
+                        step: t,
+                        agent: i as u32,
+                        obs: out.obs[i * od..(i + 1) * od].to_vec(),
+                        state: envs.env(0).agents()[i].clone(),
+                    };
+                    o.encode(self.session)
+                })
+                .collect();
+            for (p, f) in self.sensors.iter().zip(&frames) {
+                p.put(f.clone()).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
             }
-            for c in self.commands(k, t, ad, timeout)? {
+            for c in self.commands(k, t, ad, timeout, &frames)? {
                 let i = c.agent as usize;
                 actions[i * ad..(i + 1) * ad].copy_from_slice(&c.action);
                 outcomes[i] = c.outcome;
@@ -590,9 +785,20 @@ impl World<'_> {
         Ok((report, steps))
     }
 
-    /// Every agent's command of step `t` of scene `k`, by agent.
-    fn commands(&mut self, k: u32, t: u32, act_dim: usize, timeout: Duration) -> anyhow::Result<Vec<Command>> {
+    /// Every agent's command of step `t` of scene `k`, by agent; the sensor `frames` of
+    /// the step go again, every [`RESEND`], to the agents still silent (a frame that a
+    /// link lost, or that came before the agent's subscription was in place: an agent
+    /// answers a step it already acted on with the same command).
+    fn commands(
+        &mut self,
+        k: u32,
+        t: u32,
+        act_dim: usize,
+        timeout: Duration,
+        frames: &[Vec<u8>],
+    ) -> anyhow::Result<Vec<Command>> {
         let session = self.session;
+        let mut sent = Instant::now();
         if shared::services::stop_requested() {
             bail!("interrupted (Ctrl-C or SIGTERM) at step {t} of scene {k}");
         }
@@ -606,6 +812,15 @@ impl World<'_> {
                     "agents {missing:?} sent no command for step {t} of scene {k} within {timeout:?} (--agent-timeout)"
                 );
             }
+            if sent.elapsed() >= RESEND {
+                for (i, (p, f)) in self.sensors.iter().zip(frames).enumerate() {
+                    if !got.contains_key(&(i as u32)) {
+                        tracing::debug!("skein deploy: step {t} of scene {k}: sensors sent again to agent {i}");
+                        p.put(f.clone()).wait().map_err(|e| anyhow::anyhow!("sensor frame: {e}"))?;
+                    }
+                }
+                sent = Instant::now();
+            }
             match self.rx.recv_timeout(left.min(Duration::from_millis(200))) {
                 Ok(WorldEvent::Command(b)) => match Command::decode(&b, session, self.n, act_dim) {
                     Ok(c) if (c.scene, c.step) == (k, t) => {
@@ -614,8 +829,10 @@ impl World<'_> {
                     Ok(_) => self.stale += 1,
                     Err(e) => tracing::warn!("skein deploy: refused a command: {e}"),
                 },
-                Ok(WorldEvent::Alive(i, false, _)) if i < self.n => {
-                    bail!("agent {i} left at step {t} of scene {k} (its process exited, or its link was cut)")
+                Ok(WorldEvent::Alive(tok)) => {
+                    if let Some(i) = self.on_token(tok)? {
+                        bail!("agent {i} left at step {t} of scene {k} (its process exited, or its link was cut)")
+                    }
                 }
                 Ok(_) => {}
                 Err(RecvTimeoutError::Timeout) => {
@@ -639,11 +856,9 @@ impl Agents {
         })
     }
 
-    /// Waits up to `grace` for the agents to exit (killing the rest) and sums the radio
-    /// counts each printed.
-    fn finish(&mut self, grace: Duration) -> agent::RadioCounts {
+    /// Waits up to `grace` for the agents to exit, and kills the rest.
+    fn finish(&mut self, grace: Duration) {
         let t = Instant::now();
-        let mut sum = agent::RadioCounts::default();
         for (i, mut c) in std::mem::take(&mut self.0).into_iter().enumerate() {
             while t.elapsed() < grace && matches!(c.try_wait(), Ok(None)) {
                 std::thread::sleep(Duration::from_millis(10));
@@ -652,18 +867,8 @@ impl Agents {
                 tracing::warn!("skein deploy: agent {i} did not stop within {grace:?}; killed");
                 let _ = c.kill();
             }
-            let out = c.wait_with_output().map(|o| o.stdout).unwrap_or_default();
-            let last = String::from_utf8_lossy(&out).lines().last().map(str::to_string).unwrap_or_default();
-            match serde_json::from_str::<agent::RadioCounts>(&last) {
-                Ok(r) => {
-                    sum.heard += r.heard;
-                    sum.lost += r.lost;
-                    sum.late += r.late;
-                }
-                Err(_) => tracing::warn!("skein deploy: agent {i} reported no radio counts"),
-            }
+            let _ = c.wait();
         }
-        sum
     }
 }
 

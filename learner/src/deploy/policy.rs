@@ -29,7 +29,44 @@ pub fn export_config(dir: &Path, sets: &[String]) -> anyhow::Result<Config> {
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!("cannot read {} (an export's directory, written by `skein export RUN`)", path.display())
     })?;
-    Ok(Config::from_run_toml_with(&text, &path.display().to_string(), sets)?)
+    let cfg = Config::from_run_toml_with(&text, &path.display().to_string(), sets)?;
+    check_against_policy(dir, &cfg)?;
+    Ok(cfg)
+}
+
+/// Refuses a config whose team or input scaling is not the trained policy's, as
+/// `policy.json` records them (an edited config.toml, or a `--set` that changes what
+/// the inputs mean).
+fn check_against_policy(dir: &Path, cfg: &Config) -> anyhow::Result<()> {
+    let path = dir.join("policy.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not the JSON `skein export` writes", path.display()))?;
+    let env = doc.get("env").with_context(|| format!("{}: no \"env\" entry", path.display()))?;
+    let e = &cfg.env;
+    let lay = sim::Layout::new(e, 1);
+    let ours = [
+        ("n_holonomic", f64::from(e.agents.n_holonomic)),
+        ("n_diff_drive", f64::from(e.agents.n_diff_drive)),
+        ("n_rays", lay.n_rays as f64),
+        ("comm_dim", lay.comm_dim as f64),
+        ("v_scale_holonomic", e.agents.v_scale_holonomic),
+        ("v_scale_diff_drive", e.agents.v_scale_diff_drive),
+        ("sensing_range_holonomic_m", e.sensing.range_holonomic),
+        ("sensing_range_diff_drive_m", e.sensing.range_diff_drive),
+        ("comm_radius_m", e.comm.comm_radius),
+    ];
+    for (key, v) in ours {
+        let trained = env.get(key).and_then(|x| x.as_f64());
+        ensure!(
+            trained == Some(v),
+            "{key} = {v} in {} (with --set), but the policy was trained with {} (policy.json): the inputs would mean \
+             something else",
+            dir.join("config.toml").display(),
+            trained.map_or("none recorded".to_string(), |t| t.to_string())
+        );
+    }
+    Ok(())
 }
 
 /// Float constants by name: (dims, values).
@@ -132,7 +169,7 @@ impl Controller {
     pub fn load(dir: &Path, cfg: &Config, id: usize) -> anyhow::Result<Self> {
         let env = sim::env::Params::new(&cfg.env);
         let n = env.layout.n_agents;
-        ensure!(id < n, "agent {id}: the team has agents 0..{n}");
+        ensure!(id < n, "--agent {id}: the team has agents 0 to {}", n - 1);
         let kinds: Vec<AgentKind> = (0..n)
             .map(|i| if i < cfg.env.agents.n_holonomic as usize { AgentKind::Holonomic } else { AgentKind::DiffDrive })
             .collect();

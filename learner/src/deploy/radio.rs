@@ -13,18 +13,31 @@ use std::time::{Duration, Instant};
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct RadioArgs {
     /// One-way latency added to every beacon between robots (e.g. 20ms).
-    #[arg(long, default_value = "0ms", value_parser = humantime::parse_duration)]
+    #[arg(long, default_value = "0ms", value_parser = duration)]
     pub radio_latency: Duration,
     /// Fraction of beacons lost, 0 to 1 (each one on its own, seeded).
     #[arg(long, default_value_t = 0.0, value_parser = loss_fraction)]
     pub radio_loss: f64,
     /// How long after its own sensor reading a robot waits for its neighbours' beacons
     /// of that step before it acts without them (default: the env's step, dt).
-    #[arg(long, value_parser = humantime::parse_duration)]
+    #[arg(long, value_parser = positive_duration)]
     pub radio_deadline: Option<Duration>,
     /// Seed of the losses.
     #[arg(long, default_value_t = 0)]
     pub radio_seed: u64,
+}
+
+/// A duration such as 20ms or 1.5s.
+pub fn duration(s: &str) -> Result<Duration, String> {
+    humantime::parse_duration(s).map_err(|e| format!("{s:?}: {e} (a duration such as 20ms or 1.5s)"))
+}
+
+/// A duration above zero.
+pub fn positive_duration(s: &str) -> Result<Duration, String> {
+    match duration(s)? {
+        d if d.is_zero() => Err(format!("{s:?}: a duration above 0, such as 100ms")),
+        d => Ok(d),
+    }
 }
 
 fn loss_fraction(s: &str) -> Result<f64, String> {
@@ -73,7 +86,6 @@ impl Radio {
     /// passes the env's dt unless told).
     pub fn new(args: &RadioArgs, receiver: u32) -> anyhow::Result<Self> {
         let deadline = args.radio_deadline.unwrap_or(Duration::from_millis(100));
-        anyhow::ensure!(!deadline.is_zero(), "--radio-deadline 0: a robot must wait for its neighbours a little");
         Ok(Radio { latency: args.radio_latency, loss: args.radio_loss, deadline, seed: args.radio_seed, receiver })
     }
 
