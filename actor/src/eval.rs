@@ -68,6 +68,9 @@ pub enum EvalError {
     /// The simulator refused.
     #[error(transparent)]
     Sim(#[from] SimError),
+    /// Ctrl-C or SIGTERM came (`shared::services::install_stop_handler`).
+    #[error("interrupted (Ctrl-C or SIGTERM) at step {step} of {steps}: no results written")]
+    Interrupted { step: usize, steps: usize },
 }
 
 /// One evaluation's raw record: per env and step, read off the sim.
@@ -133,6 +136,9 @@ pub fn evaluate_with(
     let mut entropy =
         matches!(policy, EvalPolicy::Trained(_)).then(|| EntropyMeter::new(spec.seed, e, kinds.clone(), lay.act_dim));
     for t in 0..steps {
+        if shared::services::stop_requested() {
+            return Err(EvalError::Interrupted { step: t, steps });
+        }
         match policy {
             EvalPolicy::Trained(p) => {
                 features.build_into(e, &out.obs, &out.pos, &out.vel, &out.adjacency, &out.agent_type, &mut graph);

@@ -331,3 +331,27 @@ fn the_bf16_fallback_notice_is_shown_once_per_run_with_workers() {
     assert_eq!(log.matches("train.precision = \"bf16\"").count(), 1, "{log}");
     assert!(log.contains("2 worker processes"), "the run did not start its workers: {log}");
 }
+
+/// Ctrl-C stops a long evaluation within a second, saying so, and writes no results
+/// (every command installs the handler that turns Ctrl-C into a flag; eval looks at it
+/// every step).
+#[test]
+fn ctrl_c_stops_an_evaluation() {
+    let dir = Scratch::dir("cli", "eval-int");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_skein"))
+        .args(["eval", "--policy", "random", "--episodes", "200000", "--steps", "100", "--out"])
+        .arg(&*dir)
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    assert!(child.try_wait().unwrap().is_none(), "the evaluation ended before Ctrl-C");
+    let _ = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    let t = std::time::Instant::now();
+    let out = child.wait_with_output().unwrap();
+    let err = text(&out.stderr);
+    assert!(!out.status.success() && err.contains("interrupted"), "{err}");
+    assert!(t.elapsed() < std::time::Duration::from_secs(5), "Ctrl-C took {:?}", t.elapsed());
+    assert!(!dir.join("eval").exists(), "an interrupted evaluation wrote results");
+}
