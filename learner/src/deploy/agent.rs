@@ -81,6 +81,9 @@ enum Event {
     Stop(String),
     WorldUp,
     WorldGone,
+    /// Agent j's hello: the agents it has heard, and those it knows heard it (bit k:
+    /// agent k).
+    Hello(usize, u64, u64),
 }
 
 /// Runs agent `args.agent` until the world says stop or is gone; its radio's counts.
@@ -134,7 +137,14 @@ fn serve(
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow::anyhow!("command publisher: {e}"))?;
-    // Subscribed: the world may start once it sees this token.
+    ear.hello = Some(
+        session
+            .declare_publisher(keys.hello(id))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("hello publisher: {e}"))?,
+    );
+    ear.wait_for_world(&rx, args.world_timeout.min(WORLD_JOIN), &args.session, &args.connect)?;
     // This process's own mark in its token: the world tells two holders of one index apart.
     let nonce = super::session_hash(&format!("{}-{:?}", std::process::id(), Instant::now()));
     let _token = session
@@ -142,7 +152,15 @@ fn serve(
         .declare_token(keys.agent_alive(id, super::config_hash(cfg)?, nonce))
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-    ear.wait_for_world(&rx, args.world_timeout.min(WORLD_JOIN), &args.session, &args.connect)?;
+    // Every agent hears every other, and is heard, before it says it is ready (the
+    // world starts once all are): a subscription still on its way (over QUIC,
+    // declarations and data travel apart) would lose the first beacons.
+    ear.meet(&rx, args.world_timeout)?;
+    let _ready = session
+        .liveliness()
+        .declare_token(keys.agent_ready(id))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
     // The last command sent: a step's sensors that come again (the world's command was
     // lost, or its first sensors were) get it again.
     let mut last: Option<((u32, u32), Vec<u8>)> = None;
@@ -181,6 +199,7 @@ fn serve(
             }
             match rx.recv_timeout(deadline - now) {
                 Ok(Event::Beacon(b, arrived)) => ear.take_beacon(&b, arrived),
+                Ok(Event::Hello(j, heard, by)) => ear.on_hello(j, heard, by)?,
                 // (The world sends the next step's only once this one's commands are in:
                 // this is the same step's, sent again.)
                 Ok(Event::Sensor(_)) => {}
@@ -212,9 +231,70 @@ struct Ear {
     pending: BTreeMap<(u32, u32), BTreeMap<u32, (Observed, Instant)>>,
     /// The last step acted on: a beacon of it or before that comes later is stale.
     done_upto: Option<(u32, u32)>,
+    /// The hellos: this agent's publisher, the agents it heard, and those that heard it.
+    hello: Option<zenoh::pubsub::Publisher<'static>>,
+    heard_from: u64,
+    heard_by: u64,
 }
 
 impl Ear {
+    /// Sends this agent's hello: the agents it has heard.
+    fn say_hello(&self) -> anyhow::Result<()> {
+        if let Some(p) = &self.hello {
+            let mut b = self.heard_from.to_le_bytes().to_vec();
+            b.extend_from_slice(&self.heard_by.to_le_bytes());
+            p.put(b).wait().map_err(|e| anyhow::anyhow!("hello: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Takes agent j's hello; answers one whose sender has not heard this agent yet,
+    /// or does not know yet that this agent heard it.
+    fn on_hello(&mut self, j: usize, heard: u64, heard_by: u64) -> anyhow::Result<()> {
+        if j >= self.n || j == self.id {
+            return Ok(());
+        }
+        self.heard_from |= 1 << j;
+        if heard >> self.id & 1 == 1 {
+            self.heard_by |= 1 << j;
+        }
+        if (heard & heard_by) >> self.id & 1 == 0 { self.say_hello() } else { Ok(()) }
+    }
+
+    /// Says hello every [`LOOK`] until every other agent has been heard and has heard
+    /// this one.
+    fn meet(&mut self, rx: &Receiver<Event>, timeout: Duration) -> anyhow::Result<()> {
+        let others = ((1u64 << self.n) - 1) & !(1 << self.id);
+        let since = Instant::now();
+        let mut said = None::<Instant>;
+        while self.heard_from & others != others || self.heard_by & others != others {
+            if shared::services::stop_requested() {
+                anyhow::bail!("interrupted (Ctrl-C or SIGTERM)");
+            }
+            if since.elapsed() >= timeout {
+                let missing: Vec<usize> = (0..self.n)
+                    .filter(|&j| others >> j & 1 == 1 && (self.heard_from & self.heard_by) >> j & 1 == 0)
+                    .collect();
+                anyhow::bail!(
+                    "agents {missing:?} were not heard within {timeout:?} (are they started, with this session?)"
+                );
+            }
+            if said.is_none_or(|t| t.elapsed() >= LOOK / 2) {
+                self.say_hello()?;
+                said = Some(Instant::now());
+            }
+            match rx.recv_timeout(LOOK / 2) {
+                Ok(Event::Hello(j, heard, by)) => self.on_hello(j, heard, by)?,
+                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
+                Ok(Event::Stop(why)) => return Err(stopped(&why)),
+                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
+                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            }
+        }
+        Ok(())
+    }
+
     /// Waits up to `timeout` for the world's token of `session` (taking beacons meanwhile).
     fn wait_for_world(
         &mut self,
@@ -263,6 +343,7 @@ impl Ear {
                     return Ok(Some(o));
                 }
                 Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
+                Ok(Event::Hello(j, heard, by)) => self.on_hello(j, heard, by)?,
                 Ok(Event::Stop(why)) if why.is_empty() => return Ok(None),
                 Ok(Event::Stop(why)) => return Err(stopped(&why)),
                 Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
@@ -340,6 +421,21 @@ fn subscribe(
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("beacon subscriber: {e}"))?,
+    ));
+    let t = tx.clone();
+    keep.push(Box::new(
+        session
+            .declare_subscriber(keys.hellos())
+            .callback(move |s: zenoh::sample::Sample| {
+                let j = s.key_expr().as_str().rsplit('/').next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
+                let b = s.payload().to_bytes();
+                if let Ok(m) = <[u8; 16]>::try_from(&b[..]) {
+                    let word = |k: usize| u64::from_le_bytes(m[8 * k..8 * k + 8].try_into().unwrap());
+                    let _ = t.send(Event::Hello(j, word(0), word(1)));
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("hello subscriber: {e}"))?,
     ));
     let t = tx.clone();
     keep.push(Box::new(

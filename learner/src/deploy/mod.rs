@@ -118,6 +118,20 @@ impl DeployKeys {
     pub fn agents_alive(&self) -> String {
         format!("{}/alive/agent/*/*/*", self.0)
     }
+    /// Agent i's second token: it has heard every other agent and been heard by each.
+    pub fn agent_ready(&self, i: usize) -> String {
+        format!("{}/ready/{i}", self.0)
+    }
+    pub fn agents_ready(&self) -> String {
+        format!("{}/ready/*", self.0)
+    }
+    /// Agent i's hello to the others before the scenes (whom it has heard).
+    pub fn hello(&self, i: usize) -> String {
+        format!("{}/hello/{i}", self.0)
+    }
+    pub fn hellos(&self) -> String {
+        format!("{}/hello/*", self.0)
+    }
     /// Agent i's radio counts, sent once the scenes are done.
     pub fn report(&self, i: usize) -> String {
         format!("{}/report/{i}", self.0)
@@ -471,6 +485,19 @@ fn serve(args: &DeployArgs, plan: &Plan, session: &zenoh::Session) -> anyhow::Re
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     // A query, so that the agent knows its report arrived before it leaves (a put just
     // before a session closes may go with it).
+    let t = tx.clone();
+    let _ready = session
+        .liveliness()
+        .declare_subscriber(keys.agents_ready())
+        .history(true)
+        .callback(move |s: zenoh::sample::Sample| {
+            let id = s.key_expr().as_str().rsplit('/').next().and_then(|x| x.parse().ok()).unwrap_or(usize::MAX);
+            if s.kind() == zenoh::sample::SampleKind::Put {
+                let _ = t.send(WorldEvent::Ready(id));
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     let _reports = session
         .declare_queryable(keys.reports())
         .callback(move |q: zenoh::query::Query| {
@@ -604,6 +631,8 @@ enum WorldEvent {
     Alive(Token),
     /// An agent's radio counts (JSON).
     Report(usize, Vec<u8>),
+    /// An agent heard every other one and was heard by each.
+    Ready(usize),
 }
 
 /// The world's side of the link: the agents' tokens and commands.
@@ -629,7 +658,8 @@ impl World<'_> {
     /// Waits until every agent's token is up, failing early when a started one exits.
     fn wait_for_agents(&mut self, timeout: Duration) -> anyhow::Result<()> {
         let t = Instant::now();
-        while self.alive.len() < self.n {
+        let mut ready = std::collections::BTreeSet::new();
+        while self.alive.len() < self.n || ready.len() < self.n {
             if let Some(e) = self.agents.exited() {
                 bail!("{e} before the team was up");
             }
@@ -638,6 +668,12 @@ impl World<'_> {
             }
             if t.elapsed() > timeout {
                 let missing: Vec<usize> = (0..self.n).filter(|i| !self.alive.contains_key(i)).collect();
+                let deaf: Vec<usize> = (0..self.n).filter(|i| !ready.contains(i)).collect();
+                if missing.is_empty() {
+                    bail!(
+                        "agents {deaf:?} joined but did not hear every other agent within {timeout:?} (--join-timeout)"
+                    );
+                }
                 bail!("agents {missing:?} did not join within {timeout:?} (--join-timeout)");
             }
             match self.rx.recv_timeout(Duration::from_millis(100)) {
@@ -645,6 +681,9 @@ impl World<'_> {
                     if let Some(i) = self.on_token(tok)? {
                         bail!("agent {i} left before the team was up (its process exited, or its link was cut)");
                     }
+                }
+                Ok(WorldEvent::Ready(i)) => {
+                    ready.insert(i);
                 }
                 Ok(_) | Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => bail!("the Zenoh session closed"),
