@@ -248,20 +248,11 @@ fn agents_started_by_hand_from_the_printed_lines_join_an_external_deployment() {
             .spawn()
             .unwrap(),
     );
-    let lines = || {
-        world
-            .log()
-            .lines()
-            .filter_map(|l| l.split_once("waiting for agent ").and_then(|(_, r)| r.split_once(": skein ")))
-            .map(|(_, cmd)| cmd.to_string())
-            .collect::<Vec<_>>()
-    };
-    assert!(wait_for(std::time::Duration::from_secs(30), || lines().len() == 3), "{}", world.log());
-    let mut agents: Vec<_> = lines()
-        .iter()
-        .map(|cmd| {
+    assert!(wait_for(std::time::Duration::from_secs(30), || world.said("waiting for agent 2")), "{}", world.log());
+    let mut agents: Vec<_> = (0..3)
+        .map(|i| {
             // The line as a user pastes it into a shell (with a filter set, so it has quotes).
-            let line = format!("{} {cmd}", env!("CARGO_BIN_EXE_skein-e2e"));
+            let line = agent_line(&world, i);
             std::process::Command::new("sh").args(["-c", &line]).stdout(std::process::Stdio::null()).spawn().unwrap()
         })
         .collect();
@@ -279,15 +270,12 @@ fn agents_started_by_hand_from_the_printed_lines_join_an_external_deployment() {
     assert!(r["beacons"]["heard"].as_u64().unwrap() > 0, "{r}");
 }
 
-/// A robot set up with another filter than the world's is refused when it joins, named.
-#[test]
-fn an_agent_under_another_config_is_refused_naming_it() {
-    let dir = scratch("deploy-mismatch");
-    let exported = export(&dir);
+/// An `--external` deployment of one scene, once it has printed every agent's line.
+fn external_world(exported: &Path) -> Watched {
     let world = Watched::new(
         skein()
             .arg("deploy")
-            .arg(&exported)
+            .arg(exported)
             .args(["--external", "--scenes", "1", "--join-timeout", "30s"])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
@@ -295,9 +283,24 @@ fn an_agent_under_another_config_is_refused_naming_it() {
             .unwrap(),
     );
     assert!(wait_for(std::time::Duration::from_secs(30), || world.said("waiting for agent 2")), "{}", world.log());
-    let line =
-        world.log().lines().find_map(|l| l.split_once("waiting for agent 0: skein ").map(|(_, c)| c.to_string()));
-    let line = format!("{} {} --set env.safety.filter='\"off\"'", env!("CARGO_BIN_EXE_skein-e2e"), line.unwrap());
+    world
+}
+
+/// The shell line `world` printed for agent `i`, with this build's binary for `skein`.
+fn agent_line(world: &Watched, i: usize) -> String {
+    let marker = format!("waiting for agent {i}: skein ");
+    let line = world.log().lines().find_map(|l| l.split_once(marker.as_str()).map(|(_, c)| c.to_string()));
+    format!("{} {}", env!("CARGO_BIN_EXE_skein-e2e"), line.unwrap_or_else(|| panic!("no line for agent {i}")))
+}
+
+/// A robot set up with another filter than the world's is refused when it joins, named.
+#[test]
+fn an_agent_under_another_config_is_refused_naming_it() {
+    let dir = scratch("deploy-mismatch");
+    let exported = export(&dir);
+    let world = external_world(&exported);
+    let line = agent_line(&world, 0);
+    let line = format!("{line} --set env.safety.filter='\"off\"'");
     let mut agent =
         std::process::Command::new("sh").args(["-c", &line]).stdout(std::process::Stdio::null()).spawn().unwrap();
     let (ok, err) = world.finish();
@@ -396,20 +399,8 @@ fn ctrl_c_stops_a_deployment_and_its_agents() {
 fn an_agent_index_held_twice_is_refused_naming_it() {
     let dir = scratch("deploy-twice");
     let exported = export(&dir);
-    let world = Watched::new(
-        skein()
-            .arg("deploy")
-            .arg(&exported)
-            .args(["--external", "--scenes", "1", "--join-timeout", "30s"])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    assert!(wait_for(std::time::Duration::from_secs(30), || world.said("waiting for agent 2")), "{}", world.log());
-    let line =
-        world.log().lines().find_map(|l| l.split_once("waiting for agent 0: skein ").map(|(_, c)| c.to_string()));
-    let line = format!("{} {}", env!("CARGO_BIN_EXE_skein-e2e"), line.unwrap());
+    let world = external_world(&exported);
+    let line = agent_line(&world, 0);
     let start =
         || std::process::Command::new("sh").args(["-c", &line]).stderr(std::process::Stdio::null()).spawn().unwrap();
     let mut twins = [start(), start()];
