@@ -239,10 +239,12 @@ impl Tap {
                     std::thread::spawn(move || {
                         let mut buf = [0u8; 65536];
                         while let Ok(n) = from.read(&mut buf) {
+                            // Kept before it goes on: what the far end has read, the tap
+                            // has seen (a peer could answer before a late record).
+                            keep.lock().expect("tap bytes").extend_from_slice(&buf[..n]);
                             if n == 0 || into.write_all(&buf[..n]).is_err() {
                                 break;
                             }
-                            keep.lock().expect("tap bytes").extend_from_slice(&buf[..n]);
                         }
                         let _ = into.shutdown(std::net::Shutdown::Both);
                     });
