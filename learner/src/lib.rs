@@ -32,4 +32,5 @@ pub mod plots;
 pub mod render;
 pub mod run;
 pub mod supervisor;
+pub mod tcp_table;
 pub mod usage;

@@ -96,7 +96,8 @@ static TLS_REFUSALS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64
 
 /// How many connections zenoh's TLS listener refused in this process so far: its
 /// accept loop warns once per failed handshake (target `zenoh_link_tls`), which is where
-/// this count comes from. Zenoh does not say the peer's address there.
+/// this count comes from. Zenoh does not say the peer's address there; the line logged
+/// takes it from the kernel's socket table ([`crate::tcp_table::refused_peer`]).
 pub fn tls_refusals() -> u64 {
     TLS_REFUSALS.load(Ordering::SeqCst)
 }
@@ -123,8 +124,11 @@ impl Drop for EventText {
             // Zenoh's own hint (the open-file limit) is for its other accept errors.
             let why =
                 text.trim_start_matches("warning: ").trim_end_matches(". Hint: increase the system open file limit.");
+            // Zenoh's warning does not name the peer; the kernel's socket table does.
+            let from = crate::tcp_table::refused_peer()
+                .map_or_else(|| " from an address the kernel no longer lists".to_string(), |p| format!(" from {p}"));
             line(&format!(
-                "warning: skein: refused a TLS connection ({why}): the peer has no certificate from this run's CA"
+                "warning: skein: refused a TLS connection{from} ({why}): the peer has no certificate from this run's CA"
             ));
             return;
         }

@@ -455,14 +455,21 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
     let bare = dir.join("no-certificate");
     std::fs::create_dir_all(&bare).unwrap();
     std::fs::copy(creds.join("ca.pem"), bare.join("ca.pem")).unwrap();
-    let stranger = tls_peer(&endpoint, &bare);
-    assert_eq!(latest_config(&stranger, &run), None, "a peer without a certificate read the config");
-    drop(stranger);
-    assert!(
-        wait_for(Duration::from_secs(10), || text().contains("refused a TLS connection")),
-        "no refusal logged\n{}",
-        text()
-    );
+    // Each refusal is logged, with the peer's address where the kernel still lists the
+    // connection (not where the peer's next bytes made the close a reset: tcp_table.rs),
+    // so strangers come until one is named.
+    let named = (0..10).any(|_| {
+        let stranger = tls_peer(&endpoint, &bare);
+        assert_eq!(latest_config(&stranger, &run), None, "a peer without a certificate read the config");
+        drop(stranger);
+        assert!(
+            wait_for(Duration::from_secs(10), || text().contains("refused a TLS connection")),
+            "no refusal logged\n{}",
+            text()
+        );
+        wait_for(Duration::from_secs(1), || text().contains("refused a TLS connection from 127.0.0.1:"))
+    });
+    assert!(named, "no refusal named the peer's address\n{}", text());
     sigterm(&train);
     let status = wait_exit(&mut train, Duration::from_secs(60));
     let t = text();
@@ -488,9 +495,11 @@ fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chu
     learner::bridge::tls::issue(&other, &foreign, &["worker-host".into()], Duration::from_secs(3600)).unwrap();
     let mut worker = hosts.remote_worker_with(&run, &foreign, &log_b);
     let rows_then = metrics(run_dir).len();
+    // Each refusal is logged with the peer's address: the worker host's.
+    let refusal = format!("refused a TLS connection from {}:", hosts.net.ip_b);
     assert!(
         wait_for(Duration::from_secs(60), || metrics(run_dir).len() > rows_then + 5
-            && std::fs::read_to_string(&log_a).unwrap_or_default().contains("refused a TLS connection")),
+            && std::fs::read_to_string(&log_a).unwrap_or_default().contains(&refusal)),
         "no refusal, or training stopped\n{}",
         logs()
     );
