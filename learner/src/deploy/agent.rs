@@ -86,6 +86,19 @@ enum Event {
     Hello(usize, u64, u64),
 }
 
+/// What one wait of an agent brought, beyond the beacons and hellos it always takes
+/// ([`Ear::hear`]).
+enum Heard {
+    /// This agent's sensor frame.
+    Sensor(Vec<u8>),
+    /// The world's token came.
+    WorldUp,
+    /// The world said stop with its scenes done.
+    Finished,
+    /// A beacon or a hello (taken), or nothing within the wait.
+    Nothing,
+}
+
 /// Runs agent `args.agent` until the world says stop or is gone; its radio's counts.
 pub fn run(args: &AgentArgs) -> anyhow::Result<RadioCounts> {
     let cfg = export_config(&args.export, &args.sets)?;
@@ -197,17 +210,10 @@ fn serve(
             if now >= deadline {
                 break;
             }
-            match rx.recv_timeout(deadline - now) {
-                Ok(Event::Beacon(b, arrived)) => ear.take_beacon(&b, arrived),
-                Ok(Event::Hello(j, heard, by)) => ear.on_hello(j, heard, by)?,
-                // (The world sends the next step's only once this one's commands are in:
-                // this is the same step's, sent again.)
-                Ok(Event::Sensor(_)) => {}
-                Ok(Event::Stop(why)) => return Err(stopped(&why)),
-                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
-                Ok(Event::WorldUp) => {}
-                Err(RecvTimeoutError::Timeout) => break,
-                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            // (A sensor frame now is this step's, sent again: the world sends the next
+            // step's only once this one's commands are in.)
+            if let Heard::Finished = ear.hear(&rx, deadline - now)? {
+                return Err(stopped(""));
             }
         }
         let heard = ear.heard_by(at, deadline);
@@ -238,6 +244,23 @@ struct Ear {
 }
 
 impl Ear {
+    /// Waits up to `wait` for one event: takes a beacon or a hello, fails on a stop with
+    /// a reason, a world gone or a closed session, and hands on the rest.
+    fn hear(&mut self, rx: &Receiver<Event>, wait: Duration) -> anyhow::Result<Heard> {
+        match rx.recv_timeout(wait) {
+            Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
+            Ok(Event::Hello(j, heard, by)) => self.on_hello(j, heard, by)?,
+            Ok(Event::Sensor(b)) => return Ok(Heard::Sensor(b)),
+            Ok(Event::WorldUp) => return Ok(Heard::WorldUp),
+            Ok(Event::Stop(why)) if why.is_empty() => return Ok(Heard::Finished),
+            Ok(Event::Stop(why)) => return Err(stopped(&why)),
+            Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+        }
+        Ok(Heard::Nothing)
+    }
+
     /// Sends this agent's hello: the agents it has heard.
     fn say_hello(&self) -> anyhow::Result<()> {
         if let Some(p) = &self.hello {
@@ -283,13 +306,8 @@ impl Ear {
                 self.say_hello()?;
                 said = Some(Instant::now());
             }
-            match rx.recv_timeout(LOOK / 2) {
-                Ok(Event::Hello(j, heard, by)) => self.on_hello(j, heard, by)?,
-                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
-                Ok(Event::Stop(why)) => return Err(stopped(&why)),
-                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
-                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            if let Heard::Finished = self.hear(rx, LOOK / 2)? {
+                return Err(stopped(""));
             }
         }
         Ok(())
@@ -315,12 +333,10 @@ impl Ear {
                      and is it still running?)"
                 );
             }
-            match rx.recv_timeout(LOOK.min(left)) {
-                Ok(Event::WorldUp) => return Ok(()),
-                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
-                Ok(Event::Stop(why)) => return Err(stopped(&why)),
-                Ok(_) | Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+            match self.hear(rx, LOOK.min(left))? {
+                Heard::WorldUp => return Ok(()),
+                Heard::Finished => return Err(stopped("")),
+                Heard::Sensor(_) | Heard::Nothing => {}
             }
         }
     }
@@ -336,20 +352,14 @@ impl Ear {
             if since.elapsed() >= timeout {
                 anyhow::bail!("the world sent nothing for {timeout:?} (it is hung, or the link is cut)");
             }
-            match rx.recv_timeout(LOOK.min(timeout.saturating_sub(since.elapsed()))) {
-                Ok(Event::Sensor(b)) => {
+            match self.hear(rx, LOOK.min(timeout.saturating_sub(since.elapsed())))? {
+                Heard::Sensor(b) => {
                     let o = Observed::decode(&b, self.session, self.n, self.obs_dim)
                         .map_err(|e| anyhow::anyhow!("a sensor frame: {e}"))?;
                     return Ok(Some(o));
                 }
-                Ok(Event::Beacon(b, arrived)) => self.take_beacon(&b, arrived),
-                Ok(Event::Hello(j, heard, by)) => self.on_hello(j, heard, by)?,
-                Ok(Event::Stop(why)) if why.is_empty() => return Ok(None),
-                Ok(Event::Stop(why)) => return Err(stopped(&why)),
-                Ok(Event::WorldGone) => anyhow::bail!(WORLD_GONE),
-                Ok(Event::WorldUp) => {}
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => anyhow::bail!("the Zenoh session closed"),
+                Heard::Finished => return Ok(None),
+                Heard::WorldUp | Heard::Nothing => {}
             }
         }
     }
