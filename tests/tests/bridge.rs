@@ -458,13 +458,15 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
     // Each refusal is logged, with the peer's address where the kernel still lists the
     // connection (not where the peer's next bytes made the close a reset: tcp_table.rs),
     // so strangers come until one is named.
+    let refusals = || text().matches("refused a TLS connection").count();
     let named = (0..10).any(|_| {
+        let before = refusals();
         let stranger = tls_peer(&endpoint, &bare);
         assert_eq!(latest_config(&stranger, &run), None, "a peer without a certificate read the config");
         drop(stranger);
         assert!(
-            wait_for(Duration::from_secs(10), || text().contains("refused a TLS connection")),
-            "no refusal logged\n{}",
+            wait_for(Duration::from_secs(10), || refusals() > before),
+            "this stranger's refusal was not logged\n{}",
             text()
         );
         wait_for(Duration::from_secs(1), || text().contains("refused a TLS connection from 127.0.0.1:"))
@@ -495,7 +497,8 @@ fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chu
     learner::bridge::tls::issue(&other, &foreign, &["worker-host".into()], Duration::from_secs(3600)).unwrap();
     let mut worker = hosts.remote_worker_with(&run, &foreign, &log_b);
     let rows_then = metrics(run_dir).len();
-    // Each refusal is logged with the peer's address: the worker host's.
+    // The host retries, and its refusals are logged with its address where the kernel
+    // still lists the connection (tcp_table.rs): one of them names the worker host.
     let refusal = format!("refused a TLS connection from {}:", hosts.net.ip_b);
     assert!(
         wait_for(Duration::from_secs(60), || metrics(run_dir).len() > rows_then + 5
