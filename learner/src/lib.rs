@@ -32,5 +32,4 @@ pub mod plots;
 pub mod render;
 pub mod run;
 pub mod supervisor;
-pub mod tcp_table;
 pub mod usage;

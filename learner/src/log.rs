@@ -86,20 +86,25 @@ struct EventText {
     terminal: bool,
     /// False: said by a library below a warning, and dropped (Zenoh's session notes).
     keep: bool,
-    /// Zenoh's TLS listener refused a connection (its warning, said when a handshake
-    /// fails: the peer showed no certificate, or one the run's CA did not sign).
-    tls_refusal: bool,
+    /// A warning of zenoh's TLS link (`zenoh_link_tls`): a refused handshake among them.
+    tls_link: bool,
 }
 
 /// Connections zenoh's TLS listener refused in this process (see [`tls_refusals`]).
 static TLS_REFUSALS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// How many connections zenoh's TLS listener refused in this process so far: its
-/// accept loop warns once per failed handshake (target `zenoh_link_tls`), which is where
-/// this count comes from. Zenoh does not say the peer's address there; the line logged
-/// takes it from the kernel's socket table ([`crate::tcp_table::refused_peer`]).
+/// accept loop warns once per failed handshake (target `zenoh_link_tls`, the patched
+/// crate in `learner/vendor/zenoh-link-tls`), which is where this count comes from.
 pub fn tls_refusals() -> u64 {
     TLS_REFUSALS.load(Ordering::SeqCst)
+}
+
+/// The peer and the reason of a refused handshake in the patched TLS link's warning
+/// ("TLS handshake with ADDR refused: WHY"); `None` for its other warnings.
+fn refused_handshake(text: &str) -> Option<(&str, &str)> {
+    let (_, rest) = text.split_once("TLS handshake with ")?;
+    rest.split_once(" refused: ")
 }
 
 impl Write for EventText {
@@ -119,16 +124,12 @@ impl Drop for EventText {
         if text.is_empty() || !self.keep {
             return;
         }
-        if self.tls_refusal {
+        if self.tls_link
+            && let Some((peer, why)) = refused_handshake(text)
+        {
             TLS_REFUSALS.fetch_add(1, Ordering::SeqCst);
-            // Zenoh's own hint (the open-file limit) is for its other accept errors.
-            let why =
-                text.trim_start_matches("warning: ").trim_end_matches(". Hint: increase the system open file limit.");
-            // Zenoh's warning does not name the peer; the kernel's socket table does.
-            let from = crate::tcp_table::refused_peer()
-                .map_or_else(|| " from an address the kernel no longer lists".to_string(), |p| format!(" from {p}"));
             line(&format!(
-                "warning: skein: refused a TLS connection{from} ({why}): the peer has no certificate from this run's CA"
+                "warning: skein: refused a TLS connection from {peer} ({why}): the peer has no certificate from this run's CA"
             ));
             return;
         }
@@ -139,7 +140,7 @@ impl Drop for EventText {
 impl<'a> MakeWriter<'a> for ToLog {
     type Writer = EventText;
     fn make_writer(&'a self) -> EventText {
-        EventText { buf: Vec::new(), terminal: true, keep: true, tls_refusal: false }
+        EventText { buf: Vec::new(), terminal: true, keep: true, tls_link: false }
     }
     fn make_writer_for(&'a self, meta: &tracing::Metadata<'_>) -> EventText {
         // Zenoh's info lines (sessions opened and closed) are noise to a user; `-v` shows them.
@@ -148,7 +149,7 @@ impl<'a> MakeWriter<'a> for ToLog {
             buf: Vec::new(),
             terminal: *meta.level() <= self.terminal,
             keep: !library_note || self.terminal >= Level::DEBUG,
-            tls_refusal: meta.target().starts_with("zenoh_link_tls") && *meta.level() == Level::WARN,
+            tls_link: meta.target().starts_with("zenoh_link_tls") && *meta.level() == Level::WARN,
         }
     }
 }

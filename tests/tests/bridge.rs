@@ -455,11 +455,10 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
     let bare = dir.join("no-certificate");
     std::fs::create_dir_all(&bare).unwrap();
     std::fs::copy(creds.join("ca.pem"), bare.join("ca.pem")).unwrap();
-    // Each refusal is logged, with the peer's address where the kernel still lists the
-    // connection (not where the peer's next bytes made the close a reset: tcp_table.rs),
-    // so strangers come until one is named.
+    // Each refusal is logged with the peer's address (the patched TLS link's warning).
     let refusals = || text().matches("refused a TLS connection").count();
-    let named = (0..10).any(|_| {
+    let named = || text().matches("refused a TLS connection from 127.0.0.1:").count();
+    for _ in 0..3 {
         let before = refusals();
         let stranger = tls_peer(&endpoint, &bare);
         assert_eq!(latest_config(&stranger, &run), None, "a peer without a certificate read the config");
@@ -469,9 +468,8 @@ fn over_tls_a_tap_reads_no_config_and_a_peer_without_a_certificate_is_refused() 
             "this stranger's refusal was not logged\n{}",
             text()
         );
-        wait_for(Duration::from_secs(1), || text().contains("refused a TLS connection from 127.0.0.1:"))
-    });
-    assert!(named, "no refusal named the peer's address\n{}", text());
+        assert_eq!(named(), refusals(), "a refusal did not name the peer's address\n{}", text());
+    }
     sigterm(&train);
     let status = wait_exit(&mut train, Duration::from_secs(60));
     let t = text();
@@ -497,15 +495,17 @@ fn a_worker_host_with_another_runs_certificate_is_refused_and_contributes_no_chu
     learner::bridge::tls::issue(&other, &foreign, &["worker-host".into()], Duration::from_secs(3600)).unwrap();
     let mut worker = hosts.remote_worker_with(&run, &foreign, &log_b);
     let rows_then = metrics(run_dir).len();
-    // The host retries, and its refusals are logged with its address where the kernel
-    // still lists the connection (tcp_table.rs): one of them names the worker host.
+    // The host retries, and each refusal is logged with the worker host's address.
     let refusal = format!("refused a TLS connection from {}:", hosts.net.ip_b);
+    let learner_log = || std::fs::read_to_string(&log_a).unwrap_or_default();
     assert!(
         wait_for(Duration::from_secs(60), || metrics(run_dir).len() > rows_then + 5
-            && std::fs::read_to_string(&log_a).unwrap_or_default().contains(&refusal)),
+            && learner_log().contains(&refusal)),
         "no refusal, or training stopped\n{}",
         logs()
     );
+    let t = learner_log();
+    assert_eq!(t.matches(&refusal).count(), t.matches("refused a TLS connection").count(), "a refusal unnamed\n{t}");
     let rows = metrics(run_dir);
     assert!(rows.iter().all(|r| remote_frames(r) == 0), "a refused host's frames entered a batch\n{}", logs());
     let _ = worker.kill();
@@ -560,4 +560,86 @@ fn a_worker_hosts_certificate_that_expires_mid_run_ends_its_part() {
     sigterm(&train);
     let status = wait_exit(&mut train, Duration::from_secs(60));
     assert!(status.is_some_and(|s| s.success()), "learner: {status:?}\n{}", logs());
+}
+
+/// Megabytes both ways over one TLS link, as a learner host and a worker host trade
+/// weights and rollouts. Zenoh's TLS link let its reading and its writing task share
+/// one rustls session unsoundly (zenoh#2557): such traffic stalled the link, or crashed
+/// the process, within seconds to minutes. skein's patched link takes turns
+/// (`learner/vendor/zenoh-link-tls`); here every message arrives, intact and in order.
+#[test]
+fn over_tls_megabytes_both_ways_all_arrive_intact_and_in_order() {
+    use learner::bridge::{LinkSecurity, Side, tls, zenoh_config};
+    const MESSAGES: u32 = 300;
+    const BYTES: usize = 1_400_000;
+    let dir = scratch("bridge-tls-both-ways");
+    let (learner_tls, worker_tls) = (dir.join("learner-tls"), dir.join("worker-tls"));
+    tls::make_run_credentials(&learner_tls, "both-ways", &["127.0.0.1".into()]).unwrap();
+    tls::issue(&learner_tls, &worker_tls, &["worker-host".into()], Duration::from_secs(3600)).unwrap();
+    let port = 20_000 + (std::process::id() + 4_441) % 20_000;
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let open = |side: Side, creds: &Path| {
+        zenoh::open(zenoh_config(&side, &LinkSecurity::Tls(creds.to_path_buf())).unwrap()).wait().unwrap()
+    };
+    let hosts = [
+        ("learner", open(Side::Learner { listen: endpoint.clone() }, &learner_tls)),
+        ("worker", open(Side::Workers { connect: endpoint }, &worker_tls)),
+    ];
+    // Message i from the host tagged t: i's 4 bytes, then t's own pattern.
+    let patterns: Vec<std::sync::Arc<Vec<u8>>> =
+        (0..2u8).map(|t| std::sync::Arc::new((0..BYTES).map(|k| (k % 251) as u8 ^ (t * 0x5a)).collect())).collect();
+    let body = |i: u32, pattern: &[u8]| [&i.to_le_bytes()[..], &pattern[4..]].concat();
+    let mut inboxes = Vec::new();
+    for (tag, (me, session)) in hosts.iter().enumerate() {
+        let (tx, rx) = std::sync::mpsc::channel::<String>();
+        let arrived = std::sync::atomic::AtomicU32::new(0);
+        let theirs = patterns[1 - tag].clone();
+        let sub = session
+            .declare_subscriber(format!("tls-both-ways/to-{me}"))
+            .callback(move |s| {
+                let got = s.payload().to_bytes();
+                let next = arrived.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let verdict = if got.len() == BYTES && got[..4] == next.to_le_bytes() && got[4..] == theirs[4..] {
+                    "ok".to_string()
+                } else {
+                    format!("message {next} arrived wrong ({} bytes)", got.len())
+                };
+                let _ = tx.send(verdict);
+            })
+            .wait()
+            .unwrap();
+        inboxes.push((sub, rx));
+    }
+    let senders: Vec<_> = [(0u8, "worker"), (1u8, "learner")]
+        .into_iter()
+        .map(|(tag, to)| {
+            let session = hosts[tag as usize].1.clone();
+            let mine = patterns[tag as usize].clone();
+            std::thread::spawn(move || {
+                let publisher = session
+                    .declare_publisher(format!("tls-both-ways/to-{to}"))
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait()
+                    .unwrap();
+                let matched = wait_for(Duration::from_secs(30), || {
+                    publisher.matching_status().wait().is_ok_and(|m| m.matching())
+                });
+                assert!(matched, "the {to} host's subscriber never showed over TLS");
+                for i in 0..MESSAGES {
+                    publisher.put(body(i, &mine)).wait().unwrap();
+                }
+            })
+        })
+        .collect();
+    for (k, (_sub, rx)) in inboxes.iter().enumerate() {
+        for i in 0..MESSAGES {
+            match rx.recv_timeout(Duration::from_secs(30)) {
+                Ok(v) => assert_eq!(v, "ok", "at the {} host", hosts[k].0),
+                Err(_) => panic!("the link stalled: the {} host got {i} of {MESSAGES} messages", hosts[k].0),
+            }
+        }
+    }
+    for s in senders {
+        s.join().expect("a sender failed");
+    }
 }
