@@ -243,11 +243,12 @@ fn shell_quoted(a: &str) -> String {
 }
 
 /// A deployment's link: `quic/HOST:PORT` (mutual TLS 1.3 over QUIC, with the same
-/// credentials as the run's tls/ links) or `tcp/HOST:PORT`. Not zenoh's tls/ link: it
-/// drops under a deployment's steady two-way traffic (zenoh-link-tls 1.10 reads and
-/// writes one rustls stream from two tasks through an `UnsafeCell`; the link fails with
-/// "handshake not complete" within seconds, eclipse-zenoh/zenoh#2557), where QUIC
-/// (quinn) keeps its streams apart.
+/// credentials as the run's tls/ links) or `tcp/HOST:PORT`. Not zenoh's tls/ link: the
+/// published one dropped under a deployment's steady two-way traffic ("handshake not
+/// complete" within seconds: it read and wrote one rustls stream from two tasks,
+/// eclipse-zenoh/zenoh#2557), so deployments were built and tested on QUIC (quinn keeps
+/// its streams apart). skein's patched tls/ link (`learner/vendor/zenoh-link-tls`)
+/// fixes that race, but no deployment has run over it yet.
 ///
 /// Returns how `endpoint` (given by `flag`) is secured: the credentials of `tls_dir`
 /// for quic/, none for tcp/ on loopback or with `insecure` (else a usage error).
@@ -258,8 +259,8 @@ pub fn link_security(
 ) -> anyhow::Result<crate::bridge::LinkSecurity> {
     if let Some(rest) = endpoint.strip_prefix("tls/") {
         crate::usage_bail!(
-            "{flag} {endpoint}: a deployment's link is quic/{rest} (the same mutual TLS, over QUIC): zenoh's tls/ link \
-             drops under a deployment's two-way traffic (eclipse-zenoh/zenoh#2557)"
+            "{flag} {endpoint}: a deployment's link is quic/{rest} (the same mutual TLS, over QUIC): deployments are \
+             built and tested on QUIC, not on the tls/ link of training runs"
         );
     }
     if let Some(rest) = endpoint.strip_prefix("tcp/")
