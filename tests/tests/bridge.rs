@@ -610,11 +610,10 @@ fn over_tls_megabytes_both_ways_all_arrive_intact_and_in_order() {
             .unwrap();
         inboxes.push((sub, rx));
     }
-    let senders: Vec<_> = [(0u8, "worker"), (1u8, "learner")]
-        .into_iter()
-        .map(|(tag, to)| {
-            let session = hosts[tag as usize].1.clone();
-            let mine = patterns[tag as usize].clone();
+    let senders: Vec<_> = (0..hosts.len())
+        .map(|tag| {
+            let (session, to) = (hosts[tag].1.clone(), hosts[1 - tag].0);
+            let mine = patterns[tag].clone();
             std::thread::spawn(move || {
                 let publisher = session
                     .declare_publisher(format!("tls-both-ways/to-{to}"))
